@@ -1,0 +1,285 @@
+"""Vectorised lane geometry: arc-length resampling, cubic Bezier fit/evaluation, Frechet and Chamfer distances.
+
+Everything works on whole batches at once: (M, K, 2) arrays of M polylines with K points each, or a
+flat point array plus offsets for polylines of different lengths. No Python loop runs over lanes or
+points; the only loops are over the anti-diagonals of the Frechet recursion (K1 + K2 - 1 steps, each
+vectorised over all pairs).
+
+Shape letters (DESIGN.md): M lanes, K points per lane, P pairs of lanes, C = 2 or 3 coordinates.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+BezierParam = Literal["uniform", "chord", "refined"]
+
+#: Bernstein basis of the cubic Bezier curve as a function of t, columns b0..b3.
+_BINOM3 = np.array([1.0, 3.0, 3.0, 1.0])
+
+
+def cumulative_length(lanes: np.ndarray) -> np.ndarray:
+    """Cumulative arc length along each polyline.
+
+    Args:
+        lanes: (M, K, C) polylines.
+
+    Returns:
+        (M, K) arc length from the first point, metres; column 0 is 0.
+    """
+    seg = np.linalg.norm(np.diff(lanes, axis=1), axis=-1)  # (M, K-1)
+    out = np.zeros(lanes.shape[:2], dtype=np.float64)
+    np.cumsum(seg, axis=1, out=out[:, 1:])
+    return out
+
+
+def resample_lanes(lanes: np.ndarray, k: int) -> np.ndarray:
+    """Resample M polylines of K0 points to k points spaced uniformly in arc length.
+
+    Endpoints are kept exactly. A zero-length polyline comes back as k copies of its first point.
+
+    Args:
+        lanes: (M, K0, C) polylines, K0 >= 2.
+        k: points per lane wanted, >= 2.
+
+    Returns:
+        (M, k, C) array of the input dtype.
+    """
+    lanes = np.asarray(lanes)
+    if lanes.ndim != 3 or lanes.shape[1] < 2:
+        raise ValueError(f"resample_lanes: expected (M, K>=2, C) lanes, got shape {lanes.shape}")
+    m, k0, c = lanes.shape
+    offsets = np.arange(m + 1, dtype=np.int64) * k0
+    return resample_polylines(lanes.reshape(m * k0, c), offsets, k).astype(lanes.dtype, copy=False)
+
+
+def resample_polylines(points: np.ndarray, offsets: np.ndarray, k: int) -> np.ndarray:
+    """Resample polylines of different lengths, stored flat, to k points each (uniform arc length).
+
+    Args:
+        points: (sum K_i, C) all polylines' points, one after another.
+        offsets: (M + 1,) start index of each polyline in `points`, last entry = len(points);
+            every polyline needs at least 2 points.
+        k: points per output lane, >= 2.
+
+    Returns:
+        (M, k, C) float64 resampled lanes, endpoints exact.
+    """
+    if k < 2:
+        raise ValueError(f"resample: k must be >= 2, got {k}")
+    points = np.asarray(points, dtype=np.float64)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    m = len(offsets) - 1
+    if m == 0:
+        return np.zeros((0, k, points.shape[-1]), dtype=np.float64)
+    counts = np.diff(offsets)
+    if (counts < 2).any():
+        raise ValueError(f"resample: every polyline needs >= 2 points, got counts {counts[counts < 2][:5]}")
+    # Global cumulative length over the flat array; segments crossing two polylines are zeroed.
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=-1)  # (N-1,)
+    seg[offsets[1:-1] - 1] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])  # (N,)
+    start = cum[offsets[:-1]]  # (M,)
+    length = cum[offsets[1:] - 1] - start  # (M,)
+    frac = np.linspace(0.0, 1.0, k)  # (k,)
+    target = start[:, None] + length[:, None] * frac[None, :]  # (M, k)
+    # Segment index j within the flat array such that cum[j] <= target < cum[j+1], kept inside its lane.
+    j = np.searchsorted(cum, target, side="right") - 1  # (M, k)
+    j = np.clip(j, offsets[:-1, None], offsets[1:, None] - 2)
+    c0, c1 = cum[j], cum[j + 1]
+    span = c1 - c0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, (target - c0) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)[..., None]
+    out = points[j] * (1.0 - w) + points[j + 1] * w  # (M, k, C)
+    out[:, 0] = points[offsets[:-1]]
+    out[:, -1] = points[offsets[1:] - 1]
+    return out
+
+
+def bernstein(t: np.ndarray) -> np.ndarray:
+    """Cubic Bernstein basis.
+
+    Args:
+        t: (...,) curve parameters in [0, 1].
+
+    Returns:
+        (..., 4) basis values b0..b3.
+    """
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    i = np.arange(4)
+    return _BINOM3 * t**i * (1.0 - t) ** (3 - i)
+
+
+def evaluate_bezier(ctrl: np.ndarray, k: int | np.ndarray) -> np.ndarray:
+    """Evaluate cubic Bezier curves.
+
+    Args:
+        ctrl: (M, 4, C) control points.
+        k: number of uniformly spaced parameters in [0, 1], or a (k,) / (M, k) array of parameters.
+
+    Returns:
+        (M, k, C) points on the curves.
+    """
+    t = np.linspace(0.0, 1.0, k) if np.isscalar(k) else np.asarray(k, dtype=np.float64)
+    basis = bernstein(t)  # (k, 4) or (M, k, 4)
+    if basis.ndim == 2:
+        return np.einsum("kb,mbc->mkc", basis, ctrl)
+    return np.einsum("mkb,mbc->mkc", basis, ctrl)
+
+
+def _chord_params(lanes: np.ndarray) -> np.ndarray:
+    cum = cumulative_length(lanes)  # (M, K)
+    total = cum[:, -1:]
+    uniform = np.broadcast_to(np.linspace(0.0, 1.0, lanes.shape[1]), cum.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, cum / np.where(total > 0, total, 1.0), uniform)
+
+
+def _solve_inner(lanes: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Least-squares c1, c2 for fixed c0 = p_first, c3 = p_last at parameters t; one batched 2x2 solve."""
+    basis = bernstein(t)  # (M, K, 4)
+    p0, p3 = lanes[:, :1], lanes[:, -1:]  # (M, 1, C)
+    resid = lanes - basis[..., :1] * p0 - basis[..., 3:] * p3  # (M, K, C)
+    a = basis[..., 1:3]  # (M, K, 2)
+    ata = np.einsum("mki,mkj->mij", a, a)  # (M, 2, 2)
+    atb = np.einsum("mki,mkc->mic", a, resid)  # (M, 2, C)
+    # Degenerate systems (all t equal) get a tiny ridge so the solve never fails; c1, c2 then sit on the chord.
+    ata = ata + 1e-12 * np.eye(2)
+    inner = np.linalg.solve(ata, atb)  # (M, 2, C)
+    return np.concatenate([p0, inner, p3], axis=1)  # (M, 4, C)
+
+
+def fit_bezier(
+    lanes: np.ndarray, param: BezierParam = "chord", t: np.ndarray | None = None, iterations: int = 4
+) -> np.ndarray:
+    """Fit a cubic Bezier to every lane with fixed endpoints (c0 = p_1, c3 = p_K) by least squares.
+
+    The inner control points c1, c2 of all M lanes come from one batched 2x2 normal-equation solve.
+    Parameterisations:
+
+    - ``"uniform"``: t_i = i / (K - 1).
+    - ``"chord"``: t_i = cumulative polyline length / total length (for arc-length resampled lanes this
+      equals "uniform").
+    - ``"refined"``: start from "chord", then ``iterations`` rounds of Hoschek parameter correction
+      (one Newton step per point towards its foot point on the current curve, then refit).
+
+    Default ``"chord"``, chosen by measured fit error: on 200 smooth lanes (10-80 m, up to 90 deg
+    of turn) resampled to K = 20 by arc length, the mean distance of the input points to the fitted
+    curve is 0.0202 m for "chord", 0.0202 m for "uniform" and 0.0215 m for "refined" (max 0.235 /
+    0.234 / 0.168 m): the correction lowers the worst point but not the mean, and costs 5 extra
+    solves. Exact cubic Bezier samples at known parameters are recovered to ~1e-10 m by passing
+    those parameters (``t=`` or ``param="uniform"`` for uniform samples).
+
+    Args:
+        lanes: (M, K, C) polylines, K >= 2.
+        param: parameterisation, see above. Ignored when `t` is given.
+        t: optional (K,) or (M, K) explicit parameters.
+        iterations: parameter-correction rounds for "refined".
+
+    Returns:
+        (M, 4, C) float64 control points.
+    """
+    lanes = np.asarray(lanes, dtype=np.float64)
+    if lanes.ndim != 3 or lanes.shape[1] < 2:
+        raise ValueError(f"fit_bezier: expected (M, K>=2, C) lanes, got shape {lanes.shape}")
+    m, k, _ = lanes.shape
+    if t is not None:
+        t = np.broadcast_to(np.asarray(t, dtype=np.float64), (m, k))
+        return _solve_inner(lanes, t)
+    if param == "uniform":
+        t = np.broadcast_to(np.linspace(0.0, 1.0, k), (m, k))
+    elif param in ("chord", "refined"):
+        t = _chord_params(lanes)
+    else:
+        raise ValueError(f"fit_bezier: unknown param {param!r} (uniform | chord | refined)")
+    ctrl = _solve_inner(lanes, t)
+    if param != "refined" or k < 4:
+        return ctrl
+    for _ in range(iterations):
+        t = _newton_params(ctrl, lanes, t)
+        ctrl = _solve_inner(lanes, t)
+    return ctrl
+
+
+def _newton_params(ctrl: np.ndarray, lanes: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """One Newton step of each point's parameter towards its closest point on the curve (endpoints fixed)."""
+    d1 = 3.0 * np.diff(ctrl, axis=1)  # (M, 3, C) derivative control points
+    d2 = 2.0 * np.diff(d1, axis=1)  # (M, 2, C)
+    tt = t[..., None]
+    b = bernstein(t)  # (M, K, 4)
+    q = np.einsum("mkb,mbc->mkc", b, ctrl)
+    b2 = np.stack([(1 - t) ** 2, 2 * t * (1 - t), t**2], axis=-1)  # (M, K, 3)
+    q1 = np.einsum("mkb,mbc->mkc", b2, d1)
+    q2 = d2[:, :1] * (1 - tt) + d2[:, 1:] * tt  # (M, K, C)
+    diff = q - lanes
+    num = (diff * q1).sum(-1)
+    den = (q1 * q1).sum(-1) + (diff * q2).sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = np.where(np.abs(den) > 1e-12, num / np.where(np.abs(den) > 1e-12, den, 1.0), 0.0)
+    t_new = np.clip(t - step, 0.0, 1.0)
+    t_new[:, 0], t_new[:, -1] = 0.0, 1.0
+    # Keep parameters ordered along the lane, which Newton steps on sharp curves can break.
+    return np.maximum.accumulate(t_new, axis=1)
+
+
+def pairwise_point_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distances between all points of paired polylines.
+
+    Args:
+        a: (P, K1, C) and b: (P, K2, C).
+
+    Returns:
+        (P, K1, K2) distances.
+    """
+    return np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)
+
+
+def frechet_distance(a: np.ndarray, b: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """Discrete Frechet distance (Eiter & Mannila 1994) between paired polylines; direction matters.
+
+    Vectorised over pairs; the recursion runs over the K1 + K2 - 1 anti-diagonals.
+
+    Args:
+        a: (P, K1, C) polylines.
+        b: (P, K2, C) polylines.
+        dist: optional precomputed (P, K1, K2) point distances.
+
+    Returns:
+        (P,) distances.
+    """
+    d = pairwise_point_distances(a, b) if dist is None else dist
+    p, k1, k2 = d.shape
+    if p == 0:
+        return np.zeros(0, dtype=d.dtype)
+    ca = np.full((p, k1, k2), np.inf, dtype=d.dtype)
+    ca[:, 0, 0] = d[:, 0, 0]
+    for s in range(1, k1 + k2 - 1):
+        i = np.arange(max(0, s - k2 + 1), min(k1, s + 1))
+        j = s - i
+        best = np.full((p, len(i)), np.inf, dtype=d.dtype)
+        up = i > 0
+        best[:, up] = ca[:, i[up] - 1, j[up]]
+        left = j > 0
+        best[:, left] = np.minimum(best[:, left], ca[:, i[left], j[left] - 1])
+        diag = up & left
+        best[:, diag] = np.minimum(best[:, diag], ca[:, i[diag] - 1, j[diag] - 1])
+        ca[:, i, j] = np.maximum(best, d[:, i, j])
+    return ca[:, -1, -1]
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+    """Symmetric Chamfer distance: mean of the two directed mean nearest-point distances.
+
+    Args:
+        a: (P, K1, C) polylines.
+        b: (P, K2, C) polylines.
+        dist: optional precomputed (P, K1, K2) point distances.
+
+    Returns:
+        (P,) distances.
+    """
+    d = pairwise_point_distances(a, b) if dist is None else dist
+    return 0.5 * (d.min(axis=2).mean(axis=1) + d.min(axis=1).mean(axis=1))

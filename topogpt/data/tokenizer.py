@@ -1,0 +1,298 @@
+"""Bezier lane tokenizer (TopoGPT section 3.2): LaneGraph <-> token ids.
+
+Grammar: ``<SOS> <SEP> t0 t1 t2 t3 <SEP> t0 t1 t2 t3 ... <EOS>`` then PAD, 5 tokens per lane.
+Each lane is a cubic Bezier with c0 = first point, c3 = last point and c1, c2 from a least-squares
+fit (`topogpt.data.geometry.fit_bezier`); every control point is quantised per axis with the paper's
+Q(v, vmax) = floor(v / vmax * (N_bins - 1)) + 1 (coordinates shifted so the range starts at 0) and
+becomes one token ``NUM_SPECIAL + qy * n_bins_x + qx`` with q = Q - 1 in [0, N_bins - 1].
+
+Decoding puts each control point at the centre of its bin (the last bin, which the floor rule only
+reaches at v = vmax, decodes to vmax), so the per-axis error is at most half a bin width
+vmax / (N_bins - 1) / 2. Endpoints shared by connected lanes are the same point, so they quantise to
+the same token and decode to the same point; edges are recovered by the endpoint rule
+(end(i) within `endpoint_eps` of start(j)).
+
+Vocabulary: PAD=0, SOS=1, SEP=2, EOS=3, then n_bins_x * n_bins_y point tokens.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from collections.abc import Sequence
+
+import numpy as np
+
+from topogpt.data.geometry import BezierParam, evaluate_bezier, fit_bezier
+from topogpt.data.lane_graph import MIN_LANE_LENGTH, LaneGraph
+from topogpt.types import NUM_SPECIAL, SpecialToken
+
+log = logging.getLogger(__name__)
+
+GROUP = 5  # tokens per lane: SEP + 4 control points
+
+
+class TokenizerError(ValueError):
+    """A token sequence that does not follow the grammar."""
+
+
+@dataclass
+class TokenizedScene:
+    """What `LaneTokenizer.encode_with_info` returns besides the ids."""
+
+    ids: np.ndarray
+    """(T,) int64 token ids, T = 2 + 5 * M_kept."""
+    order: np.ndarray
+    """(M_kept,) index into the input graph of the lane encoded at each position."""
+    dropped_lanes: int = 0
+    """Lanes beyond `max_lanes`, farthest from the ego first."""
+    clipped_points: int = 0
+    """Control-point coordinates clipped into the range (inner control points may leave it)."""
+    control_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+    """(M_kept, 4, 2) continuous control points before quantisation (sorted order)."""
+
+
+class LaneTokenizer:
+    """Bezier lane tokenizer.
+
+    Args:
+        x_range: BEV range along x (forward), metres.
+        y_range: BEV range along y (left), metres.
+        n_bins_x: quantisation bins along x (paper: 64).
+        n_bins_y: quantisation bins along y (paper: 64).
+        max_lanes: lane cap; beyond it the lanes farthest from the ego are dropped and counted.
+        endpoint_eps: decoding topology rule, metres: j succeeds i when |end(i) - start(j)| <= eps.
+        k: points per decoded lane.
+        sort_tol: tie tolerance of the spatial sort, metres.
+        bezier_param: parameterisation of the fit (see `fit_bezier`).
+    """
+
+    pad_id = int(SpecialToken.PAD)
+    sos_id = int(SpecialToken.SOS)
+    sep_id = int(SpecialToken.SEP)
+    eos_id = int(SpecialToken.EOS)
+    num_special = NUM_SPECIAL
+    group_size = GROUP
+
+    def __init__(
+        self,
+        x_range: tuple[float, float] = (-52.0, 52.0),
+        y_range: tuple[float, float] = (-32.0, 32.0),
+        n_bins_x: int = 64,
+        n_bins_y: int = 64,
+        max_lanes: int = 120,
+        endpoint_eps: float = 0.5,
+        k: int = 20,
+        sort_tol: float = 0.5,
+        bezier_param: BezierParam = "chord",
+    ) -> None:
+        if not (x_range[1] > x_range[0] and y_range[1] > y_range[0]):
+            raise ValueError(f"LaneTokenizer: empty range x={x_range} y={y_range}")
+        if n_bins_x < 2 or n_bins_y < 2:
+            raise ValueError(f"LaneTokenizer: need >= 2 bins per axis, got {n_bins_x} x {n_bins_y}")
+        if max_lanes < 1 or k < 2:
+            raise ValueError(f"LaneTokenizer: max_lanes >= 1 and k >= 2 required, got {max_lanes}, {k}")
+        self.x_range = (float(x_range[0]), float(x_range[1]))
+        self.y_range = (float(y_range[0]), float(y_range[1]))
+        self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
+        self.max_lanes, self.endpoint_eps, self.k = int(max_lanes), float(endpoint_eps), int(k)
+        self.sort_tol, self.bezier_param = float(sort_tol), bezier_param
+        self._lo = np.array([self.x_range[0], self.y_range[0]])
+        self._span = np.array([self.x_range[1] - self.x_range[0], self.y_range[1] - self.y_range[0]])
+        self._nbins = np.array([self.n_bins_x, self.n_bins_y])
+        self.bin_size = self._span / (self._nbins - 1)
+        """(2,) bin width per axis, metres (vmax / (N_bins - 1))."""
+
+    # ------------------------------------------------------------------ vocabulary
+    @property
+    def vocab_size(self) -> int:
+        """Special tokens plus one token per (qx, qy) cell."""
+        return NUM_SPECIAL + self.n_bins_x * self.n_bins_y
+
+    @property
+    def max_length(self) -> int:
+        """Longest sequence: SOS + 5 * max_lanes + EOS."""
+        return 2 + GROUP * self.max_lanes
+
+    def hparams(self) -> dict:
+        """Settings that must agree between a checkpoint and the data (checkpoint handoff)."""
+        return {
+            "x_range": self.x_range,
+            "y_range": self.y_range,
+            "n_bins_x": self.n_bins_x,
+            "n_bins_y": self.n_bins_y,
+            "max_lanes": self.max_lanes,
+        }
+
+    # ------------------------------------------------------------------ quantisation
+    def quantize(self, xy: np.ndarray) -> tuple[np.ndarray, int]:
+        """Continuous (..., 2) points -> (..., 2) int bin indices q in [0, N-1]; also the clipped count."""
+        v = (np.asarray(xy, dtype=np.float64) - self._lo) / self._span  # in [0, 1] inside the range
+        clipped = int(((v < 0) | (v > 1)).sum())
+        q = np.floor(np.clip(v, 0.0, 1.0) * (self._nbins - 1)).astype(np.int64)
+        return q, clipped
+
+    def dequantize(self, q: np.ndarray) -> np.ndarray:
+        """(..., 2) bin indices -> (..., 2) bin-centre coordinates, metres (last bin -> the range end)."""
+        v = np.minimum((q + 0.5) * self.bin_size, self._span)
+        return v + self._lo
+
+    def points_to_tokens(self, q: np.ndarray) -> np.ndarray:
+        """(..., 2) bin indices -> (...) token ids."""
+        return NUM_SPECIAL + q[..., 1] * self.n_bins_x + q[..., 0]
+
+    def tokens_to_points(self, tokens: np.ndarray) -> np.ndarray:
+        """(...) point-token ids -> (..., 2) bin-centre coordinates, metres."""
+        cell = np.asarray(tokens, dtype=np.int64) - NUM_SPECIAL
+        q = np.stack([cell % self.n_bins_x, cell // self.n_bins_x], axis=-1)
+        return self.dequantize(q)
+
+    # ------------------------------------------------------------------ encode
+    def encode(self, graph: LaneGraph) -> np.ndarray:
+        """LaneGraph -> (T,) int64 ids, T = 2 + 5 * min(M, max_lanes)."""
+        return self.encode_with_info(graph).ids
+
+    def encode_with_info(self, graph: LaneGraph) -> TokenizedScene:
+        """Encode and report what was dropped or clipped (see `TokenizedScene`)."""
+        m = graph.num_lanes
+        keep = np.arange(m)
+        dropped = 0
+        if m > self.max_lanes:
+            # Farthest lanes from the ego are dropped first; stable on ties.
+            far = np.argsort(graph.distance_to_origin(), kind="stable")
+            keep = np.sort(far[: self.max_lanes])
+            dropped = m - self.max_lanes
+            log.debug("%s: %d lanes over the cap of %d dropped", graph.name or "scene", dropped, self.max_lanes)
+        sub = graph.subset(keep) if dropped else graph
+        sub, perm = sub.sort(self.sort_tol)
+        order = keep[perm]
+        if sub.num_lanes == 0:
+            ids = np.array([self.sos_id, self.eos_id], dtype=np.int64)
+            return TokenizedScene(ids, order, dropped, 0)
+        ctrl = fit_bezier(sub.lanes, param=self.bezier_param)  # (M, 4, 2)
+        # Endpoints are the lanes' own points: connected lanes share them exactly.
+        ctrl[:, 0], ctrl[:, 3] = sub.lanes[:, 0], sub.lanes[:, -1]
+        q, clipped = self.quantize(ctrl)
+        tok = self.points_to_tokens(q)  # (M, 4)
+        body = np.concatenate([np.full((len(tok), 1), self.sep_id), tok], axis=1).reshape(-1)
+        ids = np.concatenate([[self.sos_id], body, [self.eos_id]]).astype(np.int64)
+        return TokenizedScene(ids, order, dropped, clipped, ctrl)
+
+    def encode_batch(
+        self, graphs: Sequence[LaneGraph], max_length: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Encode and right-pad with PAD.
+
+        Args:
+            graphs: B scenes.
+            max_length: pad to this length (default: the longest sequence in the batch).
+
+        Returns:
+            ids (B, T) int64 and mask (B, T) bool (True on real tokens).
+        """
+        seqs = [self.encode(g) for g in graphs]
+        t = max((len(s) for s in seqs), default=2) if max_length is None else int(max_length)
+        if any(len(s) > t for s in seqs):
+            raise ValueError(f"encode_batch: a sequence of {max(len(s) for s in seqs)} tokens exceeds max_length={t}")
+        ids = np.full((len(seqs), t), self.pad_id, dtype=np.int64)
+        lens = np.array([len(s) for s in seqs], dtype=np.int64)
+        mask = np.arange(t)[None, :] < lens[:, None]
+        if seqs:
+            ids[mask] = np.concatenate(seqs)
+        return ids, mask
+
+    # ------------------------------------------------------------------ decode
+    def parse(self, ids: np.ndarray, strict: bool = True) -> tuple[np.ndarray, int]:
+        """Split a sequence into its (M, 4) point tokens.
+
+        Args:
+            ids: (T,) ids; trailing PAD allowed after EOS.
+            strict: raise `TokenizerError` on any grammar violation; otherwise keep every well-formed
+                lane group before the first violation and count the malformed ones.
+
+        Returns:
+            (M, 4) point tokens and the number of malformed (dropped) lane groups.
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        n = len(ids)
+
+        def fail(msg: str) -> tuple[np.ndarray, int]:
+            if strict:
+                raise TokenizerError(f"token sequence (length {n}): {msg}")
+            return np.zeros((0, 4), np.int64), 0
+
+        if n == 0 or ids[0] != self.sos_id:
+            return fail(f"must start with SOS={self.sos_id}, got {ids[:1].tolist()}")
+        bad_id = (ids < 0) | (ids >= self.vocab_size)
+        if strict and bad_id.any():
+            pos = int(np.flatnonzero(bad_id)[0])
+            raise TokenizerError(f"token sequence (length {n}): unknown id {int(ids[pos])} at position {pos}")
+        eos = np.flatnonzero(ids == self.eos_id)
+        end = int(eos[0]) if len(eos) else n
+        if strict:
+            if not len(eos):
+                raise TokenizerError(f"token sequence (length {n}): truncated, no EOS")
+            if (ids[end + 1 :] != self.pad_id).any():
+                raise TokenizerError(f"token sequence (length {n}): non-PAD tokens after EOS at {end}")
+        body = ids[1:end]
+        n_full = len(body) // GROUP
+        groups = body[: n_full * GROUP].reshape(n_full, GROUP)
+        ok = (groups[:, 0] == self.sep_id) & (groups[:, 1:] >= NUM_SPECIAL).all(axis=1)
+        ok &= (groups[:, 1:] < self.vocab_size).all(axis=1)
+        tail = len(body) - n_full * GROUP
+        if strict:
+            if tail:
+                raise TokenizerError(
+                    f"token sequence (length {n}): EOS at position {end} breaks the period of {GROUP} "
+                    f"({tail} stray tokens)"
+                )
+            if not ok.all():
+                g = int(np.flatnonzero(~ok)[0])
+                raise TokenizerError(
+                    f"token sequence (length {n}): lane group {g} (positions {1 + g * GROUP}..{g * GROUP + GROUP}) "
+                    f"is {groups[g].tolist()}, expected SEP then 4 point tokens"
+                )
+            return groups[:, 1:], 0
+        first_bad = int(np.flatnonzero(~ok)[0]) if not ok.all() else n_full
+        dropped = (n_full - first_bad) + (1 if tail else 0)
+        return groups[:first_bad, 1:], dropped
+
+    def decode(self, ids: np.ndarray, strict: bool = True, name: str = "") -> LaneGraph:
+        """(T,) ids -> LaneGraph with k points per lane and edges by the endpoint rule.
+
+        With strict=False, malformed or degenerate lanes are dropped and counted in
+        `skips['malformed_lanes']` / `skips['degenerate_lanes']` (degenerate = all four control points
+        in one cell, a lane without length).
+        """
+        tokens, dropped = self.parse(ids, strict=strict)
+        return self.decode_points(tokens, dropped=dropped, strict=strict, name=name)
+
+    def decode_points(self, tokens: np.ndarray, dropped: int = 0, strict: bool = True, name: str = "") -> LaneGraph:
+        """(M, 4) point tokens -> LaneGraph (see `decode`)."""
+        ctrl = self.tokens_to_points(tokens)  # (M, 4, 2)
+        lanes = evaluate_bezier(ctrl, self.k).astype(np.float32)  # (M, k, 2)
+        skips = {"malformed_lanes": dropped} if dropped else {}
+        if len(lanes):
+            length = np.linalg.norm(np.diff(lanes, axis=1), axis=-1).sum(axis=1)
+            degenerate = length < MIN_LANE_LENGTH
+            if degenerate.any():
+                if strict:
+                    raise TokenizerError(f"lane(s) {np.flatnonzero(degenerate)[:10].tolist()} have zero length")
+                skips["degenerate_lanes"] = int(degenerate.sum())
+                lanes, ctrl = lanes[~degenerate], ctrl[~degenerate]
+        edges = self.endpoint_edges(lanes)
+        return LaneGraph(lanes, edges, name=name, skips=skips)
+
+    def endpoint_edges(self, lanes: np.ndarray) -> np.ndarray:
+        """(M, K, 2) lanes -> (E, 2) edges i -> j where |end(i) - start(j)| <= endpoint_eps, i != j."""
+        m = len(lanes)
+        if m == 0:
+            return np.zeros((0, 2), np.int64)
+        d = np.linalg.norm(lanes[:, -1, None, :] - lanes[None, :, 0, :], axis=-1)  # (M, M)
+        close = d <= self.endpoint_eps
+        np.fill_diagonal(close, False)
+        return np.argwhere(close).astype(np.int64)
+
+    def decode_batch(self, ids: np.ndarray, strict: bool = False) -> list[LaneGraph]:
+        """(B, T) ids -> B LaneGraphs (lenient by default: model outputs)."""
+        return [self.decode(row, strict=strict) for row in np.asarray(ids)]

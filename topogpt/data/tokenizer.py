@@ -48,6 +48,9 @@ class TokenizedScene:
     """Lanes beyond `max_lanes`, farthest from the ego first."""
     clipped_points: int = 0
     """Control-point coordinates clipped into the range (inner control points may leave it)."""
+    collapsed_lanes: int = 0
+    """Lanes shorter than a bin whose four control points all fall into one cell: no length left to
+    encode, so they are left out (and counted) rather than decoded as zero-length lanes."""
     control_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
     """(M_kept, 4, 2) continuous control points before quantisation (sorted order)."""
 
@@ -168,15 +171,19 @@ class LaneTokenizer:
         order = keep[perm]
         if sub.num_lanes == 0:
             ids = np.array([self.sos_id, self.eos_id], dtype=np.int64)
-            return TokenizedScene(ids, order, dropped, 0)
+            return TokenizedScene(ids, order, dropped)
         ctrl = fit_bezier(sub.lanes, param=self.bezier_param)  # (M, 4, 2)
         # Endpoints are the lanes' own points: connected lanes share them exactly.
         ctrl[:, 0], ctrl[:, 3] = sub.lanes[:, 0], sub.lanes[:, -1]
         q, clipped = self.quantize(ctrl)
         tok = self.points_to_tokens(q)  # (M, 4)
+        collapsed = (tok == tok[:, :1]).all(axis=1)
+        n_collapsed = int(collapsed.sum())
+        if n_collapsed:
+            tok, ctrl, order = tok[~collapsed], ctrl[~collapsed], order[~collapsed]
         body = np.concatenate([np.full((len(tok), 1), self.sep_id), tok], axis=1).reshape(-1)
         ids = np.concatenate([[self.sos_id], body, [self.eos_id]]).astype(np.int64)
-        return TokenizedScene(ids, order, dropped, clipped, ctrl)
+        return TokenizedScene(ids, order, dropped, clipped, n_collapsed, ctrl)
 
     def encode_batch(
         self, graphs: Sequence[LaneGraph], max_length: int | None = None

@@ -1,0 +1,368 @@
+"""Pre-training (TopoGPT stage 1): scene-conditioned next-token prediction over lane sequences.
+
+`PretrainModule` trains the scene encoder and ALST end to end with teacher forcing: the input is
+``[scene tokens ; ids[:, :-1]]``, the target ``ids[:, 1:]``, cross-entropy over real tokens only (PAD and
+positions outside `token_mask` are ignored). Batches follow the DESIGN.md contract: `tokens` (B, T)
+int64, `token_mask` (B, T) bool, `raster` (B, 2, Y, X) float32, `graph` list of LaneGraph, optional
+`null_condition` (B,) bool (condition dropout: the encoder's learned null tokens replace the scene).
+
+Every `eval_every_n_epochs` validation epochs, the first `num_eval_samples` validation samples (a
+fixed subset as long as the validation loader does not shuffle) are greedily decoded from their full
+raster and scored against their graphs: `val/lane_precision`, `val/lane_recall`, `val/lane_f1` from a
+Chamfer-matched one-to-one assignment at `match_threshold` metres (`chamfer_precision_recall`, a
+stand-in until `topogpt.metrics` lands; swap it by overriding `score_lanes`). A GT-vs-generated image
+(drawn with OpenCV) goes to the logger when it supports images (W&B, TensorBoard) and to
+``<log_dir>/samples/epoch_XXXX.png`` in every case.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from typing import Any
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from scipy.optimize import linear_sum_assignment
+from torch.optim.lr_scheduler import LRScheduler
+
+from topogpt.config import ModelConfig
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.generate import generate
+from topogpt.models import ALST, SceneEncoder
+
+
+# ---------------------------------------------------------------------------- schedule
+class WarmupCosineLR(LRScheduler):
+    """Linear warm-up to the base LR, then cosine decay to `min_lr_ratio` * base at `max_steps` (per step).
+
+    Args:
+        optimizer: wrapped optimizer.
+        warmup_steps: steps of linear warm-up.
+        max_steps: end of the cosine; None = `trainer.estimated_stepping_batches` (set by `PretrainModule`),
+            constant after warm-up until then.
+        min_lr_ratio: final LR as a fraction of the base LR.
+    """
+
+    def __init__(
+        self,
+        optimizer: torch.optim.Optimizer,
+        warmup_steps: int = 200,
+        max_steps: int | None = None,
+        min_lr_ratio: float = 0.1,
+        last_epoch: int = -1,
+    ) -> None:
+        if warmup_steps < 0 or not 0.0 <= min_lr_ratio <= 1.0:
+            raise ValueError(
+                f"WarmupCosineLR: warmup_steps >= 0 and 0 <= min_lr_ratio <= 1, got {warmup_steps}, {min_lr_ratio}"
+            )
+        self.warmup_steps, self.max_steps, self.min_lr_ratio = int(warmup_steps), max_steps, float(min_lr_ratio)
+        super().__init__(optimizer, last_epoch)
+
+    def factor(self, step: int) -> float:
+        """LR multiplier at optimizer step `step`."""
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        if self.max_steps is None:
+            return 1.0
+        progress = min(1.0, (step - self.warmup_steps) / max(1, self.max_steps - self.warmup_steps))
+        return self.min_lr_ratio + (1.0 - self.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    def get_lr(self) -> list[float]:
+        return [base * self.factor(self.last_epoch) for base in self.base_lrs]
+
+
+# ---------------------------------------------------------------------------- scoring / drawing
+def chamfer_precision_recall(
+    preds: list[LaneGraph], gts: list[LaneGraph], threshold: float = 1.0, k: int = 11
+) -> dict[str, float]:
+    """Lane precision / recall with a one-to-one Chamfer matching per scene (pooled over scenes).
+
+    Lanes are resampled to k points; a pair counts when its symmetric Chamfer distance (mean of the two
+    directed mean nearest-point distances, metres) is below `threshold`; the assignment maximises the
+    number of such pairs (Hungarian on the thresholded cost).
+
+    Returns:
+        dict with precision, recall, f1, tp, n_pred, n_gt.
+    """
+    tp = n_pred = n_gt = 0
+    if len(preds) != len(gts):
+        raise ValueError(f"chamfer_precision_recall: {len(preds)} predicted graphs for {len(gts)} GT graphs")
+    for p, g in zip(preds, gts, strict=True):
+        n_pred += p.num_lanes
+        n_gt += g.num_lanes
+        if p.num_lanes == 0 or g.num_lanes == 0:
+            continue
+        a = p.resample(k).lanes.astype(np.float64)  # (P, k, 2)
+        b = g.resample(k).lanes.astype(np.float64)  # (G, k, 2)
+        d = np.linalg.norm(a[:, None, :, None] - b[None, :, None, :], axis=-1)  # (P, G, k, k)
+        cd = 0.5 * (d.min(axis=3).mean(axis=2) + d.min(axis=2).mean(axis=2))  # (P, G)
+        ok = cd < threshold
+        rows, cols = linear_sum_assignment(np.where(ok, cd, 1e6))
+        tp += int(ok[rows, cols].sum())
+    precision = tp / n_pred if n_pred else 0.0
+    recall = tp / n_gt if n_gt else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return {"precision": precision, "recall": recall, "f1": f1, "tp": tp, "n_pred": n_pred, "n_gt": n_gt}
+
+
+def draw_lane_graph(
+    graph: LaneGraph,
+    x_range=(-52.0, 52.0),
+    y_range=(-32.0, 32.0),
+    size=(160, 256),
+    color=(255, 255, 255),
+    canvas: np.ndarray | None = None,
+) -> np.ndarray:
+    """Draw lanes as polylines with a dot at each start, on an (H, W, 3) uint8 RGB image (y up)."""
+    h, w = size
+    img = np.zeros((h, w, 3), np.uint8) if canvas is None else canvas
+    if graph.num_lanes:
+        xy = graph.lanes.astype(np.float64)
+        col = (xy[..., 0] - x_range[0]) / (x_range[1] - x_range[0]) * w
+        row = (1.0 - (xy[..., 1] - y_range[0]) / (y_range[1] - y_range[0])) * h  # y up in the picture
+        pts = np.round(np.stack([col, row], axis=-1)).astype(np.int32)  # (M, K, 2)
+        cv2.polylines(img, list(pts), False, color, 1, cv2.LINE_AA)
+        for p in pts[:, 0]:
+            cv2.circle(img, (int(p[0]), int(p[1])), 2, color, -1)
+    return img
+
+
+def render_comparison(raster: np.ndarray, gt: LaneGraph, pred: LaneGraph, **kw: Any) -> np.ndarray:
+    """One row [raster occupancy | GT (green) | generated (red) | overlay] as (H, 4 W + 3, 3) uint8."""
+    occ = (np.abs(raster).sum(axis=0) > 0)[::-1]  # (Y, X), flipped so y points up like the drawings
+    h, w = occ.shape
+    ras = np.repeat((occ * 200).astype(np.uint8)[..., None], 3, axis=2)
+    g = draw_lane_graph(gt, size=(h, w), color=(0, 220, 0), **kw)
+    p = draw_lane_graph(pred, size=(h, w), color=(255, 60, 60), **kw)
+    both = draw_lane_graph(pred, size=(h, w), color=(255, 60, 60), canvas=g.copy(), **kw)
+    sep = np.full((h, 1, 3), 128, np.uint8)
+    return np.concatenate([ras, sep, g, sep, p, sep, both], axis=1)
+
+
+# ---------------------------------------------------------------------------- module
+class PretrainModule(L.LightningModule):
+    """Scene encoder + ALST trained by teacher-forced next-token prediction.
+
+    Args:
+        config: model architecture (`ModelConfig()` is the tiny preset). Typed as the plain dataclass so
+            LightningCLI exposes `--model.config.<field>` and can link `model.config.vocab_size`; a dict
+            (checkpoint reload) or a preset name (notebooks) also works at run time.
+        tokenizer: `LaneTokenizer` keyword arguments (must agree with the data's tokenizer).
+        optimizer: LightningCLI optimizer callable (AdamW); weight decay applies to matrices only.
+        scheduler: LightningCLI scheduler callable (`WarmupCosineLR`), stepped every optimizer step.
+        label_smoothing: cross-entropy label smoothing.
+        eval_every_n_epochs: greedy-decode the fixed validation subset every N validation epochs (0 = never).
+        num_eval_samples: size of that subset.
+        eval_batch_size: decoding batch size.
+        num_log_images: rows of the logged GT-vs-generated image.
+        match_threshold: Chamfer threshold (metres) of the lane precision / recall.
+        predict_temperature: 0 = greedy in `predict_step`; else sampling with `predict_top_k`.
+        predict_top_k: top-k for sampling in `predict_step`.
+    """
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        tokenizer: dict[str, Any] | None = None,
+        optimizer: OptimizerCallable = torch.optim.AdamW,
+        scheduler: LRSchedulerCallable = WarmupCosineLR,
+        label_smoothing: float = 0.0,
+        eval_every_n_epochs: int = 1,
+        num_eval_samples: int = 16,
+        eval_batch_size: int = 16,
+        num_log_images: int = 4,
+        match_threshold: float = 1.0,
+        predict_temperature: float = 0.0,
+        predict_top_k: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["optimizer", "scheduler"])
+        if config is None:
+            config = ModelConfig()
+        elif isinstance(config, str):
+            config = ModelConfig.from_name(config)
+        elif isinstance(config, dict):
+            config = ModelConfig(**config)
+        self.tokenizer = LaneTokenizer(**(tokenizer or {}))
+        if self.tokenizer.vocab_size != config.vocab_size:
+            raise ValueError(
+                f"PretrainModule: model config vocab_size={config.vocab_size} but the tokenizer has "
+                f"vocab_size={self.tokenizer.vocab_size} (n_bins {self.tokenizer.n_bins_x} x {self.tokenizer.n_bins_y})"
+            )
+        if self.tokenizer.max_length > config.block_size:
+            raise ValueError(
+                f"PretrainModule: model config block_size={config.block_size} is shorter than the tokenizer's "
+                f"max_length={self.tokenizer.max_length} (max_lanes={self.tokenizer.max_lanes})"
+            )
+        self.hparams["config"] = config.to_dict()  # plain data in hparams.yaml and checkpoints
+        self.model_config = config
+        self.encoder = SceneEncoder(config)
+        self.alst = ALST(config)
+        self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
+        self._eval: list[tuple[torch.Tensor, LaneGraph]] = []
+        self.last_eval: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ core
+    def forward(self, raster: torch.Tensor, tokens: torch.Tensor, null_condition: torch.Tensor | None = None):
+        """(B, 2, Y, X) raster, (B, T) input ids -> (B, T, V) next-token logits."""
+        prefix, grid = self.encoder(raster, null_condition)  # (B, 2, Y, X) -> (B, N, D)
+        return self.alst(prefix, tokens, grid)  # (B, T, V)
+
+    def _check_batch(self, batch: dict[str, Any]) -> None:
+        for key in ("tokens", "raster"):
+            if key not in batch:
+                raise ValueError(f"PretrainModule: batch lacks field {key!r} (has {sorted(batch)})")
+        t = batch["tokens"]
+        if t.ndim != 2 or t.dtype != torch.long or t.shape[1] < 2:
+            raise ValueError(
+                f"PretrainModule: batch field 'tokens' must be (B, T>=2) int64, got {tuple(t.shape)} {t.dtype}"
+            )
+        if "token_mask" in batch and batch["token_mask"].shape != t.shape:
+            raise ValueError(
+                f"PretrainModule: batch field 'token_mask' {tuple(batch['token_mask'].shape)} "
+                f"!= tokens {tuple(t.shape)}"
+            )
+
+    def _loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self._check_batch(batch)
+        tokens = batch["tokens"]
+        logits = self(batch["raster"], tokens[:, :-1], batch.get("null_condition"))  # (B, T-1, V)
+        target = tokens[:, 1:]
+        valid = target != self.tokenizer.pad_id
+        if "token_mask" in batch:
+            valid &= batch["token_mask"][:, 1:].bool()
+        target = target.masked_fill(~valid, -100)
+        loss = F.cross_entropy(
+            logits.flatten(0, 1).float(),
+            target.flatten(),
+            ignore_index=-100,
+            label_smoothing=self.hparams.label_smoothing,
+        )
+        return loss, logits, valid
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        loss, _, _ = self._loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["tokens"].shape[0])
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> torch.Tensor:
+        loss, logits, valid = self._loss(batch)
+        b = batch["tokens"].shape[0]
+        hit = (logits.argmax(-1) == batch["tokens"][:, 1:]) & valid
+        acc = hit.sum().float() / valid.sum().clamp(min=1)
+        self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
+        self.log("val/token_acc", acc, prog_bar=True, batch_size=b, sync_dist=True)
+        if self._eval_epoch() and dataloader_idx == 0 and "graph" in batch:
+            for r, g in zip(batch["raster"], batch["graph"], strict=False):
+                if len(self._eval) >= self.hparams.num_eval_samples:
+                    break
+                self._eval.append((r.detach(), g))
+        return loss
+
+    def _eval_epoch(self) -> bool:
+        n = self.hparams.eval_every_n_epochs
+        trainer = self._trainer
+        if n <= 0 or (trainer is not None and trainer.sanity_checking):
+            return False
+        return (self.current_epoch + 1) % n == 0
+
+    def on_validation_epoch_start(self) -> None:
+        self._eval = []
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._eval:
+            return
+        rasters = torch.stack([r for r, _ in self._eval])
+        gts = [g for _, g in self._eval]
+        self._eval = []
+        preds = self.generate_graphs(rasters)
+        scores = self.score_lanes(preds, gts)
+        for key in ("precision", "recall", "f1"):
+            self.log(f"val/lane_{key}", float(scores[key]), sync_dist=False)
+        self.log("val/gen_lanes_per_scene", scores["n_pred"] / max(1, len(preds)))
+        n = min(self.hparams.num_log_images, len(preds))
+        image = None
+        if n:
+            image = np.concatenate(
+                [render_comparison(rasters[i].float().cpu().numpy(), gts[i], preds[i]) for i in range(n)]
+            )
+            self._log_image("val/samples", image)
+        self.last_eval = {"scores": scores, "preds": preds, "gts": gts, "image": image}
+
+    def score_lanes(self, preds: list[LaneGraph], gts: list[LaneGraph]) -> dict[str, float]:
+        """Lane-level scores of generated vs GT graphs (override to plug in `topogpt.metrics`)."""
+        return chamfer_precision_recall(preds, gts, self.hparams.match_threshold)
+
+    def _log_image(self, key: str, image: np.ndarray) -> None:
+        """To W&B / TensorBoard when attached, and always as a PNG under the trainer's log dir."""
+        step = self.global_step
+        for logger in self.loggers:
+            if hasattr(logger, "log_image"):  # WandbLogger (and others with the same API)
+                logger.log_image(key=key, images=[image], step=step)
+            elif hasattr(getattr(logger, "experiment", None), "add_image"):  # TensorBoard
+                logger.experiment.add_image(key, image, step, dataformats="HWC")
+        log_dir = self._trainer.log_dir if self._trainer is not None else None
+        if log_dir and self._trainer.is_global_zero:
+            out = os.path.join(log_dir, "samples")
+            os.makedirs(out, exist_ok=True)
+            cv2.imwrite(os.path.join(out, f"epoch_{self.current_epoch:04d}.png"), image[..., ::-1])
+
+    # ------------------------------------------------------------------ generation
+    @torch.no_grad()
+    def generate_graphs(
+        self,
+        raster: torch.Tensor,
+        null_condition: torch.Tensor | None = None,
+        temperature: float = 0.0,
+        top_k: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> list[LaneGraph]:
+        """(B, 2, Y, X) rasters -> B generated LaneGraphs (scores = lane confidence), in chunks."""
+        out: list[LaneGraph] = []
+        bs = max(1, self.hparams.eval_batch_size)
+        was_training = self.training
+        self.eval()
+        try:
+            for s in range(0, raster.shape[0], bs):
+                nc = None if null_condition is None else null_condition[s : s + bs]
+                prefix, grid = self.encoder(raster[s : s + bs].to(self.device), nc)
+                res = generate(
+                    self.alst, prefix, grid, self.tokenizer, temperature=temperature, top_k=top_k, generator=generator
+                )
+                out.extend(res.graphs)
+        finally:
+            self.train(was_training)
+        return out
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> list[LaneGraph]:
+        """Generated LaneGraphs for the batch's rasters (honours `null_condition`)."""
+        if "raster" not in batch:
+            raise ValueError(f"PretrainModule.predict_step: batch lacks field 'raster' (has {sorted(batch)})")
+        return self.generate_graphs(
+            batch["raster"], batch.get("null_condition"), self.hparams.predict_temperature, self.hparams.predict_top_k
+        )
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self):
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            (decay if p.ndim >= 2 and "wte" not in name and "null_tokens" not in name else no_decay).append(p)
+        groups = [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
+        optimizer = self.optimizer_fn(groups)
+        scheduler = self.scheduler_fn(optimizer)
+        if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
+            try:
+                scheduler.max_steps = int(self.trainer.estimated_stepping_batches)
+            except Exception as err:  # e.g. an infinite iterable dataset without max_steps
+                msg = f"WarmupCosineLR: no max_steps and none estimable ({err}); constant LR after warm-up"
+                warnings.warn(msg, stacklevel=2)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -1,0 +1,164 @@
+"""ALST: M-RoPE position ids, KV cache == full recompute, cache kept out of checkpoints, shape contracts."""
+
+import math
+
+import pytest
+import torch
+
+from topogpt.config import ModelConfig
+from topogpt.generate import generate
+from topogpt.models import ALST, SceneEncoder, apply_rope, build_mrope_cache, build_position_ids
+
+
+def tiny(**kw) -> ModelConfig:
+    return ModelConfig.from_name("topogpt-debug", **kw)
+
+
+# ---------------------------------------------------------------------------- M-RoPE ids
+def test_position_ids_hand_computed():
+    """Grid 2 x 3 (rows x cols) then 3 lane tokens: lane ids start at max(rows, cols) = 3."""
+    pos = build_position_ids((2, 3), 3)
+    expected = torch.tensor(
+        [
+            # scene (0,0) (0,1) (0,2) (1,0) (1,1) (1,2) | lane k=0 1 2
+            [0, 0, 0, 0, 0, 0, 3, 4, 5],  # t
+            [0, 0, 0, 1, 1, 1, 3, 4, 5],  # h = row
+            [0, 1, 2, 0, 1, 2, 3, 4, 5],  # w = col
+        ]
+    )
+    assert torch.equal(pos, expected)
+    # a decode step at lane index 7 alone
+    assert torch.equal(build_position_ids((2, 3), 1, lane_start=7, include_scene=False), torch.tensor([[10]] * 3))
+
+
+def test_position_ids_default_grid():
+    pos = build_position_ids((10, 16), 5)
+    assert pos.shape == (3, 165)
+    scene = pos[:, :160]
+    assert int(scene[1].max()) == 9 and int(scene[2].max()) == 15 and int(scene[0].abs().max()) == 0
+    assert scene[1:].abs().sum() > 0  # the scene prefix has non-zero positions
+    assert torch.equal(scene[1:, 16 * 4 + 7], torch.tensor([4, 7]))  # token (4, 7)
+    assert pos[:, 160:].tolist() == [[16, 17, 18, 19, 20]] * 3
+
+
+def test_mrope_sections_select_axes():
+    """Pairs [0, s_t) rotate by t, the next s_h by h, the rest by w; lane tokens reduce to 1-D RoPE."""
+    hs, section = 16, (2, 3, 3)
+    pos = torch.tensor([[0], [5], [9]])  # one scene token at t=0, h=5, w=9
+    cos, sin = build_mrope_cache(pos, hs, section)
+    inv = 10000.0 ** (-torch.arange(8) * 2 / hs)
+    axis_pos = torch.tensor([0, 0, 5, 5, 5, 9, 9, 9], dtype=torch.float32)
+    assert torch.allclose(cos[0, :8], torch.cos(axis_pos * inv)) and torch.allclose(cos[0, 8:], cos[0, :8])
+    assert torch.allclose(sin[0, :8], torch.sin(axis_pos * inv))
+    lane = torch.full((3, 1), 21)
+    cos_l, _ = build_mrope_cache(lane, hs, section)
+    assert torch.allclose(cos_l[0, :8], torch.cos(21 * inv))
+
+
+def test_rope_is_relative_for_lane_tokens():
+    """q.k after rotation depends only on the position difference (1-D RoPE on the lane axis)."""
+    hs = 16
+    q, k = torch.randn(1, 1, 1, hs), torch.randn(1, 1, 1, hs)
+
+    def dot(pq, pk):
+        cq, sq = build_mrope_cache(torch.full((3, 1), pq), hs, (2, 3, 3))
+        ck, sk = build_mrope_cache(torch.full((3, 1), pk), hs, (2, 3, 3))
+        return float((apply_rope(q, cq, sq) * apply_rope(k, ck, sk)).sum())
+
+    assert math.isclose(dot(20, 17), dot(40, 37), rel_tol=1e-4)
+
+
+def test_scene_positions_change_the_output():
+    """Permuting the scene tokens changes the logits (the 2-D positions are used)."""
+    cfg = tiny(init_std=0.3)  # sharp attention, so positional effects are large
+    m = ALST(cfg).eval()
+    prefix = torch.randn(1, cfg.n_scene_tokens, cfg.n_embd)
+    tokens = torch.tensor([[1, 2, 100, 200]])
+    perm = torch.randperm(cfg.n_scene_tokens)
+    with torch.no_grad():
+        a, b = m(prefix, tokens, cfg.scene_grid), m(prefix[:, perm], tokens, cfg.scene_grid)
+    assert (a - b).abs().max() > 1e-2
+
+
+# ---------------------------------------------------------------------------- KV cache
+@pytest.mark.parametrize("groups", [None, 1])  # MHA and GQA (1 kv head)
+def test_kv_cache_matches_full_recompute(groups):
+    torch.set_default_dtype(torch.float32)
+    cfg = tiny(n_query_groups=groups)
+    enc, m = SceneEncoder(cfg).eval(), ALST(cfg).eval()
+    b, t = 3, 27
+    with torch.no_grad():
+        prefix, grid = enc(torch.randn(b, 2, 160, 256))
+        tokens = torch.randint(4, cfg.vocab_size, (b, t))
+        tokens[:, 0] = 1
+        full = m(prefix, tokens, grid)  # (B, T, V)
+        m.set_kv_cache(b)
+        steps = [m.prefill(prefix, tokens[:, :1], grid)]
+        steps += [m.decode_step(tokens[:, k], k, grid) for k in range(1, t)]
+        cached = torch.stack(steps, dim=1)
+        # a multi-token chunk after the prefill takes the masked path
+        m.set_kv_cache(b)
+        m.prefill(prefix, tokens[:, :5], grid)
+        chunk = m.decode_step(tokens[:, 5:9], 5, grid)
+    assert cached.shape == full.shape == (b, t, cfg.vocab_size)
+    assert torch.allclose(cached, full, atol=1e-5), float((cached - full).abs().max())
+    assert torch.allclose(chunk, full[:, 8], atol=1e-5)
+
+
+def test_cached_and_uncached_generation_give_same_tokens():
+    cfg = tiny(n_query_groups=1)
+    enc, m = SceneEncoder(cfg).eval(), ALST(cfg).eval()
+    with torch.no_grad():
+        prefix, grid = enc(torch.randn(2, 2, 160, 256))
+    a = generate(m, prefix, grid, max_lanes=4)
+    b = generate(m, prefix, grid, max_lanes=4, use_cache=False)
+    assert torch.equal(a.ids, b.ids)
+    assert torch.allclose(a.logprobs, b.logprobs, atol=1e-5)
+    assert 2 < a.ids.shape[1] <= 2 + 5 * 4 and (a.ids == 3).any(dim=1).all()
+
+
+def test_kv_cache_not_in_state_dict():
+    cfg = tiny()
+    m = ALST(cfg)
+    keys_before = set(m.state_dict())
+    m.set_kv_cache(2)
+    assert set(m.state_dict()) == keys_before
+    assert not any(k.endswith((".k", ".v")) for k in m.state_dict())
+    assert m.blocks[0].attn.kv_cache.k.shape == (2, cfg.n_query_groups, cfg.max_seq_length, cfg.head_size)
+    m.clear_kv_cache()
+    assert m.blocks[0].attn.kv_cache is None
+
+
+def test_prefill_returns_last_position_only():
+    cfg = tiny()
+    m = ALST(cfg).eval()
+    prefix = torch.randn(2, cfg.n_scene_tokens, cfg.n_embd)
+    m.set_kv_cache(2)
+    with torch.no_grad():
+        last = m.prefill(prefix, torch.tensor([[1, 2, 50], [1, 2, 60]]), cfg.scene_grid)
+    assert last.shape == (2, cfg.vocab_size)
+
+
+def test_shape_errors():
+    cfg = tiny()
+    m = ALST(cfg)
+    prefix = torch.randn(2, cfg.n_scene_tokens, cfg.n_embd)
+    with pytest.raises(ValueError, match="prefix must be"):
+        m(prefix[:, :10], torch.ones(2, 3, dtype=torch.long), cfg.scene_grid)
+    with pytest.raises(ValueError, match="tokens must be"):
+        m(prefix, torch.ones(3, 3, dtype=torch.long), cfg.scene_grid)
+    with pytest.raises(ValueError, match="block_size"):
+        m(prefix, torch.ones(2, cfg.block_size + 1, dtype=torch.long), cfg.scene_grid)
+    with pytest.raises(RuntimeError, match="set_kv_cache"):
+        m.prefill(prefix, torch.ones(2, 1, dtype=torch.long), cfg.scene_grid)
+
+
+def test_training_forward_backward():
+    cfg = tiny(dropout=0.1)
+    enc, m = SceneEncoder(cfg), ALST(cfg)
+    prefix, grid = enc(torch.randn(2, 2, 160, 256))
+    logits = m(prefix, torch.randint(0, cfg.vocab_size, (2, 12)), grid)
+    assert logits.shape == (2, 12, cfg.vocab_size)
+    logits.logsumexp(-1).mean().backward()
+    assert all(p.grad is not None for p in enc.cnn.parameters())
+    assert m.wte.weight.grad is not None

@@ -1,0 +1,53 @@
+import pytest
+import torch
+
+from topogpt.data.dataset import LaneGraphDataset, collate_graphs
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.prepare import PrepareConfig, prepare
+from topogpt.data.scenes import SceneConfig
+
+
+@pytest.fixture(scope="module")
+def split_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    cfg = PrepareConfig(
+        source="carla",
+        towns=["Town02"],
+        output_dir=str(out),
+        splits={},
+        scene=SceneConfig(pose_spacing=10.0, min_pose_distance=10.0),
+        num_workers=1,
+        poses_per_unit=32,
+        chunk_size=8,  # several chunks so that ranks get different ones
+    )
+    stats = prepare(cfg)
+    return out / "train", stats["splits"]["train"]["scenes"]
+
+
+def test_yields_lane_graphs(split_dir):
+    d, n = split_dir
+    ds = LaneGraphDataset(d)
+    assert len(ds) == n
+    g = ds[0]
+    assert isinstance(g, LaneGraph) and g.num_points == 20 and g.name.startswith("carla_Town02/")
+    names = [g.name for g in ds]
+    assert len(set(names)) == n
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, collate_fn=collate_graphs, num_workers=0)
+    batch = next(iter(loader))
+    assert len(batch) == 4 and all(isinstance(b, LaneGraph) for b in batch)
+
+
+@pytest.mark.ddp
+def test_two_ranks_disjoint_and_complete(split_dir, monkeypatch):
+    d, n = split_dir
+    seen = []
+    for rank in (0, 1):
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        monkeypatch.setenv("GLOBAL_RANK", str(rank))
+        ds = LaneGraphDataset(d, drop_last=False, shuffle=True, seed=3)
+        seen.append([g.name for g in ds])
+    a, b = set(seen[0]), set(seen[1])
+    assert len(seen[0]) == len(a) and len(seen[1]) == len(b)
+    assert not (a & b)
+    assert len(a | b) == n
+    assert abs(len(a) - len(b)) <= 8  # balanced to within a chunk

@@ -1,0 +1,127 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from topogpt.data.dataset import LaneGraphDataset
+from topogpt.data.prepare import PrepareConfig, parse_config, prepare, split_of
+from topogpt.data.scenes import SceneConfig, validate_scene
+from topogpt.data.shards import record_to_graph
+
+ROOT = Path(__file__).resolve().parents[3]
+TOWNS = ["Town02", "Town01"]
+
+
+def small_cfg(out, **kw) -> PrepareConfig:
+    base = dict(
+        source="carla",
+        towns=TOWNS,
+        output_dir=str(out),
+        splits={"validation": ["carla_Town02"]},
+        scene=SceneConfig(pose_spacing=20.0, min_pose_distance=15.0),
+        num_workers=1,
+        poses_per_unit=8,
+        chunk_size=16,
+    )
+    base.update(kw)
+    return PrepareConfig(**base)
+
+
+def read_split(d) -> dict[str, dict]:
+    return {r["scene_id"]: r for r in LaneGraphDataset(d, as_graph=False)}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    stats = prepare(small_cfg(out))
+    return out, stats
+
+
+def test_prepare_outputs_and_stats(reference):
+    out, stats = reference
+    train, val = read_split(out / "train"), read_split(out / "validation")
+    assert len(train) == stats["splits"]["train"]["scenes"] > 20
+    assert len(val) == stats["splits"]["validation"]["scenes"] > 5
+    assert {r["map"] for r in train.values()} == {"carla_Town01"}  # split by map, never by scene
+    assert {r["map"] for r in val.values()} == {"carla_Town02"}
+    on_disk = json.loads((out / "stats.json").read_text())
+    assert on_disk["scenes"] == len(train) + len(val)
+    assert sum(on_disk["lanes_per_scene"].values()) == on_disk["scenes"]
+    hist = on_disk["splits"]["train"]["lanes_per_scene"]
+    assert hist == {str(k): v for k, v in sorted(_hist(train).items())}
+    maps = {m["map"]: m for m in on_disk["maps"]}
+    assert maps["carla_Town01"]["lanelets"] == 124 and maps["carla_Town01"]["merged_lanes"] < 124
+    assert maps["carla_Town01"]["scenes"] == len(train)
+    assert "cropped_edges" in on_disk["skips"]
+    for r in list(train.values())[:50]:
+        g = record_to_graph(r, validate=True)
+        assert validate_scene(g, (-52, 52), (-32, 32)) is None
+
+
+def _hist(records):
+    c = {}
+    for r in records.values():
+        c[len(r["lanes"])] = c.get(len(r["lanes"]), 0) + 1
+    return c
+
+
+def test_rerun_is_a_no_op(reference, tmp_path):
+    out, stats = reference
+    again = prepare(small_cfg(out))
+    assert again["scenes"] == stats["scenes"] and again["splits"] == stats["splits"]
+
+
+def test_split_patterns():
+    splits = {"validation": ["carla_Town10HD"], "test": ["log_9*"]}
+    assert split_of("carla_Town10HD", splits, "train") == "validation"
+    assert split_of("log_942", splits, "train") == "test"
+    assert split_of("carla_Town01", splits, "train") == "train"
+
+
+def test_bad_inputs_named(tmp_path):
+    with pytest.raises(ValueError, match="unknown source"):
+        prepare(PrepareConfig(source="kitti", output_dir=str(tmp_path)))
+    with pytest.raises(FileNotFoundError, match="nothing-here"):
+        prepare(PrepareConfig(source="av2", paths=[str(tmp_path / "nothing-here*.json")], output_dir=str(tmp_path)))
+
+
+@pytest.mark.parametrize("yaml_file", sorted((ROOT / "configs" / "data").glob("*.yaml")), ids=lambda p: p.name)
+def test_shipped_configs_parse(yaml_file):
+    cfg = parse_config(["--config", str(yaml_file)])
+    assert cfg.source in ("carla", "lanelet2", "av2", "nuplan", "waymo")
+    assert cfg.scene.k == 20 and cfg.scene.x_range == (-52.0, 52.0)
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
+    ref_out, _ = reference
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable, "-m", "topogpt.data.prepare", "--source", "carla", "--towns", json.dumps(TOWNS),
+        "--output_dir", str(out), "--splits", json.dumps({"validation": ["carla_Town02"]}),
+        "--scene.pose_spacing", "20", "--scene.min_pose_distance", "15",
+        "--num_workers", "1", "--poses_per_unit", "8", "--chunk_size", "16",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd + ["--throttle_s", "0.3"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    units = out / ".work" / "scenes"
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(units.glob("*.pkl"))) < 3:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(units.glob("*.pkl")))
+    assert done >= 3 and not (out / "stats.json").exists()  # killed midway
+    subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for split in ("train", "validation"):
+        a, b = read_split(ref_out / split), read_split(out / split)
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k]["lanes"], b[k]["lanes"])
+            np.testing.assert_array_equal(a[k]["edges"], b[k]["edges"])

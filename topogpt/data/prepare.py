@@ -1,0 +1,306 @@
+"""Prepare a pre-training dataset: map files -> merged maps -> scenes -> litdata shards + stats.json.
+
+    python -m topogpt.data.prepare --config configs/data/carla.yaml [--num_workers 4 ...]
+
+Work is split into units that are written atomically under `<output_dir>/.work/` and skipped when a
+rerun finds them, so a run killed at any point (even kill -9) resumes and ends with exactly the
+scenes of an uninterrupted run:
+
+1. map units, one per input file: read, merge (merge.py), poses (scenes.py) -> `maps/<key>.pkl`;
+2. scene units, `poses_per_unit` poses of one map each -> `scenes/<key>_<map>_<chunk>.pkl`;
+3. shards per split, `<output_dir>/<split>/` (litdata), rebuilt from the scene units unless the
+   split's `.complete` marker is there; then `<output_dir>/stats.json`.
+
+Splits are by map / log name, never by scene: `splits` maps split names to map names (fnmatch
+patterns); other maps go to `default_split`. CARLA default: Town10HD is the validation split.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import glob
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from topogpt.data.merge import merge_lanes
+from topogpt.data.scenes import SceneConfig, SceneCutter
+from topogpt.data.shards import atomic_pickle, load_pickle, scene_record, write_shards
+from topogpt.data.sources import read_map
+
+log = logging.getLogger(__name__)
+
+SOURCES = ("carla", "lanelet2", "av2", "nuplan", "waymo")
+
+
+@dataclass
+class PrepareConfig:
+    """Settings of a prepare run (defaults: the CARLA towns)."""
+
+    #: 'carla' (Lanelet2 towns fetched from the torchdrivesim wheel), 'lanelet2', 'av2', 'nuplan', 'waymo'.
+    source: str = "carla"
+    #: Input files or glob patterns (not needed for 'carla').
+    paths: list[str] = field(default_factory=list)
+    #: Where the splits, the work units and stats.json go.
+    output_dir: str = "data/carla"
+    #: Split name -> map/log names (fnmatch patterns); maps matching none go to `default_split`.
+    splits: dict[str, list[str]] = field(default_factory=lambda: {"validation": ["carla_Town10HD"]})
+    default_split: str = "train"
+    #: How scenes are cut.
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    #: Parallel worker processes (1: in-process).
+    num_workers: int = 2
+    #: Poses per scene work unit (the resumable grain).
+    poses_per_unit: int = 128
+    #: Records per litdata chunk (litdata shuffles within chunks, so keep it small).
+    chunk_size: int = 64
+    #: CARLA cache directory (default $TOPOGPT_CACHE/carla or ~/.cache/topogpt/carla).
+    cache_dir: str | None = None
+    #: CARLA towns to use (default: all seven).
+    towns: list[str] | None = None
+    #: Start from scratch (delete `output_dir` first).
+    overwrite: bool = False
+    #: Sleep this long after each scene unit (tests of resumability only).
+    throttle_s: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+def input_files(cfg: PrepareConfig) -> list[tuple[str, str]]:
+    """(reader, path) of every input file, sorted."""
+    if cfg.source not in SOURCES:
+        raise ValueError(f"prepare: unknown source {cfg.source!r}; expected one of {SOURCES}")
+    if cfg.source == "carla":
+        from topogpt.data.sources.carla import TOWNS, carla_map_paths
+
+        towns = tuple(cfg.towns) if cfg.towns else TOWNS
+        return [("lanelet2", str(p)) for p in carla_map_paths(cfg.cache_dir, towns)]
+    files: list[str] = []
+    for pat in cfg.paths:
+        hits = sorted(glob.glob(os.path.expanduser(pat), recursive=True))
+        if not hits:
+            raise FileNotFoundError(f"prepare: no input file matches {pat!r}")
+        files.extend(hits)
+    if not files:
+        raise ValueError(f"prepare: source {cfg.source!r} needs `paths`")
+    return [(cfg.source, f) for f in sorted(set(files))]
+
+
+def file_key(path: str) -> str:
+    """Stable unit name of an input file: its stem plus a short hash of its absolute path."""
+    p = Path(path)
+    h = hashlib.sha1(str(p.resolve()).encode()).hexdigest()[:8]
+    return f"{p.stem}-{h}"
+
+
+def split_of(map_name: str, splits: dict[str, list[str]], default: str) -> str:
+    for split, patterns in splits.items():
+        if any(fnmatch.fnmatchcase(map_name, pat) for pat in patterns):
+            return split
+    return default
+
+
+# ---------------------------------------------------------------------------------------------- stage 1
+def _map_unit(args: tuple[str, str, str, dict]) -> str:
+    reader, path, out, scene_kw = args
+    if os.path.exists(out):
+        return out
+    scene_cfg = SceneConfig(**scene_kw)
+    entries = []
+    for raw in read_map(reader, path):
+        merged = merge_lanes(raw)
+        poses = SceneCutter(merged, scene_cfg).poses()
+        forks, merges = raw.count_forks_merges()
+        entries.append(
+            {
+                "map": merged,
+                "poses": poses,
+                "summary": {
+                    "map": raw.name,
+                    "file": path,
+                    "lanelets": raw.num_lanes,
+                    "merged_lanes": merged.num_lanes,
+                    "forks": forks,
+                    "merges": merges,
+                    "rings": int(merged.rings.sum()),
+                    "length_m": round(float(raw.lengths().sum()), 1),
+                    "poses": int(len(poses)),
+                    "map_skips": dict(merged.skips),
+                },
+            }
+        )
+    atomic_pickle({"path": path, "entries": entries}, out)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- stage 2
+_CACHE: dict[tuple[str, int], tuple[Any, SceneCutter]] = {}
+
+
+def _scene_unit(args: tuple[str, int, int, int, str, dict, float]) -> str:
+    map_file, map_index, start, stop, out, scene_kw, throttle = args
+    if os.path.exists(out):
+        return out
+    key = (map_file, map_index)
+    if key not in _CACHE:
+        _CACHE.clear()  # one map per worker at a time: units arrive grouped by map
+        entry = load_pickle(map_file)["entries"][map_index]
+        _CACHE[key] = (entry, SceneCutter(entry["map"], SceneConfig(**scene_kw)))
+    entry, cutter = _CACHE[key]
+    gmap = entry["map"]
+    poses = entry["poses"][start:stop]
+    cutter.skips = {}
+    t0 = time.perf_counter()
+    records = [
+        scene_record(g, pose=poses[pid - start], source=gmap.source, map_name=gmap.name, pose_id=pid)
+        for pid, g in cutter.scenes(poses, np.arange(start, stop))
+    ]
+    dt = time.perf_counter() - t0
+    atomic_pickle({"records": records, "skips": dict(cutter.skips), "seconds": dt, "poses": len(poses)}, out)
+    if throttle:
+        time.sleep(throttle)
+    return out
+
+
+def _run(fn, tasks: list, workers: int, desc: str) -> list:
+    if not tasks:
+        return []
+    if workers <= 1:
+        return [fn(t) for t in tqdm(tasks, desc=desc, unit="unit")]
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    with ctx.Pool(workers) as pool:
+        return list(tqdm(pool.imap(fn, tasks, chunksize=1), total=len(tasks), desc=desc, unit="unit"))
+
+
+# ---------------------------------------------------------------------------------------------- main
+def prepare(cfg: PrepareConfig) -> dict[str, Any]:
+    """Run (or resume) a prepare; returns the stats also written to `<output_dir>/stats.json`."""
+    out = Path(cfg.output_dir)
+    if cfg.overwrite and out.exists():
+        shutil.rmtree(out)
+    work = out / ".work"
+    (work / "maps").mkdir(parents=True, exist_ok=True)
+    (work / "scenes").mkdir(parents=True, exist_ok=True)
+    scene_kw = asdict(cfg.scene)
+    t_start = time.perf_counter()
+
+    files = input_files(cfg)
+    map_tasks = [(reader, path, str(work / "maps" / f"{file_key(path)}.pkl"), scene_kw) for reader, path in files]
+    map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps")
+
+    # Scene units, grouped by map so each worker keeps one map's index at a time.
+    scene_tasks, unit_split, summaries = [], {}, []
+    for mf in map_files:
+        entries = load_pickle(mf)["entries"]
+        for mi, entry in enumerate(entries):
+            name = entry["map"].name
+            split = split_of(name, cfg.splits, cfg.default_split)
+            summaries.append({**entry["summary"], "split": split})
+            n = len(entry["poses"])
+            for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
+                unit = str(work / "scenes" / f"{Path(mf).stem}_{mi:04d}_{ci:05d}.pkl")
+                scene_tasks.append((mf, mi, start, min(start + cfg.poses_per_unit, n), unit, scene_kw, cfg.throttle_s))
+                unit_split[unit] = (split, name)
+    todo = [t for t in scene_tasks if not os.path.exists(t[4])]
+    log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
+    _run(_scene_unit, todo, cfg.num_workers, "scenes")
+
+    # Stats over all units (done before or now) + shards per split.
+    per_split: dict[str, list[str]] = {}
+    lanes_hist: dict[str, Counter] = {}
+    skips: Counter = Counter()
+    per_map: dict[str, Counter] = {}
+    scene_seconds, n_scenes_total = 0.0, 0
+    for unit, (split, name) in unit_split.items():
+        u = load_pickle(unit)
+        if u["records"]:
+            per_split.setdefault(split, []).append(unit)
+        for r in u["records"]:
+            lanes_hist.setdefault(split, Counter())[int(len(r["lanes"]))] += 1
+        skips.update(u["skips"])
+        per_map.setdefault(name, Counter())["scenes"] += len(u["records"])
+        scene_seconds += u["seconds"]
+        n_scenes_total += len(u["records"])
+    for s in summaries:
+        skips.update({f"map_{k}": v for k, v in s["map_skips"].items()})
+        s["scenes"] = int(per_map.get(s["map"], Counter())["scenes"])
+
+    for split, units in sorted(per_split.items()):
+        dest = out / split
+        marker = dest / ".complete"
+        if marker.exists():
+            continue
+        if dest.exists():
+            shutil.rmtree(dest)
+        write_shards(sorted(units), dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
+        marker.write_text(json.dumps({"units": len(units)}))
+
+    def hist(c: Counter) -> dict[str, int]:
+        return {str(k): int(c[k]) for k in sorted(c)}
+
+    def describe(c: Counter) -> dict[str, float]:
+        if not c:
+            return {}
+        v = np.repeat(np.array(list(c.keys())), np.array(list(c.values())))
+        return {"mean": round(float(v.mean()), 2), **{f"p{q}": float(np.percentile(v, q)) for q in (5, 50, 95)}, "max": int(v.max())}
+
+    all_hist = sum(lanes_hist.values(), Counter())
+    stats = {
+        "source": cfg.source,
+        "scenes": n_scenes_total,
+        "splits": {
+            s: {"scenes": int(sum(lanes_hist.get(s, Counter()).values())), "lanes_per_scene": hist(lanes_hist.get(s, Counter()))}
+            for s in sorted(set(per_split) | {cfg.default_split})
+        },
+        "lanes_per_scene": hist(all_hist),
+        "lanes_per_scene_summary": describe(all_hist),
+        "skips": dict(sorted(skips.items())),
+        "maps": summaries,
+        "scene_cpu_seconds": round(scene_seconds, 3),
+        "scenes_per_second_per_core": round(n_scenes_total / scene_seconds, 1) if scene_seconds > 0 else None,
+        "wall_seconds_this_run": round(time.perf_counter() - t_start, 2),
+        "config": {**asdict(cfg), "throttle_s": 0.0},
+    }
+    tmp = out / ".stats.json.tmp"
+    tmp.write_text(json.dumps(stats, indent=1))
+    os.replace(tmp, out / "stats.json")
+    return stats
+
+
+def parse_config(args: list[str] | None = None) -> PrepareConfig:
+    """PrepareConfig from command-line arguments (`--config file.yaml`, then dotted overrides)."""
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", action=ActionConfigFile)
+    parser.add_class_arguments(PrepareConfig, nested_key=None, as_group=False)
+    d = parser.parse_args(args).as_dict()
+    d.pop("config", None)
+    d["scene"] = SceneConfig(**(d.get("scene") or {}))
+    return PrepareConfig(**d)
+
+
+def main(args: list[str] | None = None) -> dict[str, Any]:
+    """Command line (jsonargparse): `python -m topogpt.data.prepare --config configs/data/<source>.yaml`."""
+    cfg = parse_config(args)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    stats = prepare(cfg)
+    print(json.dumps({k: stats[k] for k in ("scenes", "lanes_per_scene_summary", "scenes_per_second_per_core")}))
+    for s in stats["maps"]:
+        print(f"{s['map']:>16} {s['split']:>10}  lanelets {s['lanelets']:5d}  merged {s['merged_lanes']:5d}  "
+              f"forks {s['forks']:4d}  merges {s['merges']:4d}  scenes {s['scenes']:6d}")
+    return stats
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""Scene records and litdata shards.
+
+One record per scene, a flat dict that litdata serialises field by field:
+
+    lanes   float32 (M, K, 2)   ego-frame centerlines
+    edges   int64   (E, 2)      (predecessor, successor) lane indices
+    ids     int64   (M,)        source lane ids (merged lanes: the id of their first member)
+    pose    float64 (3,)        ego pose (x, y, heading) in the map frame
+    source  str                 reader ('lanelet2', 'av2', ...)
+    map     str                 map / log name (splits are made by it)
+    pose_id int                 index of the pose among the map's poses
+    scene_id str                '<map>/<pose_id:06d>', unique in a dataset
+
+`record_to_graph` turns a record back into a LaneGraph.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from topogpt.data.lane_graph import LaneGraph
+
+RECORD_KEYS = ("lanes", "edges", "ids", "pose", "source", "map", "pose_id", "scene_id")
+
+
+def scene_record(g: LaneGraph, *, pose: np.ndarray, source: str, map_name: str, pose_id: int) -> dict[str, Any]:
+    """The shard record of one scene."""
+    return {
+        "lanes": np.ascontiguousarray(g.lanes, dtype=np.float32),
+        "edges": np.ascontiguousarray(g.edges, dtype=np.int64).reshape(-1, 2),
+        "ids": np.ascontiguousarray(g.ids if g.ids is not None else np.full(g.num_lanes, -1), dtype=np.int64),
+        "pose": np.asarray(pose, dtype=np.float64).reshape(3),
+        "source": source,
+        "map": map_name,
+        "pose_id": int(pose_id),
+        "scene_id": f"{map_name}/{int(pose_id):06d}",
+    }
+
+
+def record_to_graph(rec: dict[str, Any], validate: bool = False) -> LaneGraph:
+    """LaneGraph of a shard record (named by its scene id); `validate` re-runs LaneGraph's checks."""
+    lanes = np.asarray(rec["lanes"], dtype=np.float32)
+    edges = np.asarray(rec["edges"], dtype=np.int64).reshape(-1, 2)
+    ids = np.asarray(rec["ids"], dtype=np.int64) if "ids" in rec else None
+    name = str(rec.get("scene_id", ""))
+    if validate:
+        return LaneGraph(lanes, edges, ids=ids, name=name)
+    return LaneGraph._raw(lanes, edges, None, ids, None, name, {})
+
+
+def atomic_pickle(obj: Any, path: str | Path) -> None:
+    """Write a pickle so that the file exists only when complete (tmp + fsync + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_pickle(path: str | Path) -> Any:
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def unit_records(path: str):
+    """litdata `optimize` fn: yield the scene records stored in one finished work unit."""
+    for rec in load_pickle(path)["records"]:
+        yield rec
+
+
+def write_shards(unit_files: list[str], output_dir: str | Path, chunk_size: int = 64, num_workers: int = 1) -> None:
+    """litdata.optimize the records of `unit_files` into `output_dir` (small chunks: litdata shuffles within them)."""
+    import litdata
+
+    litdata.optimize(
+        fn=unit_records,
+        inputs=list(unit_files),
+        output_dir=str(output_dir),
+        chunk_size=chunk_size,
+        num_workers=max(1, min(num_workers, len(unit_files))),
+        mode=None,
+    )

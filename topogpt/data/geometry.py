@@ -10,6 +10,7 @@ Shape letters (DESIGN.md): M lanes, K points per lane, P pairs of lanes, C = 2 o
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -18,6 +19,14 @@ BezierParam = Literal["uniform", "chord", "refined"]
 
 #: Bernstein basis of the cubic Bezier curve as a function of t, columns b0..b3.
 _BINOM3 = np.array([1.0, 3.0, 3.0, 1.0])
+
+
+@lru_cache(maxsize=64)
+def unit_steps(k: int) -> np.ndarray:
+    """linspace(0, 1, k), cached (read-only): a hot constant of resampling and Bezier evaluation."""
+    out = np.linspace(0.0, 1.0, k)
+    out.setflags(write=False)
+    return out
 
 
 def cumulative_length(lanes: np.ndarray) -> np.ndarray:
@@ -29,7 +38,8 @@ def cumulative_length(lanes: np.ndarray) -> np.ndarray:
     Returns:
         (M, K) arc length from the first point, metres; column 0 is 0.
     """
-    seg = np.linalg.norm(np.diff(lanes, axis=1), axis=-1)  # (M, K-1)
+    step = np.diff(lanes[..., :2], axis=1)
+    seg = np.hypot(step[..., 0], step[..., 1])  # (M, K-1)
     out = np.zeros(lanes.shape[:2], dtype=np.float64)
     np.cumsum(seg, axis=1, out=out[:, 1:])
     return out
@@ -78,12 +88,13 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, k: int) -> np.nd
     if (counts < 2).any():
         raise ValueError(f"resample: every polyline needs >= 2 points, got counts {counts[counts < 2][:5]}")
     # Global cumulative length over the flat array; segments crossing two polylines are zeroed.
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=-1)  # (N-1,)
+    step = np.diff(points[:, :2], axis=0)
+    seg = np.hypot(step[:, 0], step[:, 1])  # (N-1,) arc length runs in the x-y plane
     seg[offsets[1:-1] - 1] = 0.0
     cum = np.concatenate([[0.0], np.cumsum(seg)])  # (N,)
     start = cum[offsets[:-1]]  # (M,)
     length = cum[offsets[1:] - 1] - start  # (M,)
-    frac = np.linspace(0.0, 1.0, k)  # (k,)
+    frac = unit_steps(k)  # (k,)
     target = start[:, None] + length[:, None] * frac[None, :]  # (M, k)
     # Segment index j within the flat array such that cum[j] <= target < cum[j+1], kept inside its lane.
     j = np.searchsorted(cum, target, side="right") - 1  # (M, k)
@@ -123,7 +134,7 @@ def evaluate_bezier(ctrl: np.ndarray, k: int | np.ndarray) -> np.ndarray:
     Returns:
         (M, k, C) points on the curves.
     """
-    t = np.linspace(0.0, 1.0, k) if np.isscalar(k) else np.asarray(k, dtype=np.float64)
+    t = unit_steps(int(k)) if np.isscalar(k) else np.asarray(k, dtype=np.float64)
     basis = bernstein(t)  # (k, 4) or (M, k, 4)
     if basis.ndim == 2:
         return np.einsum("kb,mbc->mkc", basis, ctrl)
@@ -133,23 +144,33 @@ def evaluate_bezier(ctrl: np.ndarray, k: int | np.ndarray) -> np.ndarray:
 def _chord_params(lanes: np.ndarray) -> np.ndarray:
     cum = cumulative_length(lanes)  # (M, K)
     total = cum[:, -1:]
-    uniform = np.broadcast_to(np.linspace(0.0, 1.0, lanes.shape[1]), cum.shape)
+    uniform = np.broadcast_to(unit_steps(lanes.shape[1]), cum.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, cum / np.where(total > 0, total, 1.0), uniform)
 
 
 def _solve_inner(lanes: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Least-squares c1, c2 for fixed c0 = p_first, c3 = p_last at parameters t; one batched 2x2 solve."""
-    basis = bernstein(t)  # (M, K, 4)
+    """Least-squares c1, c2 for fixed c0 = p_first, c3 = p_last at parameters t.
+
+    The 2x2 normal equations of all M lanes are solved at once in closed form (Cramer's rule);
+    a degenerate system (all t equal) puts c1, c2 on the chord at 1/3 and 2/3.
+    """
+    mt = 1.0 - t
+    b0, b1, b2, b3 = mt**3, 3.0 * mt * mt * t, 3.0 * mt * t * t, t**3  # (M, K) each
     p0, p3 = lanes[:, :1], lanes[:, -1:]  # (M, 1, C)
-    resid = lanes - basis[..., :1] * p0 - basis[..., 3:] * p3  # (M, K, C)
-    a = basis[..., 1:3]  # (M, K, 2)
-    ata = np.einsum("mki,mkj->mij", a, a)  # (M, 2, 2)
-    atb = np.einsum("mki,mkc->mic", a, resid)  # (M, 2, C)
-    # Degenerate systems (all t equal) get a tiny ridge so the solve never fails; c1, c2 then sit on the chord.
-    ata = ata + 1e-12 * np.eye(2)
-    inner = np.linalg.solve(ata, atb)  # (M, 2, C)
-    return np.concatenate([p0, inner, p3], axis=1)  # (M, 4, C)
+    resid = lanes - b0[..., None] * p0 - b3[..., None] * p3  # (M, K, C)
+    a11, a12, a22 = (b1 * b1).sum(1), (b1 * b2).sum(1), (b2 * b2).sum(1)  # (M,)
+    r1 = (b1[..., None] * resid).sum(1)  # (M, C)
+    r2 = (b2[..., None] * resid).sum(1)
+    det = a11 * a22 - a12 * a12
+    ok = np.abs(det) > 1e-12 * np.maximum(a11 * a22, 1e-30)
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    c1 = (a22[:, None] * r1 - a12[:, None] * r2) * inv
+    c2 = (a11[:, None] * r2 - a12[:, None] * r1) * inv
+    chord = p3[:, 0] - p0[:, 0]
+    c1 = np.where(ok[:, None], c1, p0[:, 0] + chord / 3.0)
+    c2 = np.where(ok[:, None], c2, p0[:, 0] + 2.0 * chord / 3.0)
+    return np.stack([p0[:, 0], c1, c2, p3[:, 0]], axis=1)  # (M, 4, C)
 
 
 def fit_bezier(
@@ -190,7 +211,7 @@ def fit_bezier(
         t = np.broadcast_to(np.asarray(t, dtype=np.float64), (m, k))
         return _solve_inner(lanes, t)
     if param == "uniform":
-        t = np.broadcast_to(np.linspace(0.0, 1.0, k), (m, k))
+        t = np.broadcast_to(unit_steps(k), (m, k))
     elif param in ("chord", "refined"):
         t = _chord_params(lanes)
     else:

@@ -339,7 +339,7 @@ class LaneGraph:
 
         Each key is bucketed to `tol` metres (floor(v / tol)) so that sub-`tol` noise does not flip
         the order of lanes whose keys are nearly equal; ties are broken by the exact keys and then by
-        every coordinate, so the result does not depend on the input order.
+        the start, middle and end points, so the result does not depend on the input order.
 
         Returns:
             (sorted graph, perm) with perm (M,) int64: new lane i is old lane perm[i].
@@ -351,7 +351,8 @@ class LaneGraph:
         hi = self.lanes.max(axis=1)  # (M, 2)
         keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], axis=0).astype(np.float64)  # (4, M)
         bucketed = np.floor(keys / tol) if tol > 0 else keys
-        tiebreak = self.lanes.reshape(m, -1).T.astype(np.float64)  # (K*2, M)
+        k = self.num_points
+        tiebreak = self.lanes[:, [0, k // 2, -1]].reshape(m, -1).T.astype(np.float64)  # (6, M) start, middle, end
         # np.lexsort sorts by the last key first.
         perm = np.lexsort(np.concatenate([tiebreak[::-1], keys[::-1], bucketed[::-1]], axis=0)).astype(np.int64)
         return self.subset(perm), perm
@@ -382,7 +383,9 @@ class LaneGraph:
         if full.all():
             return self.resample(k)
         part = np.flatnonzero(~full)
-        pieces, piece_lane = _clip_polylines(self.lanes[part], None if self.z is None else self.z[part], x_range, y_range)
+        pieces, piece_lane = _clip_polylines(
+            self.lanes[part], None if self.z is None else self.z[part], x_range, y_range, inside[part]
+        )
         # pieces: list of flat points + offsets; piece_lane: index into `part` for every piece
         flat, offsets = pieces
         n_piece = len(offsets) - 1
@@ -486,9 +489,15 @@ def _mark_run_ends(run_key: np.ndarray, first: bool) -> np.ndarray:
 
 
 def _clip_polylines(
-    lanes: np.ndarray, z: np.ndarray | None, x_range: tuple[float, float], y_range: tuple[float, float]
+    lanes: np.ndarray,
+    z: np.ndarray | None,
+    x_range: tuple[float, float],
+    y_range: tuple[float, float],
+    inside: np.ndarray,
 ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     """Liang-Barsky clip of every segment of (M, K, 2) polylines to a box, split into inside pieces.
+
+    `inside` (M, K) marks the points inside the box; only segments with an endpoint outside are clipped.
 
     Returns:
         ((flat points (N, C), offsets (P + 1,)), piece_lane (P,)) with pieces grouped by lane in travel order.
@@ -500,16 +509,20 @@ def _clip_polylines(
     d = b - a
     m, s, c = a.shape
     (x0, x1), (y0, y1) = x_range, y_range
-    p = np.stack([-d[..., 0], d[..., 0], -d[..., 1], d[..., 1]], axis=-1)  # (M, S, 4)
-    q = np.stack([a[..., 0] - x0, x1 - a[..., 0], a[..., 1] - y0, y1 - a[..., 1]], axis=-1)
+    valid = inside[:, :-1] & inside[:, 1:]  # (M, S) segments entirely inside: t in [0, 1]
+    t0 = np.zeros((m, s))
+    t1 = np.ones((m, s))
+    cm, cs = np.nonzero(~valid)
+    ca, cd = a[cm, cs], d[cm, cs]  # (C', C) segments that cross or lie outside
+    p = np.stack([-cd[:, 0], cd[:, 0], -cd[:, 1], cd[:, 1]], axis=-1)  # (C', 4)
+    q = np.stack([ca[:, 0] - x0, x1 - ca[:, 0], ca[:, 1] - y0, y1 - ca[:, 1]], axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = q / p
-    t0 = np.max(np.where(p < 0, r, 0.0), axis=-1)
-    t1 = np.min(np.where(p > 0, r, 1.0), axis=-1)
-    t0 = np.maximum(t0, 0.0)
-    t1 = np.minimum(t1, 1.0)
+    lo = np.maximum(np.max(np.where(p < 0, r, 0.0), axis=-1), 0.0)
+    hi = np.minimum(np.min(np.where(p > 0, r, 1.0), axis=-1), 1.0)
     parallel_out = ((p == 0) & (q < 0)).any(axis=-1)
-    valid = (t0 <= t1) & ~parallel_out  # (M, S)
+    t0[cm, cs], t1[cm, cs] = lo, hi
+    valid[cm, cs] = (lo <= hi) & ~parallel_out
     # A segment continues the previous piece when both are valid and meet at an inside vertex.
     cont = np.zeros((m, s), bool)
     cont[:, 1:] = valid[:, 1:] & valid[:, :-1] & (t0[:, 1:] == 0.0) & (t1[:, :-1] == 1.0)

@@ -6,13 +6,16 @@ towards the lane's next point; background pixels are 0. Layout (2, Y, X) float32
 with y, ego left), column c covers x likewise (x forward). Where lanes overlap, the one drawn last
 (higher lane index, later segment) wins, exactly as sequential OpenCV drawing.
 
-Two backends give the same pixels up to rounding at exact pixel-centre ties:
-- ``"opencv"``: `cv2.line` (LINE_8, thickness 1, endpoints rounded to pixel centres) for every
-  segment and channel, the reference.
-- ``"numpy"`` (default): the same digital lines generated for all segments at once (DDA with one
-  sample per major-axis pixel step) and written with one scatter. Measured on 40-lane x 20-point
-  scenes: ~0.05 ms per scene against ~3 ms for the per-segment OpenCV loop (`benchmarks/bench_sample_pipeline.py`),
-  which is what makes the >= 3,000 scenes/s sample pipeline possible.
+Two backends:
+- ``"numpy"`` (default): a digital line per segment, one pixel per major-axis step with the exact
+  minor coordinate rounded, generated for all segments of all scenes at once and written with one
+  scatter. Endpoints stay continuous (no snapping to pixel centres), so the raster transforms with
+  the graph: mirroring, 180-degree turns and whole-pixel shifts of the graph give exactly the
+  mirrored / turned / shifted raster, up to measure-zero rounding ties.
+- ``"opencv"``: `cv2.line` (LINE_8, thickness 1, 1/256-px sub-pixel endpoints) for every segment and
+  channel, a per-segment Python loop kept as the independent cross-check: both put every pixel
+  within one pixel of the other's (tests/unit/data/test_raster.py). Speed of both is measured by
+  `benchmarks/bench_sample_pipeline.py`.
 """
 
 from __future__ import annotations
@@ -63,17 +66,6 @@ class Rasterizer:
         row = (xy[..., 1] - self.y_range[0]) / ry - 0.5
         return np.stack([col, row], axis=-1)
 
-    def snap(self, pix: np.ndarray) -> np.ndarray:
-        """(..., 2) continuous pixel coordinates -> nearest pixel centres (int64).
-
-        A point on the range's far border (x = x_range[1]) falls on the edge of the last pixel and
-        belongs to it, not to the pixel beyond the image.
-        """
-        out = np.floor(pix + 0.5).astype(np.int64)
-        limit = np.array([self.width - 1, self.height - 1])
-        on_border = (out == limit + 1) & (pix <= limit + 0.5)
-        return np.where(on_border, limit, out)
-
     def __call__(self, graph: LaneGraph) -> np.ndarray:
         """LaneGraph -> (2, Y, X) float32 raster."""
         return self.batch([graph])[0]
@@ -90,9 +82,9 @@ class Rasterizer:
         return np.zeros((b, 2, self.height, self.width), dtype=np.float32)
 
     def _segments(self, graph: LaneGraph) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Snapped pixel start/end (S, 2) int64 and unit metric directions (S, 2) of non-degenerate segments."""
+        """Pixel start/end (S, 2) float64 and unit metric directions (S, 2) of non-degenerate segments."""
         lanes = graph.lanes
-        pix = self.snap(self.to_pixels(lanes.astype(np.float64)))  # (M, K, 2)
+        pix = self.to_pixels(lanes.astype(np.float64))  # (M, K, 2)
         d = np.diff(lanes, axis=1).reshape(-1, 2)  # (M*(K-1), 2)
         norm = np.sqrt((d * d).sum(axis=1))
         ok = norm > 0
@@ -107,28 +99,25 @@ class Rasterizer:
         parts = [(i, *self._segments(g)) for i, g in enumerate(graphs) if g.num_lanes]  # all segments of a scene
         if parts:
             own = np.concatenate([np.full(len(p[1]), p[0], dtype=np.int64) for p in parts])
-            s, e, u = (np.concatenate([p[j] for p in parts]) for j in (1, 2, 3))
-            # Endpoints snap to pixel centres first, as OpenCV does; then one pixel per major-axis step.
-            # The minor-axis offset k * d / n is rounded to nearest with OpenCV's Bresenham tie rule:
-            # lines run left to right and ties round towards the start. (k * d / n is an exact half
-            # exactly when it is one in float64, so the float rounding below is exact.)
-            a, b = s, e
-            swap = b[:, 0] < a[:, 0]
-            a[swap], b[swap] = b[swap], a[swap].copy()
+            a, b, u = (np.concatenate([p[j] for p in parts]) for j in (1, 2, 3))
+            # One pixel per step along the major axis, from the pixel holding the start to the one
+            # holding the end; the minor coordinate is the exact line's, rounded half up. Endpoints
+            # stay continuous, so ties have measure zero and the raster transforms with the graph.
             d = b - a  # (S, 2)
             steep = np.abs(d[:, 1]) > np.abs(d[:, 0])  # major axis is rows
-            n = np.maximum(np.where(steep, np.abs(d[:, 1]), d[:, 0]), 1)  # (S,) pixel steps
-            seg = np.repeat(np.arange(len(a)), n + 1)  # (N,) one sample per step, both ends
-            first = np.cumsum(n + 1) - (n + 1)
-            k = np.arange(len(seg)) - first[seg]  # (N,)
+            ma, mb = np.where(steep, a[:, 1], a[:, 0]), np.where(steep, b[:, 1], b[:, 0])
+            na, nd = np.where(steep, a[:, 0], a[:, 1]), np.where(steep, d[:, 0], d[:, 1])
+            dm = mb - ma
+            slope = np.divide(nd, dm, out=np.zeros_like(nd), where=dm != 0)
+            c0 = np.floor(ma + 0.5).astype(np.int64)
+            step = np.floor(mb + 0.5).astype(np.int64) - c0
+            n = np.abs(step)
+            seg = np.repeat(np.arange(len(a)), n + 1)  # (N,) one sample per major-axis pixel
+            k = np.arange(len(seg)) - (np.cumsum(n + 1) - (n + 1))[seg]
+            major = c0[seg] + np.sign(step)[seg] * k
+            minor = np.floor(na[seg] + (major - ma[seg]) * slope[seg] + 0.5).astype(np.int64)
             st = steep[seg]
-            d_major = np.where(st, d[seg, 1], d[seg, 0])
-            d_minor = np.where(st, d[seg, 0], d[seg, 1]).astype(np.float64)
-            v = k * d_minor / n[seg]
-            minor = np.where(d_minor > 0, np.ceil(v - 0.5), np.floor(v + 0.5)).astype(np.int64)
-            major = np.sign(d_major) * k
-            col = a[seg, 0] + np.where(st, minor, major)
-            row = a[seg, 1] + np.where(st, major, minor)
+            col, row = np.where(st, minor, major), np.where(st, major, minor)
             inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
             seg = seg[inside]
             flat = own[seg] * (2 * h * w) + row[inside] * w + col[inside]
@@ -142,10 +131,12 @@ class Rasterizer:
         if graph.num_lanes == 0:
             return img
         s, e, u = self._segments(graph)
+        shift = 8  # sub-pixel endpoints, 1/256 px
+        s8, e8 = (np.round(p * (1 << shift)).astype(np.int64) for p in (s, e))
         dx, dy = img[RasterCh.DX], img[RasterCh.DY]
-        for p, q, (ux, uy) in zip(s.tolist(), e.tolist(), u.tolist()):
-            cv2.line(dx, tuple(p), tuple(q), float(ux), 1, cv2.LINE_8)
-            cv2.line(dy, tuple(p), tuple(q), float(uy), 1, cv2.LINE_8)
+        for p, q, (ux, uy) in zip(s8.tolist(), e8.tolist(), u.tolist()):
+            cv2.line(dx, tuple(p), tuple(q), float(ux), 1, cv2.LINE_8, shift)
+            cv2.line(dy, tuple(p), tuple(q), float(uy), 1, cv2.LINE_8, shift)
         return img
 
 

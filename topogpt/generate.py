@@ -171,24 +171,40 @@ def lane_confidence(
 
 
 def decode_graphs(tokenizer, ids: torch.Tensor, confidence: torch.Tensor | None = None, names=None) -> list[LaneGraph]:
-    """(B, T) ids -> B LaneGraphs via `tokenizer.decode` (lenient), `scores` = per-lane confidence.
+    """(B, T) ids -> B LaneGraphs through the tokenizer, `scores` = per-lane confidence.
 
+    Rows that follow the grammar (all `generate` outputs) go straight to `tokenizer.decode_points`
+    with their (M, 4) point tokens; any other row goes through the lenient `tokenizer.decode`.
     Lanes whose four control points share one cell have no length; the tokenizer drops and counts them
     (`skips['degenerate_lanes']`), and their confidences are dropped alike.
     """
     ids_np = ids.detach().cpu().numpy()
+    b, t = ids_np.shape
     conf_np = None if confidence is None else confidence.detach().float().cpu().numpy()
+    is_eos = ids_np == EOS
+    has_eos = is_eos.any(axis=1)
+    eos = np.where(has_eos, is_eos.argmax(axis=1), t)
+    pos = np.arange(t)[None]
+    body = (pos >= 1) & (pos < eos[:, None])
+    sep_slot = (pos - 1) % GROUP == 0
+    ok = has_eos & ((eos - 1) % GROUP == 0) & (ids_np[:, 0] == SOS)
+    ok &= ~(body & sep_slot & (ids_np != SEP)).any(axis=1)
+    ok &= ~(body & ~sep_slot & ((ids_np < NUM_SPECIAL) | (ids_np >= tokenizer.vocab_size))).any(axis=1)
+    ok &= ~((pos > eos[:, None]) & (ids_np != PAD)).any(axis=1)
     out = []
-    for b, row in enumerate(ids_np):
-        name = names[b] if names is not None else f"generated[{b}]"
-        g = tokenizer.decode(row, strict=False, name=name)
+    for i, row in enumerate(ids_np):
+        name = names[i] if names is not None else f"generated[{i}]"
+        if not ok[i]:
+            out.append(tokenizer.decode(row, strict=False, name=name))
+            continue
+        n = (int(eos[i]) - 1) // GROUP
+        tok = row[1 : 1 + GROUP * n].reshape(n, GROUP)[:, 1:]  # (M, 4)
+        g = tokenizer.decode_points(tok, strict=False, name=name)
         if conf_np is not None:
-            n = int(((row == EOS).argmax() - 1) // GROUP) if (row == EOS).any() else (len(row) - 1) // GROUP
-            tok = row[1 : 1 + GROUP * n].reshape(n, GROUP)[:, 1:]  # (M, 4)
             keep = ~(tok == tok[:, :1]).all(axis=1)
-            scores = conf_np[b, :n][keep]
-            if len(scores) == g.num_lanes:
-                g = g.replace(scores=scores.astype(np.float32))
+            scores = conf_np[i, :n][keep].astype(np.float32)
+            if len(scores) == g.num_lanes:  # fresh graph, shape checked: set in place, no re-validation
+                g.scores = scores
         out.append(g)
     return out
 

@@ -1,0 +1,183 @@
+"""Constrained decoding: every output parses, the grammar holds, the stop check, confidences."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from topogpt.config import ModelConfig
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.generate import (
+    EOS,
+    PAD,
+    SEP,
+    SOS,
+    constrained_decode,
+    decode_graphs,
+    generate,
+    lane_confidence,
+    select_tokens,
+)
+from topogpt.models import ALST, SceneEncoder
+
+
+def random_step(batch: int, vocab: int, gen: torch.Generator, sep_bias: torch.Tensor | None = None, calls=None):
+    """Random logits with a per-row scale (peaked and flat rows) and an optional per-row SEP bias."""
+    scale = torch.rand(batch, 1, generator=gen) * 6
+    big = torch.zeros(batch, vocab)
+
+    def step(tok, pos):
+        if calls is not None:
+            calls.append(pos)
+        logits = torch.randn(batch, vocab, generator=gen) * scale
+        logits[:, PAD] += 50.0  # PAD is never allowed while a row runs; the mask must beat this
+        if sep_bias is not None:
+            logits[:, SEP] += sep_bias
+        return logits + big
+
+    return step
+
+
+def check_grammar(ids: torch.Tensor, max_lanes: int) -> None:
+    ids = ids.numpy()
+    assert (ids[:, 0] == SOS).all()
+    assert ((ids == EOS).sum(axis=1) == 1).all()
+    eos = (ids == EOS).argmax(axis=1)
+    assert ((eos - 1) % 5 == 0).all() and (eos <= 1 + 5 * max_lanes).all()
+    pos = np.arange(ids.shape[1])[None]
+    after = pos > eos[:, None]
+    assert (ids[after] == PAD).all()
+    body = (pos >= 1) & (pos < eos[:, None])
+    sep_slot = (pos - 1) % 5 == 0
+    assert (ids[body & sep_slot] == SEP).all()
+    assert (ids[body & ~sep_slot] >= 4).all()
+
+
+def check_graph(g: LaneGraph, tok: LaneTokenizer) -> None:
+    assert isinstance(g, LaneGraph)
+    assert g.lanes.shape[1:] == (tok.k, 2) and np.isfinite(g.lanes).all()
+    assert (g.lanes[..., 0] >= tok.x_range[0] - 1e-3).all() and (g.lanes[..., 0] <= tok.x_range[1] + 1e-3).all()
+    assert (g.lanes[..., 1] >= tok.y_range[0] - 1e-3).all() and (g.lanes[..., 1] <= tok.y_range[1] + 1e-3).all()
+    assert g.scores is not None and len(g.scores) == g.num_lanes
+    assert ((g.scores > 0) & (g.scores <= 1)).all()
+    assert g.edges.shape[1] == 2 and (g.edges < max(g.num_lanes, 1)).all()
+
+
+def test_10000_random_decodes_all_parse():
+    """10,000 batched decodes from random logits (greedy and sampled) all give valid LaneGraphs."""
+    tok = LaneTokenizer(n_bins_x=8, n_bins_y=8, max_lanes=8)  # small vocab keeps 10k rows fast
+    gen = torch.Generator().manual_seed(0)
+    n = 10_000
+    sep_bias = torch.randn(n, generator=gen) * 3  # rows from "stop at once" to "always the cap"
+    step = random_step(n // 2, tok.vocab_size, gen, sep_bias[: n // 2])
+    greedy_ids, greedy_lp = constrained_decode(step, n // 2, tok.vocab_size, tok.max_lanes)
+    step = random_step(n - n // 2, tok.vocab_size, gen, sep_bias[n // 2 :])
+    ids2, lp2 = constrained_decode(
+        step, n - n // 2, tok.vocab_size, tok.max_lanes, temperature=1.0, top_k=10, generator=gen
+    )
+    width = max(greedy_ids.shape[1], ids2.shape[1])
+    pad = lambda t, v: torch.nn.functional.pad(t, (0, width - t.shape[1]), value=v)  # noqa: E731
+    ids = torch.cat([pad(greedy_ids, PAD), pad(ids2, PAD)])
+    lp = torch.cat([pad(greedy_lp, 0.0), pad(lp2, 0.0)])
+    check_grammar(ids, tok.max_lanes)
+    conf, counts = lane_confidence(ids, lp)
+    assert counts.min() == 0 and counts.max() == tok.max_lanes  # the whole range of lengths occurs
+    graphs = decode_graphs(tok, ids, conf)
+    assert len(graphs) == n
+    for row, g in zip(ids.numpy(), graphs, strict=True):
+        points, dropped = tok.parse(row, strict=True)  # the grammar parses strictly
+        assert dropped == 0
+        assert g.num_lanes == len(points) - g.skips.get("degenerate_lanes", 0)
+        check_graph(g, tok)
+
+
+def test_full_vocabulary_random_decodes_parse():
+    tok = LaneTokenizer(max_lanes=10)
+    gen = torch.Generator().manual_seed(1)
+    b = 64
+    ids, lp = constrained_decode(
+        random_step(b, tok.vocab_size, gen), b, tok.vocab_size, tok.max_lanes, temperature=0.7, generator=gen
+    )
+    check_grammar(ids, tok.max_lanes)
+    conf, _ = lane_confidence(ids, lp)
+    for g in decode_graphs(tok, ids, conf):
+        check_graph(g, tok)
+
+
+def test_cap_forces_eos():
+    gen = torch.Generator().manual_seed(2)
+    b, v, cap = 4, 68, 3
+    ids, _ = constrained_decode(random_step(b, v, gen, torch.full((b,), 1e4)), b, v, cap)
+    assert ids.shape == (b, 2 + 5 * cap)
+    assert (ids[:, -1] == EOS).all() and ((ids == SEP).sum(1) == cap).all()
+
+
+def test_stop_check_runs_every_few_steps():
+    """All rows end at step 1; the loop notices at the next check, not at every step, nor at the cap."""
+    b, v, cap = 3, 68, 100
+    calls: list[int] = []
+    gen = torch.Generator().manual_seed(3)
+    ids, _ = constrained_decode(random_step(b, v, gen, torch.full((b,), -1e4), calls), b, v, cap, stop_check_every=8)
+    assert ids.shape == (b, 9) and (ids[:, 1] == EOS).all() and (ids[:, 2:] == PAD).all()
+    assert len(calls) == 8  # steps 1..8, checked at step 8
+
+
+def test_select_tokens_greedy_and_topk():
+    logits = torch.tensor([[9.0, 0.0, 1.0, 3.0, 2.0, 8.0], [9.0, 0.0, 5.0, 0.0, 7.0, 1.0]])
+    allowed = torch.tensor([False, False, True, True, True, True])
+    nxt, lp = select_tokens(logits, allowed)
+    assert nxt.tolist() == [5, 4]
+    ref = torch.log_softmax(logits[:, 2:], -1)
+    assert torch.allclose(lp, ref[[0, 1], [3, 2]])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        s, _ = select_tokens(logits, allowed, temperature=2.0, top_k=1, generator=gen)
+        assert s.tolist() == [5, 4]
+        s2, _ = select_tokens(logits, allowed, temperature=5.0, top_k=2, generator=gen)
+        assert s2[0].item() in (3, 5) and s2[1].item() in (2, 4)
+
+
+def test_lane_confidence_hand_computed():
+    ids = torch.tensor(
+        [[SOS, SEP, 10, 11, 12, 13, SEP, 20, 21, 22, 23, EOS], [SOS, SEP, 10, 11, 12, 13, EOS, 0, 0, 0, 0, 0]]
+    )
+    lp = torch.zeros(2, 12)
+    lp[0, 1:6] = torch.tensor([-0.1, -0.2, -0.3, -0.4, -0.5])
+    lp[0, 6:11] = -1.0
+    lp[1, 1:6] = -2.0
+    conf, n = lane_confidence(ids, lp)
+    assert n.tolist() == [2, 1]
+    assert torch.allclose(conf, torch.tensor([[math.exp(-0.3), math.exp(-1.0)], [math.exp(-2.0), 0.0]]))
+    conf4, _ = lane_confidence(ids, lp, include_sep=False)
+    assert math.isclose(conf4[0, 0].item(), math.exp(-0.35), rel_tol=1e-6)
+
+
+def test_degenerate_lane_scores_stay_aligned():
+    tok = LaneTokenizer(n_bins_x=8, n_bins_y=8)
+    a, b = 4 + 9, 4 + 20
+    ids = torch.tensor([[SOS, SEP, a, a + 1, a + 2, a + 3, SEP, b, b, b, b, SEP, b, b + 1, b + 9, b + 10, EOS]])
+    conf = torch.tensor([[0.9, 0.5, 0.7]])
+    (g,) = decode_graphs(tok, ids, conf)
+    assert g.num_lanes == 2 and g.skips.get("degenerate_lanes") == 1
+    assert np.allclose(g.scores, [0.9, 0.7])
+
+
+@pytest.mark.parametrize("temperature", [0.0, 1.0])
+def test_generate_with_model_and_tokenizer(temperature):
+    tok = LaneTokenizer(max_lanes=5)
+    cfg = ModelConfig.from_name("topogpt-debug", vocab_size=tok.vocab_size)
+    enc, alst = SceneEncoder(cfg), ALST(cfg)
+    alst.train()
+    prefix, grid = enc(torch.randn(2, 2, 160, 256))
+    out = generate(
+        alst, prefix.detach(), grid, tok, temperature=temperature, top_k=50, generator=torch.Generator().manual_seed(0)
+    )
+    assert alst.training  # mode restored
+    assert all(blk.attn.kv_cache is None for blk in alst.blocks)  # cache freed
+    check_grammar(out.ids, tok.max_lanes)
+    assert out.lane_confidence.shape[0] == 2 and len(out.graphs) == 2
+    for g, n in zip(out.graphs, out.num_lanes.tolist(), strict=True):
+        check_graph(g, tok)
+        assert g.num_lanes <= n

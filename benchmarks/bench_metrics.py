@@ -1,0 +1,99 @@
+"""Throughput of the metrics: lane level on 40 x 40-lane frames (ours vs the OpenLane-V2 devkit) and
+point level on lane graphs of about 500 nodes.
+
+    python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 10]
+
+Prints frames/s; the devkit is timed on the same frames when it is importable
+(`pip install --no-deps -r requirements/devkit.txt`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "unit" / "metrics"))
+
+import devkit_oracle as devkit  # noqa: E402
+import metric_frames as frames  # noqa: E402
+
+from topogpt.metrics.functional.lane_level import lane_frame_record, lane_level_compute  # noqa: E402
+
+
+def lane_frames(n: int, lanes: int = 40, seed: int = 0):
+    """n frames with exactly `lanes` GT and `lanes` predicted lanes."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        gl, gt = frames.make_gt(rng, roads=4)
+        if len(gl) < lanes:
+            continue
+        gl, gt = gl[:lanes], gt[:lanes, :lanes]
+        pl, pt = frames.perturb(rng, gl, gt)
+        while len(pl) < lanes:  # top up with false positives
+            extra, _ = frames.make_road(rng)
+            pl = np.concatenate([pl, extra[: lanes - len(pl)]])
+            pt = np.pad(pt, ((0, len(pl) - len(pt)), (0, len(pl) - len(pt))))
+        out.append((gl, gt, pl[:lanes], pt[:lanes, :lanes], rng.permutation(lanes) / lanes + 0.01))
+    return out
+
+
+def bench_lane(n: int, n_devkit: int) -> None:
+    data = lane_frames(n)
+    t = time.perf_counter()
+    recs = [lane_frame_record(gl, gt, pl, pt, c) for gl, gt, pl, pt, c in data]
+    lane_level_compute(recs, scored=True)
+    ours = n / (time.perf_counter() - t)
+    print(f"lane level, 40 x 40 lanes: ours   {ours:8.1f} frames/s ({n} frames)")
+    ev, why = devkit.load_devkit()
+    if ev is None:
+        print(f"lane level: devkit not timed: {why}")
+        return
+    sub = data[:n_devkit]
+    gts, preds = devkit.devkit_frames(*zip(*sub))
+    t = time.perf_counter()
+    devkit.devkit_lane_metrics(ev, gts, preds)
+    dk = n_devkit / (time.perf_counter() - t)
+    print(f"lane level, 40 x 40 lanes: devkit {dk:8.1f} frames/s ({n_devkit} frames); speed-up {ours / dk:.1f}x")
+
+
+def bench_point(n: int) -> None:
+    try:
+        from topogpt.metrics.functional.point_level import point_level_metrics
+    except ImportError as e:
+        print(f"point level: not timed ({e})")
+        return
+    rng = np.random.default_rng(1)
+    preds, targets, nodes = [], [], []
+    while len(targets) < n:
+        gl, gt = frames.make_gt(rng, k=11, roads=4)
+        if len(gl) < 45:
+            continue
+        gl, gt = gl[:45], gt[:45, :45]
+        pl, pt = frames.perturb(rng, gl, gt, strength=0.5)
+        targets.append(frames.to_graph(gl, gt))
+        preds.append(frames.to_graph(pl, pt))
+        nodes.append(targets[-1].num_lanes * targets[-1].num_points)
+    point_level_metrics(preds[:2], targets[:2])  # warm-up
+    t = time.perf_counter()
+    point_level_metrics(preds, targets)
+    fps = n / (time.perf_counter() - t)
+    print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: {fps:8.1f} frames/s ({n} frames)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=50)
+    ap.add_argument("--devkit-frames", type=int, default=10)
+    args = ap.parse_args()
+    bench_lane(args.frames, args.devkit_frames)
+    bench_point(args.frames)
+
+
+if __name__ == "__main__":
+    main()

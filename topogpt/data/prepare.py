@@ -52,6 +52,9 @@ class PrepareConfig:
     source: str = "carla"
     #: Input files or glob patterns (not needed for 'carla').
     paths: list[str] = field(default_factory=list)
+    #: nuPlan only: log databases (files or glob patterns) whose ego poses become the scene poses
+    #: (one map per log, so splits go by log name); empty: poses sampled along the lanes.
+    log_paths: list[str] = field(default_factory=list)
     #: Where the splits, the work units and stats.json go.
     output_dir: str = "data/carla"
     #: Split name -> map/log names (fnmatch patterns); maps matching none go to `default_split`.
@@ -111,13 +114,13 @@ def split_of(map_name: str, splits: dict[str, list[str]], default: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- stage 1
-def _map_unit(args: tuple[str, str, str, dict]) -> str:
-    reader, path, out, scene_kw = args
+def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
+    reader, path, out, scene_kw, read_kw = args
     if os.path.exists(out):
         return out
     scene_cfg = SceneConfig(**scene_kw)
     entries = []
-    for raw in read_map(reader, path):
+    for raw in read_map(reader, path, **read_kw):
         merged = merge_lanes(raw)
         poses = SceneCutter(merged, scene_cfg).poses()
         forks, merges = raw.count_forks_merges()
@@ -195,7 +198,17 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     t_start = time.perf_counter()
 
     files = input_files(cfg)
-    map_tasks = [(reader, path, str(work / "maps" / f"{file_key(path)}.pkl"), scene_kw) for reader, path in files]
+    read_kw: dict[str, Any] = {}
+    if cfg.log_paths:
+        if cfg.source != "nuplan":
+            raise ValueError(f"prepare: log_paths is for source 'nuplan', not {cfg.source!r}")
+        logs = sorted({f for pat in cfg.log_paths for f in glob.glob(os.path.expanduser(pat), recursive=True)})
+        if not logs:
+            raise FileNotFoundError(f"prepare: no nuPlan log matches {cfg.log_paths}")
+        read_kw["logs"] = logs
+    map_tasks = [
+        (reader, path, str(work / "maps" / f"{file_key(path)}.pkl"), scene_kw, read_kw) for reader, path in files
+    ]
     map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps")
 
     # Scene units, grouped by map so each worker keeps one map's index at a time.

@@ -11,7 +11,8 @@ __all__ = ["GlobalMap", "MapLanes", "UNKNOWN_MARK", "read_map"]
 def read_map(source: str, path, **kwargs) -> list[GlobalMap]:
     """Read one file of a source ('lanelet2', 'av2', 'nuplan', 'waymo') into GlobalMaps.
 
-    Lanelet2 / AV2 / nuPlan files hold one map; a Waymo TFRecord holds one map per scenario.
+    Lanelet2 / AV2 files hold one map; a nuPlan map with `logs` gives one map per log; a Waymo
+    TFRecord holds one map per scenario.
     """
     if source == "lanelet2":
         from topogpt.data.sources.lanelet2 import read_lanelet2
@@ -24,7 +25,8 @@ def read_map(source: str, path, **kwargs) -> list[GlobalMap]:
     if source == "nuplan":
         from topogpt.data.sources.nuplan import read_nuplan
 
-        return [read_nuplan(path, **kwargs)]
+        out = read_nuplan(path, **kwargs)
+        return out if isinstance(out, list) else [out]
     if source == "waymo":
         from topogpt.data.sources.waymo import read_waymo
 

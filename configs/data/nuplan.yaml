@@ -1,0 +1,18 @@
+# Pre-training scenes from nuPlan maps (your own copy of the nuPlan maps and, optionally, log databases).
+# python -m topogpt.data.prepare --config configs/data/nuplan.yaml \
+#   --paths '["/data/nuplan/maps/us-nv-las-vegas-strip/*/map.gpkg"]' --log_paths '["/data/nuplan/splits/mini/*.db"]'
+# With log_paths: one map per log (ego poses from the log, subsampled every min_pose_distance metres),
+# splits by log name; without: poses sampled along the lanes, splits by map (city) name.
+source: nuplan
+paths: []
+log_paths: []
+output_dir: data/nuplan
+splits:
+  validation: []
+default_split: train
+scene:
+  pose_spacing: 10.0
+  min_pose_distance: 10.0
+num_workers: 8
+poses_per_unit: 256
+chunk_size: 64

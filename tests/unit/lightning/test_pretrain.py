@@ -1,0 +1,171 @@
+"""PretrainModule: teacher-forced loss, PAD handling, null condition, a tiny Trainer run, predict, schedule."""
+
+import math
+import os
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from lightning.pytorch.loggers import CSVLogger
+
+from topogpt.config import ModelConfig
+from topogpt.data.examples import example_graphs
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.raster import rasterize_batch
+from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.lightning import PretrainModule, WarmupCosineLR, chamfer_precision_recall
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*self.log.*:UserWarning", "ignore:.*does not have many workers.*")
+
+TOKENIZER = dict(max_lanes=12)
+
+
+def small_graphs() -> list[LaneGraph]:
+    return [g for g in example_graphs() if g.num_lanes <= 12][:4]
+
+
+def make_batch(graphs: list[LaneGraph], null: bool = False) -> dict:
+    ids, mask = LaneTokenizer(**TOKENIZER).encode_batch(graphs)
+    return {
+        "tokens": torch.from_numpy(ids),
+        "token_mask": torch.from_numpy(mask),
+        "raster": torch.from_numpy(rasterize_batch(graphs)),
+        "graph": list(graphs),
+        "null_condition": torch.full((len(graphs),), null),
+    }
+
+
+def make_module(**kw) -> PretrainModule:
+    return PretrainModule(ModelConfig.from_name("topogpt-debug"), tokenizer=TOKENIZER, **kw)
+
+
+def test_training_step_decreases_loss():
+    module = make_module()
+    batch = make_batch(small_graphs())
+    opt = torch.optim.AdamW(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(6):
+        loss = module.training_step(batch, 0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[0] == pytest.approx(math.log(module.model_config.vocab_size), rel=0.1)  # ~uniform at init
+    assert losses[-1] < losses[0] - 0.5, losses
+
+
+def test_pad_and_mask_are_ignored():
+    module = make_module().eval()
+    batch = make_batch(small_graphs())
+    loss, _, valid = module._loss(batch)
+    assert int(valid.sum()) == int(batch["token_mask"][:, 1:].sum())
+    padded = dict(batch)
+    padded["tokens"] = torch.nn.functional.pad(batch["tokens"], (0, 7), value=0)
+    padded["token_mask"] = torch.nn.functional.pad(batch["token_mask"], (0, 7), value=False)
+    assert torch.allclose(module._loss(padded)[0], loss, atol=1e-6)
+    # token_mask alone also excludes positions (here: drop each row's last real token from the loss)
+    masked = dict(batch)
+    m = batch["token_mask"].clone()
+    m[torch.arange(len(m)), m.sum(1) - 1] = False
+    masked["token_mask"] = m
+    _, _, valid2 = module._loss(masked)
+    assert int(valid2.sum()) == int(valid.sum()) - len(m)
+
+
+def test_null_condition_ignores_raster():
+    module = make_module().eval()
+    batch = make_batch(small_graphs(), null=True)
+    other = dict(batch, raster=torch.randn_like(batch["raster"]))
+    assert torch.allclose(module._loss(batch)[0], module._loss(other)[0])
+    cond = make_batch(small_graphs(), null=False)
+    assert not torch.allclose(module._loss(cond)[0], module._loss(dict(cond, raster=other["raster"]))[0])
+
+
+def test_bad_batch_and_mismatched_tokenizer():
+    module = make_module()
+    with pytest.raises(ValueError, match="'tokens'"):
+        module._loss({"raster": torch.zeros(1, 2, 160, 256)})
+    with pytest.raises(ValueError, match="vocab_size"):
+        PretrainModule(ModelConfig.from_name("topogpt-debug"), tokenizer=dict(n_bins_x=32))
+    with pytest.raises(ValueError, match="block_size"):
+        PretrainModule(ModelConfig.from_name("topogpt-debug", block_size=50), tokenizer=dict(max_lanes=20))
+
+
+class _Scenes(torch.utils.data.Dataset):
+    def __init__(self, graphs):
+        self.graphs = graphs
+
+    def __len__(self):
+        return len(self.graphs)
+
+    def __getitem__(self, i):
+        return self.graphs[i]
+
+
+def _loader(graphs, batch_size=2):
+    return torch.utils.data.DataLoader(_Scenes(graphs), batch_size=batch_size, collate_fn=make_batch)
+
+
+def test_fit_validate_predict_and_checkpoint(tmp_path):
+    graphs = small_graphs()
+    module = make_module(num_eval_samples=2, eval_batch_size=2, num_log_images=2)
+    trainer = L.Trainer(
+        max_epochs=2,
+        accelerator="cpu",
+        logger=CSVLogger(tmp_path),
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=1,
+    )
+    trainer.fit(module, _loader(graphs), _loader(graphs))
+    metrics = trainer.callback_metrics
+    for key in ("train/loss", "val/loss", "val/token_acc", "val/lane_precision", "val/lane_recall"):
+        assert key in metrics, sorted(metrics)
+    assert 0.0 <= float(metrics["val/token_acc"]) <= 1.0
+    assert trainer.global_step == 4
+    sched = trainer.lr_scheduler_configs[0].scheduler
+    assert isinstance(sched, WarmupCosineLR) and sched.max_steps == 4
+    pngs = os.listdir(os.path.join(trainer.log_dir, "samples"))
+    assert sorted(pngs) == ["epoch_0000.png", "epoch_0001.png"]
+    assert module.last_eval["image"].shape[0] == 2 * 160 and len(module.last_eval["preds"]) == 2
+
+    preds = trainer.predict(module, _loader(graphs[:2]))
+    assert len(preds) == 1 and len(preds[0]) == 2 and all(isinstance(g, LaneGraph) for g in preds[0])
+    assert all(g.scores is not None and len(g.scores) == g.num_lanes for g in preds[0])
+
+    path = tmp_path / "m.ckpt"
+    trainer.save_checkpoint(path)
+    ckpt = torch.load(path, weights_only=False)
+    assert not any("kv_cache" in k for k in ckpt["state_dict"])
+    again = PretrainModule.load_from_checkpoint(path)
+    assert again.model_config == module.model_config and again.tokenizer.max_lanes == 12
+    for a, b in zip(again.state_dict().values(), module.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_warmup_cosine_schedule():
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    s = WarmupCosineLR(opt, warmup_steps=10, max_steps=110, min_lr_ratio=0.1)
+    f = np.array([s.factor(i) for i in range(120)])
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert np.all(np.diff(f[:10]) > 0) and np.all(np.diff(f[10:111]) < 0)
+    assert f[60] == pytest.approx(0.55) and f[110:] == pytest.approx(0.1)
+    assert WarmupCosineLR(opt, warmup_steps=2).factor(1000) == 1.0  # no max_steps yet: constant
+
+
+def test_chamfer_precision_recall():
+    gs = small_graphs()[:2]
+    perfect = chamfer_precision_recall(gs, gs)
+    assert perfect["precision"] == 1.0 and perfect["recall"] == 1.0
+    half = [g.subset(np.arange(g.num_lanes) < g.num_lanes // 2) for g in gs]
+    r = chamfer_precision_recall(half, gs)
+    assert r["precision"] == 1.0 and r["recall"] == pytest.approx(
+        sum(h.num_lanes for h in half) / sum(g.num_lanes for g in gs)
+    )
+    shifted = [g.transform(0.0, (2.0, 0.0)) for g in gs]
+    assert chamfer_precision_recall(shifted, gs, threshold=1.0)["tp"] < perfect["tp"] // 4
+    empty = chamfer_precision_recall([LaneGraph.empty()], gs[:1])
+    assert empty["precision"] == 0.0 and empty["recall"] == 0.0 and empty["n_gt"] == gs[0].num_lanes

@@ -265,7 +265,7 @@ def generate(
 
         def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
             history.append(tok)
-            return alst(prefix, torch.stack(history, dim=1), grid)[:, -1]
+            return alst(prefix, torch.stack(history, dim=1), grid, last_only=True)
 
     try:
         ids, logps = constrained_decode(

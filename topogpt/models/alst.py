@@ -249,13 +249,16 @@ class ALST(nn.Module):
         return self.lm_head(self.norm_f(x))[..., : self.config.vocab_size]  # (B, L, D) -> (B, L, V)
 
     # ------------------------------------------------------------------ full recompute (training)
-    def forward(self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    def forward(
+        self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int], last_only: bool = False
+    ) -> torch.Tensor:
         """Teacher-forced logits, no cache.
 
         Args:
             prefix: (B, N, D) scene tokens (or any conditioning tokens on the same grid).
             tokens: (B, T) lane token ids (input side, usually ``ids[:, :-1]``).
             grid: (rows, cols) with rows * cols = N.
+            last_only: LM head on the last position only (uncached decoding), (B, V).
 
         Returns:
             (B, T, V) logits at the lane positions: row t predicts lane token t + 1.
@@ -267,6 +270,8 @@ class ALST(nn.Module):
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin)
+        if last_only:
+            return self._head(x[:, -1])  # (B, N + T, D) -> (B, V)
         return self._head(x[:, n:])  # (B, N + T, D) -> (B, T, V)
 
     # ------------------------------------------------------------------ cached decoding

@@ -3,8 +3,9 @@
     python benchmarks/bench_sample_pipeline.py [--scenes 2000]
 
 Scenes are the built-in 4-way junction layouts (44 and 32 lanes x 20 points) seen from random ego
-poses, i.e. about 40 lanes per scene as in the paper's map data. Prints scenes/s per stage and for
-the whole per-sample pipeline as a DataLoader worker runs it.
+poses, i.e. about 40 lanes per scene as in the paper's map data. Prints scenes/s per stage, for
+the whole pipeline scene by scene, and for `ScenePipeline`, the batched version that the
+DataModules' collate runs in the loader workers.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np  # noqa: E402
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment  # noqa: E402
 from topogpt.data.examples import example_graphs  # noqa: E402
+from topogpt.data.pipeline import ScenePipeline  # noqa: E402
 from topogpt.data.raster import Rasterizer  # noqa: E402
 from topogpt.data.tokenizer import LaneTokenizer  # noqa: E402
 
@@ -60,7 +62,12 @@ def main() -> None:
     batch = [augmented[i : i + 64] for i in range(0, len(augmented), 64)]
     print(f"  rasterize, numpy, batches of 64:      {_rate(ras.batch, batch) * 64:9.0f} scenes/s")
     print(f"  tokenize (Bezier fit + quantise):     {_rate(tok.encode, augmented):9.0f} scenes/s")
-    print(f"  whole per-sample pipeline:            {_rate(sample, scenes):9.0f} scenes/s")
+    print(f"  whole pipeline, scene by scene:       {_rate(sample, scenes):9.0f} scenes/s")
+    pipe = ScenePipeline(tok, ras, aug, cd)
+    for bs in (16, 64, 128):
+        batches = [scenes[i : i + bs] for i in range(0, len(scenes), bs)]
+        rate = _rate(lambda b: pipe(b, rng), batches) * bs
+        print(f"  whole pipeline, ScenePipeline B={bs:<4d}  {rate:9.0f} scenes/s   (what the DataLoader runs)")
 
 
 if __name__ == "__main__":

@@ -49,12 +49,12 @@ class GlobalAugment:
         if self.max_rotation < 0 or min(self.max_translation) < 0:
             raise ValueError("GlobalAugment: max_rotation and max_translation must be >= 0")
 
-    def sample(self, rng: np.random.Generator) -> tuple[bool, float, tuple[float, float]]:
-        """Draw (mirror, theta, (tx, ty))."""
-        mirror = bool(rng.random() < self.p_mirror)
-        theta = float(rng.uniform(-self.max_rotation, self.max_rotation)) if self.max_rotation else 0.0
-        tx, ty = (float(rng.uniform(-t, t)) if t else 0.0 for t in self.max_translation)
-        return mirror, theta, (tx, ty)
+    def sample(self, rng: np.random.Generator, n: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Draw n parameter sets: mirror (n,) bool, theta (n,) radians, translation (n, 2) metres."""
+        mirror = rng.random(n) < self.p_mirror
+        theta = rng.uniform(-self.max_rotation, self.max_rotation, n)
+        shift = rng.uniform(-1.0, 1.0, (n, 2)) * np.asarray(self.max_translation, dtype=np.float64)
+        return mirror, theta, shift
 
     def apply(self, graph: LaneGraph, mirror: bool, theta: float, translation: tuple[float, float]) -> LaneGraph:
         """Mirror (optional), then rotate and translate, then crop to the BEV range."""
@@ -64,8 +64,24 @@ class GlobalAugment:
         return g.crop(self.x_range, self.y_range)
 
     def __call__(self, graph: LaneGraph, rng: np.random.Generator) -> LaneGraph:
-        """Augment with freshly drawn parameters."""
-        return self.apply(graph, *self.sample(rng))
+        """Augment one scene with freshly drawn parameters."""
+        mirror, theta, shift = self.sample(rng)
+        return self.apply(graph, bool(mirror[0]), float(theta[0]), (float(shift[0, 0]), float(shift[0, 1])))
+
+    def union(self, union: LaneGraph, n: int, rng: np.random.Generator) -> LaneGraph:
+        """Augment the n scenes of a `LaneGraph.union` at once, each with its own draw; one crop for all."""
+        mirror, theta, shift = self.sample(rng, n)
+        return self.apply_union(union, mirror, theta, shift)
+
+    def apply_union(self, union: LaneGraph, mirror: np.ndarray, theta: np.ndarray, shift: np.ndarray) -> LaneGraph:
+        """`apply` with per-scene parameters (n,), (n,), (n, 2) on a union (ids = scene index)."""
+        s = union.ids
+        pts = union.lanes.astype(np.float64)  # (M, K, 2)
+        y = np.where(mirror[s][:, None], -pts[..., 1], pts[..., 1])
+        c, si = np.cos(theta)[s][:, None], np.sin(theta)[s][:, None]
+        out = np.stack([c * pts[..., 0] - si * y, si * pts[..., 0] + c * y], axis=-1) + shift[s][:, None, :]
+        moved = LaneGraph._raw(out.astype(np.float32), union.edges, union.z, union.ids, union.scores, union.name)
+        return moved.crop(self.x_range, self.y_range)
 
 
 @dataclass(frozen=True)
@@ -99,6 +115,15 @@ class ConditionDegradation:
             raise ValueError(
                 f"ConditionDegradation: p_null and max_drop_rate must be in [0, 1], got {self.p_null}, {self.max_drop_rate}"
             )
+
+    def union(self, union: LaneGraph, n: int, rng: np.random.Generator) -> tuple[LaneGraph, np.ndarray]:
+        """Conditions for the n scenes of a union at once: (union of the lanes to draw, null (n,) bool)."""
+        if not self.enabled:
+            return union, np.zeros(n, bool)
+        null = rng.random(n) < self.p_null
+        rate = rng.uniform(0.0, self.max_drop_rate, n)
+        kept = (rng.random(union.num_lanes) >= rate[union.ids]) & ~null[union.ids]
+        return union.subset(kept), null
 
     def __call__(self, graph: LaneGraph, rng: np.random.Generator) -> Condition:
         """Draw the condition for `graph` (the token target stays `graph`)."""

@@ -344,17 +344,9 @@ class LaneGraph:
         Returns:
             (sorted graph, perm) with perm (M,) int64: new lane i is old lane perm[i].
         """
-        m = self.num_lanes
-        if m <= 1:
-            return self, np.arange(m, dtype=np.int64)
-        lo = self.lanes.min(axis=1)  # (M, 2)
-        hi = self.lanes.max(axis=1)  # (M, 2)
-        keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], axis=0).astype(np.float64)  # (4, M)
-        bucketed = np.floor(keys / tol) if tol > 0 else keys
-        k = self.num_points
-        tiebreak = self.lanes[:, [0, k // 2, -1]].reshape(m, -1).T.astype(np.float64)  # (6, M) start, middle, end
-        # np.lexsort sorts by the last key first.
-        perm = np.lexsort(np.concatenate([tiebreak[::-1], keys[::-1], bucketed[::-1]], axis=0)).astype(np.int64)
+        if self.num_lanes <= 1:
+            return self, np.arange(self.num_lanes, dtype=np.int64)
+        perm = spatial_order(self.lanes, tol)
         return self.subset(perm), perm
 
     def crop(
@@ -454,6 +446,56 @@ class LaneGraph:
             skips,
         )
 
+    # ------------------------------------------------------------------ batches of scenes
+    @staticmethod
+    def union(graphs: Sequence[LaneGraph]) -> LaneGraph:
+        """Disjoint union of scenes with the same K, for batched processing.
+
+        Per-lane operations (transforms, crop, subset, tokenising, rasterising) on the union equal
+        the same operations on each scene. The union's `ids` hold each lane's scene index (0..B-1),
+        which crop and subset carry along; `split` undoes the union. Per-lane ids and scores of the
+        inputs are not kept.
+        """
+        if not graphs:
+            return LaneGraph._raw(np.zeros((0, 20, 2), np.float32), np.zeros((0, 2), np.int64), ids=np.zeros(0, np.int64))
+        k = graphs[0].num_points
+        if any(g.num_points != k for g in graphs):
+            raise ValueError(f"LaneGraph.union: scenes have different K {sorted({g.num_points for g in graphs})}")
+        counts = np.array([g.num_lanes for g in graphs], dtype=np.int64)
+        start = np.cumsum(counts) - counts
+        edges = [g.edges + o for g, o in zip(graphs, start) if len(g.edges)]
+        z = np.concatenate([g.z for g in graphs]) if all(g.z is not None for g in graphs) else None
+        return LaneGraph._raw(
+            np.concatenate([g.lanes for g in graphs]),
+            np.concatenate(edges) if edges else np.zeros((0, 2), np.int64),
+            z,
+            np.repeat(np.arange(len(graphs), dtype=np.int64), counts),
+            name="union",
+        )
+
+    def split(self, n: int, names: Sequence[str] | None = None) -> list[LaneGraph]:
+        """Undo `union`: n scenes from a union whose `ids` are scene indices in ascending order."""
+        scene = self.ids if self.ids is not None else np.zeros(self.num_lanes, np.int64)
+        bounds = np.searchsorted(scene, np.arange(n + 1))
+        e_scene = scene[self.edges[:, 0]] if len(self.edges) else np.zeros(0, np.int64)
+        e_order = np.argsort(e_scene, kind="stable")
+        edges, e_scene = self.edges[e_order], e_scene[e_order]
+        e_bounds = np.searchsorted(e_scene, np.arange(n + 1))
+        out = []
+        for i in range(n):
+            lo, hi = bounds[i], bounds[i + 1]
+            out.append(
+                LaneGraph._raw(
+                    self.lanes[lo:hi],
+                    edges[e_bounds[i] : e_bounds[i + 1]] - lo,
+                    None if self.z is None else self.z[lo:hi],
+                    None,
+                    None if self.scores is None else self.scores[lo:hi],
+                    names[i] if names is not None else "",
+                )
+            )
+        return out
+
     # ------------------------------------------------------------------ comparison / serialisation
     def allclose(self, other: LaneGraph, atol: float = 1e-5) -> bool:
         """Same geometry (to atol) and the same edge set."""
@@ -473,6 +515,32 @@ class LaneGraph:
     def from_dict(cls, d: dict[str, Any]) -> LaneGraph:
         """Inverse of `to_dict`; validates."""
         return cls(d["lanes"], d.get("edges"), z=d.get("z"), ids=d.get("ids"), scores=d.get("scores"), name=d.get("name", ""))
+
+
+def spatial_order(lanes: np.ndarray, tol: float = 0.5, group: np.ndarray | None = None) -> np.ndarray:
+    """Permutation sorting lanes on bucketed [xmin, ymin, xmax, ymax] (see `LaneGraph.sort`).
+
+    Args:
+        lanes: (M, K, 2) lanes.
+        tol: key bucket size, metres (0: exact keys).
+        group: optional (M,) scene index, the primary key, so a union of scenes sorts scene by scene.
+
+    Returns:
+        (M,) int64 permutation.
+    """
+    m, k = lanes.shape[:2]
+    if m == 0:
+        return np.zeros(0, np.int64)
+    lo = lanes.min(axis=1)  # (M, 2)
+    hi = lanes.max(axis=1)  # (M, 2)
+    keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]).astype(np.float64)  # (4, M)
+    bucketed = np.floor(keys / tol) if tol > 0 else keys
+    tiebreak = lanes[:, [0, k // 2, -1]].reshape(m, -1).T  # (6, M) start, middle, end
+    # np.lexsort sorts by the last key first.
+    stack = [tiebreak[::-1], keys[::-1], bucketed[::-1]]
+    if group is not None:
+        stack.append(np.asarray(group)[None])
+    return np.lexsort(np.concatenate(stack, axis=0)).astype(np.int64)
 
 
 def _mark_run_ends(run_key: np.ndarray, first: bool) -> np.ndarray:

@@ -81,56 +81,82 @@ class Rasterizer:
     def _empty(self, b: int) -> np.ndarray:
         return np.zeros((b, 2, self.height, self.width), dtype=np.float32)
 
-    def _segments(self, graph: LaneGraph) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pixel start/end (S, 2) float64 and unit metric directions (S, 2) of non-degenerate segments."""
-        lanes = graph.lanes
+    def _segments(self, lanes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel start/end (S, 2) float64, unit metric directions (S, 2) and lane index (S,) of the
+        non-degenerate segments of (M, K, 2) lanes."""
+        m, k = lanes.shape[:2]
         pix = self.to_pixels(lanes.astype(np.float64))  # (M, K, 2)
         d = np.diff(lanes, axis=1).reshape(-1, 2)  # (M*(K-1), 2)
-        norm = np.sqrt((d * d).sum(axis=1))
+        norm = np.hypot(d[:, 0], d[:, 1])
         ok = norm > 0
         a, b = pix[:, :-1].reshape(-1, 2), pix[:, 1:].reshape(-1, 2)
+        lane = np.repeat(np.arange(m), k - 1)
         if not ok.all():
-            a, b, d, norm = a[ok], b[ok], d[ok], norm[ok]
-        return a, b, d / norm[:, None]
+            a, b, d, norm, lane = a[ok], b[ok], d[ok], norm[ok], lane[ok]
+        return a, b, d / norm[:, None], lane
+
+    def union(self, union: LaneGraph, n: int) -> np.ndarray:
+        """Rasters of the n scenes of a `LaneGraph.union` (its `ids` are scene indices): (n, 2, Y, X)."""
+        if self.backend != "numpy":
+            return self.batch(union.split(n))
+        scene = union.ids if union.ids is not None else np.zeros(union.num_lanes, np.int64)
+        return self._draw(union.lanes, scene, n)
 
     def _numpy(self, graphs: Sequence[LaneGraph]) -> np.ndarray:
-        bsz, h, w = len(graphs), self.height, self.width
+        if len({g.num_points for g in graphs}) > 1:  # scenes of different K: one at a time
+            return np.concatenate([self._numpy([g]) for g in graphs])
+        u = LaneGraph.union(graphs)
+        return self._draw(u.lanes, u.ids, len(graphs))
+
+    def _draw(self, lanes: np.ndarray, scene: np.ndarray, bsz: int, chunk: int = 8192) -> np.ndarray:
+        """Draw lanes (M, K, 2) of `bsz` scenes (scene (M,) in [0, bsz)) into (bsz, 2, Y, X)."""
+        h, w = self.height, self.width
         out = np.zeros(bsz * 2 * h * w, dtype=np.float32)
-        parts = [(i, *self._segments(g)) for i, g in enumerate(graphs) if g.num_lanes]  # all segments of a scene
-        if parts:
-            own = np.concatenate([np.full(len(p[1]), p[0], dtype=np.int64) for p in parts])
-            a, b, u = (np.concatenate([p[j] for p in parts]) for j in (1, 2, 3))
-            # One pixel per step along the major axis, from the pixel holding the start to the one
-            # holding the end; the minor coordinate is the exact line's, rounded half up. Endpoints
-            # stay continuous, so ties have measure zero and the raster transforms with the graph.
-            d = b - a  # (S, 2)
-            steep = np.abs(d[:, 1]) > np.abs(d[:, 0])  # major axis is rows
-            ma, mb = np.where(steep, a[:, 1], a[:, 0]), np.where(steep, b[:, 1], b[:, 0])
-            na, nd = np.where(steep, a[:, 0], a[:, 1]), np.where(steep, d[:, 0], d[:, 1])
-            dm = mb - ma
-            slope = np.divide(nd, dm, out=np.zeros_like(nd), where=dm != 0)
-            c0 = np.floor(ma + 0.5).astype(np.int64)
-            step = np.floor(mb + 0.5).astype(np.int64) - c0
-            n = np.abs(step)
-            seg = np.repeat(np.arange(len(a)), n + 1)  # (N,) one sample per major-axis pixel
-            k = np.arange(len(seg)) - (np.cumsum(n + 1) - (n + 1))[seg]
-            major = c0[seg] + np.sign(step)[seg] * k
-            minor = np.floor(na[seg] + (major - ma[seg]) * slope[seg] + 0.5).astype(np.int64)
-            st = steep[seg]
-            col, row = np.where(st, minor, major), np.where(st, major, minor)
-            inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-            seg = seg[inside]
-            flat = own[seg] * (2 * h * w) + row[inside] * w + col[inside]
-            # Integer-array assignment writes in order, so later segments win as with sequential drawing.
-            out[flat + RasterCh.DX * h * w] = u[seg, 0]
-            out[flat + RasterCh.DY * h * w] = u[seg, 1]
+        if not len(lanes):
+            return out.reshape(bsz, 2, h, w)
+        a, b, u, lane = self._segments(lanes)
+        own = scene[lane] * (2 * h * w)  # flat offset of each segment's scene
+        # Segments go in chunks, in drawing order, so the per-sample temporaries stay in cache.
+        for lo in range(0, len(a), chunk):
+            sl = slice(lo, lo + chunk)
+            self._draw_segments(out, a[sl], b[sl], u[sl], own[sl])
         return out.reshape(bsz, 2, h, w)
+
+    def _draw_segments(self, out: np.ndarray, a: np.ndarray, b: np.ndarray, u: np.ndarray, own: np.ndarray) -> None:
+        h, w = self.height, self.width
+        # One pixel per step along the major axis, from the pixel holding the start to the one holding
+        # the end; the minor coordinate is the exact line's, rounded half up. Endpoints stay continuous,
+        # so ties have measure zero and the raster transforms with the graph.
+        d = b - a  # (S, 2)
+        steep = np.abs(d[:, 1]) > np.abs(d[:, 0])  # major axis is rows
+        ma, mb = np.where(steep, a[:, 1], a[:, 0]), np.where(steep, b[:, 1], b[:, 0])
+        na, nd = np.where(steep, a[:, 0], a[:, 1]), np.where(steep, d[:, 0], d[:, 1])
+        dm = mb - ma
+        slope = np.divide(nd, dm, out=np.zeros_like(nd), where=dm != 0)
+        c0 = np.floor(ma + 0.5).astype(np.int32)
+        step = np.floor(mb + 0.5).astype(np.int32) - c0
+        n = np.abs(step)
+        # Per-segment constants folded so that each sample costs few operations:
+        # minor = floor(base + major * slope), base = na - ma * slope + 0.5.
+        base = na - ma * slope + 0.5
+        seg = np.repeat(np.arange(len(a), dtype=np.int32), n + 1)  # (N,) one sample per major-axis pixel
+        k = np.arange(len(seg), dtype=np.int32) - (np.cumsum(n + 1, dtype=np.int32) - (n + 1))[seg]
+        major = c0[seg] + np.sign(step)[seg] * k
+        minor = np.floor(base[seg] + major * slope[seg]).astype(np.int32)
+        st = steep[seg]
+        col, row = np.where(st, minor, major), np.where(st, major, minor)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        seg = seg[inside]
+        flat = own[seg] + row[inside] * w + col[inside]
+        # Integer-array assignment writes in order, so later segments win as with sequential drawing.
+        out[flat + RasterCh.DX * h * w] = u[seg, 0]
+        out[flat + RasterCh.DY * h * w] = u[seg, 1]
 
     def _opencv(self, graph: LaneGraph) -> np.ndarray:
         img = self._empty(1)[0]
         if graph.num_lanes == 0:
             return img
-        s, e, u = self._segments(graph)
+        s, e, u, _ = self._segments(graph.lanes)
         shift = 8  # sub-pixel endpoints, 1/256 px
         s8, e8 = (np.round(p * (1 << shift)).astype(np.int64) for p in (s, e))
         dx, dy = img[RasterCh.DX], img[RasterCh.DY]

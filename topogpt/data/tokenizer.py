@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from topogpt.data.geometry import BezierParam, evaluate_bezier, fit_bezier
-from topogpt.data.lane_graph import MIN_LANE_LENGTH, LaneGraph
+from topogpt.data.lane_graph import MIN_LANE_LENGTH, LaneGraph, spatial_order
 from topogpt.types import NUM_SPECIAL, SpecialToken
 
 log = logging.getLogger(__name__)
@@ -152,43 +152,22 @@ class LaneTokenizer:
 
     # ------------------------------------------------------------------ encode
     def encode(self, graph: LaneGraph) -> np.ndarray:
-        """LaneGraph -> (T,) int64 ids, T = 2 + 5 * min(M, max_lanes)."""
+        """LaneGraph -> (T,) int64 ids, T = 2 + 5 * (lanes kept)."""
         return self.encode_with_info(graph).ids
 
     def encode_with_info(self, graph: LaneGraph) -> TokenizedScene:
         """Encode and report what was dropped or clipped (see `TokenizedScene`)."""
-        m = graph.num_lanes
-        keep = np.arange(m)
-        dropped = 0
-        if m > self.max_lanes:
-            # Farthest lanes from the ego are dropped first; stable on ties.
-            far = np.argsort(graph.distance_to_origin(), kind="stable")
-            keep = np.sort(far[: self.max_lanes])
-            dropped = m - self.max_lanes
+        scene = np.zeros(graph.num_lanes, np.int64)
+        ids, lengths, order, stats, ctrl = self._encode_lanes(graph.lanes, scene, 1, None)
+        dropped, clipped, collapsed = (int(v[0]) for v in stats)
+        if dropped:
             log.debug("%s: %d lanes over the cap of %d dropped", graph.name or "scene", dropped, self.max_lanes)
-        sub = graph.subset(keep) if dropped else graph
-        sub, perm = sub.sort(self.sort_tol)
-        order = keep[perm]
-        if sub.num_lanes == 0:
-            ids = np.array([self.sos_id, self.eos_id], dtype=np.int64)
-            return TokenizedScene(ids, order, dropped)
-        ctrl = fit_bezier(sub.lanes, param=self.bezier_param)  # (M, 4, 2)
-        # Endpoints are the lanes' own points: connected lanes share them exactly.
-        ctrl[:, 0], ctrl[:, 3] = sub.lanes[:, 0], sub.lanes[:, -1]
-        q, clipped = self.quantize(ctrl)
-        tok = self.points_to_tokens(q)  # (M, 4)
-        collapsed = (tok == tok[:, :1]).all(axis=1)
-        n_collapsed = int(collapsed.sum())
-        if n_collapsed:
-            tok, ctrl, order = tok[~collapsed], ctrl[~collapsed], order[~collapsed]
-        body = np.concatenate([np.full((len(tok), 1), self.sep_id), tok], axis=1).reshape(-1)
-        ids = np.concatenate([[self.sos_id], body, [self.eos_id]]).astype(np.int64)
-        return TokenizedScene(ids, order, dropped, clipped, n_collapsed, ctrl)
+        return TokenizedScene(ids[0, : lengths[0]], order, dropped, clipped, collapsed, ctrl)
 
     def encode_batch(
         self, graphs: Sequence[LaneGraph], max_length: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Encode and right-pad with PAD.
+        """Encode B scenes at once (one Bezier solve, one sort) and right-pad with PAD.
 
         Args:
             graphs: B scenes.
@@ -197,16 +176,75 @@ class LaneTokenizer:
         Returns:
             ids (B, T) int64 and mask (B, T) bool (True on real tokens).
         """
-        seqs = [self.encode(g) for g in graphs]
-        t = max((len(s) for s in seqs), default=2) if max_length is None else int(max_length)
-        if any(len(s) > t for s in seqs):
-            raise ValueError(f"encode_batch: a sequence of {max(len(s) for s in seqs)} tokens exceeds max_length={t}")
-        ids = np.full((len(seqs), t), self.pad_id, dtype=np.int64)
-        lens = np.array([len(s) for s in seqs], dtype=np.int64)
-        mask = np.arange(t)[None, :] < lens[:, None]
-        if seqs:
-            ids[mask] = np.concatenate(seqs)
-        return ids, mask
+        return self.encode_union(LaneGraph.union(graphs), len(graphs), max_length)[:2]
+
+    def encode_union(
+        self, union: LaneGraph, n: int, max_length: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Encode a `LaneGraph.union` of n scenes (its `ids` are scene indices).
+
+        Returns:
+            ids (n, T) int64, mask (n, T) bool, and (3, n) int64 per-scene counts of lanes dropped
+            over the cap, clipped control-point coordinates and collapsed lanes.
+        """
+        scene = union.ids if union.ids is not None else np.zeros(union.num_lanes, np.int64)
+        ids, lengths, _, stats, _ = self._encode_lanes(union.lanes, scene, n, max_length)
+        mask = np.arange(ids.shape[1])[None, :] < lengths[:, None]
+        return ids, mask, stats
+
+    def _encode_lanes(
+        self, lanes: np.ndarray, scene: np.ndarray, n: int, max_length: int | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Core of every encode: lanes (M, K, 2) of n scenes (scene (M,) ascending) -> padded ids.
+
+        Returns:
+            ids (n, T), lengths (n,), order (M_kept,) lane indices in sequence order,
+            stats (3, n) [dropped, clipped, collapsed], control points (M_kept, 4, 2).
+        """
+        m = len(lanes)
+        counts = np.bincount(scene, minlength=n)
+        first = np.cumsum(counts) - counts  # (n,) first lane of each scene
+        idx = np.arange(m)
+        if (counts > self.max_lanes).any():
+            # Farthest lanes from the ego are dropped first; stable on ties.
+            dist = np.hypot(lanes[..., 0], lanes[..., 1]).min(axis=1)
+            by_dist = np.lexsort((dist, scene))
+            rank = np.empty(m, np.int64)
+            rank[by_dist] = np.arange(m) - first[scene[by_dist]]
+            idx = idx[rank < self.max_lanes]
+        dropped = counts - np.bincount(scene[idx], minlength=n)
+        idx = idx[spatial_order(lanes[idx], self.sort_tol, group=scene[idx])]
+        ctrl = fit_bezier(lanes[idx], param=self.bezier_param) if len(idx) else np.zeros((0, 4, 2))
+        # Endpoints are the lanes' own points: connected lanes share them exactly.
+        ctrl[:, 0], ctrl[:, 3] = lanes[idx, 0], lanes[idx, -1]
+        q, out_of_range = self._quantize_counted(ctrl)
+        tok = self.points_to_tokens(q)  # (M', 4)
+        clipped = np.bincount(scene[idx], weights=out_of_range, minlength=n).astype(np.int64)
+        collapsed = (tok == tok[:, :1]).all(axis=1)
+        n_collapsed = np.bincount(scene[idx][collapsed], minlength=n)
+        keep = ~collapsed
+        idx, ctrl, tok = idx[keep], ctrl[keep], tok[keep]
+        s = scene[idx]
+        per = np.bincount(s, minlength=n)
+        lengths = 2 + GROUP * per
+        t = int(lengths.max(initial=2)) if max_length is None else int(max_length)
+        if lengths.max(initial=2) > t:
+            raise ValueError(f"encode: a sequence of {lengths.max()} tokens exceeds max_length={t}")
+        ids = np.full((n, t), self.pad_id, dtype=np.int64)
+        ids[:, 0] = self.sos_id
+        ids[np.arange(n), lengths - 1] = self.eos_id
+        rank = np.arange(len(idx)) - (np.cumsum(per) - per)[s]  # position of each lane in its scene
+        col = 1 + GROUP * rank
+        ids[s, col] = self.sep_id
+        ids[s[:, None], col[:, None] + np.arange(1, GROUP)] = tok
+        return ids, lengths, idx, np.stack([dropped, clipped, n_collapsed]), ctrl
+
+    def _quantize_counted(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`quantize` with per-lane counts of clipped coordinates: (M, 4, 2) -> (q, (M,))."""
+        v = (np.asarray(xy, dtype=np.float64) - self._lo) / self._span
+        out = ((v < 0) | (v > 1)).sum(axis=(1, 2))
+        q = np.floor(np.clip(v, 0.0, 1.0) * (self._nbins - 1)).astype(np.int64)
+        return q, out
 
     # ------------------------------------------------------------------ decode
     def parse(self, ids: np.ndarray, strict: bool = True) -> tuple[np.ndarray, int]:

@@ -1,14 +1,14 @@
 # Pre-training scenes from the seven CARLA towns (Lanelet2, fetched from the torchdrivesim==0.2.3 wheel).
 # python -m topogpt.data.prepare --config configs/data/carla.yaml
-# Town10HD is the validation split, the other six towns train. About 2 minutes with 2 workers.
+# Town10HD is the validation split, the other six towns train. About 17k scenes in under a minute with 2 workers.
 source: carla
 output_dir: data/carla
 splits:
   validation: [carla_Town10HD]
 default_split: train
 scene:
-  pose_spacing: 5.0
-  min_pose_distance: 5.0
+  pose_spacing: 3.0
+  min_pose_distance: 3.0
 num_workers: 2
 poses_per_unit: 128
 chunk_size: 64

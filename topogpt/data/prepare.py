@@ -163,12 +163,12 @@ def _scene_unit(args: tuple[str, int, int, int, str, dict, float]) -> str:
     gmap = entry["map"]
     poses = entry["poses"][start:stop]
     cutter.skips = {}
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time of this process: scenes per second per core
     records = [
         scene_record(g, pose=poses[pid - start], source=gmap.source, map_name=gmap.name, pose_id=pid)
         for pid, g in cutter.scenes(poses, np.arange(start, stop))
     ]
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     atomic_pickle({"records": records, "skips": dict(cutter.skips), "seconds": dt, "poses": len(poses)}, out)
     if throttle:
         time.sleep(throttle)

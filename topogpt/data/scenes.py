@@ -46,8 +46,11 @@ class SceneConfig:
     max_lanes: int = 120
     #: Cropped pieces shorter than this (metres) are dropped (counted by LaneGraph.crop).
     min_piece_length: float = 0.25
-    #: Map polylines are densified to segments of at most this length (metres) for indexing.
-    max_segment: float = 1.0
+    #: Map polylines are first simplified (Douglas-Peucker, endpoints kept) to this tolerance, metres:
+    #: dense straight runs cost crop time and the K-point resampling would drop them anyway.
+    simplify_tol: float = 0.01
+    #: ... then densified to segments of at most this length (metres), which bounds the crop margin.
+    max_segment: float = 5.0
     #: Skip scenes with fewer lanes than this.
     min_lanes: int = 1
 
@@ -82,6 +85,19 @@ def densify(flat: np.ndarray, offsets: np.ndarray, max_segment: float) -> tuple[
     counts = np.add.reduceat(emit, offsets[:-1])
     new_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return out, new_offsets
+
+
+def simplify(flat: np.ndarray, offsets: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Douglas-Peucker simplification of every polyline (shapely, vectorised); endpoints are kept exactly."""
+    lane = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    lines = shapely.simplify(shapely.linestrings(flat, indices=lane), tol, preserve_topology=False)
+    pts, idx = shapely.get_coordinates(lines, return_index=True)
+    counts = np.bincount(idx, minlength=len(offsets) - 1)
+    new_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    # shapely keeps the end vertices; copy them from the input so they stay bit-identical.
+    pts[new_offsets[:-1]] = flat[offsets[:-1]]
+    pts[new_offsets[1:] - 1] = flat[offsets[1:] - 1]
+    return pts, new_offsets
 
 
 def sample_lane_poses(g: GlobalMap, spacing: float) -> np.ndarray:
@@ -174,6 +190,8 @@ class SceneCutter:
         self.map = gmap
         self.cfg = cfg = cfg or SceneConfig()
         flat, offsets = gmap.flat()
+        if cfg.simplify_tol > 0 and gmap.num_lanes:
+            flat, offsets = simplify(flat, offsets, cfg.simplify_tol)
         self.flat, self.offsets = densify(flat, offsets, cfg.max_segment)
         counts = np.diff(self.offsets)
         self.lane_of_point = np.repeat(np.arange(gmap.num_lanes), counts)

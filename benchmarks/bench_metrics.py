@@ -55,7 +55,7 @@ def bench_lane(n: int, n_devkit: int) -> None:
         print(f"lane level: devkit not timed: {why}")
         return
     sub = data[:n_devkit]
-    gts, preds = devkit.devkit_frames(*zip(*sub))
+    gts, preds = devkit.devkit_frames(*zip(*sub, strict=False))
     t = time.perf_counter()
     devkit.devkit_lane_metrics(ev, gts, preds)
     dk = n_devkit / (time.perf_counter() - t)

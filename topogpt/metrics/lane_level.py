@@ -64,15 +64,19 @@ class LaneLevelMetrics(Metric):
         scored = resolve_scored(preds, self.scored)
         if self.scored is None and len(preds):
             self.scored = scored
-        for p, t in zip(preds, targets):
+        for p, t in zip(preds, targets, strict=False):
             r = graph_frame_record(p, t, self.thresholds, scored)
             self.sizes.append(torch.tensor([r.num_gt, r.num_pred], dtype=torch.int64, device=self.device))
-            for name, arr in (("conf", r.conf), ("match", r.match), ("gt_topology", r.gt_topology),
-                              ("pred_topology", r.pred_topology)):
+            for name, arr in (
+                ("conf", r.conf),
+                ("match", r.match),
+                ("gt_topology", r.gt_topology),
+                ("pred_topology", r.pred_topology),
+            ):
                 getattr(self, name).append(torch.as_tensor(np.ascontiguousarray(arr).ravel(), device=self.device))
 
     def _records(self) -> list[LaneFrameRecord]:
-        if not self.sizes or (isinstance(self.sizes, list) and len(self.sizes) == 0):
+        if isinstance(self.sizes, list) and len(self.sizes) == 0:
             return []
         flat = {name: dim_zero_cat(getattr(self, name)).cpu().numpy() for name in _STATES}
         sizes = flat["sizes"].reshape(-1, 2)
@@ -85,11 +89,14 @@ class LaneLevelMetrics(Metric):
             for name, n in take.items():
                 parts[name] = flat[name][off[name] : off[name] + n]
                 off[name] += n
-            out.append(LaneFrameRecord(
-                parts["conf"].astype(np.float64), parts["match"].astype(np.int64).reshape(n_t, p),
-                parts["gt_topology"].astype(np.float64).reshape(g, g),
-                parts["pred_topology"].astype(np.float64).reshape(p, p),
-            ))
+            out.append(
+                LaneFrameRecord(
+                    parts["conf"].astype(np.float64),
+                    parts["match"].astype(np.int64).reshape(n_t, p),
+                    parts["gt_topology"].astype(np.float64).reshape(g, g),
+                    parts["pred_topology"].astype(np.float64).reshape(p, p),
+                )
+            )
         return out
 
     def compute(self) -> dict[str, torch.Tensor]:

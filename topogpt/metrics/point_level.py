@@ -48,7 +48,7 @@ class PointLevelMetrics(Metric):
     def update(self, preds: Sequence[LaneGraph], targets: Sequence[LaneGraph]) -> None:
         """Add frames: predicted and GT LaneGraphs."""
         check_pairs(preds, targets, "PointLevelMetrics.update")
-        for p, t in zip(preds, targets):
+        for p, t in zip(preds, targets, strict=False):
             v = point_level_frame(p, t, self.config)
             ok = ~np.isnan(v)
             self.sums += torch.as_tensor(np.where(ok, v, 0.0), dtype=torch.float64, device=self.sums.device)

@@ -40,7 +40,10 @@ def load_devkit():
         ev = importlib.import_module("openlanev2.centerline.evaluation.evaluate")
         dist = importlib.import_module("openlanev2.centerline.evaluation.distance")
     except Exception as e:  # noqa: BLE001 - any import failure means "no oracle here"
-        return None, f"OpenLane-V2 devkit not importable ({type(e).__name__}: {e}); pip install -r requirements/devkit.txt"
+        return (
+            None,
+            f"OpenLane-V2 devkit not importable ({type(e).__name__}: {e}); pip install -r requirements/devkit.txt",
+        )
     ev.distance_module = dist
     return ev, None
 
@@ -82,7 +85,7 @@ def devkit_pinned(float64: bool = True):
 def devkit_frames(gt_pts, gt_topo, pred_pts, pred_topo, pred_conf):
     """Per-frame lists -> the devkit's (gts, preds) annotation dicts keyed by frame token."""
     gts, preds = {}, {}
-    for i, (gp, gtp, pp, ptp, pc) in enumerate(zip(gt_pts, gt_topo, pred_pts, pred_topo, pred_conf)):
+    for i, (gp, gtp, pp, ptp, pc) in enumerate(zip(gt_pts, gt_topo, pred_pts, pred_topo, pred_conf, strict=False)):
         token = f"f{i:05d}"
         gts[token] = {
             "lane_centerline": [{"points": p} for p in gp],
@@ -90,7 +93,7 @@ def devkit_frames(gt_pts, gt_topo, pred_pts, pred_topo, pred_conf):
             "topology_lclc": np.asarray(gtp, dtype=np.float32),
         }
         preds[token] = {
-            "lane_centerline": [{"points": p, "confidence": float(c)} for p, c in zip(pp, pc)],
+            "lane_centerline": [{"points": p, "confidence": float(c)} for p, c in zip(pp, pc, strict=False)],
             "traffic_element": [],
             "topology_lclc": np.asarray(ptp, dtype=np.float32),
         }
@@ -111,17 +114,30 @@ def devkit_lane_metrics(ev, gts, preds, thresholds=(1.0, 2.0, 3.0)):
         mask = dist.pairwise(g, p, dist.chamfer_distance, relax=True) < thresholds[-1]
         matrices[token] = dist.pairwise(g, p, dist.frechet_distance, mask=mask, relax=True)
     ap = ev._mAP_over_threshold(
-        gts=gts, preds=preds, distance_matrixs=matrices, distance_thresholds=list(thresholds),
-        object_type="lane_centerline", filter=lambda _: True, inject=True,
+        gts=gts,
+        preds=preds,
+        distance_matrixs=matrices,
+        distance_thresholds=list(thresholds),
+        object_type="lane_centerline",
+        filter=lambda _: True,
+        inject=True,
     )
     tp = {}
     for t in thresholds:
-        tp[t] = sum(int(np.sum(~np.isnan(np.asarray(preds[k][f"lane_centerline_{t}_idx_match_gt"], dtype=float))))
-                    for k in gts)
+        tp[t] = sum(
+            int(np.sum(~np.isnan(np.asarray(preds[k][f"lane_centerline_{t}_idx_match_gt"], dtype=float)))) for k in gts
+        )
     top = ev._mAP_topology_lclc(gts, preds, list(thresholds))
     n_pred = sum(len(preds[k]["lane_centerline"]) for k in gts)
     n_gt = sum(len(gts[k]["lane_centerline"]) for k in gts)
-    matches = {t: [np.asarray(preds[k][f"lane_centerline_{t}_idx_match_gt"], dtype=float) for k in gts]
-               for t in thresholds}
-    return {"tp": tp, "n_pred": n_pred, "n_gt": n_gt, "DET_l": float(np.mean(ap)), "TOP_ll": float(top),
-            "matches": matches}
+    matches = {
+        t: [np.asarray(preds[k][f"lane_centerline_{t}_idx_match_gt"], dtype=float) for k in gts] for t in thresholds
+    }
+    return {
+        "tp": tp,
+        "n_pred": n_pred,
+        "n_gt": n_gt,
+        "DET_l": float(np.mean(ap)),
+        "TOP_ll": float(top),
+        "matches": matches,
+    }

@@ -84,10 +84,10 @@ def make_gt(rng, k=11, roads=None):
     roads = int(rng.integers(1, 3)) if roads is None else roads
     lanes, edges, off = [], [], 0
     for _ in range(roads):
-        l, e = make_road(rng, k)
-        lanes.append(l)
+        road, e = make_road(rng, k)
+        lanes.append(road)
         edges.append(e + off)
-        off += len(l)
+        off += len(road)
     lanes = np.concatenate(lanes)
     edges = np.concatenate(edges)
     topo = np.zeros((len(lanes), len(lanes)))
@@ -117,13 +117,13 @@ def perturb(rng, lanes, topo, k=11, strength=1.0):
         origin.append((i, 0, 1))
     n_add = int(rng.integers(0, 4 * strength + 1))
     for _ in range(n_add):
-        l, _ = make_road(rng, k)
-        pieces.append(l[int(rng.integers(len(l)))] + np.array([rng.normal(0, 3), rng.normal(0, 3), 0]))
+        road, _ = make_road(rng, k)
+        pieces.append(road[int(rng.integers(len(road)))] + np.array([rng.normal(0, 3), rng.normal(0, 3), 0]))
         origin.append((-1, 0, 1))
     p = len(pieces)
     ptopo = np.zeros((p, p))
     for a, (ga, pa, na) in enumerate(origin):
-        for b, (gb, pb, nb) in enumerate(origin):
+        for b, (gb, pb, _nb) in enumerate(origin):
             if ga >= 0 and ga == gb and pb == pa + 1:
                 ptopo[a, b] = 1
             elif ga >= 0 and gb >= 0 and topo[ga, gb] and pa == na - 1 and pb == 0:

@@ -11,11 +11,11 @@ TOP_ll depends on how this machine's quicksort orders equal edge confidences, so
 
 from __future__ import annotations
 
+import devkit_oracle as devkit
+import metric_frames as frames
 import numpy as np
 import pytest
 
-import devkit_oracle as devkit
-import metric_frames as frames
 from topogpt.metrics.functional.lane_level import (
     THRESHOLDS,
     lane_frame_record,
@@ -48,12 +48,18 @@ def _devkit_inputs(graphs):
     gts = [lane_points_3d(t) for _, t in graphs]
     preds = [lane_points_3d(p) for p, _ in graphs]
     conf = [np.ones(p.num_lanes) if p.scores is None else p.scores.astype(np.float64) for p, _ in graphs]
-    return devkit.devkit_frames(gts, [t.adjacency() for _, t in graphs], preds, [p.adjacency() for p, _ in graphs], conf)
+    return devkit.devkit_frames(
+        gts, [t.adjacency() for _, t in graphs], preds, [p.adjacency() for p, _ in graphs], conf
+    )
 
 
 def _ours(graphs, scored):
-    recs = [lane_frame_record(lane_points_3d(t), t.adjacency(), lane_points_3d(p), p.adjacency(),
-                              p.scores if scored else None) for p, t in graphs]
+    recs = [
+        lane_frame_record(
+            lane_points_3d(t), t.adjacency(), lane_points_3d(p), p.adjacency(), p.scores if scored else None
+        )
+        for p, t in graphs
+    ]
     return recs, lane_level_compute(recs, THRESHOLDS, scored)
 
 
@@ -72,7 +78,7 @@ def test_matches_and_counts_equal_devkit(data, scored):
     ref = devkit.devkit_lane_metrics(EV, gts, preds)  # the devkit as shipped
     recs, _ = _ours(graphs, scored)
     for ti, t in enumerate(THRESHOLDS):
-        for rec, m in zip(recs, ref["matches"][t]):
+        for rec, m in zip(recs, ref["matches"][t], strict=False):
             np.testing.assert_array_equal(rec.match[ti], np.where(np.isnan(m), -1, m).astype(np.int64))
     out = lane_level_metrics([p for p, _ in graphs], [t for _, t in graphs], scored=scored)
     if scored:  # the devkit's counts use every prediction: the lowest cut-off of our PR curve

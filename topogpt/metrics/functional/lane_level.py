@@ -146,10 +146,11 @@ def lane_distance_matrix(
     d = cdist(gt.reshape(g * kg, -1), pred.reshape(p * kp, -1)).reshape(g, kg, p, kp)  # (G, Kg, P, Kp)
     closed = (gt[:, 0] == gt[:, -1]).all(axis=-1)  # (G,)
     n_valid = kg - closed.astype(np.int64)  # (G,)
-    to_gt = d.min(axis=1)  # (G, P, Kp): each pred point to its nearest GT point
+    # Minima over the short point axes as elementwise minima of slices (much faster than reduce).
+    to_gt = _min_over(d, axis=1)  # (G, P, Kp): each pred point to its nearest GT point
     if closed.any():
-        to_gt[closed] = d[closed, :-1].min(axis=1)
-    to_pred = d.min(axis=3)  # (G, Kg, P): each GT point to its nearest pred point
+        to_gt[closed] = _min_over(d[closed, :-1], axis=1)
+    to_pred = _min_over(d, axis=3)  # (G, Kg, P): each GT point to its nearest pred point
     to_pred[closed, -1] = 0.0
     chamfer = (to_gt.mean(axis=2) + to_pred.sum(axis=1) / n_valid[:, None]) / 2  # (G, P)
     gi, pi = np.nonzero(chamfer * relax[:, None] < mask_threshold)
@@ -157,6 +158,15 @@ def lane_distance_matrix(
         # Frechet of (pred, gt) as the devkit's similaritymeasures call; the value is symmetric anyway.
         pair_d = d[gi, :, pi, :].transpose(0, 2, 1)  # (Q, Kp, Kg)
         out[gi, pi] = discrete_frechet(pair_d) * relax[gi]
+    return out
+
+
+def _min_over(a: np.ndarray, axis: int) -> np.ndarray:
+    """a.min(axis) for a short axis, as a running np.minimum over its slices (same values)."""
+    a = np.moveaxis(a, axis, 0)
+    out = a[0].copy()
+    for k in range(1, len(a)):
+        np.minimum(out, a[k], out=out)
     return out
 
 
@@ -306,15 +316,19 @@ def topology_vertex_aps(record: LaneFrameRecord, keep: np.ndarray | None = None)
     if g == 0:
         return np.zeros(0)
     a = record.gt_topology
-    fill = (1.0 - a) * FILL_CONFIDENCE
-    rows = []
-    for match in record.match:
-        ok = match >= 0 if keep is None else (match >= 0) & keep
-        gi, pi = match[ok], np.flatnonzero(ok)
-        c = fill.copy()
-        c[gi[:, None], gi[None, :]] = record.pred_topology[pi[:, None], pi[None, :]]
-        rows += [vertex_average_precision(a, c), vertex_average_precision(a.T, c.T)]
-    return np.concatenate(rows)
+    match = record.match  # (T, P)
+    ok = match >= 0 if keep is None else (match >= 0) & keep[None, :]
+    n_t = len(match)
+    c = np.broadcast_to((1.0 - a) * FILL_CONFIDENCE, (n_t, g, g)).copy()  # (T, G, G)
+    ti, pi = np.nonzero(ok)
+    if len(ti):
+        # every ordered pair of matched lanes within the same threshold
+        same = ti[:, None] == ti[None, :]
+        ia, ib = np.nonzero(same)
+        c[ti[ia], match[ti[ia], pi[ia]], match[ti[ib], pi[ib]]] = record.pred_topology[pi[ia], pi[ib]]
+    gt_rows = np.concatenate([np.broadcast_to(a, (n_t, g, g)), np.broadcast_to(a.T, (n_t, g, g))], axis=1)
+    conf_rows = np.concatenate([c, c.transpose(0, 2, 1)], axis=1)  # (T, 2G, G): rows, then columns
+    return vertex_average_precision(gt_rows.reshape(-1, g), conf_rows.reshape(-1, g))
 
 
 # --------------------------------------------------------------------------------------- compute
@@ -324,7 +338,10 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
 
 
 def _mean_topology(records: Sequence[LaneFrameRecord], keeps: Sequence[np.ndarray] | None = None) -> float:
-    aps = [topology_vertex_aps(r, None if keeps is None else k) for r, k in zip(records, keeps or [None] * len(records))]
+    aps = [
+        topology_vertex_aps(r, None if keeps is None else k)
+        for r, k in zip(records, keeps or [None] * len(records), strict=False)
+    ]
     flat = np.concatenate(aps) if aps else np.zeros(0)
     return float(flat.mean()) if len(flat) else 0.0
 
@@ -375,7 +392,7 @@ def lane_level_compute(
         order = np.argsort(-conf, kind="stable")
         cum = np.cumsum(tp[:, order], axis=1).astype(np.float64)  # (T, N)
         c_sorted = conf[order]
-        last = np.flatnonzero(np.append(c_sorted[1:] != c_sorted[:-1], True))  # end of each tie group
+        last = np.flatnonzero(np.append(c_sorted[1:] != c_sorted[:-1], len(c_sorted) > 0))  # end of tie groups
         k = (last + 1).astype(np.float64)
         p_curve = (cum[:, last] / k).mean(axis=0)  # (C,)
         r_curve = _ratio(cum[:, last], np.full_like(cum[:, last], float(num_gt))).mean(axis=0)
@@ -440,5 +457,5 @@ def lane_level_metrics(
     """
     check_pairs(preds, targets, "lane_level_metrics")
     use_scores = resolve_scored(preds, scored)
-    records = [graph_frame_record(p, t, thresholds, use_scores) for p, t in zip(preds, targets)]
+    records = [graph_frame_record(p, t, thresholds, use_scores) for p, t in zip(preds, targets, strict=False)]
     return lane_level_compute(records, thresholds, use_scores)

@@ -552,15 +552,21 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     n = len(nodes)
     where = np.full(len(points), -1, np.int64)
     if len(edges) == 0 or len(points) == 0:
-        e, length = edges, np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0)
+        e, length = (
+            edges,
+            np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0),
+        )
         return nodes, e, length, where
     a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, 2)
     ab = b - a
     den = (ab**2).sum(1)
     # point-segment distances (Q, E), projection parameter clipped to the segment
     ap = points[:, None, :] - a[None]
-    t = np.clip(np.divide((ap * ab[None]).sum(-1), den[None], out=np.zeros((len(points), len(edges))),
-                          where=den[None] > 0), 0.0, 1.0)
+    t = np.clip(
+        np.divide((ap * ab[None]).sum(-1), den[None], out=np.zeros((len(points), len(edges))), where=den[None] > 0),
+        0.0,
+        1.0,
+    )
     proj = a[None] + t[..., None] * ab[None]
     dist = np.linalg.norm(points[:, None, :] - proj, axis=-1)
     best = dist.argmin(axis=1)
@@ -652,7 +658,7 @@ def point_level_frame(pred: LaneGraph, target: LaneGraph, cfg: PointLevelConfig)
 def point_level_compute(sums: np.ndarray, counts: np.ndarray) -> dict[str, float]:
     """NaN-skipping mean over frames from per-metric sums and counts (NaN where no frame counts)."""
     means = np.divide(sums, counts, out=np.full(len(POINT_METRICS), np.nan), where=counts > 0)
-    return {name: float(v) for name, v in zip(POINT_METRICS, means)}
+    return {name: float(v) for name, v in zip(POINT_METRICS, means, strict=False)}
 
 
 def point_level_metrics(
@@ -673,5 +679,7 @@ def point_level_metrics(
 
     check_pairs(preds, targets, "point_level_metrics")
     cfg = resolve_config(preset, **params)
-    vals = np.array([point_level_frame(p, t, cfg) for p, t in zip(preds, targets)]).reshape(-1, len(POINT_METRICS))
+    vals = np.array([point_level_frame(p, t, cfg) for p, t in zip(preds, targets, strict=False)]).reshape(
+        -1, len(POINT_METRICS)
+    )
     return point_level_compute(np.nansum(vals, axis=0), (~np.isnan(vals)).sum(axis=0).astype(np.float64))

@@ -164,10 +164,12 @@ def _scene_unit(args: tuple[str, int, int, int, str, dict, float]) -> str:
     poses = entry["poses"][start:stop]
     cutter.skips = {}
     t0 = time.process_time()  # CPU time of this process: scenes per second per core
-    records = [
-        scene_record(g, pose=poses[pid - start], source=gmap.source, map_name=gmap.name, pose_id=pid)
-        for pid, g in cutter.scenes(poses, np.arange(start, stop))
-    ]
+    records = []
+    for pid, g in cutter.scenes(poses, np.arange(start, stop)):
+        rec = scene_record(g, pose=poses[pid - start], source=gmap.source, map_name=gmap.name, pose_id=pid)
+        if cutter.cfg.with_boundaries:
+            rec.update(cutter.boundaries(poses[pid - start], g.ids))
+        records.append(rec)
     dt = time.process_time() - t0
     atomic_pickle({"records": records, "skips": dict(cutter.skips), "seconds": dt, "poses": len(poses)}, out)
     if throttle:

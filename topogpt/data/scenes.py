@@ -53,6 +53,8 @@ class SceneConfig:
     max_segment: float = 5.0
     #: Skip scenes with fewer lanes than this.
     min_lanes: int = 1
+    #: Also store the left/right lane boundaries (with mark types) of sources that have them.
+    with_boundaries: bool = False
 
 
 def _count(skips: dict[str, int], reason: str, n: int = 1) -> None:
@@ -290,6 +292,51 @@ class SceneCutter:
             log.warning("%s: scene %s skipped: %s", self.map.name, name, bad)
             return None
         return g
+
+    def boundaries(self, pose: np.ndarray, lane_ids: np.ndarray) -> dict[str, np.ndarray | str]:
+        """Left / right boundaries of the map lanes `lane_ids` in the ego frame, clipped to the BEV box.
+
+        Returns flat arrays (a boundary that leaves and re-enters the box gives several parts):
+        `bound_ids` (B,) the distinct lane ids; per side s in (left, right): `{s}_points` (N, 2) float32,
+        `{s}_offsets` (P + 1,) int64, `{s}_part` (P,) int64 index into `bound_ids`; `{s}_marks`: the B
+        mark types joined by newlines.
+        """
+        g = self.map
+        if not g.has_boundaries:
+            return {}
+        if not hasattr(self, "_bound_lines"):
+            self._index_of_id = {int(i): k for k, i in enumerate(g.ids)}
+            self._bound_lines = {
+                side: np.array([shapely.LineString(b) if len(b) >= 2 else None for b in getattr(g, side)], dtype=object)
+                for side in ("left", "right")
+            }
+        uniq = np.unique(np.asarray(lane_ids, dtype=np.int64))
+        idx = np.array([self._index_of_id[int(i)] for i in uniq], dtype=np.int64)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        (x0, x1), (y0, y1) = self.cfg.x_range, self.cfg.y_range
+
+        def to_ego(xy: np.ndarray) -> np.ndarray:
+            dx, dy = xy[:, 0] - pose[0], xy[:, 1] - pose[1]
+            return np.stack([c * dx + s * dy, c * dy - s * dx], axis=1)
+
+        out: dict[str, np.ndarray | str] = {"bound_ids": uniq}
+        for side in ("left", "right"):
+            lines = self._bound_lines[side][idx]
+            has = np.array([ln is not None for ln in lines], dtype=bool)
+            geoms = np.array([None] * len(lines), dtype=object)
+            if has.any():
+                geoms[has] = shapely.clip_by_rect(shapely.transform(lines[has], to_ego), x0, y0, x1, y1)
+            parts, owner = shapely.get_parts(geoms, return_index=True)
+            keep = shapely.get_num_coordinates(parts) >= 2 if len(parts) else np.zeros(0, bool)
+            parts, owner = parts[keep], owner[keep]
+            pts, pidx = shapely.get_coordinates(parts, return_index=True) if len(parts) else (np.zeros((0, 2)), np.zeros(0, np.int64))
+            counts = np.bincount(pidx, minlength=len(parts)) if len(parts) else np.zeros(0, np.int64)
+            out[f"{side}_points"] = pts.astype(np.float32).reshape(-1, 2)
+            out[f"{side}_offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+            out[f"{side}_part"] = owner.astype(np.int64)
+            marks = getattr(g, f"{side}_marks") or []
+            out[f"{side}_marks"] = "\n".join(marks[i] for i in idx) if marks else ""
+        return out
 
     def scenes(self, poses: np.ndarray, pose_ids: np.ndarray | None = None) -> Iterator[tuple[int, LaneGraph]]:
         """(pose id, scene) for every pose that yields a valid scene."""

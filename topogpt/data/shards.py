@@ -11,7 +11,15 @@ One record per scene, a flat dict that litdata serialises field by field:
     pose_id int                 index of the pose among the map's poses
     scene_id str                '<map>/<pose_id:06d>', unique in a dataset
 
-`record_to_graph` turns a record back into a LaneGraph.
+With `SceneConfig.with_boundaries`, records of sources with boundaries also hold (SceneCutter.boundaries):
+
+    bound_ids             int64   (B,)       distinct map lane ids of the scene
+    left_points / right_points    float32 (N, 2)   clipped boundary parts, ego frame
+    left_offsets / right_offsets  int64   (P + 1,) part p is points[offsets[p]:offsets[p + 1]]
+    left_part / right_part        int64   (P,)     index into bound_ids of each part
+    left_marks / right_marks      str              B mark types joined by newlines
+
+`record_to_graph` turns a record back into a LaneGraph; `record_boundaries` gives the boundary parts.
 """
 
 from __future__ import annotations
@@ -51,6 +59,19 @@ def record_to_graph(rec: dict[str, Any], validate: bool = False) -> LaneGraph:
     if validate:
         return LaneGraph(lanes, edges, ids=ids, name=name)
     return LaneGraph._raw(lanes, edges, None, ids, None, name, {})
+
+
+def record_boundaries(rec: dict[str, Any], side: str = "left") -> list[tuple[int, str, np.ndarray]]:
+    """(lane id, mark type, (n, 2) points) of every boundary part on `side` of a record ([] when absent)."""
+    if f"{side}_points" not in rec:
+        return []
+    pts, off, part = rec[f"{side}_points"], rec[f"{side}_offsets"], rec[f"{side}_part"]
+    marks = str(rec.get(f"{side}_marks", "")).split("\n")
+    ids = rec["bound_ids"]
+    return [
+        (int(ids[part[p]]), marks[part[p]] if part[p] < len(marks) else "", pts[off[p] : off[p + 1]])
+        for p in range(len(part))
+    ]
 
 
 def atomic_pickle(obj: Any, path: str | Path) -> None:

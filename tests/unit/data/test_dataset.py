@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -5,6 +6,7 @@ from topogpt.data.dataset import LaneGraphDataset, collate_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.prepare import PrepareConfig, prepare
 from topogpt.data.scenes import SceneConfig
+from topogpt.data.shards import record_boundaries
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +17,7 @@ def split_dir(tmp_path_factory):
         towns=["Town02"],
         output_dir=str(out),
         splits={},
-        scene=SceneConfig(pose_spacing=10.0, min_pose_distance=10.0),
+        scene=SceneConfig(pose_spacing=10.0, min_pose_distance=10.0, with_boundaries=True),
         num_workers=1,
         poses_per_unit=32,
         chunk_size=8,  # several chunks so that ranks get different ones
@@ -32,6 +34,11 @@ def test_yields_lane_graphs(split_dir):
     assert isinstance(g, LaneGraph) and g.num_points == 20 and g.name.startswith("carla_Town02/")
     names = [g.name for g in ds]
     assert len(set(names)) == n
+    rec = LaneGraphDataset(d, as_graph=False)[0]
+    parts = record_boundaries(rec, "left") + record_boundaries(rec, "right")
+    assert parts and all(p.shape[1] == 2 and len(p) >= 2 for _, _, p in parts)
+    assert {i for i, _, _ in parts} <= set(rec["ids"].tolist())
+    assert all(np.abs(p).max() <= 52 + 1e-3 for _, _, p in parts)
     loader = torch.utils.data.DataLoader(ds, batch_size=4, collate_fn=collate_graphs, num_workers=0)
     batch = next(iter(loader))
     assert len(batch) == 4 and all(isinstance(b, LaneGraph) for b in batch)

@@ -109,3 +109,20 @@ def test_carla_town_scenes_all_valid():
         assert s.lanes.dtype == np.float32 and s.num_points == 20
     assert sum(len(s.edges) for _, s in scenes) > len(scenes)  # topology survives the crop
     assert not any(k.startswith("invalid") for k in cut.skips)
+
+
+def test_boundaries_in_ego_frame_and_clipped():
+    lanes = [seg([0, 0], [200, 0], 5)]
+    left = [seg([0, 1.75], [200, 1.75], 5)]
+    right = [seg([0, -1.75], [200, -1.75], 5)]
+    g = merge_lanes(GlobalMap.build("b", "t", [7], lanes, [[]], left=left, right=right, left_marks=["solid"], right_marks=["dashed"]))
+    cut = SceneCutter(g, SceneConfig(with_boundaries=True))
+    pose = np.array([100.0, 0.0, np.pi])  # facing -x: the map's left bound is on the ego's right
+    s = cut.cut(pose, cut.query(pose[None])[0])
+    b = cut.boundaries(pose, s.ids)
+    assert b["bound_ids"].tolist() == [7]
+    lp = b["left_points"]
+    np.testing.assert_allclose(lp[:, 1], -1.75, atol=1e-5)
+    np.testing.assert_allclose([lp[:, 0].min(), lp[:, 0].max()], [-52, 52], atol=1e-4)
+    assert b["left_marks"] == "solid" and b["right_marks"] == "dashed"
+    assert b["left_offsets"].tolist() == [0, len(lp)] and b["left_part"].tolist() == [0]

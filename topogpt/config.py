@@ -158,3 +158,22 @@ name_to_config: dict[str, dict[str, Any]] = {
 
 #: The paper's parameter counts (TopoGPT section 4, model-size scaling).
 PAPER_PARAMETERS: dict[str, float] = {"topogpt-s": 24.7e6, "topogpt-m": 45.9e6, "topogpt-l": 91.3e6}
+
+
+def print_parameter_counts() -> None:
+    """Print every preset's parameter count (and the paper's, where it gives one)."""
+    from topogpt.models import count_parameters  # models import this module
+
+    print(f"{'preset':<15} {'encoder':>9} {'ALST':>9} {'(emb+head)':>11} {'total':>9} {'paper':>7} {'diff':>7}")
+    for name in name_to_config:
+        c = count_parameters(ModelConfig.from_name(name))
+        paper = PAPER_PARAMETERS.get(name)
+        ref = f"{paper / 1e6:6.1f}M {100 * (c['total'] / paper - 1):+6.1f}%" if paper else ""
+        print(
+            f"{name:<15} {c['scene_encoder'] / 1e6:8.2f}M {c['alst'] / 1e6:8.2f}M {c['embeddings'] / 1e6:10.2f}M "
+            f"{c['total'] / 1e6:8.2f}M {ref}"
+        )
+
+
+if __name__ == "__main__":
+    print_parameter_counts()

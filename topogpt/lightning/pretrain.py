@@ -7,8 +7,9 @@ int64, `token_mask` (B, T) bool, `raster` (B, 2, Y, X) float32, `graph` list of 
 `null_condition` (B,) bool (condition dropout: the encoder's learned null tokens replace the scene).
 
 Every `eval_every_n_epochs` validation epochs, the first `num_eval_samples` validation samples (a
-fixed subset as long as the validation loader does not shuffle) are greedily decoded from their full
-raster and scored against their graphs: `val/lane_precision`, `val/lane_recall`, `val/lane_f1` from a
+fixed subset as long as the validation loader does not shuffle) are greedily decoded from their
+condition (the batch's raster and `null_condition`: give the validation loader undegraded conditions
+for full-raster scores) and scored against their graphs: `val/lane_precision`, `val/lane_recall`, `val/lane_f1` from a
 Chamfer-matched one-to-one assignment at `match_threshold` metres (`chamfer_precision_recall`, a
 stand-in until `topogpt.metrics` lands; swap it by overriding `score_lanes`). A GT-vs-generated image
 (drawn with OpenCV) goes to the logger when it supports images (W&B, TensorBoard) and to
@@ -206,7 +207,7 @@ class PretrainModule(L.LightningModule):
         self.encoder = SceneEncoder(config)
         self.alst = ALST(config)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
-        self._eval: list[tuple[torch.Tensor, LaneGraph]] = []
+        self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []
         self.last_eval: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ core
@@ -260,10 +261,12 @@ class PretrainModule(L.LightningModule):
         self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
         self.log("val/token_acc", acc, prog_bar=True, batch_size=b, sync_dist=True)
         if self._eval_epoch() and dataloader_idx == 0 and "graph" in batch:
-            for r, g in zip(batch["raster"], batch["graph"], strict=False):
+            null = batch.get("null_condition")
+            null = torch.zeros(b, dtype=torch.bool) if null is None else null.detach().bool().cpu()
+            for r, g, nc in zip(batch["raster"], batch["graph"], null, strict=True):
                 if len(self._eval) >= self.hparams.num_eval_samples:
                     break
-                self._eval.append((r.detach(), g))
+                self._eval.append((r.detach(), g, nc))
         return loss
 
     def _eval_epoch(self) -> bool:
@@ -279,10 +282,11 @@ class PretrainModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         if not self._eval:
             return
-        rasters = torch.stack([r for r, _ in self._eval])
-        gts = [g for _, g in self._eval]
+        rasters = torch.stack([r for r, _, _ in self._eval])
+        gts = [g for _, g, _ in self._eval]
+        null = torch.stack([n for _, _, n in self._eval]).to(rasters.device)
         self._eval = []
-        preds = self.generate_graphs(rasters)
+        preds = self.generate_graphs(rasters, null)
         scores = self.score_lanes(preds, gts)
         for key in ("precision", "recall", "f1"):
             self.log(f"val/lane_{key}", float(scores[key]), sync_dist=False)

@@ -168,6 +168,7 @@ class CausalSelfAttention(nn.Module):
             if self.kv_cache is None:
                 raise RuntimeError("CausalSelfAttention: call ALST.set_kv_cache before prefill / decode_step")
             k, v = self.kv_cache.update(start, k, v)  # (B, Hkv, L, hs) -> (B, Hkv, S = start + L, hs)
+            k, v = k.to(q.dtype), v.to(q.dtype)  # the cache keeps the weights' dtype; autocast may not
             if start > 0:
                 causal = False
                 if n > 1:  # chunk after a filled prefix: query i sees keys <= start + i

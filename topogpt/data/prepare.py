@@ -200,6 +200,21 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     t_start = time.perf_counter()
 
     files = input_files(cfg)
+    # Work units are only valid for the settings that made them: refuse to mix runs.
+    fingerprint = {"source": cfg.source, "files": [p for _, p in files], "log_paths": cfg.log_paths,
+                   "scene": scene_kw, "poses_per_unit": cfg.poses_per_unit}  # fmt: skip
+    fp_file = work / "fingerprint.json"
+    fp = json.loads(json.dumps(fingerprint))
+    if fp_file.exists():
+        old = json.loads(fp_file.read_text())
+        if old != fp:
+            changed = sorted(k for k in fp if old.get(k) != fp[k])
+            raise ValueError(
+                f"prepare: {out} holds work from other settings (changed: {changed}); "
+                "use another output_dir or --overwrite true"
+            )
+    else:
+        fp_file.write_text(json.dumps(fp, indent=1))
     read_kw: dict[str, Any] = {}
     if cfg.log_paths:
         if cfg.source != "nuplan":

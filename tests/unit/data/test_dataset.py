@@ -58,3 +58,25 @@ def test_two_ranks_disjoint_and_complete(split_dir, monkeypatch):
     assert not (a & b)
     assert len(a | b) == n
     assert abs(len(a) - len(b)) <= 8  # balanced to within a chunk
+
+
+def _rank_main(rank: int, world: int, split: str, tmp: str) -> None:
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp}/pg", rank=rank, world_size=world)
+    ds = LaneGraphDataset(split, drop_last=False)
+    names = [g.name for g in ds]
+    with open(f"{tmp}/rank{rank}.txt", "w") as f:
+        f.write("\n".join(names))
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+@pytest.mark.ddp
+def test_two_gloo_ranks_disjoint_and_complete(split_dir, tmp_path):
+    d, n = split_dir
+    torch.multiprocessing.spawn(_rank_main, args=(2, str(d), str(tmp_path)), nprocs=2, join=True)
+    seen = [(tmp_path / f"rank{r}.txt").read_text().split("\n") for r in (0, 1)]
+    a, b = set(seen[0]), set(seen[1])
+    assert len(a) == len(seen[0]) and len(b) == len(seen[1])
+    assert not (a & b) and len(a | b) == n

@@ -125,3 +125,11 @@ def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
         for k in a:
             np.testing.assert_array_equal(a[k]["lanes"], b[k]["lanes"])
             np.testing.assert_array_equal(a[k]["edges"], b[k]["edges"])
+
+
+def test_changed_settings_refused(reference):
+    out, _ = reference
+    cfg = small_cfg(out)
+    cfg.scene = SceneConfig(pose_spacing=7.0, min_pose_distance=15.0)
+    with pytest.raises(ValueError, match=r"other settings \(changed: \['scene'\]\)"):
+        prepare(cfg)

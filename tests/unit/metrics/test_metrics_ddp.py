@@ -40,6 +40,7 @@ def _scalars(out):
 
 def _worker(rank, world, port, path):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=world)
     try:
         preds, targets = _frames()
@@ -64,7 +65,8 @@ def _free_port():
 @pytest.mark.ddp
 def test_two_rank_gloo_equals_one_process(tmp_path):
     path = str(tmp_path / "ddp.pt")
-    mp.spawn(_worker, args=(2, _free_port(), path), nprocs=2, join=True)
+    # fork: the children inherit the imported stack (spawn would re-import torch for ~5 s each)
+    mp.start_processes(_worker, args=(2, _free_port(), path), nprocs=2, join=True, start_method="fork")
     got = torch.load(path)
     preds, targets = _frames()
     for name, m in _metrics().items():

@@ -560,19 +560,30 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, 2)
     ab = b - a
     den = (ab**2).sum(1)
-    # point-segment distances (Q, E), projection parameter clipped to the segment
-    ap = points[:, None, :] - a[None]
-    t = np.clip(
-        np.divide((ap * ab[None]).sum(-1), den[None], out=np.zeros((len(points), len(edges))), where=den[None] > 0),
-        0.0,
-        1.0,
-    )
-    proj = a[None] + t[..., None] * ab[None]
-    dist = np.linalg.norm(points[:, None, :] - proj, axis=-1)
-    best = dist.argmin(axis=1)
-    q = np.arange(len(points))
-    ok = dist[q, best] <= cfg.apls_snap
-    t_b, proj_b = t[q, best], proj[q, best]
+    # Candidate (point, edge) pairs from a KD-tree: a point within `apls_snap` of a segment lies within
+    # half its length + `apls_snap` of its midpoint. Exact distances for the candidates only.
+    half = np.sqrt(den) / 2
+    tree = cKDTree(points)
+    near = tree.query_ball_point((a + b) / 2, half + cfg.apls_snap + 1e-9)
+    cnt = np.fromiter((len(x) for x in near), np.int64, len(near))
+    ce = np.repeat(np.arange(len(edges)), cnt)  # candidate edge
+    cq = np.fromiter((i for x in near for i in x), np.int64, int(cnt.sum()))  # candidate point
+    if len(cq) == 0:
+        length = np.sqrt(den)
+        return nodes, edges, length, where
+    ap = points[cq] - a[ce]
+    t = np.clip(np.divide((ap * ab[ce]).sum(-1), den[ce], out=np.zeros(len(cq)), where=den[ce] > 0), 0.0, 1.0)
+    proj = a[ce] + t[:, None] * ab[ce]
+    dist = np.linalg.norm(points[cq] - proj, axis=1)
+    order = np.lexsort((ce, dist, cq))  # per point: nearest edge first (lowest edge index on ties)
+    first = order[np.flatnonzero(np.append(True, cq[order][1:] != cq[order][:-1]))]
+    q = cq[first]
+    best = np.zeros(len(points), np.int64)
+    t_b = np.zeros(len(points))
+    proj_b = np.zeros((len(points), 2))
+    d_b = np.full(len(points), np.inf)
+    best[q], t_b[q], proj_b[q], d_b[q] = ce[first], t[first], proj[first], dist[first]
+    ok = d_b <= cfg.apls_snap
     ea, eb = edges[best, 0], edges[best, 1]
     near_a = np.linalg.norm(proj_b - nodes[ea], axis=1) <= cfg.apls_reuse
     near_b = np.linalg.norm(proj_b - nodes[eb], axis=1) <= cfg.apls_reuse

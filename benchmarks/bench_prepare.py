@@ -36,8 +36,10 @@ def main() -> None:
     maps = fetch_carla_maps()
     rows, lanes_per_scene = [], []
     cpu_total = 0.0
-    print(f"{'town':>15} {'lanelets':>8} {'merged':>6} {'forks':>5} {'merges':>6} {'rings':>5} {'1in1out':>7} "
-          f"{'poses':>6} {'scenes':>6} {'read s':>6} {'merge s':>7} {'cut s':>6} {'scn/s':>6}")
+    print(
+        f"{'town':>15} {'lanelets':>8} {'merged':>6} {'forks':>5} {'merges':>6} {'rings':>5} {'1in1out':>7} "
+        f"{'poses':>6} {'scenes':>6} {'read s':>6} {'merge s':>7} {'cut s':>6} {'scn/s':>6}"
+    )
     for town in args.towns:
         t0 = time.perf_counter()
         raw = read_lanelet2(maps / f"carla_{town}" / f"carla_{town}.osm")
@@ -53,17 +55,26 @@ def main() -> None:
         lanes_per_scene += n
         forks, merges = raw.count_forks_merges()
         rows.append(len(n))
-        print(f"{'carla_' + town:>15} {raw.num_lanes:8d} {g.num_lanes:6d} {forks:5d} {merges:6d} {int(g.rings.sum()):5d} "
-              f"{len(non_branching_joints(g)):7d} {len(poses):6d} {len(n):6d} {t1 - t0:6.2f} {t2 - t1:7.2f} {cpu:6.2f} "
-              f"{len(n) / max(cpu, 1e-9):6.0f}")
+        print(
+            f"{'carla_' + town:>15} {raw.num_lanes:8d} {g.num_lanes:6d} {forks:5d} {merges:6d} {int(g.rings.sum()):5d} "
+            f"{len(non_branching_joints(g)):7d} {len(poses):6d} {len(n):6d} {t1 - t0:6.2f} {t2 - t1:7.2f} {cpu:6.2f} "
+            f"{len(n) / max(cpu, 1e-9):6.0f}"
+        )
     v = np.array(lanes_per_scene)
     total = int(v.size)
-    print(f"\ntotal scenes {total}, scene cutting {cpu_total:.2f} CPU s -> {total / max(cpu_total, 1e-9):.0f} scenes/s/core")
-    print("lanes per scene: mean %.2f, p5 %d, p25 %d, p50 %d, p75 %d, p95 %d, p99 %d, max %d"
-          % (v.mean(), *np.percentile(v, [5, 25, 50, 75, 95, 99]).astype(int), v.max()))
+    print(
+        f"\ntotal scenes {total}, scene cutting {cpu_total:.2f} CPU s"
+        f" -> {total / max(cpu_total, 1e-9):.0f} scenes/s/core"
+    )
+    q = np.percentile(v, [5, 25, 50, 75, 95, 99]).astype(int)
+    print(
+        f"lanes per scene: mean {v.mean():.2f}, "
+        + ", ".join(f"p{p} {x}" for p, x in zip((5, 25, 50, 75, 95, 99), q, strict=True))
+        + f", max {v.max()}"
+    )
     edges = [1, 2, 5, 10, 20, 30, 40, 60, 80, 121]
     hist, _ = np.histogram(v, bins=edges)
-    print("histogram: " + ", ".join(f"[{a},{b}): {h}" for a, b, h in zip(edges[:-1], edges[1:], hist)))
+    print("histogram: " + ", ".join(f"[{a},{b}): {h}" for a, b, h in zip(edges[:-1], edges[1:], hist, strict=False)))
     if args.full:
         from topogpt.data.prepare import PrepareConfig, prepare
 
@@ -71,8 +82,10 @@ def main() -> None:
             t = time.perf_counter()
             stats = prepare(PrepareConfig(output_dir=tmp, towns=args.towns, scene=cfg, num_workers=args.workers))
             wall = time.perf_counter() - t
-        print(f"\nfull prepare ({args.workers} workers): {stats['scenes']} scenes in {wall:.1f} s wall "
-              f"({stats['scenes'] / wall:.0f} scenes/s), {stats['scenes_per_second_per_core']} scenes/s/core in the units")
+        print(
+            f"\nfull prepare ({args.workers} workers): {stats['scenes']} scenes in {wall:.1f} s wall "
+            f"({stats['scenes'] / wall:.0f} scenes/s), {stats['scenes_per_second_per_core']} scenes/s/core in the units"
+        )
 
 
 if __name__ == "__main__":

@@ -282,14 +282,21 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         if not c:
             return {}
         v = np.repeat(np.array(list(c.keys())), np.array(list(c.values())))
-        return {"mean": round(float(v.mean()), 2), **{f"p{q}": float(np.percentile(v, q)) for q in (5, 50, 95)}, "max": int(v.max())}
+        return {
+            "mean": round(float(v.mean()), 2),
+            **{f"p{q}": float(np.percentile(v, q)) for q in (5, 50, 95)},
+            "max": int(v.max()),
+        }
 
     all_hist = sum(lanes_hist.values(), Counter())
     stats = {
         "source": cfg.source,
         "scenes": n_scenes_total,
         "splits": {
-            s: {"scenes": int(sum(lanes_hist.get(s, Counter()).values())), "lanes_per_scene": hist(lanes_hist.get(s, Counter()))}
+            s: {
+                "scenes": int(sum(lanes_hist.get(s, Counter()).values())),
+                "lanes_per_scene": hist(lanes_hist.get(s, Counter())),
+            }
             for s in sorted(set(per_split) | {cfg.default_split})
         },
         "lanes_per_scene": hist(all_hist),
@@ -327,8 +334,10 @@ def main(args: list[str] | None = None) -> dict[str, Any]:
     stats = prepare(cfg)
     print(json.dumps({k: stats[k] for k in ("scenes", "lanes_per_scene_summary", "scenes_per_second_per_core")}))
     for s in stats["maps"]:
-        print(f"{s['map']:>16} {s['split']:>10}  lanelets {s['lanelets']:5d}  merged {s['merged_lanes']:5d}  "
-              f"forks {s['forks']:4d}  merges {s['merges']:4d}  scenes {s['scenes']:6d}")
+        print(
+            f"{s['map']:>16} {s['split']:>10}  lanelets {s['lanelets']:5d}  merged {s['merged_lanes']:5d}  "
+            f"forks {s['forks']:4d}  merges {s['merges']:4d}  scenes {s['scenes']:6d}"
+        )
     return stats
 
 

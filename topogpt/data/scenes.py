@@ -329,7 +329,11 @@ class SceneCutter:
             parts, owner = shapely.get_parts(geoms, return_index=True)
             keep = shapely.get_num_coordinates(parts) >= 2 if len(parts) else np.zeros(0, bool)
             parts, owner = parts[keep], owner[keep]
-            pts, pidx = shapely.get_coordinates(parts, return_index=True) if len(parts) else (np.zeros((0, 2)), np.zeros(0, np.int64))
+            pts, pidx = (
+                shapely.get_coordinates(parts, return_index=True)
+                if len(parts)
+                else (np.zeros((0, 2)), np.zeros(0, np.int64))
+            )
             counts = np.bincount(pidx, minlength=len(parts)) if len(parts) else np.zeros(0, np.int64)
             out[f"{side}_points"] = pts.astype(np.float32).reshape(-1, 2)
             out[f"{side}_offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -341,7 +345,7 @@ class SceneCutter:
     def scenes(self, poses: np.ndarray, pose_ids: np.ndarray | None = None) -> Iterator[tuple[int, LaneGraph]]:
         """(pose id, scene) for every pose that yields a valid scene."""
         pose_ids = np.arange(len(poses)) if pose_ids is None else pose_ids
-        for pid, pose, cand in zip(pose_ids, poses, self.query(poses)):
+        for pid, pose, cand in zip(pose_ids, poses, self.query(poses), strict=False):
             g = self.cut(pose, cand, name=f"{self.map.name}/{int(pid):06d}")
             if g is not None:
                 yield int(pid), g

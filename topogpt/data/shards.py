@@ -93,8 +93,7 @@ def load_pickle(path: str | Path) -> Any:
 
 def unit_records(path: str):
     """litdata `optimize` fn: yield the scene records stored in one finished work unit."""
-    for rec in load_pickle(path)["records"]:
-        yield rec
+    yield from load_pickle(path)["records"]
 
 
 def write_shards(unit_files: list[str], output_dir: str | Path, chunk_size: int = 64, num_workers: int = 1) -> None:

@@ -81,7 +81,9 @@ def test_boundaries_follow_the_merge():
     lanes = {1: seg([0, 0], [10, 0]), 2: seg([10, 0], [20, 0])}
     left = [seg([0, 2], [10, 2]), seg([10, 2], [20, 2])]
     right = [seg([0, -2], [10, -2]), seg([10, -2], [20, -2])]
-    g = merge_lanes(make(lanes, {1: [2]}, left=left, right=right, left_marks=["solid", "dashed"], right_marks=["a", "b"]))
+    g = merge_lanes(
+        make(lanes, {1: [2]}, left=left, right=right, left_marks=["solid", "dashed"], right_marks=["a", "b"])
+    )
     assert g.num_lanes == 1
     np.testing.assert_allclose(g.left[0][[0, -1]], [[0, 2], [20, 2]])
     assert g.left_marks == ["solid"]
@@ -90,7 +92,12 @@ def test_boundaries_follow_the_merge():
 def test_bad_items_counted():
     lanes = {1: seg([0, 0], [10, 0]), 2: np.array([[1.0, np.nan], [2, 2]]), 3: np.array([[5.0, 5.0]])}
     g = make(lanes, {1: [2, 3, 99]})
-    assert g.skips == {"nonfinite_polylines": 1, "short_polylines": 1, "bridged_dropped_lanes": 2, "dangling_successors": 1}
+    assert g.skips == {
+        "nonfinite_polylines": 1,
+        "short_polylines": 1,
+        "bridged_dropped_lanes": 2,
+        "dangling_successors": 1,
+    }
     assert g.ids.tolist() == [1]
 
 

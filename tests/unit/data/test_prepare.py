@@ -109,7 +109,9 @@ def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
         "--scene.pose_spacing", "20", "--scene.min_pose_distance", "15",
         "--num_workers", "1", "--poses_per_unit", "8", "--chunk_size", "16",
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd + ["--throttle_s", "0.3"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        cmd + ["--throttle_s", "0.3"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     units = out / ".work" / "scenes"
     deadline = time.time() + 60
     while time.time() < deadline and len(list(units.glob("*.pkl"))) < 3:

@@ -24,7 +24,12 @@ def seg(a, b, n=3):
 
 
 def fork_map() -> GlobalMap:
-    lanes = [seg([0, 0], [100, 0], 11), seg([100, 0], [200, 0], 2), seg([100, 0], [200, 40], 5), seg([0, 4], [200, 4], 2)]
+    lanes = [
+        seg([0, 0], [100, 0], 11),
+        seg([100, 0], [200, 0], 2),
+        seg([100, 0], [200, 40], 5),
+        seg([0, 4], [200, 4], 2),
+    ]
     return merge_lanes(GlobalMap.build("fork", "test", [1, 2, 3, 4], lanes, [[2, 3], [], [], []]))
 
 
@@ -115,7 +120,11 @@ def test_boundaries_in_ego_frame_and_clipped():
     lanes = [seg([0, 0], [200, 0], 5)]
     left = [seg([0, 1.75], [200, 1.75], 5)]
     right = [seg([0, -1.75], [200, -1.75], 5)]
-    g = merge_lanes(GlobalMap.build("b", "t", [7], lanes, [[]], left=left, right=right, left_marks=["solid"], right_marks=["dashed"]))
+    g = merge_lanes(
+        GlobalMap.build(
+            "b", "t", [7], lanes, [[]], left=left, right=right, left_marks=["solid"], right_marks=["dashed"]
+        )
+    )
     cut = SceneCutter(g, SceneConfig(with_boundaries=True))
     pose = np.array([100.0, 0.0, np.pi])  # facing -x: the map's left bound is on the ego's right
     s = cut.cut(pose, cut.query(pose[None])[0])

@@ -90,11 +90,19 @@ class GlobalMap:
 
     def in_degree(self) -> np.ndarray:
         """(N,) number of predecessors of each lane."""
-        return np.bincount(self.edges[:, 1], minlength=self.num_lanes) if len(self.edges) else np.zeros(self.num_lanes, np.int64)
+        return (
+            np.bincount(self.edges[:, 1], minlength=self.num_lanes)
+            if len(self.edges)
+            else np.zeros(self.num_lanes, np.int64)
+        )
 
     def out_degree(self) -> np.ndarray:
         """(N,) number of successors of each lane."""
-        return np.bincount(self.edges[:, 0], minlength=self.num_lanes) if len(self.edges) else np.zeros(self.num_lanes, np.int64)
+        return (
+            np.bincount(self.edges[:, 0], minlength=self.num_lanes)
+            if len(self.edges)
+            else np.zeros(self.num_lanes, np.int64)
+        )
 
     def lengths(self) -> np.ndarray:
         """(N,) centerline lengths, metres."""

@@ -46,8 +46,10 @@ def _wanted(member: str) -> bool:
         return False
     rel = member[len(MAPS_PREFIX) :]
     parts = rel.split("/")
-    return len(parts) == 2 and parts[0].startswith("carla_Town") and (
-        parts[1] == "metadata.json" or parts[1] == f"{parts[0]}.osm"
+    return (
+        len(parts) == 2
+        and parts[0].startswith("carla_Town")
+        and (parts[1] == "metadata.json" or parts[1] == f"{parts[0]}.osm")
     )
 
 

@@ -176,15 +176,17 @@ def read_lanelet2(
         centers = [c * flip for c in centers]
         lefts, rights = [b * flip for b in lefts], [b * flip for b in rights]
     # lanelet2 may hand bounds over inverted (left <-> right) on loading; assign sides by geometry.
-    swap = [_side(lb, c) < 0 < _side(rb, c) for c, lb, rb in zip(centers, lefts, rights)]
+    swap = [_side(lb, c) < 0 < _side(rb, c) for c, lb, rb in zip(centers, lefts, rights, strict=False)]
     if any(swap):
         skips["swapped_bounds"] = int(sum(swap))
-        lefts, rights = [r if w else lb for lb, r, w in zip(lefts, rights, swap)], [
-            lb if w else r for lb, r, w in zip(lefts, rights, swap)
-        ]
-        lmarks, rmarks = [r if w else lb for lb, r, w in zip(lmarks, rmarks, swap)], [
-            lb if w else r for lb, r, w in zip(lmarks, rmarks, swap)
-        ]
+        lefts, rights = (
+            [r if w else lb for lb, r, w in zip(lefts, rights, swap, strict=False)],
+            [lb if w else r for lb, r, w in zip(lefts, rights, swap, strict=False)],
+        )
+        lmarks, rmarks = (
+            [r if w else lb for lb, r, w in zip(lmarks, rmarks, swap, strict=False)],
+            [lb if w else r for lb, r, w in zip(lmarks, rmarks, swap, strict=False)],
+        )
     return GlobalMap.build(
         name,
         "lanelet2",

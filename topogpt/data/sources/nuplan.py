@@ -125,7 +125,9 @@ def read_ego_poses(db_path: str | Path) -> np.ndarray:
     return np.stack([x, y, yaw], axis=1)[ok]
 
 
-def read_nuplan(path: str | Path, *, logs: list[str | Path] | None = None, name: str | None = None) -> GlobalMap | list[GlobalMap]:
+def read_nuplan(
+    path: str | Path, *, logs: list[str | Path] | None = None, name: str | None = None
+) -> GlobalMap | list[GlobalMap]:
     """Read a nuPlan `map.gpkg` into a GlobalMap (or one per log in `logs`, each with its ego poses).
 
     Raises:
@@ -154,7 +156,9 @@ def read_nuplan(path: str | Path, *, logs: list[str | Path] | None = None, name:
         rb = "right_boundary_fid" if "right_boundary_fid" in lane_cols else "NULL"
         lanes = db.execute(f"select fid, {lane_key}, {lb}, {rb} from lanes_polygons order by fid").fetchall()
         conns = db.execute("select fid, exit_lane_fid, entry_lane_fid from lane_connectors order by fid").fetchall()
-        paths = db.execute(f'select fid, lane_fid, lane_connector_fid, "{gcol}" from baseline_paths order by fid').fetchall()
+        paths = db.execute(
+            f'select fid, lane_fid, lane_connector_fid, "{gcol}" from baseline_paths order by fid'
+        ).fetchall()
         bounds: dict[int, tuple[np.ndarray, str]] = {}
         if "boundaries" in tables:
             bcol = _geom_column(db, "boundaries")
@@ -162,7 +166,10 @@ def read_nuplan(path: str | Path, *, logs: list[str | Path] | None = None, name:
             q = f'select fid, {"boundary_type_fid" if has_type else "NULL"}, "{bcol}" from boundaries'
             for fid, btype, blob in db.execute(q):
                 g = parse_gpkg_geometry(blob, f"{path}: boundaries fid {fid}")
-                bounds[int(fid)] = (_xy(g, f"{path}: boundaries fid {fid}"), UNKNOWN_MARK if btype is None else str(btype))
+                bounds[int(fid)] = (
+                    _xy(g, f"{path}: boundaries fid {fid}"),
+                    UNKNOWN_MARK if btype is None else str(btype),
+                )
     finally:
         db.close()
 
@@ -202,8 +209,12 @@ def read_nuplan(path: str | Path, *, logs: list[str | Path] | None = None, name:
         ids.append(lid)
         centers.append(center.get(lid, np.zeros((0, 2))))
         succ.append(out_of.get(lid, []))
-        lb_, lm = bounds.get(lbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if lbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
-        rb_, rm = bounds.get(rbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if rbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
+        lb_, lm = (
+            bounds.get(lbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if lbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
+        )
+        rb_, rm = (
+            bounds.get(rbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if rbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
+        )
         lefts.append(lb_)
         rights.append(rb_)
         lmarks.append(lm)

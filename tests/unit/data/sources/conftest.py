@@ -43,7 +43,8 @@ def write_lanelet2_osm(
             next_id[0] += 1
             gps = proj.reverse(BasicPoint3d(x, y, 0.0))
             node_xml.append(
-                f'  <node id="{nodes[key]}" visible="true" version="1" lat="{_xml_num(gps.lat)}" lon="{_xml_num(gps.lon)}">'
+                f'  <node id="{nodes[key]}" visible="true" version="1" '
+                f'lat="{_xml_num(gps.lat)}" lon="{_xml_num(gps.lon)}">'
                 f'<tag k="ele" v="0"/></node>'
             )
         return nodes[key]

@@ -67,8 +67,8 @@ def test_carla_towns_read(carla_dir):
         assert endpoint_gaps(m).max() < 0.5  # every successor starts where its predecessor ends
         # Right-handed after the mirror: the left bound is left of the travel direction.
         h = np.stack([c[1] - c[0] for c in m.lanes])
-        d = np.stack([lb[0] - c[0] for lb, c in zip(m.left, m.lanes)])
-        e = np.stack([rb[0] - c[0] for rb, c in zip(m.right, m.lanes)])
+        d = np.stack([lb[0] - c[0] for lb, c in zip(m.left, m.lanes, strict=False)])
+        e = np.stack([rb[0] - c[0] for rb, c in zip(m.right, m.lanes, strict=False)])
         # (a few lanes start with zero width, where bounds and centerline meet)
         assert (h[:, 0] * d[:, 1] - h[:, 1] * d[:, 0] > 0).mean() > 0.98
         assert (h[:, 0] * e[:, 1] - h[:, 1] * e[:, 0] < 0).mean() > 0.98

@@ -24,7 +24,13 @@ def gp(geom, envelope=True) -> bytes:
 
     minx, miny, maxx, maxy = geom.bounds
     flags = 0b1 | (1 << 1)
-    return b"GP" + bytes([0, flags]) + struct.pack("<i", 32631) + struct.pack("<4d", minx, maxx, miny, maxy) + shapely.to_wkb(geom)
+    return (
+        b"GP"
+        + bytes([0, flags])
+        + struct.pack("<i", 32631)
+        + struct.pack("<4d", minx, maxx, miny, maxy)
+        + shapely.to_wkb(geom)
+    )
 
 
 def write_gpkg(path, *, drop_layer=None, bad_blob=False):
@@ -48,8 +54,16 @@ def write_gpkg(path, *, drop_layer=None, bad_blob=False):
         create table boundaries (fid integer primary key, boundary_type_fid integer, geom blob);
         """
     )
-    for t, kind in (("lanes_polygons", "POLYGON"), ("lane_connectors", "POLYGON"), ("baseline_paths", "LINESTRING"), ("boundaries", "LINESTRING")):
-        db.execute("insert into gpkg_contents (table_name, data_type, identifier, srs_id) values (?, 'features', ?, 32631)", (t, t))
+    for t, kind in (
+        ("lanes_polygons", "POLYGON"),
+        ("lane_connectors", "POLYGON"),
+        ("baseline_paths", "LINESTRING"),
+        ("boundaries", "LINESTRING"),
+    ):
+        db.execute(
+            "insert into gpkg_contents (table_name, data_type, identifier, srs_id) values (?, 'features', ?, 32631)",
+            (t, t),
+        )
         db.execute("insert into gpkg_geometry_columns values (?, 'geom', ?, 32631, 0, 0)", (t, kind))
     x0 = 600000.0  # UTM-like coordinates
     lanes = {1: [(x0, 0), (x0 + 30, 0)], 2: [(x0 + 40, 0), (x0 + 70, 0)], 3: [(x0 + 40, 10), (x0 + 70, 25)]}
@@ -57,20 +71,29 @@ def write_gpkg(path, *, drop_layer=None, bad_blob=False):
     for lid, line in lanes.items():
         poly = shapely.LineString(line).buffer(1.75, cap_style="flat")
         db.execute(
-            "insert into lanes_polygons values (?, ?, 7, ?, ?, 13.4, ?)", (lid + 50, str(lid), str(lid * 10), str(lid * 10 + 1), gp(poly))
+            "insert into lanes_polygons values (?, ?, 7, ?, ?, 13.4, ?)",
+            (lid + 50, str(lid), str(lid * 10), str(lid * 10 + 1), gp(poly)),
         )
         arr = np.array(line, float)
         for off, bfid in ((1.75, lid * 10), (-1.75, lid * 10 + 1)):
-            db.execute("insert into boundaries values (?, 2, ?)", (bfid, gp(shapely.LineString(arr + [0, off]), envelope=False)))
+            db.execute(
+                "insert into boundaries values (?, 2, ?)",
+                (bfid, gp(shapely.LineString(arr + [0, off]), envelope=False)),
+            )
     for cid, (ex, en, line) in conns.items():
-        db.execute("insert into lane_connectors values (?, ?, ?, '5', ?)", (cid, str(ex), str(en), gp(shapely.LineString(line).buffer(1.5))))
+        db.execute(
+            "insert into lane_connectors values (?, ?, ?, '5', ?)",
+            (cid, str(ex), str(en), gp(shapely.LineString(line).buffer(1.5))),
+        )
     fid = 1
     for lid, line in lanes.items():
         blob = b"GP\x00\x01garbage" if (bad_blob and lid == 2) else gp(shapely.LineString(line))
         db.execute("insert into baseline_paths values (?, ?, NULL, 0, ?)", (fid, str(lid), blob))
         fid += 1
     for cid, (_, _, line) in conns.items():
-        db.execute("insert into baseline_paths values (?, NULL, ?, 0, ?)", (fid, str(cid), gp(shapely.LineString(line))))
+        db.execute(
+            "insert into baseline_paths values (?, NULL, ?, 0, ?)", (fid, str(cid), gp(shapely.LineString(line)))
+        )
         fid += 1
     if drop_layer:
         db.execute(f"drop table {drop_layer}")
@@ -81,7 +104,10 @@ def write_gpkg(path, *, drop_layer=None, bad_blob=False):
 
 def write_log_db(path, n=60):
     db = sqlite3.connect(path)
-    db.execute("create table ego_pose (token blob, timestamp integer, x real, y real, z real, qw real, qx real, qy real, qz real)")
+    db.execute(
+        "create table ego_pose (token blob, timestamp integer, x real, y real, z real,"
+        " qw real, qx real, qy real, qz real)"
+    )
     yaw = 0.3
     for i in range(n):
         db.execute(

@@ -151,7 +151,11 @@ def test_malformed_protobuf(tmp_path):
 
 
 def test_nan_and_short_lanes_counted(tmp_path):
-    feats = [lane_feature(1, [(0, 0), (np.nan, 1), (10, 0)]), lane_feature(2, [(5, 5)]), lane_feature(3, [(0, 0), (30, 0)])]
+    feats = [
+        lane_feature(1, [(0, 0), (np.nan, 1), (10, 0)]),
+        lane_feature(2, [(5, 5)]),
+        lane_feature(3, [(0, 0), (30, 0)]),
+    ]
     sc = scenario("s", feats, [track(1, [(1.0, 0.0, 0.0, True)])], sdc=0)
     (tmp_path / "x.tfrecord").write_bytes(tfrecord([sc]))
     (m,) = read_waymo(tmp_path / "x.tfrecord")

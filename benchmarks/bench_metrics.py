@@ -3,7 +3,7 @@ point level on lane graphs of about 500 nodes.
 
     python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 10]
 
-Prints frames/s; the devkit is timed on the same frames when it is importable
+Prints frames/s (best of a few runs); the devkit is timed on the same frames when it is importable
 (`pip install --no-deps -r requirements/devkit.txt`).
 """
 
@@ -43,12 +43,24 @@ def lane_frames(n: int, lanes: int = 40, seed: int = 0):
     return out
 
 
+def best_of(fn, repeats: int = 3) -> float:
+    """Shortest wall time of `repeats` runs (the machine may be shared)."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
 def bench_lane(n: int, n_devkit: int) -> None:
     data = lane_frames(n)
-    t = time.perf_counter()
-    recs = [lane_frame_record(gl, gt, pl, pt, c) for gl, gt, pl, pt, c in data]
-    lane_level_compute(recs, scored=True)
-    ours = n / (time.perf_counter() - t)
+
+    def ours_run():
+        recs = [lane_frame_record(gl, gt, pl, pt, c) for gl, gt, pl, pt, c in data]
+        lane_level_compute(recs, scored=True)
+
+    ours = n / best_of(ours_run)
     print(f"lane level, 40 x 40 lanes: ours   {ours:8.1f} frames/s ({n} frames)")
     ev, why = devkit.load_devkit()
     if ev is None:
@@ -56,9 +68,7 @@ def bench_lane(n: int, n_devkit: int) -> None:
         return
     sub = data[:n_devkit]
     gts, preds = devkit.devkit_frames(*zip(*sub, strict=False))
-    t = time.perf_counter()
-    devkit.devkit_lane_metrics(ev, gts, preds)
-    dk = n_devkit / (time.perf_counter() - t)
+    dk = n_devkit / best_of(lambda: devkit.devkit_lane_metrics(ev, gts, preds))
     print(f"lane level, 40 x 40 lanes: devkit {dk:8.1f} frames/s ({n_devkit} frames); speed-up {ours / dk:.1f}x")
 
 
@@ -80,9 +90,7 @@ def bench_point(n: int) -> None:
         preds.append(frames.to_graph(pl, pt))
         nodes.append(targets[-1].num_lanes * targets[-1].num_points)
     point_level_metrics(preds[:2], targets[:2])  # warm-up
-    t = time.perf_counter()
-    point_level_metrics(preds, targets)
-    fps = n / (time.perf_counter() - t)
+    fps = n / best_of(lambda: point_level_metrics(preds, targets), repeats=2)
     print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: {fps:8.1f} frames/s ({n} frames)")
 
 

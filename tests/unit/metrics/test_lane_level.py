@@ -229,3 +229,13 @@ def test_class_matches_functional_forward_pickle_clone_reset(frames_pairs, score
     m.update(preds[:1], targets[:1])
     assert float(m.compute()["M-R"]) == pytest.approx(lane_level_metrics(preds[:1], targets[:1])["M-R"], abs=1e-12)
     assert all(isinstance(v, torch.Tensor) for v in out.values())
+
+
+@pytest.mark.parametrize("k1,k2", [(11, 11), (3, 7), (7, 3), (1, 4), (4, 1), (2, 2)])
+def test_skewed_frechet_equals_plain_recursion(k1, k2):
+    from topogpt.data.geometry import frechet_distance
+
+    rng = np.random.default_rng(k1 * 10 + k2)
+    a, b = rng.normal(size=(30, k1, 3)), rng.normal(size=(30, k2, 3))
+    d = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1)
+    np.testing.assert_array_equal(discrete_frechet(d), frechet_distance(a, b, dist=d))

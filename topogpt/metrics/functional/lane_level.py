@@ -186,20 +186,23 @@ def discrete_frechet(dist: np.ndarray) -> np.ndarray:
     q, k1, k2 = dist.shape
     if q == 0:
         return np.zeros(0)
+    n_diag = k1 + k2 - 1
     i = np.arange(k1)
-    inf = np.full((q, 1), np.inf)
-    prev2 = np.full((q, k1), np.inf)  # diagonal s-2
-    prev = np.full((q, k1), np.inf)  # diagonal s-1
-    prev[:, 0] = dist[:, 0, 0]
-    for s in range(1, k1 + k2 - 1):
-        j = s - i
-        ok = (j >= 0) & (j < k2)
-        cur_d = np.where(ok, dist[:, i, np.clip(j, 0, k2 - 1)], np.inf)  # (Q, K1)
-        up = np.concatenate([inf, prev[:, :-1]], axis=1)  # (i-1, j) on diagonal s-1
-        diag = np.concatenate([inf, prev2[:, :-1]], axis=1)  # (i-1, j-1) on diagonal s-2
-        best = np.minimum(np.minimum(up, prev), diag)  # prev itself is (i, j-1)
-        prev2, prev = prev, np.where(ok, np.maximum(best, cur_d), np.inf)
-    return prev[:, k1 - 1]
+    j = np.arange(n_diag)[:, None] - i[None, :]  # (S, K1)
+    ok = (j >= 0) & (j < k2)
+    skew = np.where(ok[None], dist[:, i[None, :], np.clip(j, 0, k2 - 1)], np.inf)  # (Q, S, K1), inf off-table
+    # Buffers hold a diagonal in columns 1..K1 and inf in column 0, so "index i - 1" is a view.
+    prev2 = np.full((q, k1 + 1), np.inf)  # diagonal s-2
+    prev = np.full((q, k1 + 1), np.inf)  # diagonal s-1
+    prev[:, 1] = dist[:, 0, 0]
+    cur = np.full((q, k1 + 1), np.inf)
+    for s in range(1, n_diag):
+        # min over (i-1, j) = prev[i-1], (i, j-1) = prev[i], (i-1, j-1) = prev2[i-1]; then max with d
+        np.minimum(prev[:, :-1], prev[:, 1:], out=cur[:, 1:])
+        np.minimum(cur[:, 1:], prev2[:, :-1], out=cur[:, 1:])
+        np.maximum(cur[:, 1:], skew[:, s], out=cur[:, 1:])  # off-table entries: max(., inf) = inf
+        prev2, prev, cur = prev, cur, prev2
+    return prev[:, k1].copy()
 
 
 # -------------------------------------------------------------------------------------- matching

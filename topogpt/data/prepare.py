@@ -7,7 +7,8 @@ rerun finds them, so a run killed at any point (even kill -9) resumes and ends w
 scenes of an uninterrupted run:
 
 1. map units, one per input file: read, merge (merge.py), poses (scenes.py) -> `maps/<key>.pkl`;
-2. scene units, `poses_per_unit` poses of one map each -> `scenes/<key>_<map>_<chunk>.pkl`;
+2. scene units, `poses_per_unit` consecutive poses of one map file -> `scenes/<key>_<chunk>.pkl`
+   (+ a `.json` summary that stats.json is made from);
 3. shards per split, `<output_dir>/<split>/` (litdata), rebuilt from the scene units unless the
    split's `.complete` marker is there; then `<output_dir>/stats.json`.
 
@@ -147,31 +148,60 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- stage 2
-_CACHE: dict[tuple[str, int], tuple[Any, SceneCutter]] = {}
+_CACHE: dict[tuple, tuple[Any, SceneCutter]] = {}
 
 
-def _scene_unit(args: tuple[str, int, int, int, str, dict, float]) -> str:
-    map_file, map_index, start, stop, out, scene_kw, throttle = args
+def _scene_unit(args: tuple[str, int, int, str, dict, float]) -> str:
+    """Cut the scenes of poses [start, stop) of one map file (its maps' poses counted one after another).
+
+    Writes `<out>.json` (counts, for stats) and then `<out>` (the records); the latter's existence
+    marks the unit done, so a killed unit is simply redone.
+    """
+    map_file, start, stop, out, scene_kw, throttle = args
     if os.path.exists(out):
         return out
-    key = (map_file, map_index)
-    if key not in _CACHE:
-        _CACHE.clear()  # one map per worker at a time: units arrive grouped by map
-        entry = load_pickle(map_file)["entries"][map_index]
-        _CACHE[key] = (entry, SceneCutter(entry["map"], SceneConfig(**scene_kw)))
-    entry, cutter = _CACHE[key]
-    gmap = entry["map"]
-    poses = entry["poses"][start:stop]
-    cutter.skips = {}
-    t0 = time.process_time()  # CPU time of this process: scenes per second per core
-    records = []
-    for pid, g in cutter.scenes(poses, np.arange(start, stop)):
-        rec = scene_record(g, pose=poses[pid - start], source=gmap.source, map_name=gmap.name, pose_id=pid)
-        if cutter.cfg.with_boundaries:
-            rec.update(cutter.boundaries(poses[pid - start], g.ids))
-        records.append(rec)
-    dt = time.process_time() - t0
-    atomic_pickle({"records": records, "skips": dict(cutter.skips), "seconds": dt, "poses": len(poses)}, out)
+    file_id = (map_file, os.stat(map_file).st_mtime_ns)  # a rewritten map file is not the cached one
+    if (file_id, "entries") not in _CACHE:
+        _CACHE.clear()  # one map file per worker at a time: units arrive grouped by file
+        _CACHE[(file_id, "entries")] = load_pickle(map_file)["entries"]
+    entries = _CACHE[(file_id, "entries")]
+    first = np.concatenate([[0], np.cumsum([len(e["poses"]) for e in entries])])
+    records: list[dict[str, Any]] = []
+    skips: Counter = Counter()
+    lanes: dict[str, Counter] = {}
+    cpu = 0.0
+    for mi in np.flatnonzero((first[:-1] < stop) & (first[1:] > start)):
+        entry = entries[mi]
+        key = (file_id, int(mi), json.dumps(scene_kw, sort_keys=True))
+        if key not in _CACHE:
+            _CACHE[key] = (entry, SceneCutter(entry["map"], SceneConfig(**scene_kw)))
+        _, cutter = _CACHE[key]
+        gmap = entry["map"]
+        a, b = max(start - first[mi], 0), min(stop - first[mi], len(entry["poses"]))
+        poses = entry["poses"][a:b]
+        cutter.skips = {}
+        t0 = time.process_time()  # CPU time of this process: scenes per second per core
+        hist = lanes.setdefault(gmap.name, Counter())
+        for pid, g in cutter.scenes(poses, np.arange(a, b)):
+            rec = scene_record(g, pose=poses[pid - a], source=gmap.source, map_name=gmap.name, pose_id=pid)
+            if cutter.cfg.with_boundaries:
+                rec.update(cutter.boundaries(poses[pid - a], g.ids))
+            records.append(rec)
+            hist[g.num_lanes] += 1
+        cpu += time.process_time() - t0
+        skips.update(cutter.skips)
+    summary = {
+        "scenes": len(records),
+        "poses": int(stop - start),
+        "seconds": cpu,
+        "skips": dict(skips),
+        "lanes_per_scene": {m: {str(k): v for k, v in c.items()} for m, c in lanes.items()},
+    }
+    tmp = f"{out}.json.tmp"
+    with open(tmp, "w") as f:
+        json.dump(summary, f)
+    os.replace(tmp, f"{out}.json")
+    atomic_pickle({"records": records}, out)
     if throttle:
         time.sleep(throttle)
     return out
@@ -228,51 +258,56 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     ]
     map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps")
 
-    # Scene units, grouped by map so each worker keeps one map's index at a time.
-    scene_tasks, unit_split, summaries = [], {}, []
+    # Scene units: `poses_per_unit` consecutive poses of one map file (a Waymo file holds many maps).
+    scene_tasks, summaries = [], []
     for mf in map_files:
         entries = load_pickle(mf)["entries"]
-        for mi, entry in enumerate(entries):
-            name = entry["map"].name
-            split = split_of(name, cfg.splits, cfg.default_split)
-            summaries.append({**entry["summary"], "split": split})
-            n = len(entry["poses"])
-            for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
-                unit = str(work / "scenes" / f"{Path(mf).stem}_{mi:04d}_{ci:05d}.pkl")
-                scene_tasks.append((mf, mi, start, min(start + cfg.poses_per_unit, n), unit, scene_kw, cfg.throttle_s))
-                unit_split[unit] = (split, name)
-    todo = [t for t in scene_tasks if not os.path.exists(t[4])]
+        for entry in entries:
+            summaries.append({**entry["summary"], "split": split_of(entry["map"].name, cfg.splits, cfg.default_split)})
+        n = sum(len(e["poses"]) for e in entries)
+        for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
+            unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}.pkl")
+            scene_tasks.append((mf, start, min(start + cfg.poses_per_unit, n), unit, scene_kw, cfg.throttle_s))
+    todo = [t for t in scene_tasks if not os.path.exists(t[3])]
     log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
     _run(_scene_unit, todo, cfg.num_workers, "scenes")
 
-    # Stats over all units (done before or now) + shards per split.
-    per_split: dict[str, list[str]] = {}
+    # Stats from the units' summaries (done before or now), then shards per split.
+    units_of_split: dict[str, list[str]] = {}
     lanes_hist: dict[str, Counter] = {}
+    per_map: Counter = Counter()
     skips: Counter = Counter()
-    per_map: dict[str, Counter] = {}
     scene_seconds, n_scenes_total = 0.0, 0
-    for unit, (split, name) in unit_split.items():
-        u = load_pickle(unit)
-        if u["records"]:
-            per_split.setdefault(split, []).append(unit)
-        for r in u["records"]:
-            lanes_hist.setdefault(split, Counter())[int(len(r["lanes"]))] += 1
+    for t in scene_tasks:
+        unit = t[3]
+        with open(f"{unit}.json") as f:
+            u = json.load(f)
         skips.update(u["skips"])
-        per_map.setdefault(name, Counter())["scenes"] += len(u["records"])
         scene_seconds += u["seconds"]
-        n_scenes_total += len(u["records"])
+        n_scenes_total += u["scenes"]
+        for m, c in u["lanes_per_scene"].items():
+            split = split_of(m, cfg.splits, cfg.default_split)
+            if c:
+                units_of_split.setdefault(split, [])
+                if not units_of_split[split] or units_of_split[split][-1] != unit:
+                    units_of_split[split].append(unit)
+            h = lanes_hist.setdefault(split, Counter())
+            for k, v in c.items():
+                h[int(k)] += v
+                per_map[m] += v
     for s in summaries:
         skips.update({f"map_{k}": v for k, v in s["map_skips"].items()})
-        s["scenes"] = int(per_map.get(s["map"], Counter())["scenes"])
+        s["scenes"] = int(per_map[s["map"]])
 
-    for split, units in sorted(per_split.items()):
+    for split, units in sorted(units_of_split.items()):
         dest = out / split
         marker = dest / ".complete"
         if marker.exists():
             continue
         if dest.exists():
             shutil.rmtree(dest)
-        write_shards(sorted(units), dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
+        inputs = [(u, split, cfg.splits, cfg.default_split) for u in units]
+        write_shards(inputs, dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
         marker.write_text(json.dumps({"units": len(units)}))
 
     def hist(c: Counter) -> dict[str, int]:
@@ -297,7 +332,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
                 "scenes": int(sum(lanes_hist.get(s, Counter()).values())),
                 "lanes_per_scene": hist(lanes_hist.get(s, Counter())),
             }
-            for s in sorted(set(per_split) | {cfg.default_split})
+            for s in sorted(set(units_of_split) | {cfg.default_split})
         },
         "lanes_per_scene": hist(all_hist),
         "lanes_per_scene_summary": describe(all_hist),

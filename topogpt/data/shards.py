@@ -91,20 +91,31 @@ def load_pickle(path: str | Path) -> Any:
         return pickle.load(f)
 
 
-def unit_records(path: str):
-    """litdata `optimize` fn: yield the scene records stored in one finished work unit."""
-    yield from load_pickle(path)["records"]
+def unit_records(item: tuple[str, str, dict[str, list[str]], str]):
+    """litdata `optimize` fn: yield the records of one finished work unit that belong to one split.
+
+    `item` = (unit pickle, split, split patterns, default split) (see prepare.split_of).
+    """
+    from topogpt.data.prepare import split_of
+
+    path, split, splits, default = item
+    for rec in load_pickle(path)["records"]:
+        if split_of(rec["map"], splits, default) == split:
+            yield rec
 
 
-def write_shards(unit_files: list[str], output_dir: str | Path, chunk_size: int = 64, num_workers: int = 1) -> None:
-    """litdata.optimize the records of `unit_files` into `output_dir` (small chunks: litdata shuffles within them)."""
+def write_shards(inputs: list, output_dir: str | Path, chunk_size: int = 64, num_workers: int = 1) -> None:
+    """litdata.optimize the records of `inputs` (unit_records items) into `output_dir`.
+
+    Small chunks, because litdata shuffles the chunk order and then within a window of chunks.
+    """
     import litdata
 
     litdata.optimize(
         fn=unit_records,
-        inputs=list(unit_files),
+        inputs=list(inputs),
         output_dir=str(output_dir),
         chunk_size=chunk_size,
-        num_workers=max(1, min(num_workers, len(unit_files))),
+        num_workers=max(1, min(num_workers, len(inputs))),
         mode=None,
     )

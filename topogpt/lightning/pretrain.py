@@ -46,8 +46,8 @@ class WarmupCosineLR(LRScheduler):
     Args:
         optimizer: wrapped optimizer.
         warmup_steps: steps of linear warm-up.
-        max_steps: end of the cosine; None = `trainer.estimated_stepping_batches` (set by `PretrainModule`),
-            constant after warm-up until then.
+        max_steps: end of the cosine; None = `trainer.estimated_stepping_batches` (set by `PretrainModule`
+            in `configure_optimizers`, also on resume), constant after warm-up until then.
         min_lr_ratio: final LR as a fraction of the base LR.
     """
 
@@ -64,7 +64,19 @@ class WarmupCosineLR(LRScheduler):
                 f"WarmupCosineLR: warmup_steps >= 0 and 0 <= min_lr_ratio <= 1, got {warmup_steps}, {min_lr_ratio}"
             )
         self.warmup_steps, self.max_steps, self.min_lr_ratio = int(warmup_steps), max_steps, float(min_lr_ratio)
+        self.max_steps_from_trainer = False
         super().__init__(optimizer, last_epoch)
+
+    def set_max_steps_from_trainer(self, max_steps: int) -> None:
+        """Late-bound end of the cosine; it survives `load_state_dict`, so a resumed run that trains longer
+        stretches the schedule to its own length (an identical run gets the identical schedule)."""
+        self.max_steps, self.max_steps_from_trainer = int(max_steps), True
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        keep = (self.max_steps, True) if self.max_steps_from_trainer else None
+        super().load_state_dict(state_dict)
+        if keep is not None:
+            self.max_steps, self.max_steps_from_trainer = keep
 
     def factor(self, step: int) -> float:
         """LR multiplier at optimizer step `step`."""
@@ -365,7 +377,7 @@ class PretrainModule(L.LightningModule):
         scheduler = self.scheduler_fn(optimizer)
         if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
             try:
-                scheduler.max_steps = int(self.trainer.estimated_stepping_batches)
+                scheduler.set_max_steps_from_trainer(int(self.trainer.estimated_stepping_batches))
             except Exception as err:  # e.g. an infinite iterable dataset without max_steps
                 msg = f"WarmupCosineLR: no max_steps and none estimable ({err}); constant LR after warm-up"
                 warnings.warn(msg, stacklevel=2)

@@ -21,6 +21,15 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*self.log.*:UserWarning", "igno
 TOKENIZER = dict(max_lanes=12)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one intra-op thread is faster than two on a shared 2-core box (no spin-waits)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def small_graphs() -> list[LaneGraph]:
     return [g for g in example_graphs() if g.num_lanes <= 12][:4]
 
@@ -146,6 +155,44 @@ def test_fit_validate_predict_and_checkpoint(tmp_path):
         assert torch.equal(a, b)
 
 
+def _trainer(tmp_path, epochs):
+    return L.Trainer(
+        max_epochs=epochs,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=0,
+    )
+
+
+def test_resume_continues_steps_and_schedule(tmp_path):
+    """1 epoch + resume from its checkpoint == 2 epochs straight: same step count, LR and weights."""
+    graphs = small_graphs()
+    kw = dict(eval_every_n_epochs=0, scheduler=lambda opt: WarmupCosineLR(opt, warmup_steps=1, max_steps=4))
+    torch.manual_seed(0)
+    straight = make_module(**kw)
+    t = _trainer(tmp_path, 2)
+    t.fit(straight, _loader(graphs))
+    torch.manual_seed(0)
+    first = make_module(**kw)
+    t1 = _trainer(tmp_path, 1)
+    t1.fit(first, _loader(graphs))
+    t1.save_checkpoint(tmp_path / "last.ckpt")
+    torch.manual_seed(1)  # different init: the checkpoint must restore everything
+    resumed = make_module(**kw)
+    t2 = _trainer(tmp_path, 2)
+    t2.fit(resumed, _loader(graphs), ckpt_path=tmp_path / "last.ckpt")
+    assert t2.global_step == t.global_step == 4
+    s2, s = t2.lr_scheduler_configs[0].scheduler, t.lr_scheduler_configs[0].scheduler
+    assert s2.max_steps == s.max_steps == 4 and s2.last_epoch == s.last_epoch
+    assert s2.get_last_lr() == pytest.approx(s.get_last_lr())
+    for a, b in zip(resumed.state_dict().values(), straight.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
 def test_warmup_cosine_schedule():
     opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
     s = WarmupCosineLR(opt, warmup_steps=10, max_steps=110, min_lr_ratio=0.1)
@@ -154,6 +201,16 @@ def test_warmup_cosine_schedule():
     assert np.all(np.diff(f[:10]) > 0) and np.all(np.diff(f[10:111]) < 0)
     assert f[60] == pytest.approx(0.55) and f[110:] == pytest.approx(0.1)
     assert WarmupCosineLR(opt, warmup_steps=2).factor(1000) == 1.0  # no max_steps yet: constant
+    # a trainer-derived end survives loading an older state (resume into a longer run)
+    old = WarmupCosineLR(opt, warmup_steps=2)
+    old.set_max_steps_from_trainer(50)
+    new = WarmupCosineLR(opt, warmup_steps=2)
+    new.set_max_steps_from_trainer(80)
+    new.load_state_dict(old.state_dict())
+    assert new.max_steps == 80
+    fixed = WarmupCosineLR(opt, warmup_steps=2, max_steps=10)
+    fixed.load_state_dict(old.state_dict())
+    assert fixed.max_steps == 50  # an explicit schedule is restored as saved
 
 
 def test_chamfer_precision_recall():

@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import chain_map, straight, write_lanelet2_osm
+from map_fixtures import chain_map, straight, write_lanelet2_osm
 
 from topogpt.data.merge import endpoint_gaps
 from topogpt.data.sources.carla import TOWNS, fetch_carla_maps

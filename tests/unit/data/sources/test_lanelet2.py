@@ -89,3 +89,36 @@ def test_carla_right_hand_traffic(carla_dir):
             j = np.flatnonzero(opp)[np.argmin(dist[opp])]
             votes.append(head[i, 0] * d[j, 1] - head[i, 1] * d[j, 0] > 0)
     assert len(votes) > 20 and np.mean(votes) > 0.9
+
+
+def test_ring_road_osm_merges_to_one_ring_lane(tmp_path):
+    """Four lanelets closing a loop (outer bound 60 m square): one ring lane after merging, scenes valid."""
+    from topogpt.data.merge import merge_lanes, non_branching_joints
+    from topogpt.data.scenes import SceneCutter, validate_scene
+
+    c = np.array([[0, 0], [60, 0], [60, 60], [0, 60]], float)  # centerline corners, counter-clockwise
+    lls = []
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-d[1], d[0]]) * 1.75  # left normal
+        line = np.linspace(a, b, 7)
+        lls.append({"id": 20 + k, "left": line + n, "right": line - n, "center": line})
+    # Corners: the bounds of consecutive lanelets must share nodes, so cut them at the corner diagonals.
+    for k in range(4):
+        nxt = lls[(k + 1) % 4]
+        lls[k]["left"][-1] = nxt["left"][0] = (
+            lls[k]["center"][-1] + (lls[k]["left"][-1] - lls[k]["center"][-1]) + (nxt["left"][0] - nxt["center"][0])
+        )
+        lls[k]["right"][-1] = nxt["right"][0] = (
+            lls[k]["center"][-1] + (lls[k]["right"][-1] - lls[k]["center"][-1]) + (nxt["right"][0] - nxt["center"][0])
+        )
+    m = read_lanelet2(write_lanelet2_osm(tmp_path / "ring.osm", lls))
+    assert len(m.edges) == 4
+    g = merge_lanes(m)
+    assert g.num_lanes == 1 and g.rings.tolist() == [True] and g.ids.tolist() == [20]
+    assert len(non_branching_joints(g)) == 0
+    np.testing.assert_array_equal(g.lanes[0][0], g.lanes[0][-1])
+    cut = SceneCutter(g)
+    scenes = list(cut.scenes(cut.poses()))
+    assert scenes and all(validate_scene(s, (-52, 52), (-32, 32)) is None for _, s in scenes)

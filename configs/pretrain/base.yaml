@@ -1,0 +1,33 @@
+# Common settings of every pre-training run. Combine with a variant (later files win):
+#   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
+# Loggers: W&B offline (sync later with `wandb sync runs/wandb/offline-run-*`, or set offline: false)
+# plus a CSV log; swap in lightning.pytorch.loggers.TensorBoardLogger if you prefer.
+seed_everything: 0
+trainer:
+  log_every_n_steps: 10
+  logger:
+    - class_path: lightning.pytorch.loggers.WandbLogger
+      init_args:
+        project: topogpt
+        save_dir: runs
+        offline: true
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs
+        name: csv
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_last: true
+        save_top_k: 1
+        filename: "{epoch}-{step}"
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: lightning.pytorch.callbacks.RichProgressBar
+model:
+  class_path: topogpt.lightning.pretrain.PretrainModule
+data:
+  class_path: topogpt.data.datamodule.CarlaDataModule

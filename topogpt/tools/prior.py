@@ -1,0 +1,192 @@
+"""Probe a pre-trained geometry prior: reconstruct held-out scenes from full and degraded rasters, or sample.
+
+    # Lane-level precision / recall of greedy reconstruction on the held-out split, for rasters with
+    # 0 % and 50 % of the lanes removed (the removed lanes stay in the target):
+    python -m topogpt.tools.prior evaluate --ckpt runs/.../last.ckpt --data_dir data/carla --drop 0.0 0.5
+
+    # Generated lane graphs as JSON + PNG for a full, a degraded (50 % removed) and no condition:
+    python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --data_dir data/carla --out runs/samples
+
+`evaluate` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
+share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
+(scored against those lanes alone): above zero, and overall recall above the drawn share, means the
+model completes the scene from its geometry prior rather than copying the raster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from topogpt.data.dataset import LaneGraphDataset
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.raster import Rasterizer
+from topogpt.metrics.functional import lane_level_metrics
+
+
+def load_prior(ckpt: str, device: str = "cpu"):
+    """A `PretrainModule` from a checkpoint, in eval mode."""
+    from topogpt.lightning.pretrain import PretrainModule
+
+    if not Path(ckpt).is_file():
+        raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
+    module = PretrainModule.load_from_checkpoint(ckpt, map_location=device)
+    return module.eval()
+
+
+def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]:
+    """The first `limit` scenes of a prepared split (a fixed, unshuffled subset)."""
+    ds = LaneGraphDataset(Path(data_dir) / split, drop_last=False)
+    n = len(ds) if limit is None else min(limit, len(ds))
+    return [ds[i] for i in range(n)]
+
+
+def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndarray]:
+    """Per scene, a (M,) bool mask of the lanes kept in the raster: exactly round((1 - drop) * M) lanes."""
+    rng = np.random.default_rng(seed)
+    masks = []
+    for g in graphs:
+        keep = np.zeros(g.num_lanes, bool)
+        keep[rng.permutation(g.num_lanes)[: int(round((1.0 - drop) * g.num_lanes))]] = True
+        masks.append(keep)
+    return masks
+
+
+@torch.no_grad()
+def reconstruct(module, graphs: Sequence[LaneGraph], keeps: Sequence[np.ndarray] | None, null: bool = False) -> list[LaneGraph]:
+    """Greedy generation from the rasters of the kept lanes (or the null condition)."""
+    tok = module.tokenizer
+    ras = Rasterizer(x_range=tok.x_range, y_range=tok.y_range, height=module.model_config.raster_size[0],
+                     width=module.model_config.raster_size[1])
+    cond = [g.subset(k) for g, k in zip(graphs, keeps)] if keeps is not None else list(graphs)
+    raster = torch.from_numpy(ras.batch(cond)).to(module.device)
+    nc = torch.full((len(graphs),), bool(null), dtype=torch.bool, device=module.device)
+    return module.generate_graphs(raster, nc)
+
+
+def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: int = 0) -> list[dict[str, float]]:
+    """Reconstruction metrics for each raster drop rate (see the module docstring)."""
+    rows = []
+    for drop in drops:
+        keeps = degrade(graphs, drop, seed)
+        preds = []
+        for s in tqdm(range(0, len(graphs), 32), desc=f"drop {drop:.0%}", leave=False, disable=not sys.stderr.isatty()):
+            preds += reconstruct(module, graphs[s : s + 32], keeps[s : s + 32])
+        m = lane_level_metrics(preds, list(graphs))
+        removed = [g.subset(~k) for g, k in zip(graphs, keeps)]
+        n_removed = sum(r.num_lanes for r in removed)
+        row = {
+            "drop": float(drop),
+            "drawn_share": 1.0 - n_removed / max(1, sum(g.num_lanes for g in graphs)),
+            "gen_lanes_per_scene": sum(p.num_lanes for p in preds) / max(1, len(preds)),
+            **{k: float(v) for k, v in m.items() if isinstance(v, (int, float, np.floating)) or torch.is_tensor(v)},
+        }
+        if n_removed:
+            mr = lane_level_metrics(preds, removed)
+            row["undrawn_recall"] = float(mr["M-R"])
+            row["undrawn_R@2.0"] = float(mr["R@2.0"])
+        rows.append(row)
+    return rows
+
+
+def format_rows(rows: Sequence[dict[str, float]]) -> str:
+    """Markdown table, x100 like the paper."""
+    head = "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 | recall of undrawn lanes (M-R / R@2.0) | lanes/scene |"
+    lines = [head, "|" + "---|" * 8]
+    for r in rows:
+        und = f"{100 * r['undrawn_recall']:.1f} / {100 * r['undrawn_R@2.0']:.1f}" if "undrawn_recall" in r else "-"
+        lines.append(
+            f"| {100 * r['drop']:.0f} % | {100 * r['drawn_share']:.1f} | {100 * r['M-P']:.1f} | {100 * r['M-R']:.1f} | "
+            f"{100 * r['R@1.0']:.1f} | {100 * r['R@2.0']:.1f} | {und} | {r['gen_lanes_per_scene']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def graph_to_json(g: LaneGraph) -> dict[str, Any]:
+    """A LaneGraph as plain JSON (ego frame, metres)."""
+    out: dict[str, Any] = {"name": g.name, "lanes": np.round(g.lanes, 3).tolist(), "edges": g.edges.tolist()}
+    if g.scores is not None:
+        out["confidence"] = np.round(g.scores, 4).tolist()
+    return out
+
+
+def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, seed: int = 0) -> Path:
+    """Write GT and generated graphs for full / degraded / null conditions as JSON and one PNG per scene."""
+    from topogpt.lightning.pretrain import draw_lane_graph
+
+    out.mkdir(parents=True, exist_ok=True)
+    keeps = degrade(graphs, drop, seed)
+    full = reconstruct(module, graphs, [np.ones(g.num_lanes, bool) for g in graphs])
+    part = reconstruct(module, graphs, keeps)
+    none = reconstruct(module, graphs, [np.zeros(g.num_lanes, bool) for g in graphs], null=True)
+    records = []
+    tok = module.tokenizer
+    kw = {"x_range": tok.x_range, "y_range": tok.y_range, "size": tuple(module.model_config.raster_size)}
+    for i, g in enumerate(graphs):
+        panels = []
+        for title, cond, pred in (
+            ("full condition", g, full[i]),
+            (f"{drop:.0%} of lanes removed", g.subset(keeps[i]), part[i]),
+            ("no condition", None, none[i]),
+        ):
+            img = draw_lane_graph(g, color=(90, 90, 90), **kw)
+            if cond is not None:
+                img = draw_lane_graph(cond, color=(0, 160, 255), canvas=img, **kw)
+            img = draw_lane_graph(pred, color=(255, 80, 80), canvas=img, **kw)
+            cv2.putText(img, title, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+            panels.append(img)
+        sep = np.full((kw["size"][0], 2, 3), 255, np.uint8)
+        cv2.imwrite(str(out / f"scene_{i:03d}.png"), np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)[..., ::-1])
+        records.append(
+            {
+                "scene": g.name,
+                "ground_truth": graph_to_json(g),
+                "full": graph_to_json(full[i]),
+                f"degraded_{int(round(100 * drop))}": {"drawn_lanes": np.flatnonzero(keeps[i]).tolist(), **graph_to_json(part[i])},
+                "none": graph_to_json(none[i]),
+            }
+        )
+    path = out / "samples.json"
+    path.write_text(json.dumps(records))
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> Any:
+    """Command-line entry point."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("command", choices=["evaluate", "sample"])
+    p.add_argument("--ckpt", required=True, help="a PretrainModule checkpoint")
+    p.add_argument("--data_dir", default="data/carla")
+    p.add_argument("--split", default="validation")
+    p.add_argument("--limit", type=int, default=200, help="scenes (the first N of the split)")
+    p.add_argument("--drop", type=float, nargs="+", default=[0.0, 0.5], help="raster lane drop rates")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/prior", help="output folder")
+    args = p.parse_args(argv)
+    torch.manual_seed(args.seed)
+    module = load_prior(args.ckpt)
+    scenes = [g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes][: args.limit]
+    out = Path(args.out)
+    if args.command == "evaluate":
+        rows = evaluate(module, scenes, args.drop, args.seed)
+        print(f"Greedy reconstruction of {len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt})\n")
+        print(format_rows(rows))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "evaluate.json").write_text(json.dumps(rows, indent=2))
+        return rows
+    path = sample(module, scenes, out, drop=args.drop[-1], seed=args.seed)
+    print(f"wrote {path} and {len(scenes)} PNGs to {out}")
+    return path
+
+
+if __name__ == "__main__":
+    main()

@@ -19,3 +19,25 @@ def seed():
         torch.set_default_dtype(dtype)
     except ImportError:  # pragma: no cover
         yield 0
+
+
+@pytest.fixture(scope="session")
+def carla_small(tmp_path_factory):
+    """A small prepared CARLA dataset (Town01 train, Town02 validation, sparse poses): its root folder."""
+    from topogpt.data.prepare import PrepareConfig, prepare
+    from topogpt.data.scenes import SceneConfig
+
+    out = tmp_path_factory.mktemp("carla_small")
+    prepare(
+        PrepareConfig(
+            source="carla",
+            towns=["Town01", "Town02"],
+            output_dir=str(out),
+            splits={"validation": ["carla_Town02"]},
+            scene=SceneConfig(pose_spacing=20.0, min_pose_distance=15.0),
+            num_workers=1,
+            poses_per_unit=16,
+            chunk_size=16,
+        )
+    )
+    return out

@@ -28,7 +28,11 @@ class TopoGPTCLI(LightningCLI):
 
 
 def cli_main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> TopoGPTCLI:
-    """Build (and by default run) the CLI; `args` as for LightningCLI (None: sys.argv)."""
+    """Build (and by default run) the CLI; `args` as for LightningCLI (None: sys.argv).
+
+    With run=True the first argument is the subcommand (`fit`, `validate`, `predict`, ...); with
+    run=False there is none: the model, data and trainer are only instantiated (`cli.model`, ...).
+    """
     return TopoGPTCLI(
         L.LightningModule,
         LaneGraphDataModule,

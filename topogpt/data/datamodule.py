@@ -15,6 +15,7 @@ never augmented or degraded, so its loss and token accuracy are comparable acros
 from __future__ import annotations
 
 import logging
+import zlib
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
@@ -23,7 +24,6 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import get_worker_info
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.dataset import LaneGraphDataset
@@ -38,27 +38,25 @@ log = logging.getLogger(__name__)
 class SceneCollator:
     """`collate_fn` turning a list of LaneGraphs into a torch batch via a `ScenePipeline`.
 
-    The random generator is seeded from torch's per-worker seed (so `seed_everything(..., workers=True)`
-    makes every epoch reproducible) and re-seeded whenever that seed changes (new epoch / worker).
+    The augmentation of a batch is drawn from a generator seeded by `seed` and the batch's scene ids,
+    so it does not depend on the worker that builds the batch, on the number of workers, or on
+    whether the run was resumed from a checkpoint: the same scenes in the same batch always get the
+    same augmentation, and shuffling makes every epoch's batches (so their draws) new.
     """
 
     def __init__(self, pipeline: ScenePipeline, seed: int = 0) -> None:
         self.pipeline = pipeline
         self.seed = seed
-        self._rng: np.random.Generator | None = None
-        self._rng_key: tuple[int, int] | None = None
         self.skips: Counter[str] = Counter()
 
-    def _generator(self) -> np.random.Generator:
-        info = get_worker_info()
-        key = (torch.initial_seed(), info.id if info is not None else -1)
-        if self._rng is None or key != self._rng_key:
-            self._rng = np.random.default_rng([self.seed, key[0] % 2**63, key[1] + 1])
-            self._rng_key = key
-        return self._rng
+    def generator(self, graphs: list[LaneGraph]) -> np.random.Generator:
+        """The batch's generator (see the class docstring)."""
+        key = zlib.crc32("\0".join(g.name for g in graphs).encode())
+        sizes = zlib.crc32(np.array([g.num_lanes for g in graphs], np.int64).tobytes())
+        return np.random.default_rng([self.seed, key, sizes])
 
     def __call__(self, graphs: list[LaneGraph]) -> dict[str, Any]:
-        out = self.pipeline(graphs, self._generator())
+        out = self.pipeline(graphs, self.generator(graphs))
         self.skips.update(out["skips"])
         return {
             "tokens": torch.from_numpy(out["tokens"]),

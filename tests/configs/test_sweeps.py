@@ -1,0 +1,46 @@
+"""Every sweep parameter expands into a command line that LightningCLI parses (W&B agents pass the same)."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.configs.test_configs_parse import ROOT, _parse
+from topogpt.tools.sweep import commands, grid, load_sweep, wandb_config
+
+SWEEPS = sorted((ROOT / "configs" / "sweeps").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: p.stem)
+def test_every_grid_point_parses(path):
+    spec = load_sweep(path)
+    points = grid(spec)
+    assert len(points) >= 2
+    seen = set()
+    for args in points:
+        cfg = _parse(*(ROOT / c for c in spec["configs"]), extra=args)
+        cfg.pop("config", None)  # the config-file paths themselves
+        seen.add(yaml.safe_dump(cfg.as_dict(), sort_keys=True))
+    assert len(seen) == len(points)  # every point is a different run
+
+
+def test_ablation_grid_switches_augmentation_off():
+    spec = load_sweep(ROOT / "configs/sweeps/pretrain_ablations.yaml")
+    cfgs = [_parse(*(ROOT / c for c in spec["configs"]), extra=a) for a in grid(spec)]
+    states = {(c.data.init_args.augment is None, c.data.init_args.degradation is None) for c in cfgs}
+    assert states == {(False, False), (False, True), (True, False), (True, True)}
+
+
+def test_commands_and_wandb_config():
+    spec = load_sweep(ROOT / "configs/sweeps/data_scaling.yaml")
+    cmds = commands(spec)
+    assert len(cmds) == 4 and cmds[0][1:3] == ["cli.py", "fit"] and cmds[0][-1] == "--data.init_args.data_fraction=0.1"
+    wb = wandb_config(spec)
+    assert wb["command"][-1] == "${args}" and wb["parameters"] == spec["parameters"]
+
+
+def test_bad_sweep_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("configs: [a.yaml]\nparameters:\n  lr: 3\n")
+    with pytest.raises(ValueError, match="parameter 'lr'"):
+        load_sweep(p)

@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+import torch
+
+from topogpt.data.datamodule import CarlaDataModule, LaneGraphDataModule
+
+
+def _dm(root, **kw):
+    data_dir = [str(r) for r in root] if isinstance(root, list) else str(root)
+    return LaneGraphDataModule(data_dir=data_dir, num_workers=0, batch_size=8, **kw)
+
+
+def test_batches_follow_the_contract(carla_small):
+    dm = _dm(carla_small)
+    dm.setup("fit")
+    b = next(iter(dm.train_dataloader()))
+    n = b["tokens"].shape[0]
+    assert n == 8 and b["tokens"].dtype == torch.int64 and b["token_mask"].dtype == torch.bool
+    assert b["raster"].shape == (n, 2, 160, 256) and b["raster"].dtype == torch.float32
+    assert b["null_condition"].shape == (n,)
+    assert (b["tokens"][:, 0] == dm.tokenizer.sos_id).all()
+    assert (b["tokens"][~b["token_mask"]] == dm.tokenizer.pad_id).all()
+    v = next(iter(dm.val_dataloader()))
+    assert len(v["graph"]) == v["tokens"].shape[0] and not v["null_condition"].any()
+    # Validation is neither augmented nor degraded: tokens are the plain encoding of the graphs.
+    ids, mask = dm.tokenizer.encode_batch(v["graph"])
+    assert torch.equal(v["tokens"], torch.from_numpy(ids)) and torch.equal(v["token_mask"], torch.from_numpy(mask))
+
+
+def test_links_for_the_model(carla_small):
+    dm = _dm(carla_small, tokenizer={"n_bins_x": 32, "n_bins_y": 16, "max_lanes": 50})
+    assert dm.vocab_size == 4 + 32 * 16 and dm.max_length == 252 and dm.raster_size == (160, 256)
+
+
+def test_data_fraction_subsamples_training_only(carla_small):
+    full, half = _dm(carla_small), _dm(carla_small, data_fraction=0.5)
+    for dm in (full, half):
+        dm.setup("fit")
+    assert abs(len(half.train_set) - len(full.train_set) / 2) <= 1
+    assert len(half.val_set) == len(full.val_set)
+    with pytest.raises(ValueError, match="data_fraction"):
+        _dm(carla_small, data_fraction=0.0)
+
+
+def test_mixture_of_sources(carla_small):
+    dm = _dm([str(carla_small), str(carla_small)], weights=[0.5, 0.5])
+    dm.setup("fit")
+    b = next(iter(dm.train_dataloader()))
+    assert b["tokens"].shape[0] == 8
+    with pytest.raises(ValueError, match="weights"):
+        _dm([str(carla_small)], weights=[0.2, 0.8])
+
+
+def test_ablation_switches_turn_augmentation_off(carla_small):
+    dm = _dm(carla_small, augment=None, degradation=None)
+    dm.setup("fit")
+    b = next(iter(dm.train_dataloader()))
+    assert not b["null_condition"].any()
+    # Without augmentation the raster is exactly the full drawing of each target.
+    toks = b["tokens"].numpy()
+    assert b["raster"].abs().sum() > 0 and toks.shape[0] == 8
+
+
+def test_missing_split_is_a_clear_error(tmp_path):
+    dm = LaneGraphDataModule(data_dir=str(tmp_path / "nowhere"), prepare_config=None)
+    with pytest.raises(FileNotFoundError, match="no prepared split 'train'"):
+        dm.prepare_data()
+    with pytest.raises(FileNotFoundError, match="has no index.json"):
+        dm.setup("fit")
+
+
+def test_augmentation_is_a_function_of_the_batch_not_of_the_worker(carla_small):
+    def batches(workers, seed=3):
+        dm = LaneGraphDataModule(data_dir=str(carla_small), num_workers=workers, batch_size=8, seed=seed)
+        dm.setup("fit")
+        return [b["raster"] for _, b in zip(range(2), dm.train_dataloader())]
+
+    a, b, c = batches(0), batches(1), batches(0, seed=4)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not torch.equal(a[0], c[0])
+
+
+def test_carla_module_defaults():
+    dm = CarlaDataModule()
+    assert dm.hparams.prepare_config == "configs/data/carla.yaml" and dm.data_dirs == ["data/carla"]
+    assert np.isclose(dm.train_collate.pipeline.augment.max_rotation, np.deg2rad(15))

@@ -31,6 +31,9 @@ from scipy.spatial import cKDTree
 
 from topogpt.data.lane_graph import LaneGraph
 
+#: Largest (sub-graph x node) lookup table built as a dense array (else sorted search).
+_DENSE_TABLE = 1 << 25
+
 #: Names of the metrics, in the order of `point_level_frame`'s output.
 POINT_METRICS = ("G-IoU", "SDA", "G-F1", "T-F1", "JT-F1", "APLS")
 
@@ -127,6 +130,47 @@ def resolve_config(preset: str | PointLevelConfig = "openlanev2", **overrides) -
     return replace(cfg, **overrides) if overrides else cfg
 
 
+# ------------------------------------------------------------------------- row de-duplication
+def _row_key(rows: np.ndarray) -> np.ndarray:
+    """One sortable scalar per row with the rows' equality: packed int64 for integer rows whose
+    ranges fit, complex128 for 2-column float rows (-0.0 == 0.0, as np.unique), else a void view."""
+    rows = np.ascontiguousarray(rows)
+    if rows.dtype.kind in "iu" and len(rows):
+        lo = rows.min(axis=0)
+        span = (rows.max(axis=0) - lo + 1).astype(np.float64)
+        if float(np.prod(span)) < 2.0**62:
+            key = np.zeros(len(rows), np.int64)
+            for c in range(rows.shape[1]):
+                key = key * int(span[c]) + (rows[:, c] - lo[c])
+            return key
+    if rows.dtype == np.float64 and rows.shape[1] == 2:
+        return (rows + 0.0).view(np.complex128).ravel()
+    raise TypeError(f"_row_key: unsupported rows {rows.dtype} {rows.shape}")
+
+
+def _first_occurrence(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Equal rows grouped in first-occurrence order (np.unique(axis=0) re-ranked by first index).
+
+    Returns:
+        (first (G,) sorted indices of every group's first row, group (N,) of every row in 0..G-1).
+    """
+    n = len(rows)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    key = _row_key(rows)
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    new = np.empty(n, bool)
+    new[0] = True
+    new[1:] = sk[1:] != sk[:-1]
+    firsts = order[new]  # stable: the lowest index of every group
+    rank = np.empty(len(firsts), np.int64)
+    rank[np.argsort(firsts, kind="stable")] = np.arange(len(firsts))
+    group = np.empty(n, np.int64)
+    group[order] = rank[np.cumsum(new) - 1]
+    return np.sort(firsts), group
+
+
 # ------------------------------------------------------------------------------ graphs from lanes
 @dataclass
 class PointGraph:
@@ -154,16 +198,12 @@ def _chain_and_merge(lanes: np.ndarray, extra_edges: np.ndarray) -> PointGraph:
     edges = np.concatenate([chain, extra_edges.reshape(-1, 2)]).astype(np.int64)
     if len(flat) == 0:
         return PointGraph(np.zeros((0, 2)), np.zeros((0, 2), np.int64))
-    _, first, inverse = np.unique(flat, axis=0, return_index=True, return_inverse=True)
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
-    node_of = rank[inverse.ravel()]  # flat point -> node, nodes in first-occurrence order
-    nodes = flat[np.sort(first)]
+    first, node_of = _first_occurrence(flat)  # flat point -> node, nodes in first-occurrence order
+    nodes = flat[first]
     e = node_of[edges]
     e = e[e[:, 0] != e[:, 1]]
     if len(e):
-        _, keep = np.unique(e, axis=0, return_index=True)
-        e = e[np.sort(keep)]
+        e = e[_first_occurrence(e)[0]]
     return PointGraph(nodes, e.reshape(-1, 2))
 
 
@@ -309,18 +349,14 @@ def _neighbour_pairs(graph: PointGraph) -> np.ndarray:
     pairs = np.concatenate([keys[e[:, 0]], keys[e[:, 1]]], axis=1)  # (E, 4)
     # dict keys k1 in first-appearance order, each key's neighbours in order, duplicates dropped
     src_key = pairs[:, :2]
-    _, first_src, src_inv = np.unique(src_key, axis=0, return_index=True, return_inverse=True)
-    src_rank = np.argsort(np.argsort(first_src, kind="stable"), kind="stable")[src_inv.ravel()]
-    order = np.lexsort((np.arange(len(pairs)), src_rank))
-    pairs = pairs[order]
-    _, keep = np.unique(pairs, axis=0, return_index=True)
-    pairs = pairs[np.sort(keep)]
+    src_rank = _first_occurrence(src_key)[1]
+    pairs = pairs[np.argsort(src_rank, kind="stable")]
+    pairs = pairs[_first_occurrence(pairs)[0]]
     # each unordered pair once: drop (b, a) when (a, b) came earlier
     a, b = pairs[:, :2], pairs[:, 2:]
     swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
     canon = np.where(swap[:, None], pairs[:, [2, 3, 0, 1]], pairs)
-    _, keep = np.unique(canon, axis=0, return_index=True)
-    return pairs[np.sort(keep)]
+    return pairs[_first_occurrence(canon)[0]]
 
 
 def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
@@ -355,18 +391,15 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
         return empty
     # node insertion order: nk1, nk2, nk1, nk2, ... (first occurrence); -0.0 == 0.0 as in a dict
     seq = np.stack([p1, p2], axis=1).reshape(-1, 2) + 0.0
-    _, first_occ, inv = np.unique(seq, axis=0, return_index=True, return_inverse=True)
-    rank = np.empty(len(first_occ), np.int64)
-    rank[np.argsort(first_occ, kind="stable")] = np.arange(len(first_occ))
-    ids = rank[inv.ravel()].reshape(-1, 2)
-    pos = seq[np.sort(first_occ)]
+    first_occ, ids = _first_occurrence(seq)
+    ids = ids.reshape(-1, 2)
+    pos = seq[first_occ]
     src, dst = ids[:, 0], ids[:, 1]
     if not cfg.directed:
         # newgraph[nk1] gets nk2, then newgraph[nk2] gets nk1: interleave to keep the list order
         src, dst = np.stack([src, dst], axis=1).ravel(), np.stack([dst, src], axis=1).ravel()
     adj = np.stack([src, dst], axis=1)
-    _, keep_adj = np.unique(adj, axis=0, return_index=True)
-    adj = adj[np.sort(keep_adj)]
+    adj = adj[_first_occurrence(adj)[0]]
     order = np.argsort(adj[:, 0], kind="stable")
     adj = adj[order]
     indptr = np.concatenate([[0], np.cumsum(np.bincount(adj[:, 0], minlength=len(pos)))])
@@ -386,11 +419,12 @@ def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) ->
     r = (gt_pos[gi, 0] - pred_pos[pi, 0]) ** 2 + (gt_pos[gi, 1] - pred_pos[pi, 1]) ** 2
     ok = r < radius * radius
     pi, gi, r = pi[ok], gi[ok], r[ok]
-    order = np.lexsort((gi, pi, r))
+    order = np.argsort(pi * len(gt_pos) + gi, kind="stable")
+    order = order[np.argsort(r[order], kind="stable")]  # = lexsort((gi, pi, r))
     return pi[order], gi[order]
 
 
-def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64) -> np.ndarray:
+def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64, dense: bool = False) -> np.ndarray:
     """Sequential greedy matching of pairs given in priority order, without a loop over the pairs.
 
     A pair is accepted iff neither of its nodes was taken by an earlier accepted pair. Each round
@@ -401,6 +435,8 @@ def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64) -> np.
     Args:
         a: (Q,) node ids on one side (any non-negative ints).
         b: (Q,) node ids on the other side.
+        max_rounds: parallel rounds before the sequential tail.
+        dense: the ids are already small (< a few times Q): skip renumbering them.
 
     Returns:
         (Q,) bool, accepted pairs.
@@ -409,8 +445,9 @@ def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64) -> np.
     accepted = np.zeros(q, bool)
     if q == 0:
         return accepted
-    _, a = np.unique(a, return_inverse=True)
-    _, b = np.unique(b, return_inverse=True)
+    if not dense:
+        _, a = np.unique(a, return_inverse=True)
+        _, b = np.unique(b, return_inverse=True)
     used_a, used_b = np.zeros(a.max() + 1, bool), np.zeros(b.max() + 1, bool)
     alive = np.arange(q)
     for _ in range(max_rounds):
@@ -453,18 +490,101 @@ def propagate(adj: tuple[list[int], list[int], list[float]], start: int, max_dep
     return list(visited)
 
 
-def _subgraph_match(
-    starts: np.ndarray, pred_subs: list[list[int]], gt_subs: list[list[int]], pairs: tuple[np.ndarray, np.ndarray]
+def propagate_all(
+    adj: _InterpGraph, starts: np.ndarray, max_depth: float, chunk: int = 1 << 24
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy matching of every (pred sub-graph, GT sub-graph) couple at once; returns (p, r) per couple."""
+    """`propagate` from every start at once: (sub-graph id, node) pairs, each sub-graph's set once.
+
+    A vectorised walk expands all starts together, one edge per round, never stepping back to the
+    node it came from (the DFS has already visited it), into a self-loop or into the start. Where
+    the walk reaches no node of a start twice, the reached nodes form a tree around the start;
+    the DFS then pushes every node exactly once, from its tree parent, with the same summed depth
+    (the same additions in the same order), so it visits exactly the walk's nodes. Starts whose walk
+    reaches a node twice (merges, cycles within `max_depth`) run the exact DFS instead.
+
+    Args:
+        adj: the neighbour lists (CSR, list order).
+        starts: (S,) node ids.
+        max_depth: sub-graph depth (same units as `adj.steps`).
+        chunk: at most this many (start, node) cells of the duplicate table at a time.
+
+    Returns:
+        (sub (Q,), node (Q,)) int64, grouped by sub-graph id 0..S-1.
+    """
+    indptr, indices, steps = adj.indptr, adj.indices, adj.steps
+    n = len(indptr) - 1
+    starts = np.asarray(starts, np.int64)
+    s_all = len(starts)
+    if s_all == 0:
+        z = np.zeros(0, np.int64)
+        return z, z
+    per = max(1, chunk // max(n, 1))
+    subs, nodes = [], []
+    slow: list[int] = []
+    for lo in range(0, s_all, per):
+        st = starts[lo : lo + per]
+        s = len(st)
+        seen = np.zeros(s * n, bool)
+        bad = np.zeros(s, bool)
+        w = np.arange(s, dtype=np.int64)
+        v, par, d = st.copy(), np.full(s, -1, np.int64), np.zeros(s)
+        seen[w * n + v] = True
+        out_w, out_v = [w], [v]
+        while len(w):
+            go = (d < max_depth) & ~bad[w]
+            w, v, par, d = w[go], v[go], par[go], d[go]
+            cnt = indptr[v + 1] - indptr[v]
+            total = int(cnt.sum())
+            if total == 0:
+                break
+            rep = np.repeat(np.arange(len(v)), cnt)
+            k = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt - indptr[v], cnt)
+            nv = indices[k]
+            nw = w[rep]
+            keep = (nv != par[rep]) & (nv != v[rep]) & (nv != st[nw])
+            rep, k, nv, nw = rep[keep], k[keep], nv[keep], nw[keep]
+            key = nw * n + nv
+            dup = seen[key]
+            srt = np.sort(key)
+            twice = srt[1:][srt[1:] == srt[:-1]]
+            bad[nw[dup]] = True
+            bad[twice // n] = True
+            seen[key] = True
+            par, v, w, d = v[rep], nv, nw, d[rep] + steps[k]
+            out_w.append(w)
+            out_v.append(v)
+        ow, ov = np.concatenate(out_w), np.concatenate(out_v)
+        good = ~bad[ow]
+        subs.append(ow[good] + lo)
+        nodes.append(ov[good])
+        slow.extend((np.flatnonzero(bad) + lo).tolist())
+    if slow:
+        lists = (indptr.tolist(), indices.tolist(), steps.tolist())
+        for i in slow:
+            got = propagate(lists, int(starts[i]), max_depth)
+            subs.append(np.full(len(got), i, np.int64))
+            nodes.append(np.asarray(got, np.int64))
+    sub, node = np.concatenate(subs), np.concatenate(nodes)
+    order = np.argsort(sub, kind="stable")
+    return sub[order], node[order]
+
+
+def _subgraph_match(
+    n_s: int, pred_sub: tuple[np.ndarray, np.ndarray], gt_sub: tuple[np.ndarray, np.ndarray], pairs: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy matching of every (pred sub-graph, GT sub-graph) couple at once; returns (p, r) per couple.
+
+    Args:
+        n_s: number of couples.
+        pred_sub: (sub id, pred node) of every predicted sub-graph's nodes (each set once).
+        gt_sub: (sub id, GT node) likewise.
+        pairs: the frame's candidate (pred, GT) pairs in priority order.
+    """
     pp, gg = pairs
-    n_s = len(starts)
-    size_p = np.array([len(s) for s in pred_subs], np.int64)
-    size_g = np.array([len(s) for s in gt_subs], np.int64)
-    sub_p = np.repeat(np.arange(n_s), size_p)
-    node_p = np.concatenate([np.asarray(s, np.int64) for s in pred_subs]) if n_s else np.zeros(0, np.int64)
-    sub_g = np.repeat(np.arange(n_s), size_g)
-    node_g = np.concatenate([np.asarray(s, np.int64) for s in gt_subs]) if n_s else np.zeros(0, np.int64)
+    sub_p, node_p = pred_sub
+    sub_g, node_g = gt_sub
+    size_p = np.bincount(sub_p, minlength=n_s)
+    size_g = np.bincount(sub_g, minlength=n_s)
     matched = np.zeros(n_s, np.int64)
     if len(pp) and n_s:
         n_pred = int(max(pp.max(), node_p.max(initial=0))) + 1
@@ -473,19 +593,27 @@ def _subgraph_match(
         by_pred = np.argsort(pp, kind="stable")
         ptr = np.concatenate([[0], np.cumsum(np.bincount(pp, minlength=n_pred))])
         cnt = ptr[node_p + 1] - ptr[node_p]
-        owner = np.repeat(np.arange(len(node_p)), cnt)
-        offs = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        pair = by_pred[ptr[node_p][owner] + offs]  # global pair index
+        owner = np.repeat(np.arange(len(node_p)), cnt)  # (sub, pred node) entry of every candidate
+        offs = np.arange(len(owner)) - np.repeat(np.cumsum(cnt) - cnt - ptr[node_p], cnt)
+        pair = by_pred[offs]  # global pair index
         s_of = sub_p[owner]
-        gt_key = np.sort(sub_g * n_gt + node_g)
+        # (sub, GT node) entry of every candidate's GT node, -1 when it is not in the GT sub-graph
+        gt_key = sub_g * n_gt + node_g
         key = s_of * n_gt + gg[pair]
-        hit = np.searchsorted(gt_key, key)
-        ok = (hit < len(gt_key)) & (gt_key[np.minimum(hit, len(gt_key) - 1)] == key)
-        s_of, pair = s_of[ok], pair[ok]
-        order = np.lexsort((pair, s_of))
-        s_of, pair = s_of[order], pair[order]
-        acc = greedy_one_to_one(s_of * n_pred + pp[pair], s_of * n_gt + gg[pair])
-        matched = np.bincount(s_of[acc], minlength=n_s)
+        if n_s * n_gt <= _DENSE_TABLE:
+            table = np.zeros(n_s * n_gt, np.int32)
+            table[gt_key] = np.arange(1, len(gt_key) + 1)
+            entry_g = table[key] - 1
+        else:
+            srt = np.argsort(gt_key, kind="stable")
+            hit = np.minimum(np.searchsorted(gt_key[srt], key), max(len(gt_key) - 1, 0))
+            entry_g = np.where(gt_key[srt][hit] == key, srt[hit], -1) if len(gt_key) else np.full(len(key), -1)
+        ok = entry_g >= 0
+        s_of, pair, owner, entry_g = s_of[ok], pair[ok], owner[ok], entry_g[ok]
+        # s_of is non-decreasing (sub-graphs come grouped): priority = (sub, global pair rank)
+        order = np.argsort(s_of * len(pp) + pair)
+        acc = greedy_one_to_one(owner[order], entry_g[order], dense=True)
+        matched = np.bincount(s_of[order][acc], minlength=n_s)
     return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)
 
 
@@ -504,7 +632,7 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
         return nan, nan, nan
     radius = cfg.match_radius * 10.0
     pp, gg = _candidate_pairs(pi_.pos, gi_.pos, radius)
-    acc = greedy_one_to_one(pp, gg)
+    acc = greedy_one_to_one(pp, gg, dense=True)
     mp, mg = pp[acc], gg[acc]  # accepted pairs in acceptance order
     matched = len(mp)
     geo_p, geo_r = matched / n_p, matched / n_g
@@ -512,12 +640,10 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     topo_sel = np.arange(0, matched, cfg.topo_every)
     junction_sel = np.flatnonzero(out_deg[mg] > 1)
     sel = np.union1d(topo_sel, junction_sel)
-    adj_p = (pi_.indptr.tolist(), pi_.indices.tolist(), pi_.steps.tolist())
-    adj_g = (gi_.indptr.tolist(), gi_.indices.tolist(), gi_.steps.tolist())
     depth = cfg.prop_dist * 10.0
-    pred_subs = [propagate(adj_p, s, depth) for s in mp[sel].tolist()]
-    gt_subs = [propagate(adj_g, s, depth) for s in mg[sel].tolist()]
-    p_sub, r_sub = _subgraph_match(sel, pred_subs, gt_subs, (pp, gg))
+    pred_sub = propagate_all(pi_, mp[sel], depth)
+    gt_sub = propagate_all(gi_, mg[sel], depth)
+    p_sub, r_sub = _subgraph_match(len(sel), pred_sub, gt_sub, (pp, gg))
     is_topo = np.isin(sel, topo_sel)
     is_junction = np.isin(sel, junction_sel)
 
@@ -536,7 +662,9 @@ def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
     if len(graph.edges) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     e = np.sort(graph.edges, axis=1)
-    e = np.unique(e, axis=0)
+    n = max(graph.num_nodes, 1)
+    key = np.unique(e[:, 0] * n + e[:, 1])  # lexicographic (u, v) order
+    e = np.stack([key // n, key % n], axis=1)
     return e, np.linalg.norm(graph.nodes[e[:, 0]] - graph.nodes[e[:, 1]], axis=1)
 
 
@@ -560,16 +688,22 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, 2)
     ab = b - a
     den = (ab**2).sum(1)
-    # Candidate (point, edge) pairs from a KD-tree: a point within `apls_snap` of a segment lies within
-    # half its length + `apls_snap` of its midpoint. Exact distances for the candidates only.
-    half = np.sqrt(den) / 2
-    tree = cKDTree(points)
-    near = tree.query_ball_point((a + b) / 2, half + cfg.apls_snap + 1e-9)
-    cnt = np.fromiter((len(x) for x in near), np.int64, len(near))
-    ce = np.repeat(np.arange(len(edges)), cnt)  # candidate edge
-    cq = np.fromiter((i for x in near for i in x), np.int64, int(cnt.sum()))  # candidate point
+    # Candidate (point, edge) pairs from KD-trees: every edge is cut into pieces of at most h; a
+    # point within `apls_snap` of an edge lies within h / 2 + `apls_snap` of one piece's midpoint.
+    # Exact distances for the candidates only (a superset of the edges within `apls_snap`).
+    length = np.sqrt(den)
+    h = 2.0 * cfg.apls_snap
+    pieces = np.maximum(1, np.ceil(length / h)).astype(np.int64)
+    piece_edge = np.repeat(np.arange(len(edges)), pieces)
+    j = np.arange(len(piece_edge)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    frac = (j + 0.5) / pieces[piece_edge]
+    mids = a[piece_edge] + frac[:, None] * ab[piece_edge]
+    half = (length / pieces)[piece_edge] / 2
+    radius = float(half.max()) + cfg.apls_snap + 1e-9
+    near = cKDTree(points).sparse_distance_matrix(cKDTree(mids), radius, output_type="ndarray")
+    ckey = np.unique(piece_edge[near["j"]] * len(points) + near["i"])  # (edge, point), each once
+    ce, cq = ckey // len(points), ckey % len(points)
     if len(cq) == 0:
-        length = np.sqrt(den)
         return nodes, edges, length, where
     ap = points[cq] - a[ce]
     t = np.clip(np.divide((ap * ab[ce]).sum(-1), den[ce], out=np.zeros(len(cq)), where=den[ce] > 0), 0.0, 1.0)

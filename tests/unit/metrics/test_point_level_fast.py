@@ -1,0 +1,95 @@
+"""The vectorised point-level path equals the previous exact implementation, bit for bit.
+
+`reference_point_level.py` is a frozen copy of the implementation before the speed work (Python
+DFS per start, list-based sub-graph matching, np.unique(axis=0) de-duplication, ball-query
+snapping). Frames: the built-in example scenes (intersections with many merges and forks) and
+random multi-road frames, perturbed (lanes dropped, jittered, split, reversed, added; edges flipped).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import reference_point_level as ref
+from metric_frames import make_pairs, perturb, to_graph
+
+from topogpt.data.examples import example_graphs
+from topogpt.metrics.functional import point_level as fast
+
+
+def _frames():
+    rng = np.random.default_rng(7)
+    out = []
+    for g in example_graphs():
+        lanes = np.concatenate([g.lanes, np.zeros((*g.lanes.shape[:2], 1), np.float32)], axis=-1).astype(np.float64)
+        topo = g.adjacency().astype(np.float64)
+        pl, pt = perturb(rng, lanes, topo, k=g.num_points, strength=float(rng.choice([0.5, 1.0])))
+        out.append((to_graph(pl, pt), to_graph(lanes, topo)))
+    for gl, gt, pl, pt in make_pairs(3, 16, strength=0.7):
+        out.append((to_graph(pl, pt), to_graph(gl, gt)))
+    return out
+
+
+FRAMES = _frames()
+
+
+CHUNK = 4
+
+
+@pytest.mark.parametrize("lo", range(0, len(FRAMES), CHUNK))
+@pytest.mark.parametrize("preset", ["openlanev2", "cgnet_reference"])
+def test_fast_point_level_equals_reference_on_random_frames(preset, lo):
+    assert len(FRAMES) == 32
+    frames = FRAMES[lo : lo + CHUNK]
+    cfg, cfg_ref = fast.resolve_config(preset), ref.resolve_config(preset)
+    got = np.array([fast.point_level_frame(p, t, cfg) for p, t in frames])
+    want = np.array([ref.point_level_frame(p, t, cfg_ref) for p, t in frames])
+    assert np.isfinite(want[:, 2]).sum() >= CHUNK // 2  # frames with real GEO / TOPO values
+    np.testing.assert_array_equal(got, want)  # NaN where NaN, equal bits elsewhere
+
+
+def test_fast_undirected_mode_equals_reference():
+    # undirected neighbour lists: every walk meets cycles and two-way steps (the DFS fallback)
+    cfg, cfg_ref = fast.resolve_config(directed=False), ref.resolve_config(directed=False)
+    for p, t in FRAMES[:32:8]:
+        got = fast.geo_topo(fast.gt_point_graph(t, cfg), fast.pred_point_graph(p, cfg), cfg)
+        want = ref.geo_topo(ref.gt_point_graph(t, cfg_ref), ref.pred_point_graph(p, cfg_ref), cfg_ref)
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("directed", [True, False])
+def test_propagate_all_equals_dfs_per_start(directed, monkeypatch):
+    cfg = fast.resolve_config(directed=directed)
+    fallbacks = []
+    exact = fast.propagate
+    monkeypatch.setattr(fast, "propagate", lambda adj, s, d: fallbacks.append(s) or exact(adj, s, d))
+    total = 0
+    for p, _ in FRAMES[:32:4]:
+        ig = fast.interpolate_graph(fast.pred_point_graph(p, cfg), cfg)
+        starts = np.arange(0, len(ig.pos), 7)
+        sub, node = fast.propagate_all(ig, starts, 80.0, chunk=len(ig.pos) * 16)  # several chunks
+        lists = (ig.indptr.tolist(), ig.indices.tolist(), ig.steps.tolist())
+        for i, s in enumerate(starts.tolist()):
+            want = sorted(ref.propagate(lists, s, 80.0))
+            got = sorted(node[sub == i].tolist())
+            assert got == want, (i, s)
+        total += len(starts)
+    # both paths ran: the vectorised walk for most starts, the exact DFS for some
+    assert 0 < len(fallbacks) < total
+
+
+def test_first_occurrence_equals_np_unique():
+    rng = np.random.default_rng(0)
+    for rows in (
+        rng.integers(-3, 3, size=(200, 2)),
+        rng.integers(-5, 5, size=(300, 4)),
+        np.round(rng.normal(size=(200, 2)), 1) * np.where(rng.random((200, 1)) < 0.2, -0.0, 1.0),
+    ):
+        _, first, inv = np.unique(rows + 0, axis=0, return_index=True, return_inverse=True)
+        rank = np.empty(len(first), np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+        got_first, got_group = fast._first_occurrence(rows)
+        np.testing.assert_array_equal(got_first, np.sort(first))
+        np.testing.assert_array_equal(got_group, rank[inv.ravel()])
+    f, g = fast._first_occurrence(np.array([[0.0, 1.0], [-0.0, 1.0]]))  # -0.0 == 0.0, as np.unique
+    assert f.tolist() == [0] and g.tolist() == [0, 0]

@@ -570,7 +570,10 @@ def propagate_all(
 
 
 def _subgraph_match(
-    n_s: int, pred_sub: tuple[np.ndarray, np.ndarray], gt_sub: tuple[np.ndarray, np.ndarray], pairs: tuple[np.ndarray, np.ndarray]
+    n_s: int,
+    pred_sub: tuple[np.ndarray, np.ndarray],
+    gt_sub: tuple[np.ndarray, np.ndarray],
+    pairs: tuple[np.ndarray, np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Greedy matching of every (pred sub-graph, GT sub-graph) couple at once; returns (p, r) per couple.
 

@@ -68,6 +68,10 @@ class ModelConfig:
     """(Y, X) pixels of the scene raster."""
     encoder_channels: tuple[int, ...] = (16, 32, 64, 64)
     """Channels of each stride-2 CNN stage; the stride is 2 ** len(encoder_channels)."""
+    encoder_coords: bool = False
+    """Append two coordinate channels (x, y in [-1, 1]) to the raster (CoordConv), so scene tokens carry
+    their absolute place in their content, not only in the M-RoPE rotation of attention scores (off: the
+    paper's plain encoder)."""
     encoder_stride: int = field(init=False)
     """Derived: 2 ** len(encoder_channels)."""
     scene_grid: tuple[int, int] = field(init=False)

@@ -56,3 +56,13 @@ def test_bad_inputs_raise(cfg):
         enc(torch.randn(1, 3, 160, 256))
     with pytest.raises(ValueError, match="null_condition"):
         enc(torch.randn(2, 2, 160, 256), torch.tensor([True]))
+
+
+def test_coord_channels_option():
+    cfg = ModelConfig.from_name("topogpt-debug", encoder_coords=True)
+    enc = SceneEncoder(cfg)
+    assert enc.cnn[0].conv1.in_channels == 4
+    x, grid = enc(torch.zeros(2, 2, 160, 256))
+    assert x.shape == (2, cfg.n_scene_tokens, cfg.n_embd)
+    # with an empty raster the tokens still differ by place (the coordinates reach the features)
+    assert (x[0, 0] - x[0, -1]).abs().max() > 1e-3

@@ -1,10 +1,11 @@
 """Throughput of the metrics: lane level on 40 x 40-lane frames (ours vs the OpenLane-V2 devkit) and
 point level on lane graphs of about 500 nodes.
 
-    python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 10]
+    python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 10] [--reference-frames 10]
 
 Prints frames/s (best of a few runs); the devkit is timed on the same frames when it is importable
-(`pip install --no-deps -r requirements/devkit.txt`).
+(`pip install --no-deps -r requirements/devkit.txt`), the point level also against the previous
+exact implementation (`tests/unit/metrics/reference_point_level.py`, same results bit for bit).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def bench_lane(n: int, n_devkit: int) -> None:
     print(f"lane level, 40 x 40 lanes: devkit {dk:8.1f} frames/s ({n_devkit} frames); speed-up {ours / dk:.1f}x")
 
 
-def bench_point(n: int) -> None:
+def bench_point(n: int, n_reference: int = 10) -> None:
     try:
         from topogpt.metrics.functional.point_level import point_level_metrics
     except ImportError as e:
@@ -91,16 +92,28 @@ def bench_point(n: int) -> None:
         nodes.append(targets[-1].num_lanes * targets[-1].num_points)
     point_level_metrics(preds[:2], targets[:2])  # warm-up
     fps = n / best_of(lambda: point_level_metrics(preds, targets), repeats=2)
-    print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: {fps:8.1f} frames/s ({n} frames)")
+    print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: ours {fps:8.1f} frames/s ({n} frames)")
+    if n_reference:
+        import reference_point_level as ref  # the exact implementation before the speed work (tests)
+
+        sub_p, sub_t = preds[:n_reference], targets[:n_reference]
+        ref_fps = n_reference / best_of(lambda: ref.point_level_metrics(sub_p, sub_t), repeats=2)
+        print(
+            f"point level, same frames: previous implementation {ref_fps:8.1f} frames/s ({n_reference} frames); "
+            f"speed-up {fps / ref_fps:.1f}x (CGNet's networkx evaluator: 0.4-2.3 s per frame)"
+        )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--devkit-frames", type=int, default=10)
+    ap.add_argument(
+        "--reference-frames", type=int, default=10, help="frames for the previous point-level code (0: skip)"
+    )
     args = ap.parse_args()
     bench_lane(args.frames, args.devkit_frames)
-    bench_point(args.frames)
+    bench_point(args.frames, args.reference_frames)
 
 
 if __name__ == "__main__":

@@ -751,35 +751,50 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     return nodes2, edges2, length2, where
 
 
-def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray) -> np.ndarray:
-    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable)."""
+def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
+    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
     if len(sources) == 0:
         return np.zeros((0, n))
     # zero-length edges would vanish from a sparse matrix: keep them as the smallest positive weight
     w = np.maximum(length, np.finfo(np.float64).tiny)
     m = coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    return dijkstra(m, directed=False, indices=sources)
+    return dijkstra(m, directed=False, indices=sources, limit=limit)
 
 
-def _path_score(src: PointGraph, dst: PointGraph, cfg: PointLevelConfig) -> float:
-    """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length."""
-    e_s, l_s = _undirected(src)
+def _path_score(
+    src: PointGraph,
+    dst: PointGraph,
+    cfg: PointLevelConfig,
+    src_und: tuple[np.ndarray, np.ndarray] | None = None,
+    dst_und: tuple[np.ndarray, np.ndarray] | None = None,
+) -> float:
+    """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length.
+
+    Pairs in row-major order (as np.nonzero lists them). Paths in `dst` longer than twice the
+    longest `src` path cost 1 whatever their length (|L - L'| / L >= 1), so the second Dijkstra
+    stops there.
+    """
+    e_s, l_s = src_und if src_und is not None else _undirected(src)
     n = src.num_nodes
     d_src = _shortest(n, e_s, l_s, np.arange(n))  # (N, N)
-    s_idx, t_idx = np.nonzero(np.isfinite(d_src) & (d_src >= cfg.apls_min_length))
-    s_idx, t_idx = s_idx[s_idx != t_idx], t_idx[s_idx != t_idx]
-    if len(s_idx) == 0:
+    mask = (d_src >= cfg.apls_min_length) & (d_src < np.inf)
+    np.fill_diagonal(mask, False)
+    if not mask.any():
         return float("nan")
-    e_d, _ = _undirected(dst)
+    e_d = dst_und[0] if dst_und is not None else _undirected(dst)[0]
     nodes2, edges2, len2, where = _snap(src.nodes, dst.nodes, e_d, cfg)
     snapped = np.unique(where[where >= 0])
-    d_dst = _shortest(len(nodes2), edges2, len2, snapped)  # (S, N2)
-    row = np.searchsorted(snapped, where)
-    l_gt = d_src[s_idx, t_idx]
-    ok = (where[s_idx] >= 0) & (where[t_idx] >= 0)
-    l_pred = np.full(len(s_idx), np.inf)
-    l_pred[ok] = d_dst[row[s_idx[ok]], where[t_idx[ok]]]
-    cost = np.where(np.isfinite(l_pred), np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt), 1.0)
+    limit = 2.0 * float(d_src[mask].max())
+    d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=limit)  # (S, N2)
+    row_of = np.full(len(nodes2), -1, np.int64)
+    row_of[snapped] = np.arange(len(snapped))
+    l_gt = d_src[mask]  # pairs (s, t) in row-major order
+    ws = np.broadcast_to(where[:, None], (n, n))[mask]
+    wt = np.broadcast_to(where[None, :], (n, n))[mask]
+    ok = (ws >= 0) & (wt >= 0)
+    l_pred = np.full(len(l_gt), np.inf)
+    l_pred[ok] = d_dst.ravel()[row_of[ws[ok]] * len(nodes2) + wt[ok]]
+    cost = np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt)  # unreachable: inf -> 1
     return 1.0 - float(cost.mean())
 
 
@@ -787,7 +802,8 @@ def apls(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> float:
     """APLS = harmonic mean of C1 (GT paths in the prediction) and C2 (the reverse); 0 if either <= 0 / NaN."""
     if gt.num_nodes == 0 or pred.num_nodes == 0:
         return 0.0
-    c1, c2 = _path_score(gt, pred, cfg), _path_score(pred, gt, cfg)
+    und_g, und_p = _undirected(gt), _undirected(pred)
+    c1, c2 = _path_score(gt, pred, cfg, und_g, und_p), _path_score(pred, gt, cfg, und_p, und_g)
     if not (c1 > 0 and c2 > 0):
         return 0.0
     return 2 * c1 * c2 / (c1 + c2)

@@ -20,7 +20,12 @@ def smooth_path(rng: np.random.Generator, start: np.ndarray, heading: float, len
     end = start + length * np.array([np.cos(heading + turn / 2), np.sin(heading + turn / 2)])
     d = length / 3
     ctrl = np.stack(
-        [start, start + d * np.array([np.cos(heading), np.sin(heading)]), end - d * np.array([np.cos(h1), np.sin(h1)]), end]
+        [
+            start,
+            start + d * np.array([np.cos(heading), np.sin(heading)]),
+            end - d * np.array([np.cos(h1), np.sin(h1)]),
+            end,
+        ]
     )
     return evaluate_bezier(ctrl[None], n)[0]
 

@@ -28,13 +28,20 @@ def _parse(*files: Path, extra: list[str] | None = None):
     from topogpt.data.datamodule import LaneGraphDataModule
 
     args = [a for f in files for a in ("--config", str(f))] + (extra or [])
-    cli = ParseOnlyCLI(L.LightningModule, LaneGraphDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                       args=args, run=False)
+    cli = ParseOnlyCLI(
+        L.LightningModule, LaneGraphDataModule, subclass_mode_model=True, subclass_mode_data=True, args=args, run=False
+    )
     return cli.config
 
 
 def test_every_config_is_covered_by_a_test():
-    covered = {BASE, *RUNS, CONFIGS / "debug" / "tiny.yaml", *CONFIGS.glob("trainer/*.yaml"), *CONFIGS.glob("sweeps/*.yaml")}
+    covered = {
+        BASE,
+        *RUNS,
+        CONFIGS / "debug" / "tiny.yaml",
+        *CONFIGS.glob("trainer/*.yaml"),
+        *CONFIGS.glob("sweeps/*.yaml"),
+    }
     covered |= set(CONFIGS.glob("data/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
     assert set(CONFIGS.rglob("*.yaml")) == covered
 

@@ -1,7 +1,5 @@
 """Every sweep parameter expands into a command line that LightningCLI parses (W&B agents pass the same)."""
 
-from pathlib import Path
-
 import pytest
 import yaml
 

@@ -15,16 +15,30 @@ TINY = str(ROOT / "configs/debug/tiny.yaml")
 
 def _args(data_dir, out, steps, extra=()):
     return [
-        "fit", "--config", BASE, "--config", TINY,
-        f"--data.init_args.data_dir={data_dir}", "--data.init_args.prepare_config=null",
-        "--trainer.fast_dev_run=false", f"--trainer.max_steps={steps}", "--trainer.limit_val_batches=1",
-        "--trainer.val_check_interval=2", "--trainer.check_val_every_n_epoch=null", "--trainer.log_every_n_steps=1",
+        "fit",
+        "--config",
+        BASE,
+        "--config",
+        TINY,
+        f"--data.init_args.data_dir={data_dir}",
+        "--data.init_args.prepare_config=null",
+        "--trainer.fast_dev_run=false",
+        f"--trainer.max_steps={steps}",
+        "--trainer.limit_val_batches=1",
+        "--trainer.val_check_interval=2",
+        "--trainer.check_val_every_n_epoch=null",
+        "--trainer.log_every_n_steps=1",
         f"--trainer.default_root_dir={out}",
-        "--trainer.logger=lightning.pytorch.loggers.CSVLogger", f"--trainer.logger.save_dir={out}",
-        "--trainer.logger.name=csv", "--trainer.logger.version=0",
-        "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint", f"--trainer.callbacks.dirpath={out}/ckpt",
-        "--trainer.callbacks.save_last=true", "--trainer.callbacks.every_n_train_steps=2",
-        "--seed_everything=0", *extra,
+        "--trainer.logger=lightning.pytorch.loggers.CSVLogger",
+        f"--trainer.logger.save_dir={out}",
+        "--trainer.logger.name=csv",
+        "--trainer.logger.version=0",
+        "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
+        f"--trainer.callbacks.dirpath={out}/ckpt",
+        "--trainer.callbacks.save_last=true",
+        "--trainer.callbacks.every_n_train_steps=2",
+        "--seed_everything=0",
+        *extra,
     ]
 
 
@@ -34,8 +48,17 @@ def _losses(out):
 
 
 def test_debug_config_fast_dev_run(carla_small, tmp_path):
-    cli = cli_main(["fit", "--config", BASE, "--config", TINY, f"--data.init_args.data_dir={carla_small}",
-                    f"--trainer.default_root_dir={tmp_path}"])
+    cli = cli_main(
+        [
+            "fit",
+            "--config",
+            BASE,
+            "--config",
+            TINY,
+            f"--data.init_args.data_dir={carla_small}",
+            f"--trainer.default_root_dir={tmp_path}",
+        ]
+    )
     assert cli.trainer.global_step == 2
 
 
@@ -61,10 +84,21 @@ def test_resume_continues_step_count_and_loss(carla_small, tmp_path):
 def test_predict_writes_graphs(carla_small, tmp_path):
     cli = cli_main(_args(carla_small, tmp_path, 2))
     ckpt = tmp_path / "ckpt" / "last.ckpt"
-    pred = cli_main(["predict", "--config", BASE, "--config", TINY, f"--data.init_args.data_dir={carla_small}",
-                     "--data.init_args.prepare_config=null", f"--ckpt_path={ckpt}", "--trainer.fast_dev_run=false",
-                     "--trainer.limit_predict_batches=1",
-                     f"--trainer.default_root_dir={tmp_path}"])
+    pred = cli_main(
+        [
+            "predict",
+            "--config",
+            BASE,
+            "--config",
+            TINY,
+            f"--data.init_args.data_dir={carla_small}",
+            "--data.init_args.prepare_config=null",
+            f"--ckpt_path={ckpt}",
+            "--trainer.fast_dev_run=false",
+            "--trainer.limit_predict_batches=1",
+            f"--trainer.default_root_dir={tmp_path}",
+        ]
+    )
     del cli
     out = pred.trainer.predict_loop.predictions
     assert len(out) == 1 and all(hasattr(g, "lanes") for g in out[0])

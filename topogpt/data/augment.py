@@ -113,7 +113,8 @@ class ConditionDegradation:
     def __post_init__(self) -> None:
         if not (0.0 <= self.p_null <= 1.0 and 0.0 <= self.max_drop_rate <= 1.0):
             raise ValueError(
-                f"ConditionDegradation: p_null and max_drop_rate must be in [0, 1], got {self.p_null}, {self.max_drop_rate}"
+                "ConditionDegradation: p_null and max_drop_rate must be in [0, 1], "
+                f"got {self.p_null}, {self.max_drop_rate}"
             )
 
     def union(self, union: LaneGraph, n: int, rng: np.random.Generator) -> tuple[LaneGraph, np.ndarray]:

@@ -116,14 +116,18 @@ class LaneGraphDataModule(L.LightningDataModule):
         self.save_hyperparameters()
         self.data_dirs = [data_dir] if isinstance(data_dir, str) else list(data_dir)
         if weights is not None and len(weights) != len(self.data_dirs):
-            raise ValueError(f"{type(self).__name__}: {len(weights)} weights for {len(self.data_dirs)} data_dir entries")
+            raise ValueError(
+                f"{type(self).__name__}: {len(weights)} weights for {len(self.data_dirs)} data_dir entries"
+            )
         self.tokenizer = LaneTokenizer(**(tokenizer or {}))
         self.rasterizer = Rasterizer(**(raster or {}))
         max_length = self.tokenizer.max_length if pad_to_max_length else None
         train_pipe = ScenePipeline(
             self.tokenizer,
             self.rasterizer,
-            augment=None if augment is None else replace(augment, x_range=self.rasterizer.x_range, y_range=self.rasterizer.y_range),
+            augment=None
+            if augment is None
+            else replace(augment, x_range=self.rasterizer.x_range, y_range=self.rasterizer.y_range),
             degradation=degradation,
             max_length=max_length,
             keep_graphs=False,
@@ -156,7 +160,9 @@ class LaneGraphDataModule(L.LightningDataModule):
 
     def prepare_data(self) -> None:
         """Prepare the shards from the source maps when they are absent (rank 0 only)."""
-        missing = [d for d in self.data_dirs if not (self._split_dir(d, self.hparams.train_split) / "index.json").exists()]
+        missing = [
+            d for d in self.data_dirs if not (self._split_dir(d, self.hparams.train_split) / "index.json").exists()
+        ]
         if not missing:
             return
         if self.hparams.prepare_config is None:
@@ -183,7 +189,9 @@ class LaneGraphDataModule(L.LightningDataModule):
             return sets[0]
         from litdata import CombinedStreamingDataset
 
-        return CombinedStreamingDataset(sets, seed=self.hparams.seed, weights=self.hparams.weights, iterate_over_all=False)
+        return CombinedStreamingDataset(
+            sets, seed=self.hparams.seed, weights=self.hparams.weights, iterate_over_all=False
+        )
 
     def setup(self, stage: str | None = None) -> None:
         """Open the train / validation shards."""
@@ -225,26 +233,46 @@ class CarlaDataModule(LaneGraphDataModule):
     Prepares `data/carla` with `configs/data/carla.yaml` on first use.
     """
 
-    def __init__(self, data_dir: str | list[str] = "data/carla", prepare_config: str | None = "configs/data/carla.yaml", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        data_dir: str | list[str] = "data/carla",
+        prepare_config: str | None = "configs/data/carla.yaml",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(data_dir=data_dir, prepare_config=prepare_config, **kwargs)
 
 
 class AV2DataModule(LaneGraphDataModule):
     """Argoverse 2 motion-forecasting map archives (prepare with `configs/data/av2.yaml`)."""
 
-    def __init__(self, data_dir: str | list[str] = "data/av2", prepare_config: str | None = "configs/data/av2.yaml", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        data_dir: str | list[str] = "data/av2",
+        prepare_config: str | None = "configs/data/av2.yaml",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(data_dir=data_dir, prepare_config=prepare_config, **kwargs)
 
 
 class NuPlanDataModule(LaneGraphDataModule):
     """nuPlan map GeoPackages and logs (prepare with `configs/data/nuplan.yaml`)."""
 
-    def __init__(self, data_dir: str | list[str] = "data/nuplan", prepare_config: str | None = "configs/data/nuplan.yaml", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        data_dir: str | list[str] = "data/nuplan",
+        prepare_config: str | None = "configs/data/nuplan.yaml",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(data_dir=data_dir, prepare_config=prepare_config, **kwargs)
 
 
 class WaymoDataModule(LaneGraphDataModule):
     """Waymo Open Motion scenario TFRecords (prepare with `configs/data/waymo.yaml`)."""
 
-    def __init__(self, data_dir: str | list[str] = "data/waymo", prepare_config: str | None = "configs/data/waymo.yaml", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        data_dir: str | list[str] = "data/waymo",
+        prepare_config: str | None = "configs/data/waymo.yaml",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(data_dir=data_dir, prepare_config=prepare_config, **kwargs)

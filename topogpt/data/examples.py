@@ -100,8 +100,10 @@ def highway(name: str = "highway_ramps", pose=(-0.1, (0.0, 2.0))) -> LaneGraph:
 
     for i in range(2):
         b.add(lane((i + 0.5) * LANE_WIDTH, -75, 75))
-    r1, r2, r3 = b.add(lane(-0.5 * LANE_WIDTH, -75, -10)), b.add(lane(-0.5 * LANE_WIDTH, -10, 25)), b.add(
-        lane(-0.5 * LANE_WIDTH, 25, 75)
+    r1, r2, r3 = (
+        b.add(lane(-0.5 * LANE_WIDTH, -75, -10)),
+        b.add(lane(-0.5 * LANE_WIDTH, -10, 25)),
+        b.add(lane(-0.5 * LANE_WIDTH, 25, 75)),
     )
     b.connect(r1, r2)
     b.connect(r2, r3)

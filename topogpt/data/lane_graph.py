@@ -187,7 +187,7 @@ class LaneGraph:
                 skips[reason] = int(bad.sum())
             keep &= ~bad
         c = 3 if has_z else 2
-        kept = [p[:, :c] for p, ok in zip(polys, keep) if ok]
+        kept = [p[:, :c] for p, ok in zip(polys, keep, strict=False) if ok]
         idx = np.flatnonzero(keep)
         if kept:
             flat = np.concatenate(kept)
@@ -254,7 +254,9 @@ class LaneGraph:
 
     def _with(self, lanes: np.ndarray, z: np.ndarray | None = None) -> LaneGraph:
         """Same topology and per-lane fields, new geometry (no validation: callers keep it valid)."""
-        return LaneGraph._raw(lanes, self.edges, self.z if z is None else z, self.ids, self.scores, self.name, self.skips)
+        return LaneGraph._raw(
+            lanes, self.edges, self.z if z is None else z, self.ids, self.scores, self.name, self.skips
+        )
 
     def adjacency(self) -> np.ndarray:
         """(M, M) bool matrix, A[i, j] = lane j succeeds lane i."""
@@ -457,13 +459,15 @@ class LaneGraph:
         inputs are not kept.
         """
         if not graphs:
-            return LaneGraph._raw(np.zeros((0, 20, 2), np.float32), np.zeros((0, 2), np.int64), ids=np.zeros(0, np.int64))
+            return LaneGraph._raw(
+                np.zeros((0, 20, 2), np.float32), np.zeros((0, 2), np.int64), ids=np.zeros(0, np.int64)
+            )
         k = graphs[0].num_points
         if any(g.num_points != k for g in graphs):
             raise ValueError(f"LaneGraph.union: scenes have different K {sorted({g.num_points for g in graphs})}")
         counts = np.array([g.num_lanes for g in graphs], dtype=np.int64)
         start = np.cumsum(counts) - counts
-        edges = [g.edges + o for g, o in zip(graphs, start) if len(g.edges)]
+        edges = [g.edges + o for g, o in zip(graphs, start, strict=False) if len(g.edges)]
         z = np.concatenate([g.z for g in graphs]) if all(g.z is not None for g in graphs) else None
         return LaneGraph._raw(
             np.concatenate([g.lanes for g in graphs]),
@@ -514,7 +518,9 @@ class LaneGraph:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LaneGraph:
         """Inverse of `to_dict`; validates."""
-        return cls(d["lanes"], d.get("edges"), z=d.get("z"), ids=d.get("ids"), scores=d.get("scores"), name=d.get("name", ""))
+        return cls(
+            d["lanes"], d.get("edges"), z=d.get("z"), ids=d.get("ids"), scores=d.get("scores"), name=d.get("name", "")
+        )
 
 
 def spatial_order(lanes: np.ndarray, tol: float = 0.5, group: np.ndarray | None = None) -> np.ndarray:

@@ -58,7 +58,7 @@ class ScenePipeline:
         raster = self.rasterizer.union(cond, n)
         ids, mask, stats = self.tokenizer.encode_union(union, n, self.max_length)
         skips = dict(union.skips)
-        for name, row in zip(("lanes_over_cap", "clipped_control_coords", "collapsed_lanes"), stats):
+        for name, row in zip(("lanes_over_cap", "clipped_control_coords", "collapsed_lanes"), stats, strict=False):
             if row.any():
                 skips[name] = int(row.sum())
         out: dict[str, Any] = {

@@ -160,7 +160,7 @@ class Rasterizer:
         shift = 8  # sub-pixel endpoints, 1/256 px
         s8, e8 = (np.round(p * (1 << shift)).astype(np.int64) for p in (s, e))
         dx, dy = img[RasterCh.DX], img[RasterCh.DY]
-        for p, q, (ux, uy) in zip(s8.tolist(), e8.tolist(), u.tolist()):
+        for p, q, (ux, uy) in zip(s8.tolist(), e8.tolist(), u.tolist(), strict=False):
             cv2.line(dx, tuple(p), tuple(q), float(ux), 1, cv2.LINE_8, shift)
             cv2.line(dy, tuple(p), tuple(q), float(uy), 1, cv2.LINE_8, shift)
         return img

@@ -18,8 +18,8 @@ Vocabulary: PAD=0, SOS=1, SEP=2, EOS=3, then n_bins_x * n_bins_y point tokens.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -164,9 +164,7 @@ class LaneTokenizer:
             log.debug("%s: %d lanes over the cap of %d dropped", graph.name or "scene", dropped, self.max_lanes)
         return TokenizedScene(ids[0, : lengths[0]], order, dropped, clipped, collapsed, ctrl)
 
-    def encode_batch(
-        self, graphs: Sequence[LaneGraph], max_length: int | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def encode_batch(self, graphs: Sequence[LaneGraph], max_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Encode B scenes at once (one Bezier solve, one sort) and right-pad with PAD.
 
         Args:

@@ -1,5 +1,5 @@
 """LightningModules (losses, logging, optimisation); layers live in `topogpt.models`."""
 
-from topogpt.lightning.pretrain import PretrainModule, WarmupCosineLR, chamfer_precision_recall
+from topogpt.lightning.pretrain import PretrainModule, WarmupCosineLR
 
-__all__ = ["PretrainModule", "WarmupCosineLR", "chamfer_precision_recall"]
+__all__ = ["PretrainModule", "WarmupCosineLR"]

@@ -9,9 +9,9 @@ int64, `token_mask` (B, T) bool, `raster` (B, 2, Y, X) float32, `graph` list of 
 Every `eval_every_n_epochs` validation epochs, the first `num_eval_samples` validation samples (a
 fixed subset as long as the validation loader does not shuffle) are greedily decoded from their
 condition (the batch's raster and `null_condition`: give the validation loader undegraded conditions
-for full-raster scores) and scored against their graphs: `val/lane_precision`, `val/lane_recall`, `val/lane_f1` from a
-Chamfer-matched one-to-one assignment at `match_threshold` metres (`chamfer_precision_recall`, a
-stand-in until `topogpt.metrics` lands; swap it by overriding `score_lanes`). A GT-vs-generated image
+for full-raster scores) and scored against their graphs with the paper's lane-level metrics
+(`topogpt.metrics`, OpenLane-V2 semantics): `val/M-P`, `val/M-R`, `val/M-T`, `val/P@1.0`, `val/R@1.0`
+and `val/lane_f1` (harmonic mean of M-P and M-R). A GT-vs-generated image
 (drawn with OpenCV) goes to the logger when it supports images (W&B, TensorBoard) and to
 ``<log_dir>/samples/epoch_XXXX.png`` in every case.
 """
@@ -29,13 +29,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
-from scipy.optimize import linear_sum_assignment
 from torch.optim.lr_scheduler import LRScheduler
 
 from topogpt.config import ModelConfig
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import generate
+from topogpt.metrics.functional import lane_level_metrics
 from topogpt.models import ALST, SceneEncoder
 
 
@@ -92,39 +92,6 @@ class WarmupCosineLR(LRScheduler):
 
 
 # ---------------------------------------------------------------------------- scoring / drawing
-def chamfer_precision_recall(
-    preds: list[LaneGraph], gts: list[LaneGraph], threshold: float = 1.0, k: int = 11
-) -> dict[str, float]:
-    """Lane precision / recall with a one-to-one Chamfer matching per scene (pooled over scenes).
-
-    Lanes are resampled to k points; a pair counts when its symmetric Chamfer distance (mean of the two
-    directed mean nearest-point distances, metres) is below `threshold`; the assignment maximises the
-    number of such pairs (Hungarian on the thresholded cost).
-
-    Returns:
-        dict with precision, recall, f1, tp, n_pred, n_gt.
-    """
-    tp = n_pred = n_gt = 0
-    if len(preds) != len(gts):
-        raise ValueError(f"chamfer_precision_recall: {len(preds)} predicted graphs for {len(gts)} GT graphs")
-    for p, g in zip(preds, gts, strict=True):
-        n_pred += p.num_lanes
-        n_gt += g.num_lanes
-        if p.num_lanes == 0 or g.num_lanes == 0:
-            continue
-        a = p.resample(k).lanes.astype(np.float64)  # (P, k, 2)
-        b = g.resample(k).lanes.astype(np.float64)  # (G, k, 2)
-        d = np.linalg.norm(a[:, None, :, None] - b[None, :, None, :], axis=-1)  # (P, G, k, k)
-        cd = 0.5 * (d.min(axis=3).mean(axis=2) + d.min(axis=2).mean(axis=2))  # (P, G)
-        ok = cd < threshold
-        rows, cols = linear_sum_assignment(np.where(ok, cd, 1e6))
-        tp += int(ok[rows, cols].sum())
-    precision = tp / n_pred if n_pred else 0.0
-    recall = tp / n_gt if n_gt else 0.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    return {"precision": precision, "recall": recall, "f1": f1, "tp": tp, "n_pred": n_pred, "n_gt": n_gt}
-
-
 def draw_lane_graph(
     graph: LaneGraph,
     x_range=(-52.0, 52.0),
@@ -175,7 +142,6 @@ class PretrainModule(L.LightningModule):
         num_eval_samples: size of that subset.
         eval_batch_size: decoding batch size.
         num_log_images: rows of the logged GT-vs-generated image.
-        match_threshold: Chamfer threshold (metres) of the lane precision / recall.
         predict_temperature: 0 = greedy in `predict_step`; else sampling with `predict_top_k`.
         predict_top_k: top-k for sampling in `predict_step`.
     """
@@ -191,7 +157,6 @@ class PretrainModule(L.LightningModule):
         num_eval_samples: int = 16,
         eval_batch_size: int = 16,
         num_log_images: int = 4,
-        match_threshold: float = 1.0,
         predict_temperature: float = 0.0,
         predict_top_k: int | None = None,
     ) -> None:
@@ -300,9 +265,9 @@ class PretrainModule(L.LightningModule):
         self._eval = []
         preds = self.generate_graphs(rasters, null)
         scores = self.score_lanes(preds, gts)
-        for key in ("precision", "recall", "f1"):
-            self.log(f"val/lane_{key}", float(scores[key]), sync_dist=False)
-        self.log("val/gen_lanes_per_scene", scores["n_pred"] / max(1, len(preds)))
+        for key in ("M-P", "M-R", "M-T", "P@1.0", "R@1.0", "lane_f1"):
+            self.log(f"val/{key}", float(scores[key]), sync_dist=False)
+        self.log("val/gen_lanes_per_scene", sum(p.num_lanes for p in preds) / max(1, len(preds)))
         n = min(self.hparams.num_log_images, len(preds))
         image = None
         if n:
@@ -313,8 +278,12 @@ class PretrainModule(L.LightningModule):
         self.last_eval = {"scores": scores, "preds": preds, "gts": gts, "image": image}
 
     def score_lanes(self, preds: list[LaneGraph], gts: list[LaneGraph]) -> dict[str, float]:
-        """Lane-level scores of generated vs GT graphs (override to plug in `topogpt.metrics`)."""
-        return chamfer_precision_recall(preds, gts, self.hparams.match_threshold)
+        """Lane-level metrics of generated vs GT graphs, score-free (greedy decoding has no cut-off to pick)."""
+        m = lane_level_metrics([p.replace(scores=None) for p in preds], gts, scored=False)
+        out = {k: float(v) for k, v in m.items() if np.ndim(v) == 0}
+        p, r = out["M-P"], out["M-R"]
+        out["lane_f1"] = 2 * p * r / (p + r) if p + r > 0 else 0.0
+        return out
 
     def _log_image(self, key: str, image: np.ndarray) -> None:
         """To W&B / TensorBoard when attached, and always as a PNG under the trainer's log dir."""

@@ -62,12 +62,18 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
 
 
 @torch.no_grad()
-def reconstruct(module, graphs: Sequence[LaneGraph], keeps: Sequence[np.ndarray] | None, null: bool = False) -> list[LaneGraph]:
+def reconstruct(
+    module, graphs: Sequence[LaneGraph], keeps: Sequence[np.ndarray] | None, null: bool = False
+) -> list[LaneGraph]:
     """Greedy generation from the rasters of the kept lanes (or the null condition)."""
     tok = module.tokenizer
-    ras = Rasterizer(x_range=tok.x_range, y_range=tok.y_range, height=module.model_config.raster_size[0],
-                     width=module.model_config.raster_size[1])
-    cond = [g.subset(k) for g, k in zip(graphs, keeps)] if keeps is not None else list(graphs)
+    ras = Rasterizer(
+        x_range=tok.x_range,
+        y_range=tok.y_range,
+        height=module.model_config.raster_size[0],
+        width=module.model_config.raster_size[1],
+    )
+    cond = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)] if keeps is not None else list(graphs)
     raster = torch.from_numpy(ras.batch(cond)).to(module.device)
     nc = torch.full((len(graphs),), bool(null), dtype=torch.bool, device=module.device)
     return module.generate_graphs(raster, nc)
@@ -82,7 +88,7 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
         for s in tqdm(range(0, len(graphs), 32), desc=f"drop {drop:.0%}", leave=False, disable=not sys.stderr.isatty()):
             preds += reconstruct(module, graphs[s : s + 32], keeps[s : s + 32])
         m = lane_level_metrics(preds, list(graphs))
-        removed = [g.subset(~k) for g, k in zip(graphs, keeps)]
+        removed = [g.subset(~k) for g, k in zip(graphs, keeps, strict=False)]
         n_removed = sum(r.num_lanes for r in removed)
         row = {
             "drop": float(drop),
@@ -100,7 +106,10 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
 
 def format_rows(rows: Sequence[dict[str, float]]) -> str:
     """Markdown table, x100 like the paper."""
-    head = "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 | recall of undrawn lanes (M-R / R@2.0) | lanes/scene |"
+    head = (
+        "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 "
+        "| recall of undrawn lanes (M-R / R@2.0) | lanes/scene |"
+    )
     lines = [head, "|" + "---|" * 8]
     for r in rows:
         und = f"{100 * r['undrawn_recall']:.1f} / {100 * r['undrawn_R@2.0']:.1f}" if "undrawn_recall" in r else "-"
@@ -145,13 +154,18 @@ def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, se
             cv2.putText(img, title, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
             panels.append(img)
         sep = np.full((kw["size"][0], 2, 3), 255, np.uint8)
-        cv2.imwrite(str(out / f"scene_{i:03d}.png"), np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)[..., ::-1])
+        cv2.imwrite(
+            str(out / f"scene_{i:03d}.png"), np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)[..., ::-1]
+        )
         records.append(
             {
                 "scene": g.name,
                 "ground_truth": graph_to_json(g),
                 "full": graph_to_json(full[i]),
-                f"degraded_{int(round(100 * drop))}": {"drawn_lanes": np.flatnonzero(keeps[i]).tolist(), **graph_to_json(part[i])},
+                f"degraded_{int(round(100 * drop))}": {
+                    "drawn_lanes": np.flatnonzero(keeps[i]).tolist(),
+                    **graph_to_json(part[i]),
+                },
                 "none": graph_to_json(none[i]),
             }
         )

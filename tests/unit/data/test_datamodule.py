@@ -73,10 +73,10 @@ def test_augmentation_is_a_function_of_the_batch_not_of_the_worker(carla_small):
     def batches(workers, seed=3):
         dm = LaneGraphDataModule(data_dir=str(carla_small), num_workers=workers, batch_size=8, seed=seed)
         dm.setup("fit")
-        return [b["raster"] for _, b in zip(range(2), dm.train_dataloader())]
+        return [b["raster"] for _, b in zip(range(2), dm.train_dataloader(), strict=False)]
 
     a, b, c = batches(0), batches(1), batches(0, seed=4)
-    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=False))
     assert not torch.equal(a[0], c[0])
 
 

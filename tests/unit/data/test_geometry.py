@@ -91,7 +91,7 @@ def test_frechet_matches_reference_and_is_directional():
     rng = np.random.default_rng(4)
     a, b = rng.normal(size=(30, 7, 2)), rng.normal(size=(30, 5, 2))
     ours = frechet_distance(a, b)
-    ref = [_frechet_reference(x, y) for x, y in zip(a, b)]
+    ref = [_frechet_reference(x, y) for x, y in zip(a, b, strict=False)]
     assert np.allclose(ours, ref)
     line = np.stack([np.linspace(0, 10, 11), np.zeros(11)], -1)[None]
     assert frechet_distance(line, line)[0] == 0.0

@@ -18,7 +18,7 @@ def test_union_and_split_round_trip():
     u = LaneGraph.union(gs)
     assert u.num_lanes == sum(g.num_lanes for g in gs)
     back = u.split(len(gs))
-    for a, b in zip(gs, back):
+    for a, b in zip(gs, back, strict=False):
         assert a.allclose(b, atol=0)
 
 
@@ -60,7 +60,7 @@ def test_scene_pipeline_batch_contract_and_reproducibility():
     full = np.stack([rasterize(g) for g in a["graph"]])
     drawn = (a["raster"] != 0).any(1)
     assert (drawn <= ((full != 0).any(1) | drawn)).all()
-    assert (drawn.sum() <= (full != 0).any(1).sum())
+    assert drawn.sum() <= (full != 0).any(1).sum()
 
 
 def test_scene_pipeline_without_augmentation_is_plain_encoding():

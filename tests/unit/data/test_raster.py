@@ -42,7 +42,9 @@ def test_pixels_under_a_lane_carry_its_unit_direction_background_zero():
     d = np.array([-1.0, 1.0]) / np.sqrt(2)
     on_diag = occ.copy()
     on_diag[row] = False
-    assert np.allclose(r[RasterCh.DX][on_diag], d[0], atol=1e-6) and np.allclose(r[RasterCh.DY][on_diag], d[1], atol=1e-6)
+    assert np.allclose(r[RasterCh.DX][on_diag], d[0], atol=1e-6) and np.allclose(
+        r[RasterCh.DY][on_diag], d[1], atol=1e-6
+    )
     assert np.allclose(np.hypot(r[0], r[1])[occ], 1.0, atol=1e-6)
     assert (r[:, ~occ] == 0).all()
     # Every lane pixel lies on the lane: its centre within one pixel of the polyline.

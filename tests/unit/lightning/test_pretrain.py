@@ -14,7 +14,7 @@ from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.raster import rasterize_batch
 from topogpt.data.tokenizer import LaneTokenizer
-from topogpt.lightning import PretrainModule, WarmupCosineLR, chamfer_precision_recall
+from topogpt.lightning import PretrainModule, WarmupCosineLR
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*self.log.*:UserWarning", "ignore:.*does not have many workers.*")
 
@@ -131,7 +131,7 @@ def test_fit_validate_predict_and_checkpoint(tmp_path):
     )
     trainer.fit(module, _loader(graphs), _loader(graphs))
     metrics = trainer.callback_metrics
-    for key in ("train/loss", "val/loss", "val/token_acc", "val/lane_precision", "val/lane_recall"):
+    for key in ("train/loss", "val/loss", "val/token_acc", "val/M-P", "val/M-R", "val/M-T", "val/R@1.0"):
         assert key in metrics, sorted(metrics)
     assert 0.0 <= float(metrics["val/token_acc"]) <= 1.0
     assert trainer.global_step == 4
@@ -213,16 +213,13 @@ def test_warmup_cosine_schedule():
     assert fixed.max_steps == 50  # an explicit schedule is restored as saved
 
 
-def test_chamfer_precision_recall():
+def test_validation_scores_are_the_lane_level_metrics():
     gs = small_graphs()[:2]
-    perfect = chamfer_precision_recall(gs, gs)
-    assert perfect["precision"] == 1.0 and perfect["recall"] == 1.0
+    module = make_module()
+    perfect = module.score_lanes([g.replace(scores=np.ones(g.num_lanes)) for g in gs], gs)
+    assert perfect["M-P"] == perfect["M-R"] == perfect["lane_f1"] == 1.0
     half = [g.subset(np.arange(g.num_lanes) < g.num_lanes // 2) for g in gs]
-    r = chamfer_precision_recall(half, gs)
-    assert r["precision"] == 1.0 and r["recall"] == pytest.approx(
-        sum(h.num_lanes for h in half) / sum(g.num_lanes for g in gs)
-    )
-    shifted = [g.transform(0.0, (2.0, 0.0)) for g in gs]
-    assert chamfer_precision_recall(shifted, gs, threshold=1.0)["tp"] < perfect["tp"] // 4
-    empty = chamfer_precision_recall([LaneGraph.empty()], gs[:1])
-    assert empty["precision"] == 0.0 and empty["recall"] == 0.0 and empty["n_gt"] == gs[0].num_lanes
+    r = module.score_lanes(half, gs)
+    assert r["M-P"] == 1.0 and r["M-R"] == pytest.approx(sum(h.num_lanes for h in half) / sum(g.num_lanes for g in gs))
+    empty = module.score_lanes([LaneGraph.empty()], gs[:1])
+    assert empty["M-P"] == 0.0 and empty["M-R"] == 0.0 and empty["lane_f1"] == 0.0

@@ -61,8 +61,8 @@ def test_fast_undirected_mode_equals_reference():
 def test_propagate_all_equals_dfs_per_start(directed, monkeypatch):
     cfg = fast.resolve_config(directed=directed)
     fallbacks = []
-    exact = fast.propagate
-    monkeypatch.setattr(fast, "propagate", lambda adj, s, d: fallbacks.append(s) or exact(adj, s, d))
+    exact = fast._dfs_lockstep
+    monkeypatch.setattr(fast, "_dfs_lockstep", lambda adj, s, d: fallbacks.extend(s.tolist()) or exact(adj, s, d))
     total = 0
     for p, _ in FRAMES[:32:4]:
         ig = fast.interpolate_graph(fast.pred_point_graph(p, cfg), cfg)
@@ -70,12 +70,23 @@ def test_propagate_all_equals_dfs_per_start(directed, monkeypatch):
         sub, node = fast.propagate_all(ig, starts, 80.0, chunk=len(ig.pos) * 16)  # several chunks
         lists = (ig.indptr.tolist(), ig.indices.tolist(), ig.steps.tolist())
         for i, s in enumerate(starts.tolist()):
-            want = sorted(ref.propagate(lists, s, 80.0))
-            got = sorted(node[sub == i].tolist())
-            assert got == want, (i, s)
+            assert sorted(node[sub == i].tolist()) == sorted(ref.propagate(lists, s, 80.0)), (i, s)
         total += len(starts)
-    # both paths ran: the vectorised walk for most starts, the exact DFS for some
+    # both paths ran: the vectorised walk for most starts, the lock-step DFS for some
     assert 0 < len(fallbacks) < total
+
+
+@pytest.mark.parametrize("directed", [True, False])
+def test_lockstep_dfs_equals_sequential_dfs(directed):
+    cfg = fast.resolve_config(directed=directed)
+    for p, t in FRAMES[:32:6]:
+        for g in (fast.pred_point_graph(p, cfg), fast.gt_point_graph(t, cfg)):
+            ig = fast.interpolate_graph(g, cfg)
+            starts = np.arange(1, len(ig.pos), 11)
+            sub, node = fast._dfs_lockstep(ig, starts, 80.0)
+            lists = (ig.indptr.tolist(), ig.indices.tolist(), ig.steps.tolist())
+            for i, s in enumerate(starts.tolist()):
+                assert sorted(node[sub == i].tolist()) == sorted(ref.propagate(lists, s, 80.0)), (i, s)
 
 
 def test_first_occurrence_equals_np_unique():

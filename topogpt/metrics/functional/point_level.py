@@ -5,8 +5,10 @@ Definitions: ../shared/METRICS.md, "Point level"; reference: CGNet's evaluator (
 pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)); distances use cKDTree and
 broadcasting, shortest paths scipy.sparse.csgraph, the greedy one-to-one matcher runs as rounds of
 "locally dominant" pairs (the same result as the sequential greedy for a strict order of the pairs).
-The only Python loop left in the hot path is TOPO's depth-first search (per start node, over
-integer adjacency lists), whose visiting order defines the metric.
+TOPO's depth-first sub-graphs (whose visiting order defines the metric) grow for all start nodes
+at once: a vectorised tree walk where no two paths meet, else a lock-step DFS (`propagate_all`);
+`propagate` is the sequential definition. tests/unit/metrics/reference_point_level.py keeps the
+earlier per-start implementation, and the tests check that both give the same bits.
 
 Orders that CGNet leaves to hashing or rtree (and which can change a result on ties) are fixed:
 nodes in first-occurrence order (lane by lane, point by point), edges grouped by source node in that
@@ -500,7 +502,8 @@ def propagate_all(
     the walk reaches no node of a start twice, the reached nodes form a tree around the start;
     the DFS then pushes every node exactly once, from its tree parent, with the same summed depth
     (the same additions in the same order), so it visits exactly the walk's nodes. Starts whose walk
-    reaches a node twice (merges, cycles within `max_depth`) run the exact DFS instead.
+    reaches a node twice (merges, cycles within `max_depth`) run the exact DFS instead, all of them
+    together (`_dfs_lockstep`).
 
     Args:
         adj: the neighbour lists (CSR, list order).
@@ -559,14 +562,67 @@ def propagate_all(
         nodes.append(ov[good])
         slow.extend((np.flatnonzero(bad) + lo).tolist())
     if slow:
-        lists = (indptr.tolist(), indices.tolist(), steps.tolist())
-        for i in slow:
-            got = propagate(lists, int(starts[i]), max_depth)
-            subs.append(np.full(len(got), i, np.int64))
-            nodes.append(np.asarray(got, np.int64))
+        slow_ids = np.asarray(slow, np.int64)
+        per = max(1, chunk // max(n, 1))
+        for lo in range(0, len(slow_ids), per):
+            ids = slow_ids[lo : lo + per]
+            sub, node = _dfs_lockstep(adj, starts[ids], max_depth)
+            subs.append(ids[sub])
+            nodes.append(node)
     sub, node = np.concatenate(subs), np.concatenate(nodes)
     order = np.argsort(sub, kind="stable")
     return sub[order], node[order]
+
+
+def _dfs_lockstep(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """`propagate` (the exact DFS) for many starts at once, one pop per start and round.
+
+    Every start keeps its own LIFO stack (a row of a 2-D array) and visited set (a row of a flat
+    table); a round pops the top of every non-empty stack, marks it visited and, below
+    `max_depth`, pushes its unvisited neighbours in list order, so each start sees exactly the
+    sequence of pops of the sequential DFS.
+
+    Returns:
+        (sub (Q,), node (Q,)) int64, every start's visited set, grouped by start index.
+    """
+    indptr, indices, steps = adj.indptr, adj.indices, adj.steps
+    n = len(indptr) - 1
+    s = len(starts)
+    cap = 64
+    stack_v = np.zeros((s, cap), np.int64)
+    stack_d = np.zeros((s, cap))
+    stack_v[:, 0] = starts
+    top = np.ones(s, np.int64)
+    visited = np.zeros(s * n, bool)
+    active = np.arange(s)
+    while len(active):
+        top[active] -= 1
+        t = top[active]
+        cur, dep = stack_v[active, t], stack_d[active, t]
+        visited[active * n + cur] = True
+        go = dep < max_depth
+        a2, cur, dep = active[go], cur[go], dep[go]
+        cnt = indptr[cur + 1] - indptr[cur]
+        if cnt.sum():
+            first = np.cumsum(cnt) - cnt
+            rep = np.repeat(np.arange(len(a2)), cnt)
+            k = np.arange(len(rep)) - np.repeat(first - indptr[cur], cnt)
+            nv, owner = indices[k], a2[rep]
+            push = ~visited[owner * n + nv]
+            rep, k, nv, owner = rep[push], k[push], nv[push], owner[push]
+            counts = np.bincount(rep, minlength=len(a2))
+            pos = top[owner] + np.arange(len(rep)) - (np.cumsum(counts) - counts)[rep]
+            if len(pos) and pos.max() >= cap:
+                grow = max(cap, int(pos.max()) + 1 - cap)
+                stack_v = np.pad(stack_v, ((0, 0), (0, grow)))
+                stack_d = np.pad(stack_d, ((0, 0), (0, grow)))
+                cap += grow
+            stack_v[owner, pos] = nv
+            stack_d[owner, pos] = dep[rep] + steps[k]
+            top[a2] += counts
+        active = active[top[active] > 0]
+    sub, node = np.divmod(np.flatnonzero(visited), n)
+    return sub, node
 
 
 def _subgraph_match(
@@ -644,8 +700,17 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     junction_sel = np.flatnonzero(out_deg[mg] > 1)
     sel = np.union1d(topo_sel, junction_sel)
     depth = cfg.prop_dist * 10.0
-    pred_sub = propagate_all(pi_, mp[sel], depth)
-    gt_sub = propagate_all(gi_, mg[sel], depth)
+    # one walk over the disjoint union of both graphs (GT nodes offset by n_p)
+    both = _InterpGraph(
+        np.zeros((0, 2)),
+        np.concatenate([pi_.indptr, gi_.indptr[1:] + pi_.indptr[-1]]),
+        np.concatenate([pi_.indices, gi_.indices + n_p]),
+        np.concatenate([pi_.steps, gi_.steps]),
+    )
+    sub, node = propagate_all(both, np.concatenate([mp[sel], mg[sel] + n_p]), depth)
+    is_p = sub < len(sel)
+    pred_sub = (sub[is_p], node[is_p])
+    gt_sub = (sub[~is_p] - len(sel), node[~is_p] - n_p)
     p_sub, r_sub = _subgraph_match(len(sel), pred_sub, gt_sub, (pp, gg))
     is_topo = np.isin(sel, topo_sel)
     is_junction = np.isin(sel, junction_sel)

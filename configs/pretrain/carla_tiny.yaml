@@ -2,12 +2,13 @@
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
 # Prepares data/carla on first use (Town10HD held out for validation), then trains with global
 # augmentation and condition degradation; validates every 250 steps on 320 Town10HD scenes and
-# greedy-decodes 16 of them (val/lane_precision, val/lane_recall, images under runs/csv/version_*/samples).
+# greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T; images under runs/csv/version_*/samples).
 trainer:
   accelerator: cpu
   devices: 1
   max_time: "00:00:28:00"
   max_epochs: 100
+  max_steps: 1800
   val_check_interval: 250
   check_val_every_n_epoch: null
   limit_val_batches: 10
@@ -18,17 +19,17 @@ model:
       n_layer: 4
       n_embd: 128
       n_head: 4
-      encoder_channels: [16, 32, 64, 64]
+      encoder_channels: [16, 32, 64, 64, 128]  # stride 32: a 5 x 8 scene-token grid, fast on a CPU
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 0.002
+        lr: 0.003
         weight_decay: 0.05
     scheduler:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
         warmup_steps: 100
-        max_steps: 2500
+        max_steps: 1800
     eval_every_n_epochs: 1
     num_eval_samples: 16
 data:

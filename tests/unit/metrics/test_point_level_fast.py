@@ -104,3 +104,14 @@ def test_first_occurrence_equals_np_unique():
         np.testing.assert_array_equal(got_group, rank[inv.ravel()])
     f, g = fast._first_occurrence(np.array([[0.0, 1.0], [-0.0, 1.0]]))  # -0.0 == 0.0, as np.unique
     assert f.tolist() == [0] and g.tolist() == [0, 0]
+
+
+@pytest.mark.parametrize("radius", [5.0, 0.05])  # the cell grid, and KD-trees for a tiny radius
+def test_candidate_pairs_equal_reference(radius):
+    rng = np.random.default_rng(1)
+    a = np.round(rng.uniform(-520, 520, (3000, 2)), 1)
+    b = np.concatenate([a[:1500] + rng.normal(0, 0.3 * radius, (1500, 2)), a[1500:1700]])  # incl. exact copies
+    got, want = fast._candidate_pairs(a, b, radius), ref._candidate_pairs(a, b, radius)
+    assert len(want[0]) > 200
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])

@@ -411,13 +411,40 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
 
 
 def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt)."""
+    """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
+
+    Candidates from a uniform grid of cells slightly larger than `radius`: a pair closer than
+    `radius` lies in the same or a neighbouring cell (GT points sorted by cell, a dense cell table).
+    """
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
         return z, z
-    tree_p, tree_g = cKDTree(pred_pos), cKDTree(gt_pos)
-    coo = tree_p.sparse_distance_matrix(tree_g, radius * (1 + 1e-9), output_type="coo_matrix")
-    pi, gi = coo.row.astype(np.int64), coo.col.astype(np.int64)
+    cell = radius * (1.0 + 1e-9)
+    cg = np.floor(gt_pos / cell).astype(np.int64)
+    cp = np.floor(pred_pos / cell).astype(np.int64)
+    lo = np.minimum(cg.min(axis=0), cp.min(axis=0)) - 1
+    cg, cp = cg - lo, cp - lo
+    ny = int(max(cg[:, 1].max(), cp[:, 1].max())) + 2
+    kg = cg[:, 0] * ny + cg[:, 1]
+    kp = cp[:, 0] * ny + cp[:, 1]
+    n_cells = int(max(kg.max(), kp.max())) + ny + 2
+    if n_cells > _DENSE_TABLE:  # a tiny radius over a large box: KD-trees instead
+        coo = cKDTree(pred_pos).sparse_distance_matrix(cKDTree(gt_pos), radius * (1 + 1e-9), output_type="coo_matrix")
+        return _sorted_pairs(pred_pos, gt_pos, coo.row.astype(np.int64), coo.col.astype(np.int64), radius)
+    order_g = np.argsort(kg, kind="stable")
+    count = np.bincount(kg, minlength=n_cells)  # GT points per cell, cells in order_g
+    start = np.cumsum(count) - count
+    pis, gis = [], []
+    for dk in (-ny - 1, -ny, -ny + 1, -1, 0, 1, ny - 1, ny, ny + 1):  # the 3 x 3 neighbouring cells
+        q = kp + dk
+        first, cnt = start[q], count[q]
+        pis.append(np.repeat(np.arange(len(kp)), cnt))
+        gis.append(order_g[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - first, cnt)])
+    return _sorted_pairs(pred_pos, gt_pos, np.concatenate(pis), np.concatenate(gis), radius)
+
+
+def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs (a superset) -> those with d^2 < radius^2, sorted by (d^2, pred, gt)."""
     r = (gt_pos[gi, 0] - pred_pos[pi, 0]) ** 2 + (gt_pos[gi, 1] - pred_pos[pi, 1]) ** 2
     ok = r < radius * radius
     pi, gi, r = pi[ok], gi[ok], r[ok]

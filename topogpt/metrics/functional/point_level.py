@@ -410,37 +410,45 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     return _InterpGraph(pos, indptr, adj[:, 1].copy(), steps)
 
 
+def _grid_pairs(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every (a, b) index pair in the same or neighbouring cells of a grid of cells slightly larger
+    than `radius` (a superset of the pairs closer than `radius`); None when the grid is too large."""
+    cell = radius * (1.0 + 1e-9)
+    cb = np.floor(b / cell).astype(np.int64)
+    ca = np.floor(a / cell).astype(np.int64)
+    lo = np.minimum(cb.min(axis=0), ca.min(axis=0)) - 1
+    cb, ca = cb - lo, ca - lo
+    ny = int(max(cb[:, 1].max(), ca[:, 1].max())) + 2
+    kb = cb[:, 0] * ny + cb[:, 1]
+    ka = ca[:, 0] * ny + ca[:, 1]
+    n_cells = int(max(kb.max(), ka.max())) + ny + 2
+    if n_cells > _DENSE_TABLE:
+        return None
+    order_b = np.argsort(kb, kind="stable")
+    count = np.bincount(kb, minlength=n_cells)  # b points per cell, cells in order_b
+    start = np.cumsum(count) - count
+    ias, ibs = [], []
+    for dk in (-ny - 1, -ny, -ny + 1, -1, 0, 1, ny - 1, ny, ny + 1):  # the 3 x 3 neighbouring cells
+        q = ka + dk
+        first, cnt = start[q], count[q]
+        ias.append(np.repeat(np.arange(len(ka)), cnt))
+        ibs.append(order_b[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - first, cnt)])
+    return np.concatenate(ias), np.concatenate(ibs)
+
+
 def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
 
-    Candidates from a uniform grid of cells slightly larger than `radius`: a pair closer than
-    `radius` lies in the same or a neighbouring cell (GT points sorted by cell, a dense cell table).
+    Candidates from a uniform grid (`_grid_pairs`); KD-trees when the grid would be too large.
     """
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
         return z, z
-    cell = radius * (1.0 + 1e-9)
-    cg = np.floor(gt_pos / cell).astype(np.int64)
-    cp = np.floor(pred_pos / cell).astype(np.int64)
-    lo = np.minimum(cg.min(axis=0), cp.min(axis=0)) - 1
-    cg, cp = cg - lo, cp - lo
-    ny = int(max(cg[:, 1].max(), cp[:, 1].max())) + 2
-    kg = cg[:, 0] * ny + cg[:, 1]
-    kp = cp[:, 0] * ny + cp[:, 1]
-    n_cells = int(max(kg.max(), kp.max())) + ny + 2
-    if n_cells > _DENSE_TABLE:  # a tiny radius over a large box: KD-trees instead
+    grid = _grid_pairs(pred_pos, gt_pos, radius)
+    if grid is None:  # a tiny radius over a large box
         coo = cKDTree(pred_pos).sparse_distance_matrix(cKDTree(gt_pos), radius * (1 + 1e-9), output_type="coo_matrix")
-        return _sorted_pairs(pred_pos, gt_pos, coo.row.astype(np.int64), coo.col.astype(np.int64), radius)
-    order_g = np.argsort(kg, kind="stable")
-    count = np.bincount(kg, minlength=n_cells)  # GT points per cell, cells in order_g
-    start = np.cumsum(count) - count
-    pis, gis = [], []
-    for dk in (-ny - 1, -ny, -ny + 1, -1, 0, 1, ny - 1, ny, ny + 1):  # the 3 x 3 neighbouring cells
-        q = kp + dk
-        first, cnt = start[q], count[q]
-        pis.append(np.repeat(np.arange(len(kp)), cnt))
-        gis.append(order_g[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - first, cnt)])
-    return _sorted_pairs(pred_pos, gt_pos, np.concatenate(pis), np.concatenate(gis), radius)
+        grid = coo.row.astype(np.int64), coo.col.astype(np.int64)
+    return _sorted_pairs(pred_pos, gt_pos, grid[0], grid[1], radius)
 
 
 def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius) -> tuple[np.ndarray, np.ndarray]:
@@ -795,9 +803,16 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     mids = a[piece_edge] + frac[:, None] * ab[piece_edge]
     half = (length / pieces)[piece_edge] / 2
     radius = float(half.max()) + cfg.apls_snap + 1e-9
-    near = cKDTree(points).sparse_distance_matrix(cKDTree(mids), radius, output_type="ndarray")
-    ckey = np.unique(piece_edge[near["j"]] * len(points) + near["i"])  # (edge, point), each once
-    ce, cq = ckey // len(points), ckey % len(points)
+    grid = _grid_pairs(points, mids, radius)
+    if grid is None:
+        near = cKDTree(points).sparse_distance_matrix(cKDTree(mids), radius, output_type="ndarray")
+        cq, cm = near["i"].astype(np.int64), near["j"].astype(np.int64)
+    else:
+        cq, cm = grid
+        d = mids[cm] - points[cq]
+        close = d[:, 0] ** 2 + d[:, 1] ** 2 <= radius * radius
+        cq, cm = cq[close], cm[close]
+    ce = piece_edge[cm]  # (point, edge) candidates; repeats (several pieces) change no choice below
     if len(cq) == 0:
         return nodes, edges, length, where
     ap = points[cq] - a[ce]

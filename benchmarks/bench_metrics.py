@@ -98,9 +98,10 @@ def bench_point(n: int, n_reference: int = 10) -> None:
 
         sub_p, sub_t = preds[:n_reference], targets[:n_reference]
         ref_fps = n_reference / best_of(lambda: ref.point_level_metrics(sub_p, sub_t), repeats=2)
+        ours_sub = n_reference / best_of(lambda: point_level_metrics(sub_p, sub_t), repeats=2)
         print(
-            f"point level, same frames: previous implementation {ref_fps:8.1f} frames/s ({n_reference} frames); "
-            f"speed-up {fps / ref_fps:.1f}x (CGNet's networkx evaluator: 0.4-2.3 s per frame)"
+            f"point level, first {n_reference} frames: ours {ours_sub:8.1f} frames/s, previous implementation "
+            f"{ref_fps:8.1f} frames/s; speed-up {ours_sub / ref_fps:.1f}x (CGNet's networkx evaluator: 0.4-2.3 s/frame)"
         )
 
 

@@ -3,7 +3,8 @@
     python -m topogpt.evaluate --gt <OpenLane-V2 annotations> --pred <results> [--json out.json]
 
 Ground truth (`--gt`), the OpenLane-V2 layout, either
-  - a data root holding per-frame files `<root>/<split>/<segment_id>/info/<timestamp>.json`, each with
+  - a data root holding per-frame files `<root>/<split>/<segment_id>/info/<timestamp>.json` (or one
+    `<split>` folder of it), each with
     `annotation.lane_centerline` = [{id, points (N, 3), is_intersection_or_connector}, ...] and
     `annotation.topology_lclc` (G, G); or
   - the devkit's collected pickle (`data_dict_subset_A_val.pkl` style): a dict keyed by
@@ -13,7 +14,8 @@ Predictions (`--pred`), the devkit's submission format, as pickle or JSON:
     {'method': str, 'results': {token: {'predictions': {
         'lane_centerline': [{'id', 'points' (n, 3), 'confidence'}, ...],
         'topology_lclc': (P, P) edge confidences}}}}
-with tokens (split, segment_id, timestamp) in a pickle, "split/segment_id/timestamp" strings in JSON.
+with tokens (split, segment_id, timestamp) in a pickle, "split/segment_id/timestamp" (or str() of
+the tuple) strings in JSON.
 
 Scoring (../shared/METRICS.md): lane level (M-P, M-R, M-T) in scored mode, i.e. at the best-F1
 confidence cut-off of the PR curve over all frames (pass `--score-free` to ignore confidences);
@@ -27,6 +29,7 @@ otherwise every lane of that frame is resampled to 11 points in 2-D arc length.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import math
 import pickle
@@ -92,6 +95,11 @@ def _load(path: Path) -> Any:
 
 def _token(key: Any, where: str) -> Token:
     """(split, segment_id, timestamp) from a tuple / list or a "split/segment_id/timestamp" string."""
+    if isinstance(key, str) and key.startswith("("):  # str() of a tuple token
+        try:
+            key = ast.literal_eval(key)
+        except (ValueError, SyntaxError):
+            pass
     if isinstance(key, str):
         parts = key.split("/")
         if len(parts) == 3:
@@ -158,6 +166,7 @@ def _gt_frame(annotation: Any, where: str) -> Frame:
     if "lane_centerline" not in annotation:
         raise EvaluationInputError(f"{where}.annotation.lane_centerline: missing")
     pts = _lane_points(annotation["lane_centerline"], f"{where}.annotation.lane_centerline")
+    pts = [p.astype(np.float32).astype(np.float64) for p in pts]  # float32, as the devkit's collect() stores them
     topo = _topology(annotation.get("topology_lclc"), len(pts), f"{where}.annotation.topology_lclc")
     return Frame(_stack(pts), topo)
 
@@ -167,7 +176,7 @@ def read_ground_truth(path: str | Path) -> dict[Token, Frame]:
     path = Path(path)
     frames: dict[Token, Frame] = {}
     if path.is_dir():
-        files = sorted(path.glob("*/*/info/*.json"))
+        files = sorted(path.glob("*/*/info/*.json")) or sorted(path.glob("*/info/*.json"))  # root or one split
         if not files:
             raise EvaluationInputError(f"{path}: no <split>/<segment_id>/info/<timestamp>.json files under it")
         for f in tqdm(files, desc="reading ground truth", disable=len(files) < 50):

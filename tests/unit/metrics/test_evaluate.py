@@ -249,3 +249,45 @@ def test_malformed_ground_truth_names_file_and_field(tmp_path, gt_frames, capsys
     assert ev.main(["--gt", str(root), "--pred", str(tmp_path / "r.pkl"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert str(f) in err and "annotation.topology_lclc" in err
+
+
+def test_split_folder_and_tuple_string_tokens(tmp_path, gt_frames):
+    root = write_gt_root(tmp_path / "root", gt_frames)
+    sub = to_json_submission(submission(gt_frames))
+    sub["results"] = {str(tuple(k.split("/"))): v for k, v in sub["results"].items()}  # "('val', 'seg', 'ts')"
+    (tmp_path / "r.json").write_text(json.dumps(sub))
+    res = ev.evaluate(ev.read_ground_truth(root / "val"), ev.read_predictions(tmp_path / "r.json")[1], progress=False)
+    assert res["frames"] == 3 and res["M-R"] == pytest.approx(1.0)
+
+
+def test_lane_level_of_files_equals_devkit(tmp_path, gt_frames):
+    import devkit_oracle
+    from metric_frames import perturb
+
+    kit, why = devkit_oracle.load_devkit()
+    if kit is None:
+        pytest.skip(why)
+    rng = np.random.default_rng(5)
+    sub = submission(gt_frames)
+    for tok, (lanes, topo) in gt_frames.items():
+        pl, pt = perturb(rng, lanes.astype(np.float64), topo.astype(np.float64), k=11, strength=1.0)
+        sub["results"][tok]["predictions"]["lane_centerline"] = [
+            {"id": i, "points": p, "confidence": float(c)}
+            for i, (p, c) in enumerate(zip(pl, rng.random(len(pl)), strict=True))
+        ]
+        sub["results"][tok]["predictions"]["topology_lclc"] = pt
+    gt = write_gt_pickle(tmp_path / "gt.pkl", gt_frames)
+    (tmp_path / "r.pkl").write_bytes(pickle.dumps(sub))
+    res = ev.evaluate(ev.read_ground_truth(gt), ev.read_predictions(tmp_path / "r.pkl")[1], progress=False)
+    raw_gt = pickle.loads(gt.read_bytes())
+    gts = {k: v["annotation"] for k, v in raw_gt.items()}
+    preds = {k: v["predictions"] for k, v in pickle.loads((tmp_path / "r.pkl").read_bytes())["results"].items()}
+    want = devkit_oracle.devkit_lane_metrics(kit, gts, preds)  # as shipped (float32)
+    assert res["DET_l"] == pytest.approx(want["DET_l"], abs=1e-6)
+    assert res["M-R"] <= max(want["tp"].values()) / want["n_gt"] + 1e-12
+    # TOP_ll: binary edge confidences tie, which the shipped devkit orders by quicksort; the pinned
+    # devkit (stable argsort, float64) is exact (see test_lane_level_devkit.py)
+    preds = {k: v["predictions"] for k, v in pickle.loads((tmp_path / "r.pkl").read_bytes())["results"].items()}
+    pinned = devkit_oracle.devkit_lane_metrics(devkit_oracle.devkit_pinned(True), gts, preds)
+    assert res["TOP_ll"] == pytest.approx(pinned["TOP_ll"], abs=1e-9)
+    assert res["DET_l"] == pytest.approx(pinned["DET_l"], abs=1e-9)

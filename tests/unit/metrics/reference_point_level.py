@@ -1,5 +1,10 @@
 """Point-level graph metrics G-IoU, SDA, G-F1, T-F1, JT-F1 and APLS (CGNet semantics).
 
+FROZEN REFERENCE: a verbatim copy of topogpt/metrics/functional/point_level.py at commit 705f607,
+before the speed work (Python DFS per TOPO start, list-based sub-graph matching, np.unique(axis=0),
+ball-query snapping). test_point_level_fast.py checks that the current code gives the same bits;
+benchmarks/bench_metrics.py times it. Do not edit.
+
 Definitions: ../shared/METRICS.md, "Point level"; reference: CGNet's evaluator (XiaoMi/CGNet,
 `projects/mmdet3d_plugin/datasets/topo_eval/`), which uses networkx, rtree and Python loops over point
 pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)); distances use cKDTree and

@@ -8,17 +8,19 @@ os.environ.setdefault("WANDB_MODE", "offline")
 
 @pytest.fixture(autouse=True)
 def seed():
-    """Deterministic numpy / torch RNGs for every test."""
-    np.random.seed(0)
-    try:
-        import torch
+    """Deterministic numpy / torch RNGs for every test, one intra-op torch thread, default dtype restored.
 
-        torch.manual_seed(0)
-        dtype = torch.get_default_dtype()
-        yield 0
-        torch.set_default_dtype(dtype)
-    except ImportError:  # pragma: no cover
-        yield 0
+    One thread: the tests' tiny models run faster that way on a shared 2-core machine (no spin-waits).
+    """
+    import torch
+
+    np.random.seed(0)
+    torch.manual_seed(0)
+    dtype, threads = torch.get_default_dtype(), torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield 0
+    torch.set_num_threads(threads)
+    torch.set_default_dtype(dtype)
 
 
 @pytest.fixture(scope="session")

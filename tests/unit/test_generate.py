@@ -23,15 +23,6 @@ from topogpt.generate import (
 from topogpt.models import ALST, SceneEncoder
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster than two on a shared 2-core box (no spin-waits)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def random_step(batch: int, vocab: int, gen: torch.Generator, sep_bias: torch.Tensor | None = None, calls=None):
     """Random logits with a per-row scale (peaked and flat rows) and an optional per-row SEP bias."""
     scale = torch.rand(batch, 1, generator=gen) * 6

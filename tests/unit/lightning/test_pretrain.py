@@ -21,15 +21,6 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*self.log.*:UserWarning", "igno
 TOKENIZER = dict(max_lanes=12)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster than two on a shared 2-core box (no spin-waits)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def small_graphs() -> list[LaneGraph]:
     return [g for g in example_graphs() if g.num_lanes <= 12][:4]
 

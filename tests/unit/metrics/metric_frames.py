@@ -1,11 +1,14 @@
-"""Realistic random lane frames for the metric tests and the benchmark.
+"""Random lane frames for the metric tests and the benchmark: synthetic roads and real CARLA scenes.
 
-`topogpt.data.examples` (real CARLA scenes) is not in the tree yet, so frames are built here:
-curved multi-lane roads (clothoid-like, 2-4 lanes 3.5 m apart, 0-3 % grade), cut into lane
+Synthetic frames (`make_pairs`): curved multi-lane roads (clothoid-like, 2-4 lanes 3.5 m apart, 0-3 % grade), cut into lane
 segments chained by successor edges, with forks (a lane curving off the end of a segment) and
 merges (a lane joining the start of one), placed at random in the OpenLane-V2 BEV box. Predictions
 are the GT with perturbations: lanes dropped, jittered, split in two, reversed, false lanes added,
 edges dropped / added, order shuffled.
+
+Real frames (`carla_pairs`): the same perturbations applied to scenes of the prepared CARLA shards
+(merged Lanelet2 lanes in the ego frame, K = 20 points resampled to the devkit's 11, a random road
+grade for z); added lanes are real lanes from other scenes, moved a little.
 """
 
 from __future__ import annotations
@@ -95,8 +98,11 @@ def make_gt(rng, k=11, roads=None):
     return lanes, topo
 
 
-def perturb(rng, lanes, topo, k=11, strength=1.0):
-    """Predicted frame from a GT frame: (lanes (P, k, 3), adjacency (P, P))."""
+def perturb(rng, lanes, topo, k=11, strength=1.0, add_pool=None):
+    """Predicted frame from a GT frame: (lanes (P, k, 3), adjacency (P, P)).
+
+    add_pool: optional (N, k, 3) lanes to draw the false additions from (default: new synthetic roads).
+    """
     g = len(lanes)
     keep = rng.random(g) > 0.15 * strength
     pieces, origin = [], []  # origin: (gt index, part) for edges
@@ -117,8 +123,12 @@ def perturb(rng, lanes, topo, k=11, strength=1.0):
         origin.append((i, 0, 1))
     n_add = int(rng.integers(0, 4 * strength + 1))
     for _ in range(n_add):
-        road, _ = make_road(rng, k)
-        pieces.append(road[int(rng.integers(len(road)))] + np.array([rng.normal(0, 3), rng.normal(0, 3), 0]))
+        if add_pool is not None and len(add_pool):
+            lane = add_pool[int(rng.integers(len(add_pool)))]
+        else:
+            road, _ = make_road(rng, k)
+            lane = road[int(rng.integers(len(road)))]
+        pieces.append(lane + np.array([rng.normal(0, 3), rng.normal(0, 3), 0]))
         origin.append((-1, 0, 1))
     p = len(pieces)
     ptopo = np.zeros((p, p))
@@ -149,5 +159,37 @@ def make_pairs(seed, n, k=11, strength=1.0):
     for _ in range(n):
         gl, gt = make_gt(rng, k)
         pl, pt = perturb(rng, gl, gt, k, strength)
+        out.append((gl, gt, pl, pt))
+    return out
+
+
+def graph_to_frame(graph, rng, k=11):
+    """A real scene as a GT frame: lanes (G, k, 3) with a random road grade for z, adjacency (G, G)."""
+    xy = resample_lanes_xy(graph.lanes.astype(np.float64), k)
+    grade = rng.uniform(-0.03, 0.03, size=2)
+    z = rng.uniform(-1, 1) + xy @ grade
+    topo = np.zeros((graph.num_lanes, graph.num_lanes))
+    if len(graph.edges):
+        topo[graph.edges[:, 0], graph.edges[:, 1]] = 1
+    return np.concatenate([xy, z[..., None]], axis=-1), topo
+
+
+def carla_pairs(scenes, seed, n, k=11, strength=1.0, min_lanes=2):
+    """n (gt_lanes, gt_topo, pred_lanes, pred_topo) frames cut from real scenes (LaneGraphs).
+
+    Scenes with fewer than `min_lanes` lanes are passed over; scenes are cycled when n exceeds them
+    (each visit draws new perturbations and a new grade).
+    """
+    rng = np.random.default_rng(seed)
+    scenes = [g for g in scenes if g.num_lanes >= min_lanes]
+    if not scenes:
+        raise ValueError(f"carla_pairs: no scene with >= {min_lanes} lanes")
+    pool = np.concatenate([resample_lanes_xy(g.lanes.astype(np.float64), k) for g in scenes])
+    pool = np.concatenate([pool, np.zeros(pool.shape[:2] + (1,))], axis=-1)
+    order = rng.permutation(len(scenes))
+    out = []
+    for i in range(n):
+        gl, gt = graph_to_frame(scenes[order[i % len(scenes)]], rng, k)
+        pl, pt = perturb(rng, gl, gt, k, strength, add_pool=pool)
         out.append((gl, gt, pl, pt))
     return out

@@ -1,7 +1,10 @@
-"""Lane level against the OpenLane-V2 devkit (openlanev2==2.1.0) on 240 random frames.
+"""Lane level against the OpenLane-V2 devkit (openlanev2==2.1.0) on 240 random frames of each kind.
 
-Frames: `frames.py` (curved multi-lane roads with forks and merges, perturbed by dropped, jittered,
-split, reversed and added lanes); the real CARLA scenes are not in the tree yet.
+Frames (`metric_frames.py`), perturbed by dropped, jittered, split, reversed and added lanes, flipped
+edges and shuffled order:
+- `carla`: real scenes of the prepared CARLA towns (the `carla_small` shards: Town01 + Town02,
+  merged Lanelet2 lanes, forks and merges as the maps have them);
+- `synthetic`: curved multi-lane roads with forks and merges, placed anywhere in the BEV box.
 
 Exactness: M-P, M-R, P@t, R@t and every match agree exactly with the devkit as shipped. M-T (TOP_ll)
 and DET_l agree to 1e-9 with the devkit whose float32 is promoted to float64 and whose argsort is
@@ -30,9 +33,24 @@ pytestmark = pytest.mark.skipif(EV is None, reason=WHY or "")
 N_FRAMES = 240
 
 
-@pytest.fixture(scope="module")
-def data():
-    pairs = frames.make_pairs(seed=123, n=N_FRAMES)
+def carla_scenes(root):
+    """Every scene of the prepared CARLA splits under root, as LaneGraphs."""
+    from topogpt.data.dataset import LaneGraphDataset
+
+    scenes = []
+    for split in ("train", "validation"):
+        ds = LaneGraphDataset(root / split)
+        scenes += [ds[i] for i in range(len(ds))]
+    return scenes
+
+
+@pytest.fixture(scope="module", params=["carla", "synthetic"])
+def data(request):
+    if request.param == "carla":
+        scenes = carla_scenes(request.getfixturevalue("carla_small"))
+        pairs = frames.carla_pairs(scenes, seed=123, n=N_FRAMES)
+    else:
+        pairs = frames.make_pairs(seed=123, n=N_FRAMES)
     graphs = [(frames.to_graph(pl, pt), frames.to_graph(gl, gt)) for gl, gt, pl, pt in pairs]
     rng = np.random.default_rng(7)
     n_pred = sum(p.num_lanes for p, _ in graphs)
@@ -65,6 +83,7 @@ def _ours(graphs, scored):
 
 def test_frames_are_varied(data):
     graphs, _ = data
+    print(f"{len(graphs)} frames, {np.mean([t.num_lanes for _, t in graphs]):.1f} GT lanes per frame")
     assert len(graphs) >= 200
     assert np.mean([t.num_lanes for _, t in graphs]) > 8
     assert sum(len(t.edges) for _, t in graphs) > 5 * len(graphs)

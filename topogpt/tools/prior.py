@@ -39,6 +39,18 @@ def load_prior(ckpt: str, device: str = "cpu"):
 
     if not Path(ckpt).is_file():
         raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
+    try:
+        raw = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure: not a checkpoint file
+        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from e
+    fields = ("state_dict", "hyper_parameters", "pytorch-lightning_version")
+    missing = [k for k in fields if k not in raw] if isinstance(raw, dict) else list(fields)
+    if missing:
+        raise ValueError(f"prior: {ckpt} is not a Lightning checkpoint (missing field(s) {missing})")
+    if "config" not in raw["hyper_parameters"] or not any(k.startswith("alst.") for k in raw["state_dict"]):
+        raise ValueError(
+            f"prior: {ckpt} is not a PretrainModule checkpoint (hyper_parameters.config or the alst.* weights missing)"
+        )
     module = PretrainModule.load_from_checkpoint(ckpt, map_location=device)
     return module.eval()
 

@@ -1,0 +1,85 @@
+"""The prior probe: raster degradation masks, evaluate rows, sample JSON/PNG, CLI over real shards, bad checkpoint."""
+
+import json
+
+import cv2
+import lightning as L
+import pytest
+
+from topogpt.config import ModelConfig
+from topogpt.data.examples import example_graphs
+from topogpt.lightning import PretrainModule
+from topogpt.tools import prior
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*does not have many workers.*")
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    module = PretrainModule(ModelConfig.from_name("topogpt-debug"), tokenizer=dict(max_lanes=12))
+    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(module)
+    path = tmp_path_factory.mktemp("prior") / "random.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_degrade_keeps_the_rounded_share():
+    graphs = example_graphs()[:8]
+    for drop in (0.0, 0.5, 1.0):
+        masks = prior.degrade(graphs, drop, seed=3)
+        assert [m.sum() for m in masks] == [round((1 - drop) * g.num_lanes) for g in graphs]
+    a, b = prior.degrade(graphs, 0.5, seed=3), prior.degrade(graphs, 0.5, seed=3)
+    assert all((x == y).all() for x, y in zip(a, b, strict=True))
+
+
+def test_evaluate_rows(ckpt):
+    module = prior.load_prior(str(ckpt))
+    graphs = [g for g in example_graphs() if g.num_lanes <= 12][:3]
+    rows = prior.evaluate(module, graphs, [0.0, 0.5])
+    assert [r["drop"] for r in rows] == [0.0, 0.5]
+    assert rows[0]["drawn_share"] == 1.0 and "undrawn_recall" not in rows[0]
+    n = sum(g.num_lanes for g in graphs)
+    kept = sum(round(0.5 * g.num_lanes) for g in graphs)
+    assert rows[1]["drawn_share"] == pytest.approx(kept / n)
+    for r in rows:
+        assert 0.0 <= r["M-P"] <= 1.0 and 0.0 <= r["M-R"] <= 1.0
+    assert 0.0 <= rows[1]["undrawn_recall"] <= 1.0
+    assert prior.format_rows(rows).count("\n") == 3
+
+
+def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
+    common = ["--ckpt", str(ckpt), "--data_dir", str(carla_small), "--limit", "2", "--out", str(tmp_path)]
+    rows = prior.main(["evaluate", *common, "--drop", "0.5"])
+    assert len(rows) == 1 and json.loads((tmp_path / "evaluate.json").read_text())[0]["drop"] == 0.5
+    path = prior.main(["sample", *common])
+    recs = json.loads(path.read_text())
+    assert len(recs) == 2
+    assert set(recs[0]) == {"scene", "ground_truth", "full", "degraded_50", "none"}
+    gt = recs[0]["ground_truth"]
+    assert len(recs[0]["degraded_50"]["drawn_lanes"]) == round(0.5 * len(gt["lanes"]))
+    img = cv2.imread(str(tmp_path / "scene_000.png"))
+    assert img is not None and img.shape[1] > 3 * img.shape[0]  # three panels side by side
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_wrong_checkpoints_are_named(tmp_path):
+    import torch
+
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        prior.load_prior(str(tmp_path / "nope.ckpt"))
+    junk = tmp_path / "junk.ckpt"
+    junk.write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="junk.ckpt is not a readable PyTorch checkpoint"):
+        prior.load_prior(str(junk))
+    bare = tmp_path / "bare.ckpt"
+    torch.save({"state_dict": {}}, bare)
+    with pytest.raises(ValueError, match="not a Lightning checkpoint.*hyper_parameters"):
+        prior.load_prior(str(bare))
+    other = tmp_path / "other.ckpt"
+    torch.save(
+        {"state_dict": {"net.w": torch.zeros(1)}, "hyper_parameters": {"lr": 1}, "pytorch-lightning_version": "2"},
+        other,
+    )
+    with pytest.raises(ValueError, match="not a PretrainModule checkpoint"):
+        prior.load_prior(str(other))

@@ -1,0 +1,31 @@
+"""tokenizer_report: errors shrink with finer bins, every edge of the built-in graphs comes back, CLI + JSON."""
+
+import json
+
+import pytest
+
+from topogpt.data.examples import example_graphs
+from topogpt.tools.tokenizer_report import format_report, main, tokenizer_report
+
+
+def test_report_over_bins():
+    graphs = example_graphs()[:6]
+    rep = tokenizer_report(graphs, bins=(32, 128))
+    lo, hi = rep[32], rep[128]
+    for r, bins in ((lo, 32), (hi, 128)):
+        half_bin = 0.5 * max(104.0, 64.0) / bins
+        assert r["endpoint_err_max_m"] <= half_bin * 2**0.5 + 1e-6  # half a bin per axis
+        assert r["edges_recovered_share"] == 1.0
+        assert r["scenes"] == len(graphs)
+    assert hi["endpoint_err_mean_m"] < lo["endpoint_err_mean_m"] / 2
+    assert hi["frechet_mean_m"] < lo["frechet_mean_m"]
+    assert lo["seq_len_max"] >= lo["seq_len_mean"] > 0
+    table = format_report(rep)
+    assert table.count("\n| ") == 2 and "6 scenes" in table
+
+
+def test_cli_writes_json(tmp_path, capsys):
+    out = tmp_path / "rep.json"
+    rep = main(["--bins", "64", "--json", str(out)])
+    assert json.loads(out.read_text())["64"]["edges_recovered_share"] == pytest.approx(rep[64]["edges_recovered_share"])
+    assert "built-in example graphs" in capsys.readouterr().out

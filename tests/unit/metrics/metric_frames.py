@@ -1,8 +1,8 @@
 """Random lane frames for the metric tests and the benchmark: synthetic roads and real CARLA scenes.
 
 Synthetic frames (`make_pairs`): curved multi-lane roads (clothoid-like, 2-4 lanes 3.5 m apart,
-0-3 % grade), cut into lane segments chained by successor edges, with forks (a lane curving off the end of a segment) and
-merges (a lane joining the start of one), placed at random in the OpenLane-V2 BEV box. Predictions
+0-3 % grade), cut into lane segments chained by successor edges, with forks (a lane curving off the
+end of a segment) and merges (a lane joining the start of one), placed at random in the OpenLane-V2 BEV box. Predictions
 are the GT with perturbations: lanes dropped, jittered, split in two, reversed, false lanes added,
 edges dropped / added, order shuffled.
 

@@ -25,6 +25,7 @@ class TopoGPTCLI(LightningCLI):
         parser.link_arguments("data.vocab_size", "model.init_args.config.vocab_size", apply_on="instantiate")
         parser.link_arguments("data.max_length", "model.init_args.config.block_size", apply_on="instantiate")
         parser.link_arguments("data.raster_size", "model.init_args.config.raster_size", apply_on="instantiate")
+        parser.link_arguments("data.point_grid", "model.init_args.config.point_grid", apply_on="instantiate")
 
 
 def cli_main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> TopoGPTCLI:

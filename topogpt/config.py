@@ -36,6 +36,15 @@ class ModelConfig:
     # ---------------------------------------------------------------- vocabulary / sequence
     vocab_size: int = NUM_SPECIAL + 64 * 64
     """Token ids (special + point tokens); link it from the tokenizer."""
+    point_grid: tuple[int, int] | None = None
+    """(n_bins_x, n_bins_y) of the point tokens (linked from the tokenizer); needed by point_axis_embedding."""
+    point_axis_embedding: bool = False
+    """Add learned per-column and per-row embeddings to each point token's own embedding, so tokens of
+    neighbouring cells share what they learn about their place (off: the paper's plain token table)."""
+    point_axis_head: bool = False
+    """Add per-column and per-row logits to each point token's own logit (log-linear in the cell's column
+    and row), so the head learns where a point lies from 64 + 64 shared rows instead of one row per cell
+    (off: the paper's plain head)."""
     padding_multiple: int = 64
     """The embedding / LM head rows are padded to a multiple of this."""
     padded_vocab_size: int = field(init=False)
@@ -84,6 +93,15 @@ class ModelConfig:
         if self.vocab_size <= NUM_SPECIAL:
             raise ValueError(f"{where}: vocab_size must exceed the {NUM_SPECIAL} special tokens, got {self.vocab_size}")
         self.padded_vocab_size = find_multiple(self.vocab_size, self.padding_multiple)
+        if self.point_grid is not None:
+            self.point_grid = tuple(int(n) for n in self.point_grid)
+            if len(self.point_grid) != 2 or NUM_SPECIAL + self.point_grid[0] * self.point_grid[1] != self.vocab_size:
+                raise ValueError(
+                    f"{where}: point_grid={self.point_grid} does not match vocab_size={self.vocab_size}"
+                    f" ({NUM_SPECIAL} special + n_bins_x * n_bins_y point tokens)"
+                )
+        elif self.point_axis_embedding or self.point_axis_head:
+            raise ValueError(f"{where}: point_axis_embedding / point_axis_head need point_grid (n_bins_x, n_bins_y)")
         if self.n_embd % self.n_head:
             raise ValueError(f"{where}: n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
         self.head_size = self.n_embd // self.n_head

@@ -140,6 +140,11 @@ class LaneGraphDataModule(L.LightningDataModule):
 
     # ---------------------------------------------------------------- what the model links to
     @property
+    def point_grid(self) -> tuple[int, int]:
+        """(n_bins_x, n_bins_y) of the point tokens (linked to the model config)."""
+        return (self.tokenizer.n_bins_x, self.tokenizer.n_bins_y)
+
+    @property
     def vocab_size(self) -> int:
         """Token vocabulary of the tokenizer."""
         return self.tokenizer.vocab_size

@@ -28,6 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from topogpt.config import ModelConfig
+from topogpt.types import NUM_SPECIAL
 
 
 # ---------------------------------------------------------------------------- M-RoPE
@@ -211,6 +212,12 @@ class ALST(nn.Module):
         super().__init__()
         self.config = config
         self.wte = nn.Embedding(config.padded_vocab_size, config.n_embd)
+        if config.point_axis_embedding:
+            nx, ny = config.point_grid
+            self.wte_x = nn.Embedding(nx, config.n_embd)  # column of a point token
+            self.wte_y = nn.Embedding(ny, config.n_embd)  # row of a point token
+        if config.point_axis_head:
+            self.head_xy = nn.Linear(config.n_embd, sum(config.point_grid), bias=False)  # column, row logits
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.norm_f = RMSNorm(config.n_embd, config.norm_eps)
         self.lm_head = nn.Linear(config.n_embd, config.padded_vocab_size, bias=False)
@@ -246,8 +253,27 @@ class ALST(nn.Module):
         if tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: {tokens.shape[1]} lane tokens exceed block_size={self.config.block_size}")
 
+    def _embed(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, T) ids -> (B, T, D): the token table, plus column + row embeddings for point tokens."""
+        x = self.wte(tokens)
+        if not self.config.point_axis_embedding:
+            return x
+        nx, ny = self.config.point_grid
+        cell = tokens - NUM_SPECIAL
+        point = (cell >= 0) & (cell < nx * ny)
+        cell = cell.clamp(0, nx * ny - 1)
+        axes = self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
+        return x + axes * point[..., None].to(x.dtype)
+
     def _head(self, x: torch.Tensor) -> torch.Tensor:
-        return self.lm_head(self.norm_f(x))[..., : self.config.vocab_size]  # (B, L, D) -> (B, L, V)
+        x = self.norm_f(x)
+        logits = self.lm_head(x)[..., : self.config.vocab_size]  # (B, L, D) -> (B, L, V)
+        if not self.config.point_axis_head:
+            return logits
+        nx, ny = self.config.point_grid
+        lx, ly = self.head_xy(x).split([nx, ny], dim=-1)  # (B, L, nx), (B, L, ny)
+        axes = (ly[..., :, None] + lx[..., None, :]).flatten(-2)  # (B, L, ny * nx); token = qy * nx + qx
+        return torch.cat([logits[..., :NUM_SPECIAL], logits[..., NUM_SPECIAL:] + axes], dim=-1)
 
     # ------------------------------------------------------------------ full recompute (training)
     def forward(
@@ -267,7 +293,7 @@ class ALST(nn.Module):
         # Notation: B batch, N scene tokens, T lane tokens, D width, V vocabulary (unpadded).
         self._check(prefix, tokens, grid)
         n = prefix.shape[1]
-        x = torch.cat([prefix.to(self.wte.weight.dtype), self.wte(tokens)], dim=1)  # (B, N + T, D)
+        x = torch.cat([prefix.to(self.wte.weight.dtype), self._embed(tokens)], dim=1)  # (B, N + T, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin)
@@ -299,7 +325,7 @@ class ALST(nn.Module):
             grid: (rows, cols).
         """
         self._check(prefix, tokens, grid)
-        x = torch.cat([prefix.to(self.wte.weight.dtype), self.wte(tokens)], dim=1)  # (B, N + T0, D)
+        x = torch.cat([prefix.to(self.wte.weight.dtype), self._embed(tokens)], dim=1)  # (B, N + T0, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin, start=0)
@@ -317,7 +343,7 @@ class ALST(nn.Module):
             tokens = tokens[:, None]  # (B,) -> (B, 1)
         if lane_pos + tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: lane position {lane_pos + tokens.shape[1]} exceeds block_size")
-        x = self.wte(tokens)  # (B, L) -> (B, L, D)
+        x = self._embed(tokens)  # (B, L) -> (B, L, D)
         cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)
         start = grid[0] * grid[1] + lane_pos
         for blk in self.blocks:

@@ -193,14 +193,16 @@ def main(argv: Sequence[str] | None = None) -> Any:
     p.add_argument("--ckpt", required=True, help="a PretrainModule checkpoint")
     p.add_argument("--data_dir", default="data/carla")
     p.add_argument("--split", default="validation")
-    p.add_argument("--limit", type=int, default=200, help="scenes (the first N of the split)")
+    p.add_argument("--limit", type=int, default=200, help="scenes, evenly spaced over the split")
     p.add_argument("--drop", type=float, nargs="+", default=[0.0, 0.5], help="raster lane drop rates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/prior", help="output folder")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
-    scenes = [g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes][: args.limit]
+    scenes = [g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes]
+    if args.limit is not None and len(scenes) > args.limit:  # evenly spread over the split, not one stretch of road
+        scenes = [scenes[i] for i in np.linspace(0, len(scenes) - 1, args.limit).round().astype(int)]
     out = Path(args.out)
     if args.command == "evaluate":
         rows = evaluate(module, scenes, args.drop, args.seed)

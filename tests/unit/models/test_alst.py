@@ -81,10 +81,14 @@ def test_scene_positions_change_the_output():
 
 
 # ---------------------------------------------------------------------------- KV cache
-@pytest.mark.parametrize("groups", [None, 1])  # MHA and GQA (1 kv head)
-def test_kv_cache_matches_full_recompute(groups):
+@pytest.mark.parametrize(
+    "kw",
+    [{}, dict(n_query_groups=1), dict(point_grid=(64, 64), point_axis_embedding=True, point_axis_head=True)],
+    ids=["mha", "gqa", "point-axes"],
+)
+def test_kv_cache_matches_full_recompute(kw):
     torch.set_default_dtype(torch.float32)
-    cfg = tiny(n_query_groups=groups)
+    cfg = tiny(**kw)
     enc, m = SceneEncoder(cfg).eval(), ALST(cfg).eval()
     b, t = 3, 27
     with torch.no_grad():
@@ -162,3 +166,32 @@ def test_training_forward_backward():
     logits.logsumexp(-1).mean().backward()
     assert all(p.grad is not None for p in enc.cnn.parameters())
     assert m.wte.weight.grad is not None
+
+
+def test_point_axis_embedding_adds_row_and_column():
+    """Point token (qx, qy) gets wte + wte_x[qx] + wte_y[qy]; special tokens only their own row."""
+    cfg = tiny(point_grid=(64, 64), point_axis_embedding=True)
+    m = ALST(cfg)
+    qx, qy = 5, 7
+    tokens = torch.tensor([[1, 2, 4 + qy * 64 + qx, 3, 0]])
+    x = m._embed(tokens)[0]
+    torch.testing.assert_close(x[2], m.wte.weight[tokens[0, 2]] + m.wte_x.weight[qx] + m.wte_y.weight[qy])
+    for i in (0, 1, 3, 4):
+        torch.testing.assert_close(x[i], m.wte.weight[tokens[0, i]])
+    x.sum().backward()  # the shared tables learn from every point token of their row / column
+    assert m.wte_x.weight.grad[qx].abs().sum() > 0 and m.wte_x.weight.grad[qx + 1].abs().sum() == 0
+
+
+def test_point_axis_head_adds_row_and_column_logits():
+    cfg = tiny(point_grid=(64, 64), point_axis_head=True)
+    m = ALST(cfg).eval()
+    h = torch.randn(2, 3, cfg.n_embd)
+    logits = m._head(h)
+    hn = m.norm_f(h)
+    plain = m.lm_head(hn)[..., : cfg.vocab_size]
+    ax = m.head_xy(hn)
+    qx, qy = 9, 50
+    tok = 4 + qy * 64 + qx
+    torch.testing.assert_close(logits[..., tok], plain[..., tok] + ax[..., qx] + ax[..., 64 + qy])
+    torch.testing.assert_close(logits[..., :4], plain[..., :4])  # special tokens untouched
+    assert logits.shape == (2, 3, cfg.vocab_size)

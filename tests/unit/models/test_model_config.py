@@ -51,6 +51,9 @@ def test_from_name_overrides_and_roundtrip():
         (dict(raster_size=(150, 256)), "not divisible by the encoder stride"),
         (dict(vocab_size=3), "special tokens"),
         (dict(mrope_section=(1, 1, 1)), "mrope_section"),
+        (dict(point_grid=(64, 32)), "does not match vocab_size"),
+        (dict(point_axis_embedding=True), "need point_grid"),
+        (dict(point_axis_head=True), "need point_grid"),
     ],
 )
 def test_invalid_configs_raise(kwargs, match):

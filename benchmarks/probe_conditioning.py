@@ -1,22 +1,30 @@
-"""How much does a prior use its scene condition? Validation loss with the true raster, a raster of
-another scene (shuffled within the batch) and the null condition, plus token accuracy per slot.
+"""How much does a prior use its scene condition?
 
-    python benchmarks/probe_conditioning.py --ckpt runs/topogpt/<run>/checkpoints/last.ckpt [--data_dir data/carla]
+    # a trained checkpoint on held-out scenes: loss with the true raster, another scene's raster
+    # (shuffled within the batch) and the null condition, plus token accuracy per slot
+    python benchmarks/probe_conditioning.py checkpoint --ckpt runs/topogpt/<run>/checkpoints/last.ckpt
+
+    # a fresh model trained from scratch on single random straight lanes (the raster alone fixes the
+    # sequence), with model overrides: how fast does each variant learn to read its raster?
+    python benchmarks/probe_conditioning.py synthetic --lr 1e-3 point_axis_embedding=true point_axis_head=true
 
 A prior that reads its raster has loss(true) well below loss(shuffled) and loss(null); one that
 ignores it has the three equal. Token accuracy is split by slot: the 4 point tokens of a lane
-(start, 2 control points, end) and SEP/EOS.
+(start, 2 control points, end) and SEP/EOS. Prints numbers only; asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
 from topogpt.tools.prior import load_prior, load_scenes
@@ -66,14 +74,81 @@ def probe(module, graphs, batch_size: int = 32, seed: int = 0) -> dict[str, floa
     return out
 
 
+def random_lanes(rng: np.random.Generator, n: int) -> list[LaneGraph]:
+    """n scenes of one straight lane, 10-30 m long, anywhere in the BEV range, any heading."""
+    out = []
+    for _ in range(n):
+        p0 = rng.uniform([-45, -28], [45, 28])
+        a = rng.uniform(-np.pi, np.pi)
+        p1 = np.clip(p0 + rng.uniform(10, 30) * np.array([np.cos(a), np.sin(a)]), [-51, -31], [51, 31])
+        out.append(LaneGraph(np.linspace(p0, p1, 20)[None].astype(np.float32), np.zeros((0, 2), np.int64)))
+    return out
+
+
+def synthetic(steps: int, lr: float, batch_size: int, overrides: dict, seed: int = 0) -> None:
+    """Train a fresh debug-sized prior on random single lanes; print val loss true vs shuffled raster."""
+    from topogpt.config import ModelConfig
+    from topogpt.lightning import PretrainModule
+
+    torch.manual_seed(seed)
+    kw = dict(n_layer=2, n_embd=64, n_head=4, encoder_channels=[16, 32, 64, 64, 128], point_grid=(64, 64))
+    kw.update(overrides)
+    module = PretrainModule(ModelConfig.from_name("topogpt-debug", **kw), tokenizer=dict(max_lanes=4))
+    pipe = ScenePipeline(module.tokenizer, Rasterizer(), keep_graphs=False)
+    rng = np.random.default_rng(seed)
+
+    def batch(n):
+        b = pipe(random_lanes(rng, n), rng)
+        return {k: torch.from_numpy(v) for k, v in b.items() if k != "skips"}
+
+    opt = torch.optim.AdamW(module.parameters(), lr=lr)
+    val = batch(128)
+    shuffled = {**val, "raster": val["raster"].roll(1, 0)}
+    print(f"synthetic single lanes, lr {lr}, batch {batch_size}, overrides {overrides}")
+    t = time.perf_counter()
+    for step in range(1, steps + 1):
+        loss, _, _ = module._loss(batch(batch_size))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0 or step == steps:
+            with torch.no_grad():
+                lt, ls = module._loss(val)[0].item(), module._loss(shuffled)[0].item()
+            print(
+                f"  step {step:4d}: train {loss.item():.3f}  val true raster {lt:.3f}  shuffled {ls:.3f}"
+                f"  ({time.perf_counter() - t:.0f} s)",
+                flush=True,
+            )
+
+
+def _value(v: str):
+    low = v.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return json.loads(v)
+    except ValueError:
+        return v
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ckpt", required=True)
-    p.add_argument("--data_dir", default="data/carla")
-    p.add_argument("--split", default="validation")
-    p.add_argument("--limit", type=int, default=320)
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("checkpoint", help="probe a trained checkpoint on held-out scenes")
+    c.add_argument("--ckpt", required=True)
+    c.add_argument("--data_dir", default="data/carla")
+    c.add_argument("--split", default="validation")
+    c.add_argument("--limit", type=int, default=320)
+    s = sub.add_parser("synthetic", help="train a fresh model on random single lanes")
+    s.add_argument("--steps", type=int, default=300)
+    s.add_argument("--lr", type=float, default=1e-3)
+    s.add_argument("--batch_size", type=int, default=32)
+    s.add_argument("overrides", nargs="*", help="ModelConfig fields, key=value (JSON values)")
     a = p.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    if a.command == "synthetic":
+        torch.set_num_threads(1)
+        synthetic(a.steps, a.lr, a.batch_size, {k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
+        return
     module = load_prior(a.ckpt)
     scenes = [g for g in load_scenes(a.data_dir, a.split, None) if g.num_lanes]
     idx = np.linspace(0, len(scenes) - 1, min(a.limit, len(scenes))).astype(int)  # spread over the town

@@ -20,10 +20,17 @@ model:
       n_embd: 128
       n_head: 4
       encoder_channels: [16, 32, 64, 64, 128]  # stride 32: a 5 x 8 scene-token grid, fast on a CPU
+      # Shared per-column / per-row terms on the point tokens' embedding and logits: with them the
+      # tiny prior learns to read its raster within minutes. Single random lanes, 300 steps at lr 1e-3,
+      # validation loss with the true raster vs another scene's: 3.55 vs 5.80 with them, 5.28 vs 5.65
+      # without, no gap at all with CoordConv (encoder_coords), nor for the plain model at lr 3e-3
+      # (python benchmarks/probe_conditioning.py synthetic --help).
+      point_axis_embedding: true
+      point_axis_head: true
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 0.003
+        lr: 0.001
         weight_decay: 0.05
     scheduler:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR

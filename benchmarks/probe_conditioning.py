@@ -27,19 +27,13 @@ import torch.nn.functional as F
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
-from topogpt.tools.prior import load_prior, load_scenes
+from topogpt.tools.prior import load_prior, load_scenes, module_rasterizer
 
 
 @torch.no_grad()
 def probe(module, graphs, batch_size: int = 32, seed: int = 0) -> dict[str, float]:
     tok = module.tokenizer
-    ras = Rasterizer(
-        x_range=tok.x_range,
-        y_range=tok.y_range,
-        height=module.model_config.raster_size[0],
-        width=module.model_config.raster_size[1],
-    )
-    pipe = ScenePipeline(tok, ras, keep_graphs=False)
+    pipe = ScenePipeline(tok, module_rasterizer(module), keep_graphs=False)
     rng = np.random.default_rng(seed)
     sums = {"true": 0.0, "shuffled": 0.0, "null": 0.0}
     hits = np.zeros(5)

@@ -73,18 +73,19 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
     return masks
 
 
+def module_rasterizer(module) -> Rasterizer:
+    """The rasterizer a prior was trained with: its tokenizer's BEV range, its model's raster size."""
+    tok = module.tokenizer
+    ry, rx = module.model_config.raster_size
+    return Rasterizer(x_range=tok.x_range, y_range=tok.y_range, height=ry, width=rx)
+
+
 @torch.no_grad()
 def reconstruct(
     module, graphs: Sequence[LaneGraph], keeps: Sequence[np.ndarray] | None, null: bool = False
 ) -> list[LaneGraph]:
     """Greedy generation from the rasters of the kept lanes (or the null condition)."""
-    tok = module.tokenizer
-    ras = Rasterizer(
-        x_range=tok.x_range,
-        y_range=tok.y_range,
-        height=module.model_config.raster_size[0],
-        width=module.model_config.raster_size[1],
-    )
+    ras = module_rasterizer(module)
     cond = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)] if keeps is not None else list(graphs)
     raster = torch.from_numpy(ras.batch(cond)).to(module.device)
     nc = torch.full((len(graphs),), bool(null), dtype=torch.bool, device=module.device)

@@ -323,12 +323,11 @@ def topology_vertex_aps(record: LaneFrameRecord, keep: np.ndarray | None = None)
     ok = match >= 0 if keep is None else (match >= 0) & keep[None, :]
     n_t = len(match)
     c = np.broadcast_to((1.0 - a) * FILL_CONFIDENCE, (n_t, g, g)).copy()  # (T, G, G)
-    ti, pi = np.nonzero(ok)
-    if len(ti):
-        # every ordered pair of matched lanes within the same threshold
-        same = ti[:, None] == ti[None, :]
-        ia, ib = np.nonzero(same)
-        c[ti[ia], match[ti[ia], pi[ia]], match[ti[ib], pi[ib]]] = record.pred_topology[pi[ia], pi[ib]]
+    for t in range(n_t):  # every ordered pair of lanes matched at threshold t (a loop over 3 thresholds)
+        (pi,) = np.nonzero(ok[t])
+        if len(pi):
+            gi = match[t, pi]
+            c[t][np.ix_(gi, gi)] = record.pred_topology[np.ix_(pi, pi)]
     gt_rows = np.concatenate([np.broadcast_to(a, (n_t, g, g)), np.broadcast_to(a.T, (n_t, g, g))], axis=1)
     conf_rows = np.concatenate([c, c.transpose(0, 2, 1)], axis=1)  # (T, 2G, G): rows, then columns
     return vertex_average_precision(gt_rows.reshape(-1, g), conf_rows.reshape(-1, g))

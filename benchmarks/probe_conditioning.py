@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
-from topogpt.tools.prior import load_prior, load_scenes, module_rasterizer
+from topogpt.tools.prior import load_prior, load_scenes, module_rasterizer, spread
 
 
 @torch.no_grad()
@@ -144,10 +144,9 @@ def main() -> None:
         synthetic(a.steps, a.lr, a.batch_size, {k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
         return
     module = load_prior(a.ckpt)
-    scenes = [g for g in load_scenes(a.data_dir, a.split, None) if g.num_lanes]
-    idx = np.linspace(0, len(scenes) - 1, min(a.limit, len(scenes))).astype(int)  # spread over the town
-    out = probe(module, [scenes[i] for i in idx])
-    print(f"{Path(a.ckpt).name}: {len(idx)} scenes of {a.data_dir}/{a.split}")
+    scenes = spread([g for g in load_scenes(a.data_dir, a.split, None) if g.num_lanes], a.limit)
+    out = probe(module, scenes)
+    print(f"{Path(a.ckpt).name}: {len(scenes)} scenes of {a.data_dir}/{a.split}")
     for k, v in out.items():
         print(f"  {k:>14}: {v:.4f}")
 

@@ -273,7 +273,8 @@ class ALST(nn.Module):
         nx, ny = self.config.point_grid
         lx, ly = self.head_xy(x).split([nx, ny], dim=-1)  # (B, L, nx), (B, L, ny)
         axes = (ly[..., :, None] + lx[..., None, :]).flatten(-2)  # (B, L, ny * nx); token = qy * nx + qx
-        return torch.cat([logits[..., :NUM_SPECIAL], logits[..., NUM_SPECIAL:] + axes], dim=-1)
+        logits[..., NUM_SPECIAL:] += axes  # in place: the head output is not needed for its own backward
+        return logits
 
     # ------------------------------------------------------------------ full recompute (training)
     def forward(

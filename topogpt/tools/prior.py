@@ -34,11 +34,21 @@ from topogpt.metrics.functional import lane_level_metrics
 
 
 def load_prior(ckpt: str, device: str = "cpu"):
-    """A `PretrainModule` from a checkpoint, in eval mode."""
+    """A `PretrainModule` from a checkpoint, in eval mode; a file that is not one gets a clear error."""
     from topogpt.lightning.pretrain import PretrainModule
 
     if not Path(ckpt).is_file():
         raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
+    try:
+        module = PretrainModule.load_from_checkpoint(ckpt, map_location=device)
+    except Exception:
+        _diagnose_checkpoint(ckpt)  # names the file and the field when the file is not a prior
+        raise
+    return module.eval()
+
+
+def _diagnose_checkpoint(ckpt: str) -> None:
+    """Raise a ValueError naming what `ckpt` lacks to be a PretrainModule checkpoint; return if nothing."""
     try:
         raw = torch.load(ckpt, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001 - any unpickling failure: not a checkpoint file
@@ -51,8 +61,6 @@ def load_prior(ckpt: str, device: str = "cpu"):
         raise ValueError(
             f"prior: {ckpt} is not a PretrainModule checkpoint (hyper_parameters.config or the alst.* weights missing)"
         )
-    module = PretrainModule.load_from_checkpoint(ckpt, map_location=device)
-    return module.eval()
 
 
 def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]:
@@ -60,6 +68,13 @@ def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]
     ds = LaneGraphDataset(Path(data_dir) / split, drop_last=False)
     n = len(ds) if limit is None else min(limit, len(ds))
     return [ds[i] for i in range(n)]
+
+
+def spread(items: Sequence[Any], limit: int | None) -> list[Any]:
+    """At most `limit` items, evenly spaced over the sequence (all of them when limit is None or larger)."""
+    if limit is None or len(items) <= limit:
+        return list(items)
+    return [items[i] for i in np.linspace(0, len(items) - 1, limit).round().astype(int)]
 
 
 def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndarray]:
@@ -201,9 +216,8 @@ def main(argv: Sequence[str] | None = None) -> Any:
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
-    scenes = [g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes]
-    if args.limit is not None and len(scenes) > args.limit:  # evenly spread over the split, not one stretch of road
-        scenes = [scenes[i] for i in np.linspace(0, len(scenes) - 1, args.limit).round().astype(int)]
+    # evenly spread over the split, not one stretch of road
+    scenes = spread([g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes], args.limit)
     out = Path(args.out)
     if args.command == "evaluate":
         rows = evaluate(module, scenes, args.drop, args.seed)

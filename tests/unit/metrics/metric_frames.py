@@ -168,10 +168,7 @@ def graph_to_frame(graph, rng, k=11):
     xy = resample_lanes_xy(graph.lanes.astype(np.float64), k)
     grade = rng.uniform(-0.03, 0.03, size=2)
     z = rng.uniform(-1, 1) + xy @ grade
-    topo = np.zeros((graph.num_lanes, graph.num_lanes))
-    if len(graph.edges):
-        topo[graph.edges[:, 0], graph.edges[:, 1]] = 1
-    return np.concatenate([xy, z[..., None]], axis=-1), topo
+    return np.concatenate([xy, z[..., None]], axis=-1), graph.adjacency().astype(np.float64)
 
 
 def carla_pairs(scenes, seed, n, k=11, strength=1.0, min_lanes=2):

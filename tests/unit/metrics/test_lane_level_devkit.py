@@ -35,13 +35,9 @@ N_FRAMES = 240
 
 def carla_scenes(root):
     """Every scene of the prepared CARLA splits under root, as LaneGraphs."""
-    from topogpt.data.dataset import LaneGraphDataset
+    from topogpt.tools.prior import load_scenes
 
-    scenes = []
-    for split in ("train", "validation"):
-        ds = LaneGraphDataset(root / split)
-        scenes += [ds[i] for i in range(len(ds))]
-    return scenes
+    return load_scenes(root, "train", None) + load_scenes(root, "validation", None)
 
 
 @pytest.fixture(scope="module", params=["carla", "synthetic"])

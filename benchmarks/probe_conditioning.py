@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
+from topogpt.types import NUM_SPECIAL
 from topogpt.tools.prior import load_prior, load_scenes, module_rasterizer, spread
 
 
@@ -37,6 +38,7 @@ def probe(module, graphs, batch_size: int = 32, seed: int = 0) -> dict[str, floa
     rng = np.random.default_rng(seed)
     sums = {"true": 0.0, "shuffled": 0.0, "null": 0.0}
     hits = np.zeros(5)
+    near = np.zeros(5)  # argmax within 2 m of the target point (point slots)
     counts = np.zeros(5)
     n_tok = 0
     for s in range(0, len(graphs), batch_size):
@@ -55,16 +57,21 @@ def probe(module, graphs, batch_size: int = 32, seed: int = 0) -> dict[str, floa
             ce = F.cross_entropy(logits.transpose(1, 2).float(), target, reduction="none")
             sums[name] += float(ce[valid].sum())
             if name == "true":
-                hit = (logits.argmax(-1) == target) & valid
+                pred = logits.argmax(-1)
+                hit = (pred == target) & valid
                 slot = (torch.arange(target.shape[1]) % 5)[None].expand_as(target)  # 0 = SEP/EOS slot
+                both = valid & (pred >= NUM_SPECIAL) & (target >= NUM_SPECIAL)
+                d = np.linalg.norm(tok.tokens_to_points(pred[both].numpy()) - tok.tokens_to_points(target[both].numpy()), axis=-1)
                 for k in range(5):
                     m = valid & (slot == k)
                     hits[k] += float(hit[m].sum())
+                    near[k] += float((d[slot[both].numpy() == k] <= 2.0).sum())
                     counts[k] += float(m.sum())
         n_tok += int(valid.sum())
     out = {f"loss_{k}": v / n_tok for k, v in sums.items()}
     names = ["sep_eos", "start", "ctrl1", "ctrl2", "end"]
     out.update({f"acc_{names[k]}": hits[k] / max(1, counts[k]) for k in range(5)})
+    out.update({f"within2m_{names[k]}": near[k] / max(1, counts[k]) for k in range(1, 5)})
     return out
 
 

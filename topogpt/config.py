@@ -45,6 +45,18 @@ class ModelConfig:
     """Add per-column and per-row logits to each point token's own logit (log-linear in the cell's column
     and row), so the head learns where a point lies from 64 + 64 shared rows instead of one row per cell
     (off: the paper's plain head)."""
+    point_scene_head: bool = False
+    """Scene-aligned point logits: every scene token is expanded (one Linear) into features of the point
+    cells it covers, those are sampled at each cell's centre, and a point token's logit gains the dot
+    product of the decoder state with its cell's feature. The head reads its conditioning from the
+    prefix it is given (scene tokens in pre-training, adapted BEV tokens in fine-tuning), so it keeps the
+    paper's interface; it turns "where is a lane in the raster" into a pointer look-up rather than
+    something attention must learn to decode from rotary phases (off: the paper's plain head)."""
+    point_scene_embedding: bool = False
+    """Also add each point token's cell feature (projected to D) to its embedding, so the decoder sees
+    what the condition shows where its last point lies (needs point_scene_head)."""
+    point_scene_dim: int = 32
+    """Width of the cell features of point_scene_head."""
     padding_multiple: int = 64
     """The embedding / LM head rows are padded to a multiple of this."""
     padded_vocab_size: int = field(init=False)
@@ -100,8 +112,14 @@ class ModelConfig:
                     f"{where}: point_grid={self.point_grid} does not match vocab_size={self.vocab_size}"
                     f" ({NUM_SPECIAL} special + n_bins_x * n_bins_y point tokens)"
                 )
-        elif self.point_axis_embedding or self.point_axis_head:
-            raise ValueError(f"{where}: point_axis_embedding / point_axis_head need point_grid (n_bins_x, n_bins_y)")
+        elif self.point_axis_embedding or self.point_axis_head or self.point_scene_head:
+            raise ValueError(
+                f"{where}: point_axis_embedding / point_axis_head / point_scene_head need point_grid (n_bins_x, n_bins_y)"
+            )
+        if self.point_scene_embedding and not self.point_scene_head:
+            raise ValueError(f"{where}: point_scene_embedding needs point_scene_head")
+        if self.point_scene_head and self.point_scene_dim < 1:
+            raise ValueError(f"{where}: point_scene_dim must be >= 1, got {self.point_scene_dim}")
         if self.n_embd % self.n_head:
             raise ValueError(f"{where}: n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
         self.head_size = self.n_embd // self.n_head

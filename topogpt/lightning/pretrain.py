@@ -37,6 +37,7 @@ from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import generate
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.models import ALST, SceneEncoder
+from topogpt.types import NUM_SPECIAL
 
 
 # ---------------------------------------------------------------------------- schedule
@@ -138,6 +139,12 @@ class PretrainModule(L.LightningModule):
         optimizer: LightningCLI optimizer callable (AdamW); weight decay applies to matrices only.
         scheduler: LightningCLI scheduler callable (`WarmupCosineLR`), stepped every optimizer step.
         label_smoothing: cross-entropy label smoothing.
+        point_label_sigma: metres; > 0 trains point tokens against a Gaussian over the neighbouring cells
+            (weights exp(-d^2 / 2 sigma^2) by the distance d between cell centres, up to ceil(2 sigma / bin)
+            cells away) instead of
+            the one-hot cell, so a prediction one bin off is a near miss rather than as wrong as any other
+            cell; the lane metrics score metres, not cells. 0 = the paper's one-hot cross-entropy.
+            `val/loss` stays the one-hot cross-entropy either way, comparable across settings.
         eval_every_n_epochs: greedy-decode the fixed validation subset every N validation epochs (0 = never).
         num_eval_samples: size of that subset.
         eval_batch_size: decoding batch size.
@@ -153,6 +160,7 @@ class PretrainModule(L.LightningModule):
         optimizer: OptimizerCallable = torch.optim.AdamW,
         scheduler: LRSchedulerCallable = WarmupCosineLR,
         label_smoothing: float = 0.0,
+        point_label_sigma: float = 0.0,
         eval_every_n_epochs: int = 1,
         num_eval_samples: int = 16,
         eval_batch_size: int = 16,
@@ -179,6 +187,8 @@ class PretrainModule(L.LightningModule):
                 f"PretrainModule: model config block_size={config.block_size} is shorter than the tokenizer's "
                 f"max_length={self.tokenizer.max_length} (max_lanes={self.tokenizer.max_lanes})"
             )
+        if point_label_sigma < 0:
+            raise ValueError(f"PretrainModule: point_label_sigma must be >= 0 metres, got {point_label_sigma}")
         self.hparams["config"] = config.to_dict()  # plain data in hparams.yaml and checkpoints
         self.model_config = config
         self.encoder = SceneEncoder(config)
@@ -188,10 +198,16 @@ class PretrainModule(L.LightningModule):
         self.last_eval: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ core
-    def forward(self, raster: torch.Tensor, tokens: torch.Tensor, null_condition: torch.Tensor | None = None):
-        """(B, 2, Y, X) raster, (B, T) input ids -> (B, T, V) next-token logits."""
+    def forward(
+        self,
+        raster: torch.Tensor,
+        tokens: torch.Tensor,
+        null_condition: torch.Tensor | None = None,
+        select: torch.Tensor | None = None,
+    ):
+        """(B, 2, Y, X) raster, (B, T) input ids -> (B, T, V) next-token logits ((S, V) at `select`)."""
         prefix, grid = self.encoder(raster, null_condition)  # (B, 2, Y, X) -> (B, N, D)
-        return self.alst(prefix, tokens, grid)  # (B, T, V)
+        return self.alst(prefix, tokens, grid, select=select)  # (B, T, V)
 
     def _check_batch(self, batch: dict[str, Any]) -> None:
         for key in ("tokens", "raster"):
@@ -208,33 +224,65 @@ class PretrainModule(L.LightningModule):
                 f"!= tokens {tuple(t.shape)}"
             )
 
-    def _loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _loss(
+        self, batch: dict[str, Any], soft: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Teacher-forced cross-entropy; also the (S, V) logits of the S scored positions and their (B, T-1) mask.
+
+        The LM head runs on the scored positions only (not on PAD / masked ones): the same loss, less work.
+        `soft` uses the Gaussian point targets of `point_label_sigma` (training); else one-hot targets.
+        """
         self._check_batch(batch)
         tokens = batch["tokens"]
-        logits = self(batch["raster"], tokens[:, :-1], batch.get("null_condition"))  # (B, T-1, V)
         target = tokens[:, 1:]
         valid = target != self.tokenizer.pad_id
         if "token_mask" in batch:
             valid &= batch["token_mask"][:, 1:].bool()
-        target = target.masked_fill(~valid, -100)
-        loss = F.cross_entropy(
-            logits.flatten(0, 1).float(),
-            target.flatten(),
-            ignore_index=-100,
-            label_smoothing=self.hparams.label_smoothing,
+        logits = self(batch["raster"], tokens[:, :-1], batch.get("null_condition"), select=valid)  # (S, V)
+        ls, sigma = self.hparams.label_smoothing, self.hparams.get("point_label_sigma", 0.0)
+        if not (soft and sigma > 0):
+            return F.cross_entropy(logits.float(), target[valid], label_smoothing=ls), logits, valid
+        ids, weight = self.point_targets(target[valid], sigma)  # (S, K), (S, K)
+        logp = logits.float().log_softmax(-1)  # (S, V)
+        loss = -(weight * logp.gather(1, ids)).sum(1)  # (S,)
+        if ls:
+            loss = (1 - ls) * loss - ls * logp.mean(1)
+        return loss.mean(), logits, valid
+
+    def point_targets(self, target: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(S,) target ids -> (S, K) neighbour ids and (S, K) weights summing to 1 (`point_label_sigma`).
+
+        Point tokens spread over the cells up to ceil(2 sigma / bin) away (clipped to the grid); special tokens
+        keep one-hot.
+        """
+        tok = self.tokenizer
+        nx, ny = tok.n_bins_x, tok.n_bins_y
+        bx, by = (float(b) for b in tok.bin_size)
+        rx, ry = (math.ceil(2 * sigma / b) for b in (bx, by))  # neighbour radius in cells
+        dy, dx = torch.meshgrid(
+            torch.arange(-ry, ry + 1, device=target.device), torch.arange(-rx, rx + 1, device=target.device), indexing="ij"
         )
-        return loss, logits, valid
+        dx, dy = dx.flatten(), dy.flatten()  # (K,)
+        w0 = torch.exp(-0.5 * ((dx * bx) ** 2 + (dy * by) ** 2) / sigma**2)  # (K,)
+        cell = target - NUM_SPECIAL
+        point = (cell >= 0) & (cell < nx * ny)
+        qx, qy = (cell % nx)[:, None] + dx, (cell // nx)[:, None] + dy  # (S, K)
+        inside = (qx >= 0) & (qx < nx) & (qy >= 0) & (qy < ny) & point[:, None]
+        centre = (dx == 0) & (dy == 0)  # (K,)
+        ids = torch.where(inside, NUM_SPECIAL + qy * nx + qx, target[:, None])  # (S, K)
+        weight = torch.where(inside, w0, torch.zeros((), device=target.device))
+        weight = torch.where(point[:, None], weight, centre.to(weight.dtype))  # specials: one-hot
+        return ids, weight / weight.sum(1, keepdim=True)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        loss, _, _ = self._loss(batch)
+        loss, _, _ = self._loss(batch, soft=True)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["tokens"].shape[0])
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> torch.Tensor:
         loss, logits, valid = self._loss(batch)
         b = batch["tokens"].shape[0]
-        hit = (logits.argmax(-1) == batch["tokens"][:, 1:]) & valid
-        acc = hit.sum().float() / valid.sum().clamp(min=1)
+        acc = (logits.argmax(-1) == batch["tokens"][:, 1:][valid]).sum().float() / valid.sum().clamp(min=1)
         self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
         self.log("val/token_acc", acc, prog_bar=True, batch_size=b, sync_dist=True)
         if self._eval_epoch() and dataloader_idx == 0 and "graph" in batch:

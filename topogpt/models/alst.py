@@ -17,6 +17,13 @@ registered with persistent=False so they never enter `state_dict` or checkpoints
 drops them. `prefill` fills the cache and computes logits for the last position only; `decode_step`
 appends one token per sample (every sample of a batch sits at the same position, which the fixed-period
 lane grammar makes natural).
+
+Scene-aligned point logits (`ModelConfig.point_scene_head`, off by default, on in the CARLA main job):
+`ScenePointHead` expands each prefix token into features of the point cells its patch covers and adds
+``query(h_t) . feature(cell)`` to every point token's logit, so pointing at a place the condition shows
+is one dot product. It is computed from the prefix alone (never from the raster), so a fine-tuned model
+whose prefix comes from the perception adapter uses it unchanged; `prefill` keeps the cell features for
+the following `decode_step` calls next to the KV cache, and `clear_kv_cache` drops them.
 """
 
 from __future__ import annotations
@@ -204,6 +211,60 @@ class Block(nn.Module):
         return x + self.drop(self.mlp(self.norm_2(x)))
 
 
+class ScenePointHead(nn.Module):
+    """Point-cell features from the scene prefix, and the logits / embeddings they give point tokens.
+
+    Scene token (i, j) covers a patch of the BEV range; one Linear expands it into a (sy, sx) block of
+    `point_scene_dim` features (sy, sx = point bins per token, rounded up), the blocks tile a fine map
+    over the whole range, and bilinear sampling at the centre of every point bin (the tokenizer's
+    de-quantisation rule) gives (B, ny * nx, dp) cell features in token order (qy * nx + qx).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        rows, cols = config.scene_grid
+        nx, ny = config.point_grid
+        self.sub = (math.ceil(ny / rows), math.ceil(nx / cols))
+        dp = config.point_scene_dim
+        self.expand = nn.Linear(config.n_embd, self.sub[0] * self.sub[1] * dp)
+        self.query = nn.Linear(config.n_embd, dp, bias=False)
+        self.embed = nn.Linear(dp, config.n_embd, bias=False) if config.point_scene_embedding else None
+
+    def _centres(self, device, dtype) -> torch.Tensor:
+        """(1, ny, nx, 2) grid_sample coordinates (x, y in [-1, 1]) of the point-bin centres."""
+        nx, ny = self.config.point_grid
+
+        def axis(n: int) -> torch.Tensor:  # bin q's centre as a fraction of the range: (q + 0.5) / (n - 1), <= 1
+            return (((torch.arange(n, device=device, dtype=dtype) + 0.5) / (n - 1)).clamp(max=1.0)) * 2 - 1
+
+        gy, gx = torch.meshgrid(axis(ny), axis(nx), indexing="ij")
+        return torch.stack([gx, gy], dim=-1)[None]
+
+    def cells(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """(B, N, D) prefix on `grid` -> (B, ny * nx, dp) point-cell features."""
+        # B batch, N = rows * cols tokens, sy / sx sub-cells per token, dp feature width
+        rows, cols = grid
+        if (rows, cols) != tuple(self.config.scene_grid):
+            raise ValueError(f"ScenePointHead: prefix grid {tuple(grid)} != the model's scene_grid {self.config.scene_grid}")
+        b, dp = prefix.shape[0], self.config.point_scene_dim
+        (sy, sx), nx = self.sub, self.config.point_grid[0]
+        f = self.expand(prefix).view(b, rows, cols, sy, sx, dp)  # (B, N, D) -> (B, rows, cols, sy, sx, dp)
+        f = f.permute(0, 5, 1, 3, 2, 4).reshape(b, dp, rows * sy, cols * sx)  # fine map (B, dp, rows sy, cols sx)
+        centres = self._centres(f.device, f.dtype).expand(b, -1, -1, -1)
+        f = F.grid_sample(f, centres, mode="bilinear", padding_mode="border", align_corners=False)  # (B, dp, ny, nx)
+        return f.flatten(2).transpose(1, 2)  # (B, ny * nx, dp)
+
+    def logits(self, x: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """(B, L, D) normed states, (B, C, dp) cells -> (B, L, C) point logits."""
+        return torch.matmul(self.query(x), cells.transpose(1, 2)) * self.config.point_scene_dim**-0.5
+
+    def embedding(self, cell: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """(B, T) cell indices, (B, C, dp) cells -> (B, T, D) embeddings of those cells' features."""
+        picked = torch.gather(cells, 1, cell[..., None].expand(-1, -1, cells.shape[-1]))  # (B, T, dp)
+        return self.embed(picked)
+
+
 # ---------------------------------------------------------------------------- model
 class ALST(nn.Module):
     """Scene-prefixed causal decoder over lane tokens."""
@@ -218,6 +279,8 @@ class ALST(nn.Module):
             self.wte_y = nn.Embedding(ny, config.n_embd)  # row of a point token
         if config.point_axis_head:
             self.head_xy = nn.Linear(config.n_embd, sum(config.point_grid), bias=False)  # column, row logits
+        self.scene_point = ScenePointHead(config) if config.point_scene_head else None
+        self._cells: torch.Tensor | None = None  # prefill's point-cell features for decode_step (not state)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.norm_f = RMSNorm(config.n_embd, config.norm_eps)
         self.lm_head = nn.Linear(config.n_embd, config.padded_vocab_size, bias=False)
@@ -253,32 +316,70 @@ class ALST(nn.Module):
         if tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: {tokens.shape[1]} lane tokens exceed block_size={self.config.block_size}")
 
-    def _embed(self, tokens: torch.Tensor) -> torch.Tensor:
-        """(B, T) ids -> (B, T, D): the token table, plus column + row embeddings for point tokens."""
-        x = self.wte(tokens)
-        if not self.config.point_axis_embedding:
-            return x
+    def _point_cells(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T) ids -> (B, T) cell index (clamped into the grid) and (B, T) is-a-point-token mask."""
         nx, ny = self.config.point_grid
         cell = tokens - NUM_SPECIAL
         point = (cell >= 0) & (cell < nx * ny)
-        cell = cell.clamp(0, nx * ny - 1)
-        axes = self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
-        return x + axes * point[..., None].to(x.dtype)
+        return cell.clamp(0, nx * ny - 1), point
 
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
+    def _embed(self, tokens: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T) ids -> (B, T, D): the token table, plus column + row embeddings and the scene-cell
+        feature (when configured) for point tokens."""
+        x = self.wte(tokens)
+        cfg = self.config
+        if not (cfg.point_axis_embedding or cfg.point_scene_embedding):
+            return x
+        cell, point = self._point_cells(tokens)
+        extra = torch.zeros_like(x)
+        if cfg.point_axis_embedding:
+            nx = cfg.point_grid[0]
+            extra = extra + self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
+        if cfg.point_scene_embedding:
+            extra = extra + self.scene_point.embedding(cell, cells).to(x.dtype)  # (B, T, D)
+        return x + extra * point[..., None].to(x.dtype)
+
+    def _head(
+        self, x: torch.Tensor, cells: torch.Tensor | None = None, select: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, L, D) or (B, D) states -> logits (B, L, V) / (B, V), or (S, V) for the `select`ed (B, L) positions.
+
+        The point-token terms (per-axis logits, scene pointer logits) are summed into one (..., C) block and
+        padded onto the LM head's output out of place (an in-place add into a slice would cost a copy of the
+        whole (B, L, V) gradient in backward).
+        """
+        cfg = self.config
         x = self.norm_f(x)
-        logits = self.lm_head(x)[..., : self.config.vocab_size]  # (B, L, D) -> (B, L, V)
-        if not self.config.point_axis_head:
-            return logits
-        nx, ny = self.config.point_grid
-        lx, ly = self.head_xy(x).split([nx, ny], dim=-1)  # (B, L, nx), (B, L, ny)
-        axes = (ly[..., :, None] + lx[..., None, :]).flatten(-2)  # (B, L, ny * nx); token = qy * nx + qx
-        logits[..., NUM_SPECIAL:] += axes  # in place: the head output is not needed for its own backward
-        return logits
+        scene = None
+        if cfg.point_scene_head:
+            scene = self.scene_point.logits(x[:, None] if x.ndim == 2 else x, cells)  # (B, L, C)
+            scene = scene[:, 0] if x.ndim == 2 else scene
+        if select is not None:
+            x = x[select]  # (B, L, D) -> (S, D): only the positions that are scored
+            scene = None if scene is None else scene[select]
+        logits = self.lm_head(x)  # (..., Vp)
+        extra = scene
+        if cfg.point_axis_head:
+            nx, ny = cfg.point_grid
+            lx, ly = self.head_xy(x).split([nx, ny], dim=-1)  # (..., nx), (..., ny)
+            axes = (ly[..., :, None] + lx[..., None, :]).flatten(-2)  # (..., ny * nx); token = qy * nx + qx
+            extra = axes if extra is None else extra + axes
+        if extra is not None:
+            c = extra.shape[-1]
+            logits = logits + F.pad(extra, (NUM_SPECIAL, cfg.padded_vocab_size - NUM_SPECIAL - c))
+        return logits[..., : cfg.vocab_size]
+
+    def _scene_cells(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor | None:
+        return self.scene_point.cells(prefix, grid) if self.scene_point is not None else None
 
     # ------------------------------------------------------------------ full recompute (training)
     def forward(
-        self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int], last_only: bool = False
+        self,
+        prefix: torch.Tensor,
+        tokens: torch.Tensor,
+        grid: tuple[int, int],
+        last_only: bool = False,
+        select: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Teacher-forced logits, no cache.
 
@@ -287,6 +388,8 @@ class ALST(nn.Module):
             tokens: (B, T) lane token ids (input side, usually ``ids[:, :-1]``).
             grid: (rows, cols) with rows * cols = N.
             last_only: LM head on the last position only (uncached decoding), (B, V).
+            select: optional (B, T) bool; the LM head runs on those positions only (training skips the
+                padding), (S, V) in row-major order.
 
         Returns:
             (B, T, V) logits at the lane positions: row t predicts lane token t + 1.
@@ -294,13 +397,15 @@ class ALST(nn.Module):
         # Notation: B batch, N scene tokens, T lane tokens, D width, V vocabulary (unpadded).
         self._check(prefix, tokens, grid)
         n = prefix.shape[1]
-        x = torch.cat([prefix.to(self.wte.weight.dtype), self._embed(tokens)], dim=1)  # (B, N + T, D)
+        prefix = prefix.to(self.wte.weight.dtype)
+        cells = self._scene_cells(prefix, grid)  # (B, ny * nx, dp) or None
+        x = torch.cat([prefix, self._embed(tokens, cells)], dim=1)  # (B, N + T, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin)
         if last_only:
-            return self._head(x[:, -1])  # (B, N + T, D) -> (B, V)
-        return self._head(x[:, n:])  # (B, N + T, D) -> (B, T, V)
+            return self._head(x[:, -1], cells)  # (B, N + T, D) -> (B, V)
+        return self._head(x[:, n:], cells, select)  # (B, N + T, D) -> (B, T, V) or (S, V)
 
     # ------------------------------------------------------------------ cached decoding
     def set_kv_cache(self, batch_size: int, max_seq_length: int | None = None, device=None, dtype=None) -> None:
@@ -316,6 +421,7 @@ class ALST(nn.Module):
         """Free the caches."""
         for blk in self.blocks:
             blk.attn.kv_cache = None
+        self._cells = None
 
     def prefill(self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
         """Fill the cache with [prefix ; tokens] and return (B, V) logits of the last position only.
@@ -326,11 +432,13 @@ class ALST(nn.Module):
             grid: (rows, cols).
         """
         self._check(prefix, tokens, grid)
-        x = torch.cat([prefix.to(self.wte.weight.dtype), self._embed(tokens)], dim=1)  # (B, N + T0, D)
+        prefix = prefix.to(self.wte.weight.dtype)
+        self._cells = self._scene_cells(prefix, grid)  # kept for decode_step, like the KV cache
+        x = torch.cat([prefix, self._embed(tokens, self._cells)], dim=1)  # (B, N + T0, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin, start=0)
-        return self._head(x[:, -1])  # (B, N + T0, D) -> (B, V)
+        return self._head(x[:, -1], self._cells)  # (B, N + T0, D) -> (B, V)
 
     def decode_step(self, tokens: torch.Tensor, lane_pos: int, grid: tuple[int, int]) -> torch.Tensor:
         """Append lane tokens at lane index `lane_pos` (all rows alike) and return (B, V) last logits.
@@ -344,9 +452,14 @@ class ALST(nn.Module):
             tokens = tokens[:, None]  # (B,) -> (B, 1)
         if lane_pos + tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: lane position {lane_pos + tokens.shape[1]} exceeds block_size")
-        x = self._embed(tokens)  # (B, L) -> (B, L, D)
+        cells = self._cells
+        if self.scene_point is not None:
+            if cells is None:
+                raise RuntimeError("ALST.decode_step: call prefill first (the scene point head needs its cell features)")
+            cells = cells[: tokens.shape[0]]
+        x = self._embed(tokens, cells)  # (B, L) -> (B, L, D)
         cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)
         start = grid[0] * grid[1] + lane_pos
         for blk in self.blocks:
             x = blk(x, cos, sin, start=start)
-        return self._head(x[:, -1])  # (B, L, D) -> (B, V)
+        return self._head(x[:, -1], cells)  # (B, L, D) -> (B, V)

@@ -73,6 +73,52 @@ def test_pad_and_mask_are_ignored():
     assert int(valid2.sum()) == int(valid.sum()) - len(m)
 
 
+def test_loss_scores_only_real_positions_like_a_full_cross_entropy():
+    """The head runs on scored positions only; the loss equals the cross-entropy over the full logits."""
+    module = make_module().eval()
+    batch = make_batch(small_graphs())
+    loss, logits, valid = module._loss(batch)
+    full = module(batch["raster"], batch["tokens"][:, :-1], batch["null_condition"])  # (B, T-1, V)
+    torch.testing.assert_close(logits, full[valid], atol=1e-5, rtol=1e-5)
+    target = batch["tokens"][:, 1:].masked_fill(~valid, -100)
+    ref = torch.nn.functional.cross_entropy(full.flatten(0, 1), target.flatten(), ignore_index=-100)
+    torch.testing.assert_close(loss, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_point_targets_spread_over_neighbouring_cells():
+    module = make_module(point_label_sigma=0.75)
+    tok = module.tokenizer  # 64 x 64 bins: 1.65 m x 1.02 m
+    nx = tok.n_bins_x
+    inner, corner = 4 + 10 * nx + 5, 4 + 63 * nx + 63
+    ids, w = module.point_targets(torch.tensor([2, inner, corner, 3]), 0.75)
+    torch.testing.assert_close(w.sum(1), torch.ones(4))
+    for row in (0, 3):  # SEP / EOS: one-hot on themselves
+        assert w[row].max() == 1.0 and ids[row][w[row].argmax()] == (2 if row == 0 else 3)
+    q = ids[1] - 4
+    dx, dy = q % nx - 5, q // nx - 10
+    assert ids[1][w[1].argmax()] == inner  # the target cell weighs most
+    d = torch.sqrt((dx * tok.bin_size[0]) ** 2 + (dy * tok.bin_size[1]) ** 2).float()
+    order = torch.argsort(d)
+    assert (w[1][order].diff() <= 1e-7).all()  # weights fall with the distance in metres
+    assert dx.abs().max() == 1 and dy.abs().max() == 2  # ceil(2 sigma / bin) cells on each axis
+    # at the grid's corner, no weight leaves the grid
+    qc = ids[2][w[2] > 0] - 4
+    assert ((qc % nx) <= 63).all() and ((qc // nx) <= 63).all() and int((w[2] > 0).sum()) < int((w[1] > 0).sum())
+
+
+def test_soft_point_targets_change_training_loss_not_validation_loss():
+    batch = make_batch(small_graphs())
+    torch.manual_seed(0)
+    hard = make_module().eval()
+    torch.manual_seed(0)
+    soft = make_module(point_label_sigma=0.75).eval()
+    assert torch.allclose(soft._loss(batch)[0], hard._loss(batch)[0])  # validation: one-hot for both
+    assert torch.allclose(hard._loss(batch, soft=True)[0], hard._loss(batch)[0])  # sigma 0: one-hot
+    assert not torch.allclose(soft._loss(batch, soft=True)[0], soft._loss(batch)[0])
+    with pytest.raises(ValueError, match="point_label_sigma"):
+        make_module(point_label_sigma=-1.0)
+
+
 def test_null_condition_ignores_raster():
     module = make_module().eval()
     batch = make_batch(small_graphs(), null=True)

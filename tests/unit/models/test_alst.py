@@ -83,8 +83,13 @@ def test_scene_positions_change_the_output():
 # ---------------------------------------------------------------------------- KV cache
 @pytest.mark.parametrize(
     "kw",
-    [{}, dict(n_query_groups=1), dict(point_grid=(64, 64), point_axis_embedding=True, point_axis_head=True)],
-    ids=["mha", "gqa", "point-axes"],
+    [
+        {},
+        dict(n_query_groups=1),
+        dict(point_grid=(64, 64), point_axis_embedding=True, point_axis_head=True),
+        dict(point_grid=(64, 64), point_scene_head=True, point_scene_embedding=True, point_scene_dim=8),
+    ],
+    ids=["mha", "gqa", "point-axes", "point-scene"],
 )
 def test_kv_cache_matches_full_recompute(kw):
     torch.set_default_dtype(torch.float32)
@@ -195,3 +200,68 @@ def test_point_axis_head_adds_row_and_column_logits():
     torch.testing.assert_close(logits[..., tok], plain[..., tok] + ax[..., qx] + ax[..., 64 + qy])
     torch.testing.assert_close(logits[..., :4], plain[..., :4])  # special tokens untouched
     assert logits.shape == (2, 3, cfg.vocab_size)
+
+
+def test_scene_point_cells_follow_the_prefix_token_that_covers_them():
+    """A cell's feature comes from the scene token whose patch holds the cell's centre (bilinear within
+    the fine map only): changing one scene token moves the features of its own cells alone."""
+    cfg = tiny(point_grid=(64, 64), point_scene_head=True)  # scene grid 10 x 16 (stride 16)
+    m = ALST(cfg).eval()
+    rows, cols = cfg.scene_grid
+    prefix = torch.randn(1, rows * cols, cfg.n_embd)
+    i, j = 4, 7
+    bumped = prefix.clone()
+    bumped[0, i * cols + j] += 1.0
+    with torch.no_grad():
+        a = m.scene_point.cells(prefix, cfg.scene_grid).view(64, 64, -1)  # (qy, qx, dp)
+        b = m.scene_point.cells(bumped, cfg.scene_grid).view(64, 64, -1)
+    changed = (a - b).abs().amax(-1) > 1e-6  # (64, 64)
+    # bin centres as fractions of the range: (q + 0.5) / 63; token patch i covers rows [i / rows, (i + 1) / rows)
+    frac = ((torch.arange(64) + 0.5) / 63).clamp(max=1.0)
+    inside_y = (frac >= i / rows) & (frac < (i + 1) / rows)
+    inside_x = (frac >= j / cols) & (frac < (j + 1) / cols)
+    core = inside_y[:, None] & inside_x[None]
+    assert changed[core].all()  # every cell inside the patch follows its token
+    ys, xs = changed.nonzero(as_tuple=True)  # and changes stay within one fine cell of the patch
+    sub_y, sub_x = 1 / (rows * m.scene_point.sub[0]), 1 / (cols * m.scene_point.sub[1])
+    assert (frac[ys] > i / rows - sub_y).all() and (frac[ys] < (i + 1) / rows + sub_y).all()
+    assert (frac[xs] > j / cols - sub_x).all() and (frac[xs] < (j + 1) / cols + sub_x).all()
+
+
+def test_scene_point_head_adds_pointer_logits_and_embeddings():
+    cfg = tiny(point_grid=(64, 64), point_scene_head=True, point_scene_embedding=True, point_scene_dim=8)
+    m = ALST(cfg).eval()
+    rows, cols = cfg.scene_grid
+    prefix = torch.randn(2, rows * cols, cfg.n_embd)
+    cells = m.scene_point.cells(prefix, cfg.scene_grid)  # (B, 4096, dp)
+    assert cells.shape == (2, 64 * 64, 8)
+    h = torch.randn(2, 3, cfg.n_embd)
+    logits = m._head(h, cells)
+    hn = m.norm_f(h)
+    plain = m.lm_head(hn)[..., : cfg.vocab_size]
+    qx, qy = 9, 50
+    tok = 4 + qy * 64 + qx
+    pointer = (m.scene_point.query(hn) * cells[:, None, qy * 64 + qx]).sum(-1) / math.sqrt(8)
+    torch.testing.assert_close(logits[..., tok], plain[..., tok] + pointer)
+    torch.testing.assert_close(logits[..., :4], plain[..., :4])
+    tokens = torch.tensor([[1, 2, tok, 3], [1, 2, 4, 0]])
+    x = m._embed(tokens, cells)
+    torch.testing.assert_close(x[0, 2], m.wte.weight[tok] + m.scene_point.embed(cells[0, qy * 64 + qx]))
+    torch.testing.assert_close(x[1, 2], m.wte.weight[4] + m.scene_point.embed(cells[1, 0]))
+    torch.testing.assert_close(x[:, [0, 1, 3]], m.wte.weight[tokens[:, [0, 1, 3]]])
+    # the prefix gets gradient through the pointer logits, so the encoder learns to be pointed at
+    prefix.requires_grad_(True)
+    out = m(prefix, tokens, cfg.scene_grid)
+    out[..., tok].sum().backward()
+    assert prefix.grad.abs().sum() > 0
+
+
+def test_scene_point_head_needs_prefill_before_decode():
+    cfg = tiny(point_grid=(64, 64), point_scene_head=True)
+    m = ALST(cfg).eval()
+    m.set_kv_cache(1)
+    with pytest.raises(RuntimeError, match="prefill"):
+        m.decode_step(torch.tensor([2]), 1, cfg.scene_grid)
+    prefix = torch.randn(1, cfg.n_scene_tokens, cfg.n_embd)
+    with pytest.raises(ValueError, match="scene_grid"):
+        m.scene_point.cells(prefix[:, :40], (5, 8))

@@ -54,6 +54,9 @@ def test_from_name_overrides_and_roundtrip():
         (dict(point_grid=(64, 32)), "does not match vocab_size"),
         (dict(point_axis_embedding=True), "need point_grid"),
         (dict(point_axis_head=True), "need point_grid"),
+        (dict(point_scene_head=True), "need point_grid"),
+        (dict(point_grid=(64, 64), point_scene_embedding=True), "needs point_scene_head"),
+        (dict(point_grid=(64, 64), point_scene_head=True, point_scene_dim=0), "point_scene_dim"),
     ],
 )
 def test_invalid_configs_raise(kwargs, match):

@@ -5,13 +5,19 @@ any source (`--data CarlaDataModule`, `--data AV2DataModule`, ...). The data sid
 tokenizer and raster settings; the model's vocabulary, sequence length and raster size are linked
 from it, so the two cannot disagree. `cli_main(args)` runs the same CLI from tests and notebooks
 (a list of strings or a dict).
+
+bf16 on CPUs: `trainer.precision: bf16-mixed` (the CARLA main job) is only fast where oneDNN has native
+bf16 kernels (AVX512-BF16 / AMX; 1.6x a fp32 step on the project's Xeon). On a CPU-only run whose CPU
+lacks them, the CLI warns and trains in fp32 instead of emulating bf16 slowly.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.cli import LightningCLI
 
 from topogpt.data.datamodule import LaneGraphDataModule
@@ -26,6 +32,42 @@ class TopoGPTCLI(LightningCLI):
         parser.link_arguments("data.max_length", "model.init_args.config.block_size", apply_on="instantiate")
         parser.link_arguments("data.raster_size", "model.init_args.config.raster_size", apply_on="instantiate")
         parser.link_arguments("data.point_grid", "model.init_args.config.point_grid", apply_on="instantiate")
+
+    def before_instantiate_classes(self) -> None:  # noqa: D102
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        cpu_bf16_fallback(cfg.trainer)
+
+
+def native_cpu_bf16() -> bool:
+    """Whether oneDNN has native bf16 kernels on this CPU (AVX512-BF16 / AMX)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def cpu_bf16_fallback(trainer_cfg: Any, supported: bool | None = None) -> bool:
+    """Switch a CPU-only bf16 precision to "32-true" (with a warning) where the CPU has no native bf16.
+
+    Args:
+        trainer_cfg: the parsed `trainer` namespace (changed in place).
+        supported: override the hardware check (tests).
+
+    Returns:
+        True when the precision was changed.
+    """
+    precision = str(trainer_cfg.get("precision") or "")
+    accelerator = str(trainer_cfg.get("accelerator") or "auto")
+    on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
+    if "bf16" not in precision or not on_cpu:
+        return False
+    if supported is None:
+        supported = native_cpu_bf16()
+    if supported:
+        return False
+    warnings.warn(
+        f"trainer.precision={precision!r} on a CPU without native bf16 (AVX512-BF16 / AMX): training in fp32 instead",
+        stacklevel=2,
+    )
+    trainer_cfg.precision = "32-true"
+    return True
 
 
 def cli_main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -> TopoGPTCLI:

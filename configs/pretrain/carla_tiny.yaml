@@ -1,15 +1,18 @@
 # The main job: pre-train a small TopoGPT prior on the CARLA towns on 2 CPU cores in <= 30 minutes.
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
 # Prepares data/carla on first use (Town10HD held out for validation), then trains with global
-# augmentation and condition degradation; validates every 250 steps on 320 Town10HD scenes and
+# augmentation and condition degradation; validates every 400 steps on 320 Town10HD scenes and
 # greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T; images under runs/csv/version_*/samples).
+# bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16: 1.3x a fp32 step here); elsewhere the
+# CLI falls back to fp32 with a warning.
 trainer:
   accelerator: cpu
   devices: 1
+  precision: bf16-mixed
   max_time: "00:00:28:00"
   max_epochs: 100
-  max_steps: 1800
-  val_check_interval: 250
+  max_steps: 1600
+  val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 10
 model:
@@ -19,7 +22,7 @@ model:
       n_layer: 4
       n_embd: 128
       n_head: 4
-      encoder_channels: [16, 32, 64, 64, 128]  # stride 32: a 5 x 8 scene-token grid, fast on a CPU
+      encoder_channels: [16, 32, 64, 128]  # stride 16: the 10 x 16 scene-token grid of DESIGN.md
       # Shared per-column / per-row terms on the point tokens' embedding and logits: with them the
       # tiny prior learns to read its raster within minutes. Single random lanes, 300 steps at lr 1e-3,
       # validation loss with the true raster vs another scene's: 3.55 vs 5.80 with them, 5.28 vs 5.65
@@ -27,6 +30,12 @@ model:
       # (python benchmarks/probe_conditioning.py synthetic --help).
       point_axis_embedding: true
       point_axis_head: true
+      # Scene-aligned point logits + embeddings (ALST.ScenePointHead): each scene token is expanded into
+      # features of the point cells it covers and the decoder points at them. 250 steps: val loss 4.59
+      # (stride 16) / 4.80 (stride 32) with it, 5.15 without (stride 32); the loss gap between the true and
+      # another scene's raster grows from 0.005 nats (0.07 after 1800 steps) to 1.35.
+      point_scene_head: true
+      point_scene_embedding: true
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
@@ -36,7 +45,8 @@ model:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
         warmup_steps: 100
-        max_steps: 1800
+        max_steps: 1600
+    point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells (metres); val/loss stays one-hot
     eval_every_n_epochs: 1
     num_eval_samples: 16
 data:

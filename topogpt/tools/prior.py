@@ -11,6 +11,14 @@
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
 (scored against those lanes alone): above zero, and overall recall above the drawn share, means the
 model completes the scene from its geometry prior rather than copying the raster.
+
+The lane-level metrics need a generated lane to match a GT lane as a whole (same split at forks and
+merges, same direction, Frechet within 1 / 2 / 3 m). `evaluate` therefore also reports point coverage,
+which ignores lane identity: the share of GT centreline points within 1.5 m of a generated lane
+(`gt_points_covered`), the share of generated points within 1.5 m of a GT lane (`gen_points_on_gt`), and,
+for a degraded raster, the share of the undrawn lanes' points covered by generated lanes
+(`undrawn_points_covered`) next to the share already within 1.5 m of a drawn lane
+(`undrawn_points_near_drawn`, what copying the raster would cover).
 """
 
 from __future__ import annotations
@@ -88,6 +96,30 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
     return masks
 
 
+def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float) -> np.ndarray:
+    """(P, 2) points, (M, K, 2) polylines -> (P,) bool: within `radius` metres of some segment."""
+    if len(points) == 0 or len(lanes) == 0:
+        return np.zeros(len(points), bool)
+    a = lanes[:, :-1].reshape(-1, 2).astype(np.float64)  # (S, 2) segment starts
+    ab = lanes[:, 1:].reshape(-1, 2) - a  # (S, 2)
+    ap = points[:, None].astype(np.float64) - a[None]  # (P, S, 2)
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # (P, S)
+    d2 = ((ap - t[..., None] * ab) ** 2).sum(-1)  # (P, S)
+    return d2.min(1) <= radius**2
+
+
+def point_coverage(
+    preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5
+) -> tuple[float, float]:
+    """(share of GT points within `radius` of a generated lane, share of generated points within it of GT)."""
+    covered = on_gt = n_gt = n_gen = 0
+    for p, g in zip(preds, gts, strict=True):
+        covered += int(near_polylines(g.lanes.reshape(-1, 2), p.lanes, radius).sum())
+        on_gt += int(near_polylines(p.lanes.reshape(-1, 2), g.lanes, radius).sum())
+        n_gt, n_gen = n_gt + g.lanes.shape[0] * g.lanes.shape[1], n_gen + p.lanes.shape[0] * p.lanes.shape[1]
+    return covered / max(1, n_gt), on_gt / max(1, n_gen)
+
+
 def module_rasterizer(module) -> Rasterizer:
     """The rasterizer a prior was trained with: its tokenizer's BEV range, its model's raster size."""
     tok = module.tokenizer
@@ -118,16 +150,22 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
         m = lane_level_metrics(preds, list(graphs))
         removed = [g.subset(~k) for g, k in zip(graphs, keeps, strict=False)]
         n_removed = sum(r.num_lanes for r in removed)
+        covered, on_gt = point_coverage(preds, graphs)
         row = {
             "drop": float(drop),
             "drawn_share": 1.0 - n_removed / max(1, sum(g.num_lanes for g in graphs)),
             "gen_lanes_per_scene": sum(p.num_lanes for p in preds) / max(1, len(preds)),
+            "gt_points_covered": covered,
+            "gen_points_on_gt": on_gt,
             **{k: float(v) for k, v in m.items() if isinstance(v, (int, float, np.floating)) or torch.is_tensor(v)},
         }
         if n_removed:
             mr = lane_level_metrics(preds, removed)
             row["undrawn_recall"] = float(mr["M-R"])
             row["undrawn_R@2.0"] = float(mr["R@2.0"])
+            drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
+            row["undrawn_points_covered"] = point_coverage(preds, removed)[0]
+            row["undrawn_points_near_drawn"] = point_coverage(drawn, removed)[0]
         rows.append(row)
     return rows
 
@@ -136,14 +174,22 @@ def format_rows(rows: Sequence[dict[str, float]]) -> str:
     """Markdown table, x100 like the paper."""
     head = (
         "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 "
-        "| recall of undrawn lanes (M-R / R@2.0) | lanes/scene |"
+        "| recall of undrawn lanes (M-R / R@2.0) | GT / generated points within 1.5 m % "
+        "| undrawn points covered: generated / drawn lanes % | lanes/scene |"
     )
-    lines = [head, "|" + "---|" * 8]
+    lines = [head, "|" + "---|" * 10]
     for r in rows:
         und = f"{100 * r['undrawn_recall']:.1f} / {100 * r['undrawn_R@2.0']:.1f}" if "undrawn_recall" in r else "-"
+        cov = (
+            f"{100 * r['undrawn_points_covered']:.1f} / {100 * r['undrawn_points_near_drawn']:.1f}"
+            if "undrawn_points_covered" in r
+            else "-"
+        )
         lines.append(
             f"| {100 * r['drop']:.0f} % | {100 * r['drawn_share']:.1f} | {100 * r['M-P']:.1f} | {100 * r['M-R']:.1f} | "
-            f"{100 * r['R@1.0']:.1f} | {100 * r['R@2.0']:.1f} | {und} | {r['gen_lanes_per_scene']:.1f} |"
+            f"{100 * r['R@1.0']:.1f} | {100 * r['R@2.0']:.1f} | {und} | "
+            f"{100 * r['gt_points_covered']:.1f} / {100 * r['gen_points_on_gt']:.1f} | {cov} | "
+            f"{r['gen_lanes_per_scene']:.1f} |"
         )
     return "\n".join(lines)
 

@@ -4,10 +4,12 @@ import json
 
 import cv2
 import lightning as L
+import numpy as np
 import pytest
 
 from topogpt.config import ModelConfig
 from topogpt.data.examples import example_graphs
+from topogpt.data.lane_graph import LaneGraph
 from topogpt.lightning import PretrainModule
 from topogpt.tools import prior
 
@@ -45,7 +47,28 @@ def test_evaluate_rows(ckpt):
     for r in rows:
         assert 0.0 <= r["M-P"] <= 1.0 and 0.0 <= r["M-R"] <= 1.0
     assert 0.0 <= rows[1]["undrawn_recall"] <= 1.0
+    assert 0.0 <= rows[1]["undrawn_points_covered"] <= 1.0 and "undrawn_points_covered" not in rows[0]
     assert prior.format_rows(rows).count("\n") == 3
+
+
+def test_near_polylines_measures_distance_to_segments_not_vertices():
+    lanes = np.array([[[0.0, 0.0], [10.0, 0.0]]])  # one 10 m segment, vertices 10 m apart
+    pts = np.array([[5.0, 1.4], [5.0, 1.6], [-1.4, 0.0], [11.0, 1.2], [3.0, -0.5]])
+    assert prior.near_polylines(pts, lanes, 1.5).tolist() == [True, False, True, False, True]
+    assert prior.near_polylines(pts, lanes[:0], 1.5).tolist() == [False] * 5
+    assert prior.near_polylines(pts[:0], lanes, 1.5).shape == (0,)
+
+
+def test_point_coverage_ignores_lane_identity():
+    """A GT lane split at a fork and predicted as one unsplit lane scores no lane-level match but full coverage."""
+    straight = np.stack([np.linspace(-40, 40, 21), np.zeros(21)], axis=-1)[None].astype(np.float32)
+    halves = np.stack([straight[0, :11], straight[0, 10:]])  # (2, 11, 2), split at x = 0
+    gt = LaneGraph(lanes=halves, edges=np.array([[0, 1]]))
+    pred = LaneGraph(lanes=straight, edges=np.zeros((0, 2), np.int64))
+    covered, on_gt = prior.point_coverage([pred], [gt])
+    assert covered == 1.0 and on_gt == 1.0
+    far = LaneGraph(lanes=straight + np.float32([0.0, 3.5]), edges=np.zeros((0, 2), np.int64))  # the next lane over
+    assert prior.point_coverage([far], [gt]) == (0.0, 0.0)
 
 
 def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):

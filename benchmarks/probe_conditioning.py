@@ -27,8 +27,8 @@ import torch.nn.functional as F
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
-from topogpt.types import NUM_SPECIAL
 from topogpt.tools.prior import load_prior, load_scenes, module_rasterizer, spread
+from topogpt.types import NUM_SPECIAL
 
 
 @torch.no_grad()
@@ -61,7 +61,8 @@ def probe(module, graphs, batch_size: int = 32, seed: int = 0) -> dict[str, floa
                 hit = (pred == target) & valid
                 slot = (torch.arange(target.shape[1]) % 5)[None].expand_as(target)  # 0 = SEP/EOS slot
                 both = valid & (pred >= NUM_SPECIAL) & (target >= NUM_SPECIAL)
-                d = np.linalg.norm(tok.tokens_to_points(pred[both].numpy()) - tok.tokens_to_points(target[both].numpy()), axis=-1)
+                pp, tp = tok.tokens_to_points(pred[both].numpy()), tok.tokens_to_points(target[both].numpy())
+                d = np.linalg.norm(pp - tp, axis=-1)  # metres between predicted and target bin centres
                 for k in range(5):
                     m = valid & (slot == k)
                     hits[k] += float(hit[m].sum())

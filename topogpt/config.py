@@ -114,7 +114,8 @@ class ModelConfig:
                 )
         elif self.point_axis_embedding or self.point_axis_head or self.point_scene_head:
             raise ValueError(
-                f"{where}: point_axis_embedding / point_axis_head / point_scene_head need point_grid (n_bins_x, n_bins_y)"
+                f"{where}: point_axis_embedding / point_axis_head / point_scene_head need point_grid"
+                " (n_bins_x, n_bins_y)"
             )
         if self.point_scene_embedding and not self.point_scene_head:
             raise ValueError(f"{where}: point_scene_embedding needs point_scene_head")

@@ -224,9 +224,7 @@ class PretrainModule(L.LightningModule):
                 f"!= tokens {tuple(t.shape)}"
             )
 
-    def _loss(
-        self, batch: dict[str, Any], soft: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _loss(self, batch: dict[str, Any], soft: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher-forced cross-entropy; also the (S, V) logits of the S scored positions and their (B, T-1) mask.
 
         The LM head runs on the scored positions only (not on PAD / masked ones): the same loss, less work.
@@ -259,9 +257,9 @@ class PretrainModule(L.LightningModule):
         nx, ny = tok.n_bins_x, tok.n_bins_y
         bx, by = (float(b) for b in tok.bin_size)
         rx, ry = (math.ceil(2 * sigma / b) for b in (bx, by))  # neighbour radius in cells
-        dy, dx = torch.meshgrid(
-            torch.arange(-ry, ry + 1, device=target.device), torch.arange(-rx, rx + 1, device=target.device), indexing="ij"
-        )
+        dev = target.device
+        offsets_y, offsets_x = torch.arange(-ry, ry + 1, device=dev), torch.arange(-rx, rx + 1, device=dev)
+        dy, dx = torch.meshgrid(offsets_y, offsets_x, indexing="ij")
         dx, dy = dx.flatten(), dy.flatten()  # (K,)
         w0 = torch.exp(-0.5 * ((dx * bx) ** 2 + (dy * by) ** 2) / sigma**2)  # (K,)
         cell = target - NUM_SPECIAL

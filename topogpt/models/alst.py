@@ -246,9 +246,9 @@ class ScenePointHead(nn.Module):
         # B batch, N = rows * cols tokens, sy / sx sub-cells per token, dp feature width
         rows, cols = grid
         if (rows, cols) != tuple(self.config.scene_grid):
-            raise ValueError(f"ScenePointHead: prefix grid {tuple(grid)} != the model's scene_grid {self.config.scene_grid}")
+            raise ValueError(f"ScenePointHead: prefix grid {tuple(grid)} != scene_grid {self.config.scene_grid}")
         b, dp = prefix.shape[0], self.config.point_scene_dim
-        (sy, sx), nx = self.sub, self.config.point_grid[0]
+        sy, sx = self.sub
         f = self.expand(prefix).view(b, rows, cols, sy, sx, dp)  # (B, N, D) -> (B, rows, cols, sy, sx, dp)
         f = f.permute(0, 5, 1, 3, 2, 4).reshape(b, dp, rows * sy, cols * sx)  # fine map (B, dp, rows sy, cols sx)
         centres = self._centres(f.device, f.dtype).expand(b, -1, -1, -1)
@@ -455,7 +455,7 @@ class ALST(nn.Module):
         cells = self._cells
         if self.scene_point is not None:
             if cells is None:
-                raise RuntimeError("ALST.decode_step: call prefill first (the scene point head needs its cell features)")
+                raise RuntimeError("ALST.decode_step: call prefill first (the scene point head needs its cells)")
             cells = cells[: tokens.shape[0]]
         x = self._embed(tokens, cells)  # (B, L) -> (B, L, D)
         cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)

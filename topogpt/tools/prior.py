@@ -108,9 +108,7 @@ def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float) -> np.n
     return d2.min(1) <= radius**2
 
 
-def point_coverage(
-    preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5
-) -> tuple[float, float]:
+def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5) -> tuple[float, float]:
     """(share of GT points within `radius` of a generated lane, share of generated points within it of GT)."""
     covered = on_gt = n_gt = n_gen = 0
     for p, g in zip(preds, gts, strict=True):

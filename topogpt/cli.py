@@ -7,7 +7,7 @@ from it, so the two cannot disagree. `cli_main(args)` runs the same CLI from tes
 (a list of strings or a dict).
 
 bf16 on CPUs: `trainer.precision: bf16-mixed` (the CARLA main job) is only fast where oneDNN has native
-bf16 kernels (AVX512-BF16 / AMX; 1.6x a fp32 step on the project's Xeon). On a CPU-only run whose CPU
+bf16 kernels (AVX512-BF16 / AMX; 1.3x a fp32 step of the main job on the project's Xeon). On a CPU-only run whose CPU
 lacks them, the CLI warns and trains in fp32 instead of emulating bf16 slowly.
 """
 

@@ -237,6 +237,8 @@ class PretrainModule(L.LightningModule):
         if "token_mask" in batch:
             valid &= batch["token_mask"][:, 1:].bool()
         logits = self(batch["raster"], tokens[:, :-1], batch.get("null_condition"), select=valid)  # (S, V)
+        if logits.shape[0] == 0:  # nothing to score (all PAD / masked): a zero loss, not NaN
+            return logits.float().sum() * 0.0, logits, valid
         ls, sigma = self.hparams.label_smoothing, self.hparams.get("point_label_sigma", 0.0)
         if not (soft and sigma > 0):
             return F.cross_entropy(logits.float(), target[valid], label_smoothing=ls), logits, valid

@@ -22,8 +22,9 @@ Scene-aligned point logits (`ModelConfig.point_scene_head`, off by default, on i
 `ScenePointHead` expands each prefix token into features of the point cells its patch covers and adds
 ``query(h_t) . feature(cell)`` to every point token's logit, so pointing at a place the condition shows
 is one dot product. It is computed from the prefix alone (never from the raster), so a fine-tuned model
-whose prefix comes from the perception adapter uses it unchanged; `prefill` keeps the cell features for
-the following `decode_step` calls next to the KV cache, and `clear_kv_cache` drops them.
+whose prefix comes from the perception adapter uses it unchanged (on the same token grid, `scene_grid`).
+`prefill` keeps the cell features for the following `decode_step` calls next to the KV cache;
+`set_kv_cache` and `clear_kv_cache` drop them.
 """
 
 from __future__ import annotations
@@ -251,9 +252,9 @@ class ScenePointHead(nn.Module):
         sy, sx = self.sub
         f = self.expand(prefix).view(b, rows, cols, sy, sx, dp)  # (B, N, D) -> (B, rows, cols, sy, sx, dp)
         f = f.permute(0, 5, 1, 3, 2, 4).reshape(b, dp, rows * sy, cols * sx)  # fine map (B, dp, rows sy, cols sx)
-        centres = self._centres(f.device, f.dtype).expand(b, -1, -1, -1)
-        f = F.grid_sample(f, centres, mode="bilinear", padding_mode="border", align_corners=False)  # (B, dp, ny, nx)
-        return f.flatten(2).transpose(1, 2)  # (B, ny * nx, dp)
+        centres = self._centres(f.device, torch.float32).expand(b, -1, -1, -1)  # fp32: bf16 would shift them
+        cells = F.grid_sample(f.float(), centres, mode="bilinear", padding_mode="border", align_corners=False)
+        return cells.to(f.dtype).flatten(2).transpose(1, 2)  # (B, dp, ny, nx) -> (B, ny * nx, dp)
 
     def logits(self, x: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """(B, L, D) normed states, (B, C, dp) cells -> (B, L, C) point logits."""
@@ -346,7 +347,8 @@ class ALST(nn.Module):
 
         The point-token terms (per-axis logits, scene pointer logits) are summed into one (..., C) block and
         padded onto the LM head's output out of place (an in-place add into a slice would cost a copy of the
-        whole (B, L, V) gradient in backward).
+        whole (B, L, V) gradient in backward). `select` spares the LM head and the per-axis terms at the other
+        positions; the scene pointer logits are one (B, L, C) batched matmul, computed for all and then selected.
         """
         cfg = self.config
         x = self.norm_f(x)
@@ -416,6 +418,7 @@ class ALST(nn.Module):
         shape = (batch_size, self.config.n_query_groups, s, self.config.head_size)
         for blk in self.blocks:
             blk.attn.kv_cache = KVCache(shape, device=device, dtype=dtype)
+        self._cells = None  # a new cache needs its own prefill
 
     def clear_kv_cache(self) -> None:
         """Free the caches."""
@@ -456,6 +459,8 @@ class ALST(nn.Module):
         if self.scene_point is not None:
             if cells is None:
                 raise RuntimeError("ALST.decode_step: call prefill first (the scene point head needs its cells)")
+            if tokens.shape[0] > cells.shape[0]:
+                raise ValueError(f"ALST.decode_step: batch {tokens.shape[0]} > the prefilled batch {cells.shape[0]}")
             cells = cells[: tokens.shape[0]]
         x = self._embed(tokens, cells)  # (B, L) -> (B, L, D)
         cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)

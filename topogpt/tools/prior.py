@@ -96,16 +96,26 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
     return masks
 
 
-def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float) -> np.ndarray:
-    """(P, 2) points, (M, K, 2) polylines -> (P,) bool: within `radius` metres of some segment."""
+def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float, chunk: int = 1024) -> np.ndarray:
+    """(P, 2) points, (M, K, 2) polylines -> (P,) bool: within `radius` metres of some segment.
+
+    Points are taken `chunk` at a time, so memory stays O(chunk * M * K) for any scene size; a one-point
+    polyline (K = 1) counts as a zero-length segment.
+    """
     if len(points) == 0 or len(lanes) == 0:
         return np.zeros(len(points), bool)
-    a = lanes[:, :-1].reshape(-1, 2).astype(np.float64)  # (S, 2) segment starts
+    lanes = np.asarray(lanes, np.float64)
+    if lanes.shape[1] == 1:
+        lanes = np.repeat(lanes, 2, axis=1)
+    a = lanes[:, :-1].reshape(-1, 2)  # (S, 2) segment starts
     ab = lanes[:, 1:].reshape(-1, 2) - a  # (S, 2)
-    ap = points[:, None].astype(np.float64) - a[None]  # (P, S, 2)
-    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # (P, S)
-    d2 = ((ap - t[..., None] * ab) ** 2).sum(-1)  # (P, S)
-    return d2.min(1) <= radius**2
+    ab2 = np.maximum((ab * ab).sum(-1), 1e-12)  # (S,)
+    out = np.empty(len(points), bool)
+    for s in range(0, len(points), chunk):
+        ap = np.asarray(points[s : s + chunk], np.float64)[:, None] - a[None]  # (p, S, 2)
+        t = np.clip((ap * ab).sum(-1) / ab2, 0.0, 1.0)  # (p, S)
+        out[s : s + chunk] = ((ap - t[..., None] * ab) ** 2).sum(-1).min(1) <= radius**2
+    return out
 
 
 def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5) -> tuple[float, float]:

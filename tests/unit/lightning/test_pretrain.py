@@ -73,9 +73,14 @@ def test_pad_and_mask_are_ignored():
     assert int(valid2.sum()) == int(valid.sum()) - len(m)
 
 
-def test_loss_scores_only_real_positions_like_a_full_cross_entropy():
+HEADS = dict(point_grid=(64, 64), point_axis_embedding=True, point_axis_head=True)
+SCENE = dict(point_scene_head=True, point_scene_embedding=True, point_scene_dim=8)
+
+
+@pytest.mark.parametrize("kw", [{}, HEADS, {**HEADS, **SCENE}], ids=["plain", "point-axes", "point-axes+scene"])
+def test_loss_scores_only_real_positions_like_a_full_cross_entropy(kw):
     """The head runs on scored positions only; the loss equals the cross-entropy over the full logits."""
-    module = make_module().eval()
+    module = PretrainModule(ModelConfig.from_name("topogpt-debug", **kw), tokenizer=TOKENIZER).eval()
     batch = make_batch(small_graphs())
     loss, logits, valid = module._loss(batch)
     full = module(batch["raster"], batch["tokens"][:, :-1], batch["null_condition"])  # (B, T-1, V)
@@ -83,6 +88,16 @@ def test_loss_scores_only_real_positions_like_a_full_cross_entropy():
     target = batch["tokens"][:, 1:].masked_fill(~valid, -100)
     ref = torch.nn.functional.cross_entropy(full.flatten(0, 1), target.flatten(), ignore_index=-100)
     torch.testing.assert_close(loss, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_nothing_to_score_gives_a_zero_loss_not_nan():
+    module = make_module(point_label_sigma=0.75)
+    batch = make_batch(small_graphs())
+    batch["token_mask"] = torch.zeros_like(batch["token_mask"])
+    for soft in (False, True):
+        loss, logits, valid = module._loss(batch, soft=soft)
+        assert logits.shape[0] == 0 and not valid.any() and float(loss) == 0.0
+        loss.backward()  # still part of the graph
 
 
 def test_point_targets_spread_over_neighbouring_cells():

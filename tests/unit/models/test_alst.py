@@ -228,6 +228,35 @@ def test_scene_point_cells_follow_the_prefix_token_that_covers_them():
     assert (frac[xs] > j / cols - sub_x).all() and (frac[xs] < (j + 1) / cols + sub_x).all()
 
 
+def test_scene_point_cells_sample_at_the_tokenizer_bin_centres():
+    """With an exact linear ramp as the fine map (row / column index of each sub-cell), the sampled value of
+    bin q is the fine-map coordinate of the tokenizer's bin centre (q + 0.5) / (n - 1) (clamped to the range):
+    catches a wrong centre formula, align_corners, or an x / y swap."""
+    cfg = tiny(point_grid=(64, 64), point_scene_head=True, point_scene_dim=2)
+    head = ALST(cfg).scene_point
+    rows, cols = cfg.scene_grid
+    sy, sx = head.sub
+    d = cfg.n_embd
+    prefix = torch.zeros(1, rows * cols, d)
+    i, j = torch.meshgrid(torch.arange(rows), torch.arange(cols), indexing="ij")
+    prefix[0, :, 0], prefix[0, :, 1], prefix[0, :, 2] = i.flatten().float(), j.flatten().float(), 1.0
+    w = torch.zeros(sy, sx, 2, d)
+    s, t = torch.meshgrid(torch.arange(sy), torch.arange(sx), indexing="ij")
+    w[..., 0, 0], w[..., 0, 2] = sy, s.float()  # channel 0 = fine row i * sy + s
+    w[..., 1, 1], w[..., 1, 2] = sx, t.float()  # channel 1 = fine column j * sx + t
+    with torch.no_grad():
+        head.expand.weight.copy_(w.reshape(-1, d))
+        head.expand.bias.zero_()
+        cells = head.cells(prefix, cfg.scene_grid).view(64, 64, 2)  # (qy, qx, [row, col])
+
+    def expected(n: int, size: int) -> torch.Tensor:
+        v = ((torch.arange(n) + 0.5) / (n - 1)).clamp(max=1.0)  # LaneTokenizer.dequantize, as a fraction
+        return (v * size - 0.5).clamp(0, size - 1)  # align_corners=False, border padding
+
+    torch.testing.assert_close(cells[..., 0], expected(64, rows * sy)[:, None].expand(64, 64), atol=1e-4, rtol=0)
+    torch.testing.assert_close(cells[..., 1], expected(64, cols * sx)[None].expand(64, 64), atol=1e-4, rtol=0)
+
+
 def test_scene_point_head_adds_pointer_logits_and_embeddings():
     cfg = tiny(point_grid=(64, 64), point_scene_head=True, point_scene_embedding=True, point_scene_dim=8)
     m = ALST(cfg).eval()
@@ -265,3 +294,9 @@ def test_scene_point_head_needs_prefill_before_decode():
     prefix = torch.randn(1, cfg.n_scene_tokens, cfg.n_embd)
     with pytest.raises(ValueError, match="scene_grid"):
         m.scene_point.cells(prefix[:, :40], (5, 8))
+    m.prefill(prefix, torch.tensor([[1]]), cfg.scene_grid)
+    with pytest.raises(ValueError, match="prefilled batch"):
+        m.decode_step(torch.tensor([2, 2]), 1, cfg.scene_grid)
+    m.set_kv_cache(1)  # a new cache forgets the previous prompt's cells
+    with pytest.raises(RuntimeError, match="prefill"):
+        m.decode_step(torch.tensor([2]), 1, cfg.scene_grid)

@@ -57,6 +57,8 @@ def test_near_polylines_measures_distance_to_segments_not_vertices():
     assert prior.near_polylines(pts, lanes, 1.5).tolist() == [True, False, True, False, True]
     assert prior.near_polylines(pts, lanes[:0], 1.5).tolist() == [False] * 5
     assert prior.near_polylines(pts[:0], lanes, 1.5).shape == (0,)
+    assert prior.near_polylines(pts, lanes, 1.5, chunk=2).tolist() == [True, False, True, False, True]
+    assert prior.near_polylines(pts, lanes[:, :1], 1.5).tolist() == [False, False, True, False, False]  # K = 1
 
 
 def test_point_coverage_ignores_lane_identity():

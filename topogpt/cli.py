@@ -43,12 +43,11 @@ def native_cpu_bf16() -> bool:
     return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def cpu_bf16_fallback(trainer_cfg: Any, supported: bool | None = None) -> bool:
+def cpu_bf16_fallback(trainer_cfg: Any) -> bool:
     """Switch a CPU-only bf16 precision to "32-true" (with a warning) where the CPU has no native bf16.
 
     Args:
         trainer_cfg: the parsed `trainer` namespace (changed in place).
-        supported: override the hardware check (tests).
 
     Returns:
         True when the precision was changed.
@@ -56,11 +55,7 @@ def cpu_bf16_fallback(trainer_cfg: Any, supported: bool | None = None) -> bool:
     precision = str(trainer_cfg.get("precision") or "")
     accelerator = str(trainer_cfg.get("accelerator") or "auto")
     on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
-    if "bf16" not in precision or not on_cpu:
-        return False
-    if supported is None:
-        supported = native_cpu_bf16()
-    if supported:
+    if "bf16" not in precision or not on_cpu or native_cpu_bf16():
         return False
     warnings.warn(
         f"trainer.precision={precision!r} on a CPU without native bf16 (AVX512-BF16 / AMX): training in fp32 instead",

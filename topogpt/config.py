@@ -37,7 +37,8 @@ class ModelConfig:
     vocab_size: int = NUM_SPECIAL + 64 * 64
     """Token ids (special + point tokens); link it from the tokenizer."""
     point_grid: tuple[int, int] | None = None
-    """(n_bins_x, n_bins_y) of the point tokens (linked from the tokenizer); needed by point_axis_embedding."""
+    """(n_bins_x, n_bins_y) of the point tokens (linked from the tokenizer); needed by the point_axis_* and
+    point_scene_* options."""
     point_axis_embedding: bool = False
     """Add learned per-column and per-row embeddings to each point token's own embedding, so tokens of
     neighbouring cells share what they learn about their place (off: the paper's plain token table)."""

@@ -19,13 +19,14 @@ from tests.configs.test_configs_parse import BASE, CONFIGS, _parse
         ("32-true", "cpu", False, "32-true"),
     ],
 )
-def test_cpu_bf16_fallback(precision, accelerator, supported, expected):
+def test_cpu_bf16_fallback(precision, accelerator, supported, expected, monkeypatch):
+    monkeypatch.setattr(cli, "native_cpu_bf16", lambda: supported)
     trainer = Namespace(precision=precision, accelerator=accelerator)
     if expected != precision:
         with pytest.warns(UserWarning, match="without native bf16"):
-            assert cli.cpu_bf16_fallback(trainer, supported=supported)
+            assert cli.cpu_bf16_fallback(trainer)
     else:
-        assert not cli.cpu_bf16_fallback(trainer, supported=supported)
+        assert not cli.cpu_bf16_fallback(trainer)
     assert trainer.precision == expected
 
 

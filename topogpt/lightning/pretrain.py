@@ -37,6 +37,7 @@ from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import generate
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.models import ALST, SceneEncoder
+from topogpt.models.alst import point_cells
 from topogpt.types import NUM_SPECIAL
 
 
@@ -264,8 +265,7 @@ class PretrainModule(L.LightningModule):
         dy, dx = torch.meshgrid(offsets_y, offsets_x, indexing="ij")
         dx, dy = dx.flatten(), dy.flatten()  # (K,)
         w0 = torch.exp(-0.5 * ((dx * bx) ** 2 + (dy * by) ** 2) / sigma**2)  # (K,)
-        cell = target - NUM_SPECIAL
-        point = (cell >= 0) & (cell < nx * ny)
+        cell, point = point_cells(target, (nx, ny))
         qx, qy = (cell % nx)[:, None] + dx, (cell // nx)[:, None] + dy  # (S, K)
         inside = (qx >= 0) & (qx < nx) & (qy >= 0) & (qy < ny) & point[:, None]
         centre = (dx == 0) & (dy == 0)  # (K,)

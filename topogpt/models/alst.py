@@ -212,6 +212,14 @@ class Block(nn.Module):
         return x + self.drop(self.mlp(self.norm_2(x)))
 
 
+def point_cells(tokens: torch.Tensor, point_grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(...) token ids -> (...) grid cell index qy * nx + qx (clamped into the grid) and (...) is-a-point mask."""
+    nx, ny = point_grid
+    cell = tokens - NUM_SPECIAL
+    point = (cell >= 0) & (cell < nx * ny)
+    return cell.clamp(0, nx * ny - 1), point
+
+
 class ScenePointHead(nn.Module):
     """Point-cell features from the scene prefix, and the logits / embeddings they give point tokens.
 
@@ -317,13 +325,6 @@ class ALST(nn.Module):
         if tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: {tokens.shape[1]} lane tokens exceed block_size={self.config.block_size}")
 
-    def _point_cells(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, T) ids -> (B, T) cell index (clamped into the grid) and (B, T) is-a-point-token mask."""
-        nx, ny = self.config.point_grid
-        cell = tokens - NUM_SPECIAL
-        point = (cell >= 0) & (cell < nx * ny)
-        return cell.clamp(0, nx * ny - 1), point
-
     def _embed(self, tokens: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
         """(B, T) ids -> (B, T, D): the token table, plus column + row embeddings and the scene-cell
         feature (when configured) for point tokens."""
@@ -331,11 +332,11 @@ class ALST(nn.Module):
         cfg = self.config
         if not (cfg.point_axis_embedding or cfg.point_scene_embedding):
             return x
-        cell, point = self._point_cells(tokens)
-        extra = torch.zeros_like(x)
+        cell, point = point_cells(tokens, cfg.point_grid)
+        extra = 0
         if cfg.point_axis_embedding:
             nx = cfg.point_grid[0]
-            extra = extra + self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
+            extra = self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
         if cfg.point_scene_embedding:
             extra = extra + self.scene_point.embedding(cell, cells).to(x.dtype)  # (B, T, D)
         return x + extra * point[..., None].to(x.dtype)

@@ -118,14 +118,18 @@ def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float, chunk: 
     return out
 
 
+def share_near(points_of: Sequence[LaneGraph], lanes_of: Sequence[LaneGraph], radius: float = 1.5) -> float:
+    """Share of the lane points of `points_of` within `radius` of a lane of `lanes_of` (scene by scene)."""
+    near = total = 0
+    for a, b in zip(points_of, lanes_of, strict=True):
+        near += int(near_polylines(a.lanes.reshape(-1, 2), b.lanes, radius).sum())
+        total += a.lanes.shape[0] * a.lanes.shape[1]
+    return near / max(1, total)
+
+
 def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5) -> tuple[float, float]:
     """(share of GT points within `radius` of a generated lane, share of generated points within it of GT)."""
-    covered = on_gt = n_gt = n_gen = 0
-    for p, g in zip(preds, gts, strict=True):
-        covered += int(near_polylines(g.lanes.reshape(-1, 2), p.lanes, radius).sum())
-        on_gt += int(near_polylines(p.lanes.reshape(-1, 2), g.lanes, radius).sum())
-        n_gt, n_gen = n_gt + g.lanes.shape[0] * g.lanes.shape[1], n_gen + p.lanes.shape[0] * p.lanes.shape[1]
-    return covered / max(1, n_gt), on_gt / max(1, n_gen)
+    return share_near(gts, preds, radius), share_near(preds, gts, radius)
 
 
 def module_rasterizer(module) -> Rasterizer:
@@ -172,8 +176,8 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
             row["undrawn_recall"] = float(mr["M-R"])
             row["undrawn_R@2.0"] = float(mr["R@2.0"])
             drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
-            row["undrawn_points_covered"] = point_coverage(preds, removed)[0]
-            row["undrawn_points_near_drawn"] = point_coverage(drawn, removed)[0]
+            row["undrawn_points_covered"] = share_near(removed, preds)
+            row["undrawn_points_near_drawn"] = share_near(removed, drawn)
         rows.append(row)
     return rows
 

@@ -32,6 +32,155 @@ GROUP = 5  # SEP + 4 control-point tokens
 StepFn = Callable[[torch.Tensor, int], torch.Tensor]
 
 
+class LaneConstraints:
+    """Lane-level decoding constraints that every tokenized scene satisfies, beyond the grammar.
+
+    Two properties of the tokenizer's output, enforced with per-row logit masks (our choice; the paper
+    only states the grammar). Both are checked against real scenes in the tests (`violations`).
+
+    - **order** (`order_tol` metres, None = off): lanes are sorted on their bucketed xmin
+      (`spatial_order`), so no endpoint of lane j+1 lies left of lane j's xmin by more than the sort
+      bucket. Lane j's xmin is taken from its decoded curve (K points of the Bezier of its bin centres),
+      which differs from the source polyline by the fit and quantisation errors; `order_tol` covers
+      the bucket and those errors. Only endpoints are masked: they lie on the curve, inner control
+      points need not.
+    - **distinct** (`distinct_radius` bins, None = off): no lane repeats an earlier lane of its scene,
+      i.e. has its start and end within `distinct_radius` bins (Chebyshev) of that lane's start and
+      end. The end token is masked where it would close such a repeat.
+
+    A row whose every point token is masked keeps the unconstrained point set for that slot (the
+    constraint is dropped for that token rather than the grammar broken).
+
+    Args:
+        n_bins_x, n_bins_y: the tokenizer's point grid.
+        x_lo, bin_x: lower x bound and x bin width, metres (bin centres at x_lo + (q + 0.5) * bin_x).
+        k: points of a decoded lane (for the curve's xmin).
+        order_tol: see above, metres.
+        distinct_radius: see above, bins.
+    """
+
+    def __init__(
+        self,
+        n_bins_x: int,
+        n_bins_y: int,
+        x_lo: float,
+        bin_x: float,
+        k: int = 20,
+        order_tol: float | None = 2.0,
+        distinct_radius: int | None = 0,
+    ) -> None:
+        if order_tol is not None and order_tol < 0:
+            raise ValueError(f"LaneConstraints: order_tol must be >= 0 metres or None, got {order_tol}")
+        if distinct_radius is not None and distinct_radius < 0:
+            raise ValueError(f"LaneConstraints: distinct_radius must be >= 0 bins or None, got {distinct_radius}")
+        self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
+        self.x_lo, self.bin_x, self.k = float(x_lo), float(bin_x), int(k)
+        self.order_tol, self.distinct_radius = order_tol, distinct_radius
+
+    @classmethod
+    def from_tokenizer(cls, tokenizer, order_tol: float | None = 2.0, distinct_radius: int | None = 0):
+        """Constraints for a `LaneTokenizer`'s grid and lane length."""
+        return cls(
+            tokenizer.n_bins_x,
+            tokenizer.n_bins_y,
+            tokenizer.x_range[0],
+            float(tokenizer.bin_size[0]),
+            tokenizer.k,
+            order_tol,
+            distinct_radius,
+        )
+
+    @property
+    def active(self) -> bool:
+        """Whether any constraint is on."""
+        return self.order_tol is not None or self.distinct_radius is not None
+
+    def start(self, batch_size: int, vocab_size: int, max_lanes: int, device=None) -> _ConstraintState:
+        """A fresh per-decode state."""
+        return _ConstraintState(self, batch_size, vocab_size, max_lanes, device)
+
+    def violations(self, ids: torch.Tensor) -> torch.Tensor:
+        """(B, T) grammar-conform ids -> (B, T) bool: tokens these constraints would have masked.
+
+        Replays the sequences through the decoding state (teacher forcing), e.g. to check that
+        tokenized ground truth never violates them.
+        """
+        b, t = ids.shape
+        max_lanes = max((t - 2) // GROUP, 1)
+        vocab = NUM_SPECIAL + self.n_bins_x * self.n_bins_y
+        state = self.start(b, vocab, max_lanes, ids.device)
+        out = torch.zeros_like(ids, dtype=torch.bool)
+        rows = torch.arange(b, device=ids.device)
+        for p in range(1, t):
+            r = (p - 1) % GROUP
+            if r == 0:
+                continue
+            tok = ids[:, p]
+            live = tok >= NUM_SPECIAL
+            mask = state.mask(p)
+            if mask is not None:
+                out[:, p] = live & ~mask[rows, tok.clamp(0, vocab - 1)]
+            state.observe(p, tok)
+        return out
+
+
+class _ConstraintState:
+    """Per-decode state of `LaneConstraints`: the decoded lanes' endpoints and the running xmin."""
+
+    def __init__(self, c: LaneConstraints, b: int, vocab_size: int, max_lanes: int, device) -> None:
+        self.c = c
+        cell = torch.arange(vocab_size, device=device) - NUM_SPECIAL  # (V,)
+        self.is_point = cell >= 0
+        cell = cell.clamp(min=0)
+        self.qx, self.qy = cell % c.n_bins_x, cell // c.n_bins_x  # (V,) each
+        self.xmin = torch.full((b,), -math.inf, device=device)  # (B,) metres, of the last lane
+        self.ends = torch.zeros((b, max_lanes, 4, 2), dtype=torch.long, device=device)  # (B, M, [s, c1, c2, e], 2)
+        self.lane = torch.zeros((b, 4), dtype=torch.long, device=device)  # current lane's tokens
+        self.count = 0  # lanes completed (the same for every row: the grammar's period is fixed)
+        t = torch.linspace(0.0, 1.0, c.k, device=device, dtype=torch.float64)[:, None]
+        i = torch.arange(4, device=device)
+        binom = torch.tensor([1.0, 3.0, 3.0, 1.0], device=device, dtype=torch.float64)
+        self.basis = (binom * t**i * (1.0 - t) ** (3 - i)).float()  # (K, 4)
+
+    def mask(self, p: int) -> torch.Tensor | None:
+        """(B, V) bool allowed point ids at lane position p (None: unconstrained)."""
+        r = (p - 1) % GROUP
+        c = self.c
+        allowed = None
+        if r in (1, 4) and c.order_tol is not None and self.count > 0:
+            lo = torch.floor((self.xmin - c.order_tol - c.x_lo) / c.bin_x)  # (B,) lowest allowed qx
+            allowed = self.qx[None] >= lo[:, None]  # (B, V)
+        if r == 4 and c.distinct_radius is not None and self.count > 0:
+            prev = self.ends[:, : self.count]  # (B, m, 4, 2)
+            start = self.lane[:, 0]  # (B,)
+            sq = torch.stack([start % c.n_bins_x, start // c.n_bins_x], -1)  # (B, 2)
+            near_start = (prev[:, :, 0] - sq[:, None]).abs().amax(-1) <= c.distinct_radius  # (B, m)
+            dx = (self.qx[None, None] - prev[:, :, 3, 0, None]).abs()  # (B, m, V)
+            dy = (self.qy[None, None] - prev[:, :, 3, 1, None]).abs()
+            repeat = (near_start[..., None] & (torch.maximum(dx, dy) <= c.distinct_radius)).any(1)  # (B, V)
+            allowed = ~repeat if allowed is None else allowed & ~repeat
+        if allowed is None:
+            return None
+        allowed = allowed & self.is_point[None]
+        return torch.where(allowed.any(-1, keepdim=True), allowed, self.is_point[None])  # nothing left: dropped
+
+    def observe(self, p: int, tok: torch.Tensor) -> None:
+        """Record the (B,) tokens chosen at lane position p."""
+        r = (p - 1) % GROUP
+        if r == 0:
+            return
+        cell = (tok - NUM_SPECIAL).clamp(min=0)
+        self.lane[:, r - 1] = cell
+        if r == 4:
+            q = torch.stack([self.lane % self.c.n_bins_x, self.lane // self.c.n_bins_x], -1)  # (B, 4, 2)
+            if self.count < self.ends.shape[1]:
+                self.ends[:, self.count] = q
+            top = (self.c.n_bins_x - 1) * self.c.bin_x  # the last bin's centre is the range end
+            x = self.c.x_lo + ((q[..., 0].float() + 0.5) * self.c.bin_x).clamp(max=top)  # (B, 4) bin centres
+            self.xmin = (x @ self.basis.T).amin(-1)  # (B,) xmin of the decoded curve
+            self.count += 1
+
+
 @dataclass
 class GenerationOutput:
     """What `generate` returns."""
@@ -111,6 +260,7 @@ def constrained_decode(
     top_k: int | None = None,
     stop_check_every: int = 10,
     generator: torch.Generator | None = None,
+    constraints: LaneConstraints | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The decoding loop behind `generate`, over any logits source.
 
@@ -123,6 +273,7 @@ def constrained_decode(
         device: device of the outputs.
         temperature, top_k, generator: see `select_tokens`.
         stop_check_every: steps between "every row finished" checks (each is a device sync).
+        constraints: optional lane-level constraints (`LaneConstraints`) on top of the grammar.
 
     Returns:
         (B, T) int64 ids and (B, T) float32 log-probs (0 at SOS and PAD).
@@ -134,9 +285,15 @@ def constrained_decode(
     ids[:, 0] = SOS
     done = torch.zeros(batch_size, dtype=torch.bool, device=device)
     length = total
+    state = constraints.start(batch_size, vocab_size, max_lanes, device) if constraints and constraints.active else None
     for p in range(1, total):
         logits = step_fn(ids[:, p - 1], p - 1)  # (B, V)
-        nxt, lp = select_tokens(logits, allowed_at(p, max_lanes, masks), temperature, top_k, generator)
+        allowed = allowed_at(p, max_lanes, masks)
+        if state is not None and (lane_mask := state.mask(p)) is not None:
+            allowed = lane_mask  # (B, V), point ids only, like the grammar's slot
+        nxt, lp = select_tokens(logits, allowed, temperature, top_k, generator)
+        if state is not None:
+            state.observe(p, nxt)
         nxt = nxt.masked_fill(done, PAD)
         ids[:, p] = nxt
         logps[:, p] = lp.masked_fill(done, 0.0)
@@ -223,6 +380,7 @@ def generate(
     use_cache: bool = True,
     generator: torch.Generator | None = None,
     include_sep: bool = True,
+    constraints: LaneConstraints | None = None,
 ) -> GenerationOutput:
     """Generate lane sequences conditioned on scene tokens.
 
@@ -238,6 +396,7 @@ def generate(
         use_cache: KV-cached decoding (default) or a full recompute every step (reference / benchmark).
         generator: RNG for sampling.
         include_sep: lane confidence over SEP + 4 points (default) or the 4 points.
+        constraints: lane-level constraints on top of the grammar (`LaneConstraints`; default none).
 
     Returns:
         GenerationOutput.
@@ -269,7 +428,16 @@ def generate(
 
     try:
         ids, logps = constrained_decode(
-            step, b, cfg.vocab_size, max_lanes, prefix.device, temperature, top_k, stop_check_every, generator
+            step,
+            b,
+            cfg.vocab_size,
+            max_lanes,
+            prefix.device,
+            temperature,
+            top_k,
+            stop_check_every,
+            generator,
+            constraints,
         )
     finally:
         if use_cache:

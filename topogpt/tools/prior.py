@@ -132,6 +132,16 @@ def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius:
     return share_near(gts, preds, radius), share_near(preds, gts, radius)
 
 
+def set_decode_constraints(module, order_tol: float | None, distinct_radius: int | None) -> None:
+    """Override a prior's decode constraints (None keeps the checkpoint's setting, negative turns one off)."""
+    from topogpt.generate import LaneConstraints
+
+    c = module.decode_constraints
+    tol = c.order_tol if order_tol is None else (None if order_tol < 0 else order_tol)
+    radius = c.distinct_radius if distinct_radius is None else (None if distinct_radius < 0 else distinct_radius)
+    module.decode_constraints = LaneConstraints.from_tokenizer(module.tokenizer, tol, radius)
+
+
 def module_rasterizer(module) -> Rasterizer:
     """The rasterizer a prior was trained with: its tokenizer's BEV range, its model's raster size."""
     tok = module.tokenizer
@@ -270,16 +280,35 @@ def main(argv: Sequence[str] | None = None) -> Any:
     p.add_argument("--limit", type=int, default=200, help="scenes, evenly spaced over the split")
     p.add_argument("--drop", type=float, nargs="+", default=[0.0, 0.5], help="raster lane drop rates")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--order_tol",
+        type=float,
+        default=None,
+        help="decode constraint (LaneConstraints): endpoints right of the previous lane's xmin minus this many "
+        "metres; negative = off; default: the checkpoint's decode_order_tol",
+    )
+    p.add_argument(
+        "--distinct_radius",
+        type=int,
+        default=None,
+        help="decode constraint: no lane repeats an earlier one's start and end within this many bins; "
+        "negative = off; default: the checkpoint's decode_distinct_radius",
+    )
     p.add_argument("--out", default="runs/prior", help="output folder")
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
+    set_decode_constraints(module, args.order_tol, args.distinct_radius)
     # evenly spread over the split, not one stretch of road
     scenes = spread([g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes], args.limit)
     out = Path(args.out)
     if args.command == "evaluate":
         rows = evaluate(module, scenes, args.drop, args.seed)
-        print(f"Greedy reconstruction of {len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt})\n")
+        c = module.decode_constraints
+        print(
+            f"Greedy reconstruction of {len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt}; "
+            f"decode constraints: order_tol {c.order_tol}, distinct_radius {c.distinct_radius})\n"
+        )
         print(format_rows(rows))
         out.mkdir(parents=True, exist_ok=True)
         (out / "evaluate.json").write_text(json.dumps(rows, indent=2))

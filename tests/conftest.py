@@ -25,7 +25,10 @@ def seed():
 
 @pytest.fixture(scope="session")
 def carla_small(tmp_path_factory):
-    """A small prepared CARLA dataset (Town01 train, Town02 validation, sparse poses): its root folder."""
+    """A small prepared CARLA dataset (Town01 train, Town06 highway, Town02 validation, sparse poses): its root.
+
+    The split layout of `configs/data/carla.yaml`, so `CarlaDataModule`'s default splits find their folders.
+    """
     from topogpt.data.prepare import PrepareConfig, prepare
     from topogpt.data.scenes import SceneConfig
 
@@ -33,9 +36,9 @@ def carla_small(tmp_path_factory):
     prepare(
         PrepareConfig(
             source="carla",
-            towns=["Town01", "Town02"],
+            towns=["Town01", "Town02", "Town06"],
             output_dir=str(out),
-            splits={"validation": ["carla_Town02"]},
+            splits={"validation": ["carla_Town02"], "highway": ["carla_Town06"]},
             scene=SceneConfig(pose_spacing=20.0, min_pose_distance=15.0),
             num_workers=1,
             poses_per_unit=16,

@@ -47,9 +47,15 @@ model:
         warmup_steps: 100
         max_steps: 1600
     point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells (metres); val/loss stays one-hot
+    # Greedy decoding never repeats a lane (start and end in the same cells as an earlier lane's): the tiny
+    # prior otherwise emits duplicates; real scenes hold exact repeats only where the BEV edge cuts a fork.
+    decode_distinct_radius: 0
     eval_every_n_epochs: 1
     num_eval_samples: 16
 data:
   init_args:
+    # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
+    # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
+    weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     batch_size: 32
     num_workers: 1

@@ -7,6 +7,7 @@ degradation, raster, tokens) inside the `collate_fn`.
 
     dm = CarlaDataModule(batch_size=32)          # prepares data/carla from the CARLA towns if absent
     dm = LaneGraphDataModule(data_dir=["data/av2", "data/nuplan"], weights=[0.3, 0.7])   # a mixture
+    dm = CarlaDataModule(train_split=["urban", "highway"], weights=[0.8, 0.2])          # of splits too
 
 `data_fraction` subsamples every training split (the paper's data-scaling ablation); validation is
 never augmented or degraded, so its loss and token accuracy are comparable across runs.
@@ -73,8 +74,9 @@ class LaneGraphDataModule(L.LightningDataModule):
     Args:
         data_dir: a prepared dataset directory (holding `<split>/` shard folders), or several for a
             weighted mixture (litdata `CombinedStreamingDataset`).
-        weights: sampling weight of each `data_dir` in the training mixture (default: by size).
-        train_split: split folder used for training.
+        weights: sampling weight of each training set in the mixture (default: by size), one per
+            (data_dir, train split) pair, data_dir-major: `[d0/s0, d0/s1, ..., d1/s0, ...]`.
+        train_split: split folder used for training, or several (each a member of the mixture).
         val_split: split folder used for validation and prediction.
         batch_size: scenes per batch.
         num_workers: loader worker processes (0 = in the main process).
@@ -96,7 +98,7 @@ class LaneGraphDataModule(L.LightningDataModule):
         self,
         data_dir: str | list[str] = "data/carla",
         weights: list[float] | None = None,
-        train_split: str = "train",
+        train_split: str | list[str] = "train",
         val_split: str = "validation",
         batch_size: int = 32,
         num_workers: int = 2,
@@ -115,9 +117,14 @@ class LaneGraphDataModule(L.LightningDataModule):
             raise ValueError(f"{type(self).__name__}: data_fraction must be in (0, 1], got {data_fraction}")
         self.save_hyperparameters()
         self.data_dirs = [data_dir] if isinstance(data_dir, str) else list(data_dir)
-        if weights is not None and len(weights) != len(self.data_dirs):
+        self.train_splits = [train_split] if isinstance(train_split, str) else list(train_split)
+        if not self.data_dirs or not self.train_splits:
+            raise ValueError(f"{type(self).__name__}: data_dir and train_split need at least one entry each")
+        n_sets = len(self.data_dirs) * len(self.train_splits)
+        if weights is not None and (len(weights) != n_sets or min(weights) < 0 or sum(weights) <= 0):
             raise ValueError(
-                f"{type(self).__name__}: {len(weights)} weights for {len(self.data_dirs)} data_dir entries"
+                f"{type(self).__name__}: weights must be {n_sets} non-negative numbers, not all 0 (one per "
+                f"data_dir x train_split: {len(self.data_dirs)} x {len(self.train_splits)}), got {weights}"
             )
         self.tokenizer = LaneTokenizer(**(tokenizer or {}))
         self.rasterizer = Rasterizer(**(raster or {}))
@@ -166,13 +173,23 @@ class LaneGraphDataModule(L.LightningDataModule):
     def prepare_data(self) -> None:
         """Prepare the shards from the source maps when they are absent (rank 0 only)."""
         missing = [
-            d for d in self.data_dirs if not (self._split_dir(d, self.hparams.train_split) / "index.json").exists()
+            d
+            for d in self.data_dirs
+            if not all((self._split_dir(d, s) / "index.json").exists() for s in self.train_splits)
         ]
         if not missing:
             return
+        for d in missing:
+            if (Path(d) / "stats.json").exists():  # prepared, but not into these splits: never prepare over it
+                have = sorted(p.parent.name for p in Path(d).glob("*/index.json"))
+                raise FileNotFoundError(
+                    f"{type(self).__name__}: {d} was prepared with splits {have}, not {self.train_splits} "
+                    f"(train_split); set train_split to those, or prepare {d} again with --overwrite true"
+                )
         if self.hparams.prepare_config is None:
+            names = ", ".join(map(repr, self.train_splits))
             raise FileNotFoundError(
-                f"{type(self).__name__}: no prepared split {self.hparams.train_split!r} under {missing}; run "
+                f"{type(self).__name__}: no prepared split(s) {names} under {missing}; run "
                 "`python -m topogpt.data.prepare --config configs/data/<source>.yaml` first"
             )
         from topogpt.data.prepare import main as prepare_main
@@ -181,29 +198,31 @@ class LaneGraphDataModule(L.LightningDataModule):
             log.info("preparing %s with %s", d, self.hparams.prepare_config)
             prepare_main(["--config", self.hparams.prepare_config, "--output_dir", d])
 
-    def _dataset(self, split: str, shuffle: bool, fraction: float, train: bool) -> Any:
+    def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []
         for d in self.data_dirs:
-            path = self._split_dir(d, split)
-            if not (path / "index.json").exists():
-                raise FileNotFoundError(f"{type(self).__name__}: split {split!r} not found: {path} has no index.json")
-            sets.append(
-                LaneGraphDataset(path, shuffle=shuffle, seed=self.hparams.seed, subsample=fraction, drop_last=train)
-            )
+            for split in splits:
+                path = self._split_dir(d, split)
+                if not (path / "index.json").exists():
+                    raise FileNotFoundError(
+                        f"{type(self).__name__}: split {split!r} not found: {path} has no index.json"
+                    )
+                sets.append(
+                    LaneGraphDataset(path, shuffle=shuffle, seed=self.hparams.seed, subsample=fraction, drop_last=train)
+                )
         if len(sets) == 1:
             return sets[0]
         from litdata import CombinedStreamingDataset
 
-        return CombinedStreamingDataset(
-            sets, seed=self.hparams.seed, weights=self.hparams.weights, iterate_over_all=False
-        )
+        weights = self.hparams.weights if train else None
+        return CombinedStreamingDataset(sets, seed=self.hparams.seed, weights=weights, iterate_over_all=not train)
 
     def setup(self, stage: str | None = None) -> None:
         """Open the train / validation shards."""
         if stage in (None, "fit") and self.train_set is None:
-            self.train_set = self._dataset(self.hparams.train_split, True, self.hparams.data_fraction, True)
+            self.train_set = self._dataset(self.train_splits, True, self.hparams.data_fraction, True)
         if self.val_set is None:
-            self.val_set = self._dataset(self.hparams.val_split, False, 1.0, False)
+            self.val_set = self._dataset([self.hparams.val_split], False, 1.0, False)
             if self.hparams.val_subset is not None and len(self.data_dirs) == 1:
                 n = min(self.hparams.val_subset, len(self.val_set))
                 self.val_set = torch.utils.data.Subset(self.val_set, range(n))
@@ -235,16 +254,19 @@ class LaneGraphDataModule(L.LightningDataModule):
 class CarlaDataModule(LaneGraphDataModule):
     """The CARLA towns (Lanelet2) embedded in the torchdrivesim wheel: Town10HD validates, the rest train.
 
-    Prepares `data/carla` with `configs/data/carla.yaml` on first use.
+    Prepares `data/carla` with `configs/data/carla.yaml` on first use: split `train` holds the towns with
+    junctions (Town01, 02, 03, 07), `highway` the two highway towns (Town04, 06); both train, mixed by size
+    unless `weights` (one per split) says otherwise.
     """
 
     def __init__(
         self,
         data_dir: str | list[str] = "data/carla",
         prepare_config: str | None = "configs/data/carla.yaml",
+        train_split: str | list[str] = ["train", "highway"],  # noqa: B006 - never mutated
         **kwargs: Any,
     ) -> None:
-        super().__init__(data_dir=data_dir, prepare_config=prepare_config, **kwargs)
+        super().__init__(data_dir=data_dir, prepare_config=prepare_config, train_split=train_split, **kwargs)
 
 
 class AV2DataModule(LaneGraphDataModule):

@@ -231,8 +231,11 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
 
     files = input_files(cfg)
     # Work units are only valid for the settings that made them: refuse to mix runs.
+    # The split assignment is in it too: a finished split is never rewritten, so a rerun with other splits
+    # would keep the old split folders beside the new ones (scenes in two splits).
     fingerprint = {"source": cfg.source, "files": [p for _, p in files], "log_paths": cfg.log_paths,
-                   "scene": scene_kw, "poses_per_unit": cfg.poses_per_unit}  # fmt: skip
+                   "scene": scene_kw, "poses_per_unit": cfg.poses_per_unit,
+                   "splits": cfg.splits, "default_split": cfg.default_split}  # fmt: skip
     fp_file = work / "fingerprint.json"
     fp = json.loads(json.dumps(fingerprint))
     if fp_file.exists():

@@ -34,7 +34,7 @@ from torch.optim.lr_scheduler import LRScheduler
 from topogpt.config import ModelConfig
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
-from topogpt.generate import generate
+from topogpt.generate import LaneConstraints, generate
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.models import ALST, SceneEncoder
 from topogpt.models.alst import point_cells
@@ -152,6 +152,12 @@ class PretrainModule(L.LightningModule):
         num_log_images: rows of the logged GT-vs-generated image.
         predict_temperature: 0 = greedy in `predict_step`; else sampling with `predict_top_k`.
         predict_top_k: top-k for sampling in `predict_step`.
+        decode_order_tol: metres, or None (off): every decode (validation, predict, `generate_graphs`) keeps
+            each lane's endpoints right of the previous lane's xmin minus this (the tokenizer's spatial sort;
+            `topogpt.generate.LaneConstraints`). Real tokenized scenes never violate it at 1.0 m.
+        decode_distinct_radius: bins, or None (off): no generated lane repeats an earlier one's start and end
+            within this many bins. Real scenes do hold exact repeats where a fork is cut by the BEV edge
+            (2.6 % of the Town10HD lanes), so 0 costs those few and removes the prior's duplicate lanes.
     """
 
     def __init__(
@@ -168,6 +174,8 @@ class PretrainModule(L.LightningModule):
         num_log_images: int = 4,
         predict_temperature: float = 0.0,
         predict_top_k: int | None = None,
+        decode_order_tol: float | None = None,
+        decode_distinct_radius: int | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
@@ -194,6 +202,9 @@ class PretrainModule(L.LightningModule):
         self.model_config = config
         self.encoder = SceneEncoder(config)
         self.alst = ALST(config)
+        self.decode_constraints = LaneConstraints.from_tokenizer(
+            self.tokenizer, decode_order_tol, decode_distinct_radius
+        )
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []
         self.last_eval: dict[str, Any] = {}
@@ -367,7 +378,14 @@ class PretrainModule(L.LightningModule):
                 nc = None if null_condition is None else null_condition[s : s + bs]
                 prefix, grid = self.encoder(raster[s : s + bs].to(self.device), nc)
                 res = generate(
-                    self.alst, prefix, grid, self.tokenizer, temperature=temperature, top_k=top_k, generator=generator
+                    self.alst,
+                    prefix,
+                    grid,
+                    self.tokenizer,
+                    temperature=temperature,
+                    top_k=top_k,
+                    generator=generator,
+                    constraints=self.decode_constraints,
                 )
                 out.extend(res.graphs)
         finally:

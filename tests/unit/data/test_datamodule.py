@@ -51,6 +51,33 @@ def test_mixture_of_sources(carla_small):
         _dm([str(carla_small)], weights=[0.2, 0.8])
 
 
+def test_mixture_of_splits_follows_the_weights(carla_small):
+    """Two splits of one data_dir mixed 1 : 3 (Town01 = train, Town02 = validation in the fixture).
+
+    Town01 holds the larger share of the scenes, so by size it would be drawn most; the weights turn that
+    round. An epoch ends when a member runs out (litdata), after ~60 scenes here, so five seeds are pooled.
+    """
+    towns = []
+    for seed in range(5):
+        dm = _dm(carla_small, train_split=["train", "validation"], weights=[0.25, 0.75], seed=seed)
+        dm.setup("fit")
+        sizes = [len(d) for d in dm.train_set._datasets]
+        assert sizes[0] > sizes[1]
+        towns += [g.name.split("/")[0] for g in dm.train_set]
+    n = len(towns)
+    share = towns.count("carla_Town01") / n
+    assert n > 250 and abs(share - 0.25) < 4 * (0.25 * 0.75 / n) ** 0.5, (n, share)
+    # validation of a mixture of data_dirs covers every scene once, unweighted
+    two = _dm([str(carla_small), str(carla_small)], weights=[0.9, 0.1])
+    two.setup("validate")
+    one = _dm(carla_small)
+    one.setup("validate")
+    assert sum(1 for _ in two.val_set) == 2 * sum(1 for _ in one.val_set)
+    for bad in ([0.5], [0.5, -0.1], [0.0, 0.0]):
+        with pytest.raises(ValueError, match="data_dir x train_split"):
+            _dm(carla_small, train_split=["train", "validation"], weights=bad)
+
+
 def test_ablation_switches_turn_augmentation_off(carla_small):
     dm = _dm(carla_small, augment=None, degradation=None)
     dm.setup("fit")
@@ -63,10 +90,17 @@ def test_ablation_switches_turn_augmentation_off(carla_small):
 
 def test_missing_split_is_a_clear_error(tmp_path):
     dm = LaneGraphDataModule(data_dir=str(tmp_path / "nowhere"), prepare_config=None)
-    with pytest.raises(FileNotFoundError, match="no prepared split 'train'"):
+    with pytest.raises(FileNotFoundError, match=r"no prepared split\(s\) 'train'"):
         dm.prepare_data()
     with pytest.raises(FileNotFoundError, match="has no index.json"):
         dm.setup("fit")
+
+
+def test_prepared_dir_without_the_split_is_a_clear_error(carla_small):
+    """A data_dir prepared with other splits is named, never prepared over."""
+    dm = CarlaDataModule(data_dir=str(carla_small), train_split=["train", "suburbs"])
+    with pytest.raises(FileNotFoundError, match=r"prepared with splits \['highway', 'train', 'validation'\]"):
+        dm.prepare_data()
 
 
 def test_augmentation_is_a_function_of_the_batch_not_of_the_worker(carla_small):

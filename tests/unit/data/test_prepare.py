@@ -135,3 +135,7 @@ def test_changed_settings_refused(reference):
     cfg.scene = SceneConfig(pose_spacing=7.0, min_pose_distance=15.0)
     with pytest.raises(ValueError, match=r"other settings \(changed: \['scene'\]\)"):
         prepare(cfg)
+    # another split assignment is refused too: the finished split folders would stay as they are
+    cfg = small_cfg(out, splits={"validation": ["carla_Town02"], "extra": ["carla_Town01"]})
+    with pytest.raises(ValueError, match=r"other settings \(changed: \['splits'\]\)"):
+        prepare(cfg)

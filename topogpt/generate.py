@@ -151,18 +151,30 @@ class _ConstraintState:
             lo = torch.floor((self.xmin - c.order_tol - c.x_lo) / c.bin_x)  # (B,) lowest allowed qx
             allowed = self.qx[None] >= lo[:, None]  # (B, V)
         if r == 4 and c.distinct_radius is not None and self.count > 0:
-            prev = self.ends[:, : self.count]  # (B, m, 4, 2)
-            start = self.lane[:, 0]  # (B,)
-            sq = torch.stack([start % c.n_bins_x, start // c.n_bins_x], -1)  # (B, 2)
-            near_start = (prev[:, :, 0] - sq[:, None]).abs().amax(-1) <= c.distinct_radius  # (B, m)
-            dx = (self.qx[None, None] - prev[:, :, 3, 0, None]).abs()  # (B, m, V)
-            dy = (self.qy[None, None] - prev[:, :, 3, 1, None]).abs()
-            repeat = (near_start[..., None] & (torch.maximum(dx, dy) <= c.distinct_radius)).any(1)  # (B, V)
+            repeat = self._repeats()
             allowed = ~repeat if allowed is None else allowed & ~repeat
         if allowed is None:
             return None
         allowed = allowed & self.is_point[None]
         return torch.where(allowed.any(-1, keepdim=True), allowed, self.is_point[None])  # nothing left: dropped
+
+    def _repeats(self) -> torch.Tensor:
+        """(B, V) bool: end tokens that would repeat an earlier lane of the row (scattered, O(B m r^2))."""
+        c, rad = self.c, int(self.c.distinct_radius)
+        prev = self.ends[:, : self.count]  # (B, m, 4, 2)
+        start = self.lane[:, 0]  # (B,)
+        sq = torch.stack([start % c.n_bins_x, start // c.n_bins_x], -1)  # (B, 2)
+        near_start = (prev[:, :, 0] - sq[:, None]).abs().amax(-1) <= rad  # (B, m)
+        off = torch.arange(-rad, rad + 1, device=prev.device)
+        ex = prev[:, :, 3, 0, None, None] + off[:, None]  # (B, m, 2r+1, 1): cells around each earlier end
+        ey = prev[:, :, 3, 1, None, None] + off[None, :]  # (B, m, 1, 2r+1)
+        ok = near_start[..., None, None] & (ex >= 0) & (ex < c.n_bins_x) & (ey >= 0) & (ey < c.n_bins_y)
+        ids = NUM_SPECIAL + ey.clamp(0, c.n_bins_y - 1) * c.n_bins_x + ex.clamp(0, c.n_bins_x - 1)  # (B, m, ., .)
+        ids, ok = torch.broadcast_tensors(ids, ok)
+        b = ids.shape[0]
+        hits = torch.zeros((b, self.is_point.shape[0]), dtype=torch.int32, device=prev.device)
+        hits.scatter_add_(1, ids.reshape(b, -1), ok.reshape(b, -1).to(torch.int32))
+        return hits > 0
 
     def observe(self, p: int, tok: torch.Tensor) -> None:
         """Record the (B,) tokens chosen at lane position p."""

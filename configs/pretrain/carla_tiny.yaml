@@ -1,7 +1,7 @@
 # The main job: pre-train a small TopoGPT prior on the CARLA towns on 2 CPU cores in <= 30 minutes.
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
 # Prepares data/carla on first use (Town10HD held out for validation), then trains with global
-# augmentation and condition degradation; validates every 400 steps on 320 Town10HD scenes and
+# augmentation and condition degradation; validates every 700 steps on 320 Town10HD scenes and
 # greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T; images under runs/csv/version_*/samples).
 # bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16: 1.3x a fp32 step here); elsewhere the
 # CLI falls back to fp32 with a warning.
@@ -11,10 +11,10 @@ trainer:
   precision: bf16-mixed
   max_time: "00:00:28:00"
   max_epochs: 100
-  max_steps: 1600
-  val_check_interval: 400
+  max_steps: 2800
+  val_check_interval: 700
   check_val_every_n_epoch: null
-  limit_val_batches: 10
+  limit_val_batches: 20  # 320 Town10HD scenes
 model:
   init_args:
     config:
@@ -44,8 +44,8 @@ model:
     scheduler:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
-        warmup_steps: 100
-        max_steps: 1600
+        warmup_steps: 200
+        max_steps: 2800
     point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells (metres); val/loss stays one-hot
     # Greedy decoding never repeats a lane (start and end in the same cells as an earlier lane's): the tiny
     # prior otherwise emits duplicates; real scenes hold exact repeats only where the BEV edge cuts a fork.
@@ -57,5 +57,7 @@ data:
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
-    batch_size: 32
+    # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250
+    # steps and 4.17 for batch 8 x 1000 (whose steps are bound by the data loader, 0.37 s vs 0.27 s compute).
+    batch_size: 16
     num_workers: 1

@@ -87,9 +87,10 @@ def test_resume_continues_step_count_and_loss(carla_small, tmp_path):
 def test_resume_of_a_mixture_continues(carla_small, tmp_path):
     """The default CARLA mixture (train + highway splits): same step count, the loss goes on where it was.
 
-    litdata 0.2.76 restores a CombinedStreamingDataset from its per-member sample counts, which Lightning's
-    one-batch prefetch has already advanced: the resumed run's first batch is not the straight run's (the
-    weights and the step count are restored exactly).
+    Not bit-exact: litdata 0.2.76 restores a CombinedStreamingDataset from per-member sample counts that, at
+    checkpoint time, run ahead of the batches Lightning has consumed (Lightning also prefetches one batch from
+    a loader without a length, which a weighted mixture is). The resumed run's first batch is not the
+    straight run's; the weights, optimizer state and step count are restored exactly.
     """
     first = tmp_path / "resumed"
     cli_main(_args(carla_small, first, 4))

@@ -75,7 +75,9 @@ class LaneGraphDataModule(L.LightningDataModule):
         data_dir: a prepared dataset directory (holding `<split>/` shard folders), or several for a
             weighted mixture (litdata `CombinedStreamingDataset`).
         weights: sampling weight of each training set in the mixture (default: by size), one per
-            (data_dir, train split) pair, data_dir-major: `[d0/s0, d0/s1, ..., d1/s0, ...]`.
+            (data_dir, train split) pair, data_dir-major: `[d0/s0, d0/s1, ..., d1/s0, ...]`. A mixture resumes
+            from a checkpoint with its step count and weights, but not batch for batch (litdata 0.2.76 restores
+            it from sample counts that run ahead of the batches Lightning consumed); one split resumes exactly.
         train_split: split folder used for training, or several (each a member of the mixture).
         val_split: split folder used for validation and prediction.
         batch_size: scenes per batch.

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 
 from tests.graphs import inside_graph, seeds
 from topogpt.data.examples import example_graphs
@@ -54,12 +54,15 @@ def test_pixels_under_a_lane_carry_its_unit_direction_background_zero():
 def _agree_with_opencv(g):
     ours, ref = R(g), Rasterizer(backend="opencv")(g)
     a, b = occupancy(ours), occupancy(ref)
-    assert abs(int(a.sum()) - int(b.sum())) <= 0.03 * b.sum() + 2
+    # The two line rasterisers set different numbers of pixels on diagonals: up to 3.7 % over seeds 0..399
+    # and the hypothesis find 49260 (378 vs 364 pixels), while every pixel stays within one of the other's.
+    assert abs(int(a.sum()) - int(b.sum())) <= 0.05 * b.sum() + 2
     assert _near(a, b) >= 0.99 and _near(b, a) >= 0.99
 
 
 @settings(max_examples=25, deadline=None)
 @given(seeds)
+@example(49260)  # the widest pixel-count gap found so far (3.7 %)
 def test_numpy_backend_agrees_with_opencv_within_a_pixel(seed):
     _agree_with_opencv(inside_graph(seed, n_chains=6))
 

@@ -128,6 +128,11 @@ class _ConstraintState:
     """Per-decode state of `LaneConstraints`: the decoded lanes' endpoints and the running xmin."""
 
     def __init__(self, c: LaneConstraints, b: int, vocab_size: int, max_lanes: int, device) -> None:
+        if vocab_size != NUM_SPECIAL + c.n_bins_x * c.n_bins_y:
+            raise ValueError(
+                f"LaneConstraints: vocab_size {vocab_size} does not match the constraints' grid "
+                f"{c.n_bins_x} x {c.n_bins_y} (+{NUM_SPECIAL} special tokens); build them from the model's tokenizer"
+            )
         self.c = c
         cell = torch.arange(vocab_size, device=device) - NUM_SPECIAL  # (V,)
         self.is_point = cell >= 0

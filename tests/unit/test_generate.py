@@ -230,6 +230,15 @@ def test_distinct_constraint_hand_checked():
     assert r1.nonzero()[:, 0].tolist() == [10, 15]
     with pytest.raises(ValueError, match="distinct_radius"):
         LaneConstraints.from_tokenizer(tok, distinct_radius=-1)
+    other = LaneTokenizer(n_bins_x=8, n_bins_y=8)
+    with pytest.raises(ValueError, match="does not match the constraints' grid 16 x 16"):
+        constrained_decode(
+            random_step(2, other.vocab_size, torch.Generator()),
+            2,
+            other.vocab_size,
+            3,
+            constraints=LaneConstraints.from_tokenizer(tok),
+        )
 
 
 def test_constrained_decode_obeys_constraints_and_parses():

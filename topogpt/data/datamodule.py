@@ -7,7 +7,7 @@ degradation, raster, tokens) inside the `collate_fn`.
 
     dm = CarlaDataModule(batch_size=32)          # prepares data/carla from the CARLA towns if absent
     dm = LaneGraphDataModule(data_dir=["data/av2", "data/nuplan"], weights=[0.3, 0.7])   # a mixture
-    dm = CarlaDataModule(train_split=["urban", "highway"], weights=[0.8, 0.2])          # of splits too
+    dm = CarlaDataModule(train_split=["train", "highway"], weights=[0.8, 0.2])          # of splits too
 
 `data_fraction` subsamples every training split (the paper's data-scaling ablation); validation is
 never augmented or degraded, so its loss and token accuracy are comparable across runs.

@@ -28,8 +28,8 @@ def main() -> None:
     tok = LaneTokenizer()
     variants = {
         "grammar only": None,
-        "distinct 0": LaneConstraints.from_tokenizer(tok, None, 0),
-        "order 1.5 m + distinct 0": LaneConstraints.from_tokenizer(tok, 1.5, 0),
+        "distinct 0": LaneConstraints(tok, None, 0),
+        "order 1.5 m + distinct 0": LaneConstraints(tok, 1.5, 0),
     }
     for b in args.batch:
         logits = torch.randn(b, tok.vocab_size, generator=torch.Generator().manual_seed(0))

@@ -22,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from topogpt.data.geometry import bernstein, unit_steps
 from topogpt.data.lane_graph import LaneGraph
+from topogpt.models.alst import point_cells
 from topogpt.types import NUM_SPECIAL, SpecialToken
 
 PAD, SOS, SEP, EOS = (int(t) for t in (SpecialToken.PAD, SpecialToken.SOS, SpecialToken.SEP, SpecialToken.EOS))
@@ -40,10 +42,10 @@ class LaneConstraints:
 
     - **order** (`order_tol` metres, None = off): lanes are sorted on their bucketed xmin
       (`spatial_order`), so no endpoint of lane j+1 lies left of lane j's xmin by more than the sort
-      bucket. Lane j's xmin is taken from its decoded curve (K points of the Bezier of its bin centres),
-      which differs from the source polyline by the fit and quantisation errors; `order_tol` covers
-      the bucket and those errors. Only endpoints are masked: they lie on the curve, inner control
-      points need not.
+      bucket. Lane j's xmin is taken from its decoded curve (the tokenizer's K points of the Bezier of
+      its bin centres), which differs from the source polyline by the fit and quantisation errors;
+      `order_tol` covers the bucket and those errors. Only endpoints are masked: they lie on the curve,
+      inner control points need not.
     - **distinct** (`distinct_radius` bins, None = off): no lane repeats an earlier lane of its scene,
       i.e. has its start and end within `distinct_radius` bins (Chebyshev) of that lane's start and
       end. The end token is masked where it would close such a repeat.
@@ -52,43 +54,18 @@ class LaneConstraints:
     constraint is dropped for that token rather than the grammar broken).
 
     Args:
-        n_bins_x, n_bins_y: the tokenizer's point grid.
-        x_lo, bin_x: lower x bound and x bin width, metres (bin centres at x_lo + (q + 0.5) * bin_x).
-        k: points of a decoded lane (for the curve's xmin).
+        tokenizer: the `LaneTokenizer` of the model (grid, bin centres, points per decoded lane).
         order_tol: see above, metres.
         distinct_radius: see above, bins.
     """
 
-    def __init__(
-        self,
-        n_bins_x: int,
-        n_bins_y: int,
-        x_lo: float,
-        bin_x: float,
-        k: int = 20,
-        order_tol: float | None = 2.0,
-        distinct_radius: int | None = 0,
-    ) -> None:
+    def __init__(self, tokenizer, order_tol: float | None = 2.0, distinct_radius: int | None = 0) -> None:
         if order_tol is not None and order_tol < 0:
             raise ValueError(f"LaneConstraints: order_tol must be >= 0 metres or None, got {order_tol}")
         if distinct_radius is not None and distinct_radius < 0:
             raise ValueError(f"LaneConstraints: distinct_radius must be >= 0 bins or None, got {distinct_radius}")
-        self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
-        self.x_lo, self.bin_x, self.k = float(x_lo), float(bin_x), int(k)
+        self.tokenizer = tokenizer
         self.order_tol, self.distinct_radius = order_tol, distinct_radius
-
-    @classmethod
-    def from_tokenizer(cls, tokenizer, order_tol: float | None = 2.0, distinct_radius: int | None = 0):
-        """Constraints for a `LaneTokenizer`'s grid and lane length."""
-        return cls(
-            tokenizer.n_bins_x,
-            tokenizer.n_bins_y,
-            tokenizer.x_range[0],
-            float(tokenizer.bin_size[0]),
-            tokenizer.k,
-            order_tol,
-            distinct_radius,
-        )
 
     @property
     def active(self) -> bool:
@@ -106,46 +83,45 @@ class LaneConstraints:
         tokenized ground truth never violates them.
         """
         b, t = ids.shape
-        max_lanes = max((t - 2) // GROUP, 1)
-        vocab = NUM_SPECIAL + self.n_bins_x * self.n_bins_y
-        state = self.start(b, vocab, max_lanes, ids.device)
+        vocab = self.tokenizer.vocab_size
+        state = self.start(b, vocab, max((t - 2) // GROUP, 1), ids.device)
         out = torch.zeros_like(ids, dtype=torch.bool)
         rows = torch.arange(b, device=ids.device)
         for p in range(1, t):
-            r = (p - 1) % GROUP
-            if r == 0:
+            if (p - 1) % GROUP == 0:
                 continue
             tok = ids[:, p]
-            live = tok >= NUM_SPECIAL
             mask = state.mask(p)
             if mask is not None:
-                out[:, p] = live & ~mask[rows, tok.clamp(0, vocab - 1)]
+                out[:, p] = (tok >= NUM_SPECIAL) & ~mask[rows, tok.clamp(0, vocab - 1)]
             state.observe(p, tok)
         return out
 
 
 class _ConstraintState:
-    """Per-decode state of `LaneConstraints`: the decoded lanes' endpoints and the running xmin."""
+    """Per-decode state of `LaneConstraints`: the decoded lanes' end cells and the last lane's xmin."""
 
     def __init__(self, c: LaneConstraints, b: int, vocab_size: int, max_lanes: int, device) -> None:
-        if vocab_size != NUM_SPECIAL + c.n_bins_x * c.n_bins_y:
+        tok = c.tokenizer
+        self.grid = (tok.n_bins_x, tok.n_bins_y)
+        if vocab_size != tok.vocab_size:
             raise ValueError(
                 f"LaneConstraints: vocab_size {vocab_size} does not match the constraints' grid "
-                f"{c.n_bins_x} x {c.n_bins_y} (+{NUM_SPECIAL} special tokens); build them from the model's tokenizer"
+                f"{self.grid[0]} x {self.grid[1]} (+{NUM_SPECIAL} special tokens); "
+                "build them from the model's tokenizer"
             )
         self.c = c
-        cell = torch.arange(vocab_size, device=device) - NUM_SPECIAL  # (V,)
-        self.is_point = cell >= 0
-        cell = cell.clamp(min=0)
-        self.qx, self.qy = cell % c.n_bins_x, cell // c.n_bins_x  # (V,) each
+        ids = torch.arange(vocab_size, device=device)
+        self.cell, self.is_point = point_cells(ids, self.grid)  # (V,) each
+        self.qx = self.cell % self.grid[0]  # (V,)
+        # x of every cell's centre (the tokenizer's de-quantisation) and the Bezier basis of a decoded lane
+        centre_x = tok.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
+        self.centre_x = torch.as_tensor(centre_x, dtype=torch.float32, device=device)
+        self.basis = torch.as_tensor(bernstein(unit_steps(tok.k)), dtype=torch.float32, device=device)  # (K, 4)
         self.xmin = torch.full((b,), -math.inf, device=device)  # (B,) metres, of the last lane
-        self.ends = torch.zeros((b, max_lanes, 4, 2), dtype=torch.long, device=device)  # (B, M, [s, c1, c2, e], 2)
-        self.lane = torch.zeros((b, 4), dtype=torch.long, device=device)  # current lane's tokens
+        self.ends = torch.zeros((b, max_lanes, 2), dtype=torch.long, device=device)  # (B, M, [start, end]) cells
+        self.lane = torch.zeros((b, 4), dtype=torch.long, device=device)  # current lane's cells
         self.count = 0  # lanes completed (the same for every row: the grammar's period is fixed)
-        t = torch.linspace(0.0, 1.0, c.k, device=device, dtype=torch.float64)[:, None]
-        i = torch.arange(4, device=device)
-        binom = torch.tensor([1.0, 3.0, 3.0, 1.0], device=device, dtype=torch.float64)
-        self.basis = (binom * t**i * (1.0 - t) ** (3 - i)).float()  # (K, 4)
 
     def mask(self, p: int) -> torch.Tensor | None:
         """(B, V) bool allowed point ids at lane position p (None: unconstrained)."""
@@ -153,7 +129,8 @@ class _ConstraintState:
         c = self.c
         allowed = None
         if r in (1, 4) and c.order_tol is not None and self.count > 0:
-            lo = torch.floor((self.xmin - c.order_tol - c.x_lo) / c.bin_x)  # (B,) lowest allowed qx
+            tok = c.tokenizer
+            lo = torch.floor((self.xmin - c.order_tol - tok.x_range[0]) / float(tok.bin_size[0]))  # (B,) lowest qx
             allowed = self.qx[None] >= lo[:, None]  # (B, V)
         if r == 4 and c.distinct_radius is not None and self.count > 0:
             repeat = self._repeats()
@@ -165,16 +142,16 @@ class _ConstraintState:
 
     def _repeats(self) -> torch.Tensor:
         """(B, V) bool: end tokens that would repeat an earlier lane of the row (scattered, O(B m r^2))."""
-        c, rad = self.c, int(self.c.distinct_radius)
-        prev = self.ends[:, : self.count]  # (B, m, 4, 2)
-        start = self.lane[:, 0]  # (B,)
-        sq = torch.stack([start % c.n_bins_x, start // c.n_bins_x], -1)  # (B, 2)
-        near_start = (prev[:, :, 0] - sq[:, None]).abs().amax(-1) <= rad  # (B, m)
+        (nx, ny), rad = self.grid, int(self.c.distinct_radius)
+        prev = self.ends[:, : self.count]  # (B, m, 2) start / end cells
+        sx, sy = prev[..., 0] % nx, prev[..., 0] // nx  # (B, m)
+        start = self.lane[:, :1]  # (B, 1)
+        near_start = torch.maximum((sx - start % nx).abs(), (sy - start // nx).abs()) <= rad  # (B, m)
         off = torch.arange(-rad, rad + 1, device=prev.device)
-        ex = prev[:, :, 3, 0, None, None] + off[:, None]  # (B, m, 2r+1, 1): cells around each earlier end
-        ey = prev[:, :, 3, 1, None, None] + off[None, :]  # (B, m, 1, 2r+1)
-        ok = near_start[..., None, None] & (ex >= 0) & (ex < c.n_bins_x) & (ey >= 0) & (ey < c.n_bins_y)
-        ids = NUM_SPECIAL + ey.clamp(0, c.n_bins_y - 1) * c.n_bins_x + ex.clamp(0, c.n_bins_x - 1)  # (B, m, ., .)
+        ex = (prev[..., 1] % nx)[..., None, None] + off[:, None]  # (B, m, 2r+1, 1): cells around each earlier end
+        ey = (prev[..., 1] // nx)[..., None, None] + off[None, :]  # (B, m, 1, 2r+1)
+        ok = near_start[..., None, None] & (ex >= 0) & (ex < nx) & (ey >= 0) & (ey < ny)
+        ids = NUM_SPECIAL + ey.clamp(0, ny - 1) * nx + ex.clamp(0, nx - 1)  # (B, m, ., .)
         ids, ok = torch.broadcast_tensors(ids, ok)
         b = ids.shape[0]
         hits = torch.zeros((b, self.is_point.shape[0]), dtype=torch.int32, device=prev.device)
@@ -186,15 +163,11 @@ class _ConstraintState:
         r = (p - 1) % GROUP
         if r == 0:
             return
-        cell = (tok - NUM_SPECIAL).clamp(min=0)
-        self.lane[:, r - 1] = cell
+        self.lane[:, r - 1] = point_cells(tok, self.grid)[0]
         if r == 4:
-            q = torch.stack([self.lane % self.c.n_bins_x, self.lane // self.c.n_bins_x], -1)  # (B, 4, 2)
             if self.count < self.ends.shape[1]:
-                self.ends[:, self.count] = q
-            top = (self.c.n_bins_x - 1) * self.c.bin_x  # the last bin's centre is the range end
-            x = self.c.x_lo + ((q[..., 0].float() + 0.5) * self.c.bin_x).clamp(max=top)  # (B, 4) bin centres
-            self.xmin = (x @ self.basis.T).amin(-1)  # (B,) xmin of the decoded curve
+                self.ends[:, self.count] = self.lane[:, [0, 3]]
+            self.xmin = (self.centre_x[self.lane] @ self.basis.T).amin(-1)  # (B, 4) -> (B,) the curve's xmin
             self.count += 1
 
 

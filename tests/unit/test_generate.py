@@ -195,9 +195,9 @@ def test_real_scenes_never_violate_order_constraint(carla_small):
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]
     ids = torch.from_numpy(tok.encode_batch(graphs)[0])
     assert (ids >= 4).sum() > 1000  # enough lanes to mean something
-    assert not LaneConstraints.from_tokenizer(tok, distinct_radius=None).violations(ids).any()
+    assert not LaneConstraints(tok, distinct_radius=None).violations(ids).any()
     # the check can fail: with no tolerance some real endpoints fall left of the previous lane's xmin
-    assert LaneConstraints.from_tokenizer(tok, order_tol=0.0, distinct_radius=None).violations(ids).any()
+    assert LaneConstraints(tok, order_tol=0.0, distinct_radius=None).violations(ids).any()
 
 
 def hand_sequence(tok: LaneTokenizer, lanes_q: list[list[tuple[int, int]]]) -> torch.Tensor:
@@ -210,12 +210,12 @@ def hand_sequence(tok: LaneTokenizer, lanes_q: list[list[tuple[int, int]]]) -> t
 
 def test_order_constraint_hand_checked():
     tok = LaneTokenizer(n_bins_x=16, n_bins_y=16)  # bin_x = 104 / 15 m
-    c = LaneConstraints.from_tokenizer(tok, order_tol=0.0, distinct_radius=None)
+    c = LaneConstraints(tok, order_tol=0.0, distinct_radius=None)
     # lane 0 runs along qx 5..9 (xmin at the centre of bin 5); lane 1 starts in bin 5 (allowed), ends in bin 4
     ids = hand_sequence(tok, [[(5, 1), (6, 1), (8, 1), (9, 1)], [(5, 3), (5, 4), (4, 6), (4, 7)]])
     v = c.violations(ids)[0]
     assert v.nonzero()[:, 0].tolist() == [10]  # lane 1's end only; its inner control point in bin 4 is not masked
-    loose = LaneConstraints.from_tokenizer(tok, order_tol=tok.bin_size[0], distinct_radius=None)
+    loose = LaneConstraints(tok, order_tol=tok.bin_size[0], distinct_radius=None)
     assert not loose.violations(ids).any()
 
 
@@ -224,12 +224,12 @@ def test_distinct_constraint_hand_checked():
     lane = [(2, 2), (4, 2), (6, 2), (8, 2)]
     near = [(3, 2), (4, 5), (6, 5), (8, 3)]  # start and end one bin off, other inner points
     ids = hand_sequence(tok, [lane, lane, near])
-    r0 = LaneConstraints.from_tokenizer(tok, order_tol=None, distinct_radius=0).violations(ids)[0]
+    r0 = LaneConstraints(tok, order_tol=None, distinct_radius=0).violations(ids)[0]
     assert r0.nonzero()[:, 0].tolist() == [10]  # the exact repeat's end
-    r1 = LaneConstraints.from_tokenizer(tok, order_tol=None, distinct_radius=1).violations(ids)[0]
+    r1 = LaneConstraints(tok, order_tol=None, distinct_radius=1).violations(ids)[0]
     assert r1.nonzero()[:, 0].tolist() == [10, 15]
     with pytest.raises(ValueError, match="distinct_radius"):
-        LaneConstraints.from_tokenizer(tok, distinct_radius=-1)
+        LaneConstraints(tok, distinct_radius=-1)
     other = LaneTokenizer(n_bins_x=8, n_bins_y=8)
     with pytest.raises(ValueError, match="does not match the constraints' grid 16 x 16"):
         constrained_decode(
@@ -237,14 +237,14 @@ def test_distinct_constraint_hand_checked():
             2,
             other.vocab_size,
             3,
-            constraints=LaneConstraints.from_tokenizer(tok),
+            constraints=LaneConstraints(tok),
         )
 
 
 def test_constrained_decode_obeys_constraints_and_parses():
     """Random-logit decodes under both constraints: grammar intact, no violation, and they did bind."""
     tok = LaneTokenizer(n_bins_x=8, n_bins_y=8, max_lanes=12)
-    c = LaneConstraints.from_tokenizer(tok, order_tol=0.0, distinct_radius=1)
+    c = LaneConstraints(tok, order_tol=0.0, distinct_radius=1)
     gen = torch.Generator().manual_seed(5)
     b = 256
     ids, lp = constrained_decode(
@@ -267,7 +267,7 @@ def test_constrained_decode_obeys_constraints_and_parses():
 def test_constraint_with_nothing_left_falls_back_to_grammar():
     """A row whose every end cell is excluded keeps the grammar's point set instead of an empty one."""
     tok = LaneTokenizer(n_bins_x=2, n_bins_y=2, max_lanes=6)
-    c = LaneConstraints.from_tokenizer(tok, order_tol=None, distinct_radius=1)  # radius 1 covers the whole grid
+    c = LaneConstraints(tok, order_tol=None, distinct_radius=1)  # radius 1 covers the whole grid
     gen = torch.Generator().manual_seed(6)
     ids, _ = constrained_decode(
         random_step(8, tok.vocab_size, gen, torch.full((8,), 1e4)), 8, tok.vocab_size, tok.max_lanes, constraints=c

@@ -202,9 +202,7 @@ class PretrainModule(L.LightningModule):
         self.model_config = config
         self.encoder = SceneEncoder(config)
         self.alst = ALST(config)
-        self.decode_constraints = LaneConstraints.from_tokenizer(
-            self.tokenizer, decode_order_tol, decode_distinct_radius
-        )
+        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []
         self.last_eval: dict[str, Any] = {}

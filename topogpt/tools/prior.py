@@ -139,7 +139,7 @@ def set_decode_constraints(module, order_tol: float | None, distinct_radius: int
     c = module.decode_constraints
     tol = c.order_tol if order_tol is None else (None if order_tol < 0 else order_tol)
     radius = c.distinct_radius if distinct_radius is None else (None if distinct_radius < 0 else distinct_radius)
-    module.decode_constraints = LaneConstraints.from_tokenizer(module.tokenizer, tol, radius)
+    module.decode_constraints = LaneConstraints(module.tokenizer, tol, radius)
 
 
 def module_rasterizer(module) -> Rasterizer:

@@ -45,7 +45,9 @@ class LaneConstraints:
       bucket. Lane j's xmin is taken from its decoded curve (the tokenizer's K points of the Bezier of
       its bin centres), which differs from the source polyline by the fit and quantisation errors;
       `order_tol` covers the bucket and those errors. Only endpoints are masked: they lie on the curve,
-      inner control points need not.
+      inner control points need not. With the tokenizer's `sort_key="start"` the rule is on the start
+      token alone: lane j+1 may not start left of lane j's start (its bin centre) by more than
+      `order_tol`.
     - **distinct** (`distinct_radius` bins, None = off): no lane repeats an earlier lane of its scene,
       i.e. has its start and end within `distinct_radius` bins (Chebyshev) of that lane's start and
       end. The end token is masked where it would close such a repeat.
@@ -99,7 +101,7 @@ class LaneConstraints:
 
 
 class _ConstraintState:
-    """Per-decode state of `LaneConstraints`: the decoded lanes' end cells and the last lane's xmin."""
+    """Per-decode state of `LaneConstraints`: the decoded lanes' end cells and the last lane's sort x."""
 
     def __init__(self, c: LaneConstraints, b: int, vocab_size: int, max_lanes: int, device) -> None:
         tok = c.tokenizer
@@ -118,7 +120,9 @@ class _ConstraintState:
         centre_x = tok.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
         self.centre_x = torch.as_tensor(centre_x, dtype=torch.float32, device=device)
         self.basis = torch.as_tensor(bernstein(unit_steps(tok.k)), dtype=torch.float32, device=device)  # (K, 4)
-        self.xmin = torch.full((b,), -math.inf, device=device)  # (B,) metres, of the last lane
+        self.by_start = tok.sort_key == "start"
+        self.order_slots = (1,) if self.by_start else (1, 4)  # lane positions the order rule masks
+        self.key_x = torch.full((b,), -math.inf, device=device)  # (B,) metres: the last lane's xmin / start x
         self.ends = torch.zeros((b, max_lanes, 2), dtype=torch.long, device=device)  # (B, M, [start, end]) cells
         self.lane = torch.zeros((b, 4), dtype=torch.long, device=device)  # current lane's cells
         self.count = 0  # lanes completed (the same for every row: the grammar's period is fixed)
@@ -128,9 +132,9 @@ class _ConstraintState:
         r = (p - 1) % GROUP
         c = self.c
         allowed = None
-        if r in (1, 4) and c.order_tol is not None and self.count > 0:
+        if r in self.order_slots and c.order_tol is not None and self.count > 0:
             tok = c.tokenizer
-            lo = torch.floor((self.xmin - c.order_tol - tok.x_range[0]) / float(tok.bin_size[0]))  # (B,) lowest qx
+            lo = torch.floor((self.key_x - c.order_tol - tok.x_range[0]) / float(tok.bin_size[0]))  # (B,) lowest qx
             allowed = self.qx[None] >= lo[:, None]  # (B, V)
         if r == 4 and c.distinct_radius is not None and self.count > 0:
             repeat = self._repeats()
@@ -167,7 +171,10 @@ class _ConstraintState:
         if r == 4:
             if self.count < self.ends.shape[1]:
                 self.ends[:, self.count] = self.lane[:, [0, 3]]
-            self.xmin = (self.centre_x[self.lane] @ self.basis.T).amin(-1)  # (B, 4) -> (B,) the curve's xmin
+            if self.by_start:
+                self.key_x = self.centre_x[self.lane[:, 0]]  # (B,) the start's bin centre
+            else:
+                self.key_x = (self.centre_x[self.lane] @ self.basis.T).amin(-1)  # (B, 4) -> (B,) the curve's xmin
             self.count += 1
 
 

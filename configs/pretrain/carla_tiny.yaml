@@ -54,6 +54,11 @@ model:
     num_eval_samples: 16
 data:
   init_args:
+    # Lanes in the order of their start points ([start x, start y, end x, end y], our option; the paper and the
+    # S / M / L presets sort on [xmin, ymin, xmax, ymax]): every lane's first token then comes where the sweep is,
+    # also for lanes running towards -x. 600 steps, same seed: val/loss 3.795 against 3.963.
+    tokenizer:
+      sort_key: start
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)

@@ -187,17 +187,21 @@ def test_generate_with_model_and_tokenizer(temperature):
 # ---------------------------------------------------------------- lane-level constraints
 
 
-def test_real_scenes_never_violate_order_constraint(carla_small):
-    """Tokenized real CARLA scenes satisfy the sort-order constraint at its default tolerance."""
+@pytest.mark.parametrize("sort_key", ["extent", "start"])
+def test_real_scenes_never_violate_order_constraint(carla_small, sort_key):
+    """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order) at its default tolerance."""
     from topogpt.data.dataset import LaneGraphDataset
 
-    tok = LaneTokenizer()
+    tok = LaneTokenizer(sort_key=sort_key)
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]
     ids = torch.from_numpy(tok.encode_batch(graphs)[0])
     assert (ids >= 4).sum() > 1000  # enough lanes to mean something
     assert not LaneConstraints(tok, distinct_radius=None).violations(ids).any()
-    # the check can fail: with no tolerance some real endpoints fall left of the previous lane's xmin
+    # the check can fail: with no tolerance some real endpoints (starts) fall left of the previous lane's xmin (start)
     assert LaneConstraints(tok, order_tol=0.0, distinct_radius=None).violations(ids).any()
+    # and a sequence in the other lane order breaks it
+    other = LaneTokenizer(sort_key="start" if sort_key == "extent" else "extent")
+    assert LaneConstraints(tok, distinct_radius=None).violations(torch.from_numpy(other.encode_batch(graphs)[0])).any()
 
 
 def hand_sequence(tok: LaneTokenizer, lanes_q: list[list[tuple[int, int]]]) -> torch.Tensor:
@@ -217,6 +221,24 @@ def test_order_constraint_hand_checked():
     assert v.nonzero()[:, 0].tolist() == [10]  # lane 1's end only; its inner control point in bin 4 is not masked
     loose = LaneConstraints(tok, order_tol=tok.bin_size[0], distinct_radius=None)
     assert not loose.violations(ids).any()
+
+
+def test_order_constraint_on_start_points_hand_checked():
+    """Under sort_key="start" only start tokens are masked: by the previous lane's start, not its xmin."""
+    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16, sort_key="start")
+    c = LaneConstraints(tok, order_tol=0.0, distinct_radius=None)
+    # lane 0 starts in bin 6 and runs to bin 2; lane 1 starts in bin 6 (allowed), ends in bin 0 (allowed);
+    # lane 2 starts in bin 5, left of lane 1's start
+    ids = hand_sequence(
+        tok,
+        [[(6, 1), (5, 1), (3, 1), (2, 1)], [(6, 3), (4, 3), (2, 3), (0, 3)], [(5, 5), (7, 5), (9, 5), (11, 5)]],
+    )
+    assert c.violations(ids)[0].nonzero()[:, 0].tolist() == [12]  # lane 2's start
+    assert not LaneConstraints(tok, order_tol=tok.bin_size[0], distinct_radius=None).violations(ids).any()
+    # the same lanes under the paper's order: lane 1's end (bin 0) lies left of lane 0's xmin (bin 2); lane 2's
+    # start is right of lane 1's xmin (bin 0)
+    paper = LaneConstraints(LaneTokenizer(n_bins_x=16, n_bins_y=16), order_tol=0.0, distinct_radius=None)
+    assert paper.violations(ids)[0].nonzero()[:, 0].tolist() == [10]
 
 
 def test_distinct_constraint_hand_checked():

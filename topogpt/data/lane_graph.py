@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -22,6 +22,10 @@ log = logging.getLogger(__name__)
 
 #: Below this length (metres) a lane is degenerate: it has no direction.
 MIN_LANE_LENGTH = 1e-3
+
+#: Lane sort keys of `spatial_order`: the paper's [xmin, ymin, xmax, ymax], or the lanes' start points.
+SortKey = Literal["extent", "start"]
+SORT_KEYS: tuple[str, ...] = ("extent", "start")
 
 
 class LaneGraph:
@@ -336,19 +340,20 @@ class LaneGraph:
             self.skips,
         )
 
-    def sort(self, tol: float = 0.5) -> tuple[LaneGraph, np.ndarray]:
-        """Spatial lexicographic sort on [xmin, ymin, xmax, ymax] (ScenarioDreamer / TopoGPT).
+    def sort(self, tol: float = 0.5, key: SortKey = "extent") -> tuple[LaneGraph, np.ndarray]:
+        """Spatial lexicographic sort, on [xmin, ymin, xmax, ymax] (ScenarioDreamer / TopoGPT) by default.
 
         Each key is bucketed to `tol` metres (floor(v / tol)) so that sub-`tol` noise does not flip
         the order of lanes whose keys are nearly equal; ties are broken by the exact keys and then by
         the start, middle and end points, so the result does not depend on the input order.
+        `key="start"` sorts on [start x, start y, end x, end y] instead (see `spatial_order`).
 
         Returns:
             (sorted graph, perm) with perm (M,) int64: new lane i is old lane perm[i].
         """
         if self.num_lanes <= 1:
             return self, np.arange(self.num_lanes, dtype=np.int64)
-        perm = spatial_order(self.lanes, tol)
+        perm = spatial_order(self.lanes, tol, key=key)
         return self.subset(perm), perm
 
     def crop(
@@ -523,23 +528,34 @@ class LaneGraph:
         )
 
 
-def spatial_order(lanes: np.ndarray, tol: float = 0.5, group: np.ndarray | None = None) -> np.ndarray:
-    """Permutation sorting lanes on bucketed [xmin, ymin, xmax, ymax] (see `LaneGraph.sort`).
+def spatial_order(
+    lanes: np.ndarray, tol: float = 0.5, group: np.ndarray | None = None, key: SortKey = "extent"
+) -> np.ndarray:
+    """Permutation sorting lanes on bucketed keys (see `LaneGraph.sort`).
 
     Args:
         lanes: (M, K, 2) lanes.
         tol: key bucket size, metres (0: exact keys).
         group: optional (M,) scene index, the primary key, so a union of scenes sorts scene by scene.
+        key: "extent", the paper's [xmin, ymin, xmax, ymax] over all points; or "start",
+            [start x, start y, end x, end y], so that lanes come in the order their first points
+            sweep the scene (a lane running towards -x is placed by where it starts, not by its far end).
 
     Returns:
         (M,) int64 permutation.
     """
+    if key not in SORT_KEYS:
+        raise ValueError(f"spatial_order: key must be one of {SORT_KEYS}, got {key!r}")
     m, k = lanes.shape[:2]
     if m == 0:
         return np.zeros(0, np.int64)
-    lo = lanes.min(axis=1)  # (M, 2)
-    hi = lanes.max(axis=1)  # (M, 2)
-    keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]).astype(np.float64)  # (4, M)
+    if key == "start":
+        first, last = lanes[:, 0], lanes[:, -1]  # (M, 2) each
+        keys = np.stack([first[:, 0], first[:, 1], last[:, 0], last[:, 1]]).astype(np.float64)  # (4, M)
+    else:
+        lo = lanes.min(axis=1)  # (M, 2)
+        hi = lanes.max(axis=1)  # (M, 2)
+        keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]).astype(np.float64)  # (4, M)
     bucketed = np.floor(keys / tol) if tol > 0 else keys
     tiebreak = lanes[:, [0, k // 2, -1]].reshape(m, -1).T  # (6, M) start, middle, end
     # np.lexsort sorts by the last key first.

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from topogpt.data.geometry import BezierParam, evaluate_bezier, fit_bezier
-from topogpt.data.lane_graph import MIN_LANE_LENGTH, LaneGraph, spatial_order
+from topogpt.data.lane_graph import MIN_LANE_LENGTH, SORT_KEYS, LaneGraph, SortKey, spatial_order
 from topogpt.types import NUM_SPECIAL, SpecialToken
 
 log = logging.getLogger(__name__)
@@ -68,6 +68,9 @@ class LaneTokenizer:
         k: points per decoded lane.
         sort_tol: tie tolerance of the spatial sort, metres.
         bezier_param: parameterisation of the fit (see `fit_bezier`).
+        sort_key: lane order of the sequence (`spatial_order`): "extent", the paper's
+            [xmin, ymin, xmax, ymax]; or "start", [start x, start y, end x, end y], so that every lane's
+            first token comes where the sweep is (our option, not the paper's; see README "lane order").
     """
 
     pad_id = int(SpecialToken.PAD)
@@ -88,6 +91,7 @@ class LaneTokenizer:
         k: int = 20,
         sort_tol: float = 0.5,
         bezier_param: BezierParam = "chord",
+        sort_key: SortKey = "extent",
     ) -> None:
         if not (x_range[1] > x_range[0] and y_range[1] > y_range[0]):
             raise ValueError(f"LaneTokenizer: empty range x={x_range} y={y_range}")
@@ -95,6 +99,9 @@ class LaneTokenizer:
             raise ValueError(f"LaneTokenizer: need >= 2 bins per axis, got {n_bins_x} x {n_bins_y}")
         if max_lanes < 1 or k < 2:
             raise ValueError(f"LaneTokenizer: max_lanes >= 1 and k >= 2 required, got {max_lanes}, {k}")
+        if sort_key not in SORT_KEYS:
+            raise ValueError(f"LaneTokenizer: field 'sort_key' must be one of {SORT_KEYS}, got {sort_key!r}")
+        self.sort_key = sort_key
         self.x_range = (float(x_range[0]), float(x_range[1]))
         self.y_range = (float(y_range[0]), float(y_range[1]))
         self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
@@ -125,6 +132,7 @@ class LaneTokenizer:
             "n_bins_x": self.n_bins_x,
             "n_bins_y": self.n_bins_y,
             "max_lanes": self.max_lanes,
+            "sort_key": self.sort_key,
         }
 
     # ------------------------------------------------------------------ quantisation
@@ -211,7 +219,7 @@ class LaneTokenizer:
             rank[by_dist] = np.arange(m) - first[scene[by_dist]]
             idx = idx[rank < self.max_lanes]
         dropped = counts - np.bincount(scene[idx], minlength=n)
-        idx = idx[spatial_order(lanes[idx], self.sort_tol, group=scene[idx])]
+        idx = idx[spatial_order(lanes[idx], self.sort_tol, group=scene[idx], key=self.sort_key)]
         ctrl = fit_bezier(lanes[idx], param=self.bezier_param) if len(idx) else np.zeros((0, 4, 2))
         # Endpoints are the lanes' own points: connected lanes share them exactly.
         ctrl[:, 0], ctrl[:, 3] = lanes[idx, 0], lanes[idx, -1]

@@ -154,6 +154,7 @@ class PretrainModule(L.LightningModule):
         predict_top_k: top-k for sampling in `predict_step`.
         decode_order_tol: metres, or None (off): every decode (validation, predict, `generate_graphs`) keeps
             each lane's endpoints right of the previous lane's xmin minus this (the tokenizer's spatial sort;
+            with `sort_key="start"`, each lane's start right of the previous lane's start;
             `topogpt.generate.LaneConstraints`). Real tokenized scenes never violate it at 1.0 m.
         decode_distinct_radius: bins, or None (off): no generated lane repeats an earlier one's start and end
             within this many bins. Real scenes do hold exact repeats where a fork is cut by the BEV edge

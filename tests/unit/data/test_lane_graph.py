@@ -184,6 +184,15 @@ def test_sort_order_is_lexicographic_on_bucketed_keys():
     assert _edge_set(s) == {(2, 3)}
 
 
+def test_sort_on_start_points():
+    # a lane running towards -x from x = 20 has xmin -20: first by extent, last by start
+    lanes = np.stack([_line(20, 0, -20, 0), _line(-5, 3, 5, 3), _line(-5, -3, 5, -3), _line(-10, 8, 0, 8)])
+    assert LaneGraph(lanes).sort(tol=0.5)[1].tolist() == [0, 3, 2, 1]
+    assert LaneGraph(lanes).sort(tol=0.5, key="start")[1].tolist() == [3, 2, 1, 0]
+    with pytest.raises(ValueError, match="key must be one of"):
+        LaneGraph(lanes).sort(key="end")
+
+
 def test_resample_changes_k_keeps_endpoints():
     g = random_graph(8)
     r = g.resample(11)

@@ -147,5 +147,24 @@ def test_degenerate_decoded_lane_is_dropped_when_lenient():
 def test_bad_settings_rejected():
     with pytest.raises(ValueError, match="empty range"):
         LaneTokenizer(x_range=(5, 5))
+    with pytest.raises(ValueError, match="field 'sort_key' must be one of"):
+        LaneTokenizer(sort_key="xmin")
     with pytest.raises(ValueError, match="bins"):
         LaneTokenizer(n_bins_x=1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds)
+def test_start_sort_key_orders_lanes_by_start_and_decodes_the_same_lanes(seed):
+    """sort_key="start": the same lanes, each group's first token non-decreasing in bucketed start x."""
+    g = inside_graph(seed, n_chains=6)
+    by_start = LaneTokenizer(sort_key="start")
+    info, ref = by_start.encode_with_info(g), TOK.encode_with_info(g)
+    assert sorted(info.order.tolist()) == sorted(ref.order.tolist())
+    start_x = g.lanes[info.order, 0, 0]
+    assert (np.diff(np.floor(start_x / by_start.sort_tol)) >= 0).all()
+    a, b = by_start.decode(info.ids), TOK.decode(ref.ids)
+    key = lambda d: sorted(map(tuple, np.round(d.lanes.reshape(d.num_lanes, -1), 4).tolist()))  # noqa: E731
+    assert key(a) == key(b)
+    assert len(a.edges) == len(b.edges)
+    assert by_start.hparams()["sort_key"] == "start"

@@ -119,7 +119,9 @@ class _ConstraintState:
         # x of every cell's centre (the tokenizer's de-quantisation) and the Bezier basis of a decoded lane
         centre_x = tok.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
         self.centre_x = torch.as_tensor(centre_x, dtype=torch.float32, device=device)
-        self.basis = torch.as_tensor(bernstein(unit_steps(tok.k)), dtype=torch.float32, device=device)  # (K, 4)
+        # (K, 4): the decoded curve's points from its four token points (through the control points)
+        basis = bernstein(unit_steps(tok.k)) @ tok.token_to_control
+        self.basis = torch.as_tensor(basis, dtype=torch.float32, device=device)
         self.by_start = tok.sort_key == "start"
         self.order_slots = (1,) if self.by_start else (1, 4)  # lane positions the order rule masks
         self.key_x = torch.full((b,), -math.inf, device=device)  # (B,) metres: the last lane's xmin / start x

@@ -54,11 +54,15 @@ model:
     num_eval_samples: 16
 data:
   init_args:
-    # Lanes in the order of their start points ([start x, start y, end x, end y], our option; the paper and the
-    # S / M / L presets sort on [xmin, ymin, xmax, ymax]): every lane's first token then comes where the sweep is,
-    # also for lanes running towards -x. 600 steps, same seed: val/loss 3.795 against 3.963.
+    # The four point tokens of a lane quantise its curve at t = 0, 1/3, 2/3, 1 (our option; the paper and the
+    # S / M / L presets quantise the Bezier control points): the inner tokens then lie on the lane, where the raster
+    # draws it. 600 steps, same seed: teacher-forced NLL of the inner / end tokens 4.60 / 4.11 / 3.44 nats against
+    # 5.22 / 5.24 / 4.03. Lanes stay in the paper's order ([xmin, ymin, xmax, ymax]): `sort_key: start` (lanes in
+    # the order of their start points) lowers the loss but decodes worse (the full main job with it: val/loss 2.858
+    # against 2.990, start-token NLL 3.63 against 4.51 nats, but M-R 4.4 / 6.0 % from the full / half raster
+    # against 5.8 / 7.7 %, 26 lanes per scene against 22; configs/sweeps/lane_tokens.yaml).
     tokenizer:
-      sort_key: start
+      point_param: on_curve
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)

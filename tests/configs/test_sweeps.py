@@ -29,6 +29,14 @@ def test_ablation_grid_switches_augmentation_off():
     assert states == {(False, False), (False, True), (True, False), (True, True)}
 
 
+def test_lane_token_grid_reaches_the_tokenizer_of_data_and_model():
+    spec = load_sweep(ROOT / "configs/sweeps/lane_tokens.yaml")
+    cfgs = [_parse(*(ROOT / c for c in spec["configs"]), extra=a) for a in grid(spec)]
+    settings = {(c.data.init_args.tokenizer["sort_key"], c.data.init_args.tokenizer["point_param"]) for c in cfgs}
+    assert settings == {(s, p) for s in ("extent", "start") for p in ("control", "on_curve")}
+    assert all(c.model.init_args.tokenizer == c.data.init_args.tokenizer for c in cfgs)  # linked
+
+
 def test_commands_and_wandb_config():
     spec = load_sweep(ROOT / "configs/sweeps/data_scaling.yaml")
     cmds = commands(spec)

@@ -187,12 +187,13 @@ def test_generate_with_model_and_tokenizer(temperature):
 # ---------------------------------------------------------------- lane-level constraints
 
 
-@pytest.mark.parametrize("sort_key", ["extent", "start"])
-def test_real_scenes_never_violate_order_constraint(carla_small, sort_key):
-    """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order) at its default tolerance."""
+@pytest.mark.parametrize(("sort_key", "point_param"), [("extent", "control"), ("start", "control"), ("extent", "on_curve")])
+def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point_param):
+    """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order, either point
+    parameterisation: the xmin is the decoded curve's) at its default tolerance."""
     from topogpt.data.dataset import LaneGraphDataset
 
-    tok = LaneTokenizer(sort_key=sort_key)
+    tok = LaneTokenizer(sort_key=sort_key, point_param=point_param)
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]
     ids = torch.from_numpy(tok.encode_batch(graphs)[0])
     assert (ids >= 4).sum() > 1000  # enough lanes to mean something
@@ -200,7 +201,7 @@ def test_real_scenes_never_violate_order_constraint(carla_small, sort_key):
     # the check can fail: with no tolerance some real endpoints (starts) fall left of the previous lane's xmin (start)
     assert LaneConstraints(tok, order_tol=0.0, distinct_radius=None).violations(ids).any()
     # and a sequence in the other lane order breaks it
-    other = LaneTokenizer(sort_key="start" if sort_key == "extent" else "extent")
+    other = LaneTokenizer(sort_key="start" if sort_key == "extent" else "extent", point_param=point_param)
     assert LaneConstraints(tok, distinct_radius=None).violations(torch.from_numpy(other.encode_batch(graphs)[0])).any()
 
 

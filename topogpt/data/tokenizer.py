@@ -6,6 +6,11 @@ fit (`topogpt.data.geometry.fit_bezier`); every control point is quantised per a
 Q(v, vmax) = floor(v / vmax * (N_bins - 1)) + 1 (coordinates shifted so the range starts at 0) and
 becomes one token ``NUM_SPECIAL + qy * n_bins_x + qx`` with q = Q - 1 in [0, N_bins - 1].
 
+`point_param="on_curve"` (our option, not the paper's) quantises the curve's own points at t = 0, 1/3,
+2/3, 1 instead of its control points: the same endpoints, but the two inner tokens lie on the lane
+(where the raster draws it) rather than off it on a bend. Decoding recovers the control points exactly
+from the four points (the cubic through them, `ON_CURVE_TO_CONTROL`).
+
 Decoding puts each control point at the centre of its bin (the last bin, which the floor rule only
 reaches at v = vmax, decodes to vmax), so the per-axis error is at most half a bin width
 vmax / (N_bins - 1) / 2. Endpoints shared by connected lanes are the same point, so they quantise to
@@ -20,16 +25,27 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
-from topogpt.data.geometry import BezierParam, evaluate_bezier, fit_bezier
+from topogpt.data.geometry import BezierParam, bernstein, evaluate_bezier, fit_bezier
 from topogpt.data.lane_graph import MIN_LANE_LENGTH, SORT_KEYS, LaneGraph, SortKey, spatial_order
 from topogpt.types import NUM_SPECIAL, SpecialToken
 
 log = logging.getLogger(__name__)
 
 GROUP = 5  # tokens per lane: SEP + 4 control points
+
+#: What a lane's four point tokens quantise: its Bezier control points (the paper) or its points at t = 0, 1/3,
+#: 2/3, 1 (`LaneTokenizer.point_param`).
+PointParam = Literal["control", "on_curve"]
+POINT_PARAMS: tuple[str, ...] = ("control", "on_curve")
+
+#: (4, 4) control points -> curve points at t = 0, 1/3, 2/3, 1 (rows: the Bernstein basis at those t) ...
+CONTROL_TO_ON_CURVE = bernstein(np.array([0.0, 1.0, 2.0, 3.0]) / 3.0)
+#: ... and back: c1 = (-5 p0 + 18 p1 - 9 p2 + 2 p3) / 6, c2 = (2 p0 - 9 p1 + 18 p2 - 5 p3) / 6.
+ON_CURVE_TO_CONTROL = np.linalg.inv(CONTROL_TO_ON_CURVE)
 
 
 class TokenizerError(ValueError):
@@ -47,7 +63,7 @@ class TokenizedScene:
     dropped_lanes: int = 0
     """Lanes beyond `max_lanes`, farthest from the ego first."""
     clipped_points: int = 0
-    """Control-point coordinates clipped into the range (inner control points may leave it)."""
+    """Point-token coordinates clipped into the range (inner control points may leave it; on-curve points do not)."""
     collapsed_lanes: int = 0
     """Lanes shorter than a bin whose four control points all fall into one cell: no length left to
     encode, so they are left out (and counted) rather than decoded as zero-length lanes."""
@@ -70,7 +86,9 @@ class LaneTokenizer:
         bezier_param: parameterisation of the fit (see `fit_bezier`).
         sort_key: lane order of the sequence (`spatial_order`): "extent", the paper's
             [xmin, ymin, xmax, ymax]; or "start", [start x, start y, end x, end y], so that every lane's
-            first token comes where the sweep is (our option, not the paper's; see README "lane order").
+            first token comes where the sweep is (our option, not the paper's; see README).
+        point_param: what the four point tokens quantise: "control", the Bezier control points (paper), or
+            "on_curve", the curve's points at t = 0, 1/3, 2/3, 1 (our option; see the module docstring).
     """
 
     pad_id = int(SpecialToken.PAD)
@@ -92,6 +110,7 @@ class LaneTokenizer:
         sort_tol: float = 0.5,
         bezier_param: BezierParam = "chord",
         sort_key: SortKey = "extent",
+        point_param: PointParam = "control",
     ) -> None:
         if not (x_range[1] > x_range[0] and y_range[1] > y_range[0]):
             raise ValueError(f"LaneTokenizer: empty range x={x_range} y={y_range}")
@@ -102,6 +121,11 @@ class LaneTokenizer:
         if sort_key not in SORT_KEYS:
             raise ValueError(f"LaneTokenizer: field 'sort_key' must be one of {SORT_KEYS}, got {sort_key!r}")
         self.sort_key = sort_key
+        if point_param not in POINT_PARAMS:
+            raise ValueError(f"LaneTokenizer: field 'point_param' must be one of {POINT_PARAMS}, got {point_param!r}")
+        self.point_param = point_param
+        self.token_to_control = np.eye(4) if point_param == "control" else ON_CURVE_TO_CONTROL
+        """(4, 4) matrix: control points = token_to_control @ the four decoded token points."""
         self.x_range = (float(x_range[0]), float(x_range[1]))
         self.y_range = (float(y_range[0]), float(y_range[1]))
         self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
@@ -133,6 +157,7 @@ class LaneTokenizer:
             "n_bins_y": self.n_bins_y,
             "max_lanes": self.max_lanes,
             "sort_key": self.sort_key,
+            "point_param": self.point_param,
         }
 
     # ------------------------------------------------------------------ quantisation
@@ -223,7 +248,8 @@ class LaneTokenizer:
         ctrl = fit_bezier(lanes[idx], param=self.bezier_param) if len(idx) else np.zeros((0, 4, 2))
         # Endpoints are the lanes' own points: connected lanes share them exactly.
         ctrl[:, 0], ctrl[:, 3] = lanes[idx, 0], lanes[idx, -1]
-        q, out_of_range = self._quantize_counted(ctrl)
+        pts = ctrl if self.point_param == "control" else np.einsum("ij,mjc->mic", CONTROL_TO_ON_CURVE, ctrl)
+        q, out_of_range = self._quantize_counted(pts)
         tok = self.points_to_tokens(q)  # (M', 4)
         clipped = np.bincount(scene[idx], weights=out_of_range, minlength=n).astype(np.int64)
         collapsed = (tok == tok[:, :1]).all(axis=1)
@@ -320,7 +346,9 @@ class LaneTokenizer:
 
     def decode_points(self, tokens: np.ndarray, dropped: int = 0, strict: bool = True, name: str = "") -> LaneGraph:
         """(M, 4) point tokens -> LaneGraph (see `decode`)."""
-        ctrl = self.tokens_to_points(tokens)  # (M, 4, 2)
+        ctrl = self.tokens_to_points(tokens)  # (M, 4, 2) bin centres of the four points
+        if self.point_param != "control":
+            ctrl = np.einsum("ij,mjc->mic", self.token_to_control, ctrl)
         lanes = evaluate_bezier(ctrl, self.k).astype(np.float32)  # (M, k, 2)
         skips = {"malformed_lanes": dropped} if dropped else {}
         if len(lanes):

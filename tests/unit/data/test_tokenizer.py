@@ -149,6 +149,8 @@ def test_bad_settings_rejected():
         LaneTokenizer(x_range=(5, 5))
     with pytest.raises(ValueError, match="field 'sort_key' must be one of"):
         LaneTokenizer(sort_key="xmin")
+    with pytest.raises(ValueError, match="field 'point_param' must be one of"):
+        LaneTokenizer(point_param="bezier")
     with pytest.raises(ValueError, match="bins"):
         LaneTokenizer(n_bins_x=1)
 
@@ -168,3 +170,31 @@ def test_start_sort_key_orders_lanes_by_start_and_decodes_the_same_lanes(seed):
     assert key(a) == key(b)
     assert len(a.edges) == len(b.edges)
     assert by_start.hparams()["sort_key"] == "start"
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds)
+def test_on_curve_tokens_are_points_of_the_curve(seed):
+    """point_param="on_curve": tokens quantise the fitted curve at t = 0, 1/3, 2/3, 1, and the decoded curve
+    passes exactly through those bin centres; endpoints keep the half-bin bound and the lanes match the paper's."""
+    from topogpt.data.geometry import evaluate_bezier
+
+    g = inside_graph(seed, n_chains=5)
+    tok = LaneTokenizer(point_param="on_curve")
+    info = tok.encode_with_info(g)
+    groups = info.ids[1:-1].reshape(-1, 5)[:, 1:]  # (M, 4)
+    on_curve = evaluate_bezier(info.control_points, np.array([0.0, 1 / 3, 2 / 3, 1.0]))  # (M, 4, 2)
+    keep = ~(groups == groups[:, :1]).all(axis=1)
+    q, _ = tok.quantize(on_curve[keep])
+    assert np.array_equal(tok.points_to_tokens(q), groups)
+    dec = tok.decode(info.ids)
+    centres = tok.tokens_to_points(groups)  # (M, 4, 2)
+    ctrl = np.einsum("ij,mjc->mic", tok.token_to_control, centres)
+    through = evaluate_bezier(ctrl, np.array([0.0, 1 / 3, 2 / 3, 1.0]))
+    assert np.allclose(through, centres, atol=1e-6)
+    assert np.allclose(dec.lanes, evaluate_bezier(ctrl, tok.k), atol=1e-4)
+    err = np.abs(dec.lanes[:, [0, -1]] - g.lanes[info.order][:, [0, -1]])
+    assert (err <= tok.bin_size / 2 + 1e-4).all()
+    ref = TOK.decode(TOK.encode(g))
+    assert dec.num_lanes == ref.num_lanes and len(dec.edges) == len(ref.edges)
+    assert tok.hparams()["point_param"] == "on_curve"

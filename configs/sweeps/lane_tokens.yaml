@@ -1,0 +1,15 @@
+# How lanes become tokens, 2 x 2 on the main-job settings (LaneTokenizer options; the paper's is the first):
+# lane order sort_key extent ([xmin, ymin, xmax, ymax]) / start ([start x, start y, end x, end y]), and what the
+# four point tokens quantise, point_param control (Bezier control points) / on_curve (curve points at t = 0,
+# 1/3, 2/3, 1).
+#   python scripts/sweep.py configs/sweeps/lane_tokens.yaml [--run | --wandb sweep.yaml]
+configs: [configs/pretrain/base.yaml, configs/pretrain/carla_tiny.yaml]
+method: grid
+metric: {name: val/loss, goal: minimize}
+parameters:
+  data.init_args.tokenizer:
+    values:
+      - '{"sort_key": "extent", "point_param": "control"}'
+      - '{"sort_key": "start", "point_param": "control"}'
+      - '{"sort_key": "extent", "point_param": "on_curve"}'
+      - '{"sort_key": "start", "point_param": "on_curve"}'

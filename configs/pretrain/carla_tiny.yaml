@@ -54,15 +54,10 @@ model:
     num_eval_samples: 16
 data:
   init_args:
-    # The four point tokens of a lane quantise its curve at t = 0, 1/3, 2/3, 1 (our option; the paper and the
-    # S / M / L presets quantise the Bezier control points): the inner tokens then lie on the lane, where the raster
-    # draws it. 600 steps, same seed: teacher-forced NLL of the inner / end tokens 4.60 / 4.11 / 3.44 nats against
-    # 5.22 / 5.24 / 4.03. Lanes stay in the paper's order ([xmin, ymin, xmax, ymax]): `sort_key: start` (lanes in
-    # the order of their start points) lowers the loss but decodes worse (the full main job with it: val/loss 2.858
-    # against 2.990, start-token NLL 3.63 against 4.51 nats, but M-R 4.4 / 6.0 % from the full / half raster
-    # against 5.8 / 7.7 %, 26 lanes per scene against 22; configs/sweeps/lane_tokens.yaml).
-    tokenizer:
-      point_param: on_curve
+    # Tokens as in the paper (lanes sorted on [xmin, ymin, xmax, ymax], Bezier control points). The two tokenizer
+    # options lower the teacher-forced loss but not the greedy M-R (whole main job each, 200 Town10HD scenes, M-R
+    # from the full / half raster): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0; `point_param: on_curve`
+    # 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)

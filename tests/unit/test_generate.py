@@ -187,7 +187,9 @@ def test_generate_with_model_and_tokenizer(temperature):
 # ---------------------------------------------------------------- lane-level constraints
 
 
-@pytest.mark.parametrize(("sort_key", "point_param"), [("extent", "control"), ("start", "control"), ("extent", "on_curve")])
+@pytest.mark.parametrize(
+    ("sort_key", "point_param"), [("extent", "control"), ("start", "control"), ("extent", "on_curve")]
+)
 def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point_param):
     """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order, either point
     parameterisation: the xmin is the decoded curve's) at its default tolerance."""

@@ -549,13 +549,8 @@ def spatial_order(
     m, k = lanes.shape[:2]
     if m == 0:
         return np.zeros(0, np.int64)
-    if key == "start":
-        first, last = lanes[:, 0], lanes[:, -1]  # (M, 2) each
-        keys = np.stack([first[:, 0], first[:, 1], last[:, 0], last[:, 1]]).astype(np.float64)  # (4, M)
-    else:
-        lo = lanes.min(axis=1)  # (M, 2)
-        hi = lanes.max(axis=1)  # (M, 2)
-        keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]).astype(np.float64)  # (4, M)
+    lo, hi = (lanes[:, 0], lanes[:, -1]) if key == "start" else (lanes.min(axis=1), lanes.max(axis=1))  # (M, 2) each
+    keys = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]]).astype(np.float64)  # (4, M)
     bucketed = np.floor(keys / tol) if tol > 0 else keys
     tiebreak = lanes[:, [0, k // 2, -1]].reshape(m, -1).T  # (6, M) start, middle, end
     # np.lexsort sorts by the last key first.

@@ -63,7 +63,8 @@ class TokenizedScene:
     dropped_lanes: int = 0
     """Lanes beyond `max_lanes`, farthest from the ego first."""
     clipped_points: int = 0
-    """Point-token coordinates clipped into the range (inner control points may leave it; on-curve points do not)."""
+    """Point-token coordinates clipped into the range (inner control points may leave it; on-curve points lie on
+    the fitted curve, near the lane)."""
     collapsed_lanes: int = 0
     """Lanes shorter than a bin whose four control points all fall into one cell: no length left to
     encode, so they are left out (and counted) rather than decoded as zero-length lanes."""

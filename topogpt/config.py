@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, Literal
 
 from topogpt.types import NUM_SPECIAL
+
+#: `ModelConfig.attention_kernel` values ("auto": PyTorch's own choice).
+ATTENTION_KERNELS = ("auto", "math", "flash", "efficient", "cudnn")
 
 
 def find_multiple(n: int, k: int) -> int:
@@ -80,6 +83,10 @@ class ModelConfig:
     rope_base: float = 10000.0
     mrope_section: tuple[int, int, int] | None = None
     """Rotary pairs per (t, h, w) axis; None = 1/4 : 3/8 : 3/8 of head_size // 2 (Qwen2-VL)."""
+    attention_kernel: Literal["auto", "math", "flash", "efficient", "cudnn"] = "auto"
+    """`F.scaled_dot_product_attention` backend: "auto" lets PyTorch choose; "math" (softmax of explicit
+    matmuls) trains the tiny CPU model 25 % faster than the CPU flash kernel at batch 32 (its backward is
+    slow at head size 32); the choice changes float rounding only."""
     dropout: float = 0.0
     bias: bool = False
     init_std: float = 0.02
@@ -141,6 +148,10 @@ class ModelConfig:
         self.mrope_section = tuple(int(s) for s in self.mrope_section)
         if len(self.mrope_section) != 3 or sum(self.mrope_section) != pairs or min(self.mrope_section) < 0:
             raise ValueError(f"{where}: mrope_section={self.mrope_section} must be 3 sizes summing to {pairs}")
+        if self.attention_kernel not in ATTENTION_KERNELS:
+            raise ValueError(
+                f"{where}: attention_kernel={self.attention_kernel!r}; choose one of {sorted(ATTENTION_KERNELS)}"
+            )
         self.raster_size = tuple(int(s) for s in self.raster_size)
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
         if not self.encoder_channels:

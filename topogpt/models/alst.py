@@ -29,11 +29,13 @@ whose prefix comes from the perception adapter uses it unchanged (on the same to
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from topogpt.config import ModelConfig
 from topogpt.types import NUM_SPECIAL
@@ -150,6 +152,19 @@ class KVCache(nn.Module):
         return self.k[:b, :, :end], self.v[:b, :, :end]
 
 
+_SDPA_BACKENDS = {
+    "math": SDPBackend.MATH,
+    "flash": SDPBackend.FLASH_ATTENTION,
+    "efficient": SDPBackend.EFFICIENT_ATTENTION,
+    "cudnn": SDPBackend.CUDNN_ATTENTION,
+}
+
+
+def attention_kernel(name: str) -> contextlib.AbstractContextManager:
+    """The `sdpa_kernel` context of a `ModelConfig.attention_kernel` name ("auto": no restriction)."""
+    return contextlib.nullcontext() if name == "auto" else sdpa_kernel(_SDPA_BACKENDS[name])
+
+
 class CausalSelfAttention(nn.Module):
     """Multi-head / grouped-query attention with M-RoPE and an optional KV cache."""
 
@@ -183,15 +198,16 @@ class CausalSelfAttention(nn.Module):
                 if n > 1:  # chunk after a filled prefix: query i sees keys <= start + i
                     qi = torch.arange(start, start + n, device=x.device)[:, None]
                     mask = torch.arange(k.shape[2], device=x.device)[None] <= qi  # (L, S)
-        y = F.scaled_dot_product_attention(
-            q,
-            k,
-            v,
-            attn_mask=mask,
-            is_causal=causal and mask is None,
-            dropout_p=cfg.dropout if self.training else 0.0,
-            enable_gqa=g != h,
-        )  # (B, H, L, hs)
+        with attention_kernel(cfg.attention_kernel):
+            y = F.scaled_dot_product_attention(
+                q,
+                k,
+                v,
+                attn_mask=mask,
+                is_causal=causal and mask is None,
+                dropout_p=cfg.dropout if self.training else 0.0,
+                enable_gqa=g != h,
+            )  # (B, H, L, hs)
         y = y.transpose(1, 2).reshape(b, n, h * hs)  # (B, H, L, hs) -> (B, L, D)
         return self.proj(y)
 

@@ -88,8 +88,9 @@ def test_scene_positions_change_the_output():
         dict(n_query_groups=1),
         dict(point_grid=(64, 64), point_axis_embedding=True, point_axis_head=True),
         dict(point_grid=(64, 64), point_scene_head=True, point_scene_embedding=True, point_scene_dim=8),
+        dict(attention_kernel="math"),
     ],
-    ids=["mha", "gqa", "point-axes", "point-scene"],
+    ids=["mha", "gqa", "point-axes", "point-scene", "math-kernel"],
 )
 def test_kv_cache_matches_full_recompute(kw):
     torch.set_default_dtype(torch.float32)
@@ -171,6 +172,26 @@ def test_training_forward_backward():
     logits.logsumexp(-1).mean().backward()
     assert all(p.grad is not None for p in enc.cnn.parameters())
     assert m.wte.weight.grad is not None
+
+
+def test_attention_kernels_agree():
+    """The kernel choice changes float rounding only: same logits and gradients as PyTorch's own choice."""
+    torch.set_default_dtype(torch.float32)
+    cfg = tiny(n_query_groups=2)
+    enc, auto = SceneEncoder(cfg), ALST(cfg)
+    math_ = ALST(cfg.replace(attention_kernel="math"))
+    math_.load_state_dict(auto.state_dict())
+    with torch.no_grad():
+        prefix, grid = enc(torch.randn(2, 2, 160, 256))
+    tokens = torch.randint(4, cfg.vocab_size, (2, 12))
+    a, b = auto(prefix, tokens, grid), math_(prefix, tokens, grid)
+    assert torch.allclose(a, b, atol=1e-5), float((a - b).abs().max())
+    a.logsumexp(-1).mean().backward()
+    b.logsumexp(-1).mean().backward()
+    wa, wb = auto.blocks[0].attn.qkv.weight.grad, math_.blocks[0].attn.qkv.weight.grad
+    assert torch.allclose(wa, wb, atol=1e-6)
+    with pytest.raises(ValueError, match="attention_kernel='fastest'; choose one of"):
+        tiny(attention_kernel="fastest")
 
 
 def test_point_axis_embedding_adds_row_and_column():

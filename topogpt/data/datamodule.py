@@ -15,6 +15,7 @@ never augmented or degraded, so its loss and token accuracy are comparable acros
 
 from __future__ import annotations
 
+import json
 import logging
 import zlib
 from collections import Counter
@@ -34,6 +35,33 @@ from topogpt.data.raster import Rasterizer
 from topogpt.data.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
+
+
+def check_scene_range(
+    data_dir: str | Path, x_range: tuple[float, float], y_range: tuple[float, float], who: str
+) -> None:
+    """Refuse a prepared dataset cut at another BEV range than the tokenizer's (its stats.json `config.scene`).
+
+    Scenes are cropped to `config.scene.x_range` / `y_range` when they are prepared; a tokenizer with another
+    range would clip lanes that cross its border (a larger dataset range) or see an empty margin (a smaller
+    one). A data_dir without stats.json (prepared by hand) is not checked.
+    """
+    stats = Path(data_dir) / "stats.json"
+    if not stats.exists():
+        return
+    try:
+        scene = json.loads(stats.read_text())["config"]["scene"]
+        have = (tuple(map(float, scene["x_range"])), tuple(map(float, scene["y_range"])))
+    except (KeyError, TypeError, ValueError):
+        return  # an older stats.json without the prepare config: nothing to compare
+    want = (tuple(map(float, x_range)), tuple(map(float, y_range)))
+    if have != want:
+        raise ValueError(
+            f"{who}: {stats} config.scene x_range={list(have[0])} y_range={list(have[1])}, but the tokenizer's "
+            f"range is x_range={list(want[0])} y_range={list(want[1])}; set the tokenizer (and raster) ranges to "
+            "the prepared ones, or prepare a data_dir with this range (python -m topogpt.data.prepare "
+            "--scene.x_range ... --scene.y_range ...)"
+        )
 
 
 class SceneCollator:
@@ -130,6 +158,13 @@ class LaneGraphDataModule(L.LightningDataModule):
             )
         self.tokenizer = LaneTokenizer(**(tokenizer or {}))
         self.rasterizer = Rasterizer(**(raster or {}))
+        tok, ras = self.tokenizer, self.rasterizer
+        if (tuple(ras.x_range), tuple(ras.y_range)) != (tok.x_range, tok.y_range):
+            raise ValueError(
+                f"{type(self).__name__}: raster x_range={list(ras.x_range)} y_range={list(ras.y_range)} differs "
+                f"from tokenizer x_range={list(tok.x_range)} y_range={list(tok.y_range)}; the raster must cover "
+                "the tokens' BEV range (set both)"
+            )
         max_length = self.tokenizer.max_length if pad_to_max_length else None
         train_pipe = ScenePipeline(
             self.tokenizer,
@@ -203,6 +238,7 @@ class LaneGraphDataModule(L.LightningDataModule):
     def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []
         for d in self.data_dirs:
+            check_scene_range(d, self.tokenizer.x_range, self.tokenizer.y_range, type(self).__name__)
             for split in splits:
                 path = self._split_dir(d, split)
                 if not (path / "index.json").exists():

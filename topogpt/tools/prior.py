@@ -2,10 +2,11 @@
 
     # Lane-level precision / recall of greedy reconstruction on the held-out split, for rasters with
     # 0 % and 50 % of the lanes removed (the removed lanes stay in the target):
-    python -m topogpt.tools.prior evaluate --ckpt runs/.../last.ckpt --data_dir data/carla --drop 0.0 0.5
+    # (--data_dir: the checkpoint's own dataset unless given; a dataset cut at another BEV range is refused)
+    python -m topogpt.tools.prior evaluate --ckpt runs/.../last.ckpt --drop 0.0 0.5
 
     # Generated lane graphs as JSON + PNG for a full, a degraded (50 % removed) and no condition:
-    python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --data_dir data/carla --out runs/samples
+    python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --out runs/samples
 
 `evaluate` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
@@ -35,6 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from topogpt.data.datamodule import check_scene_range
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.raster import Rasterizer
@@ -69,6 +71,13 @@ def _diagnose_checkpoint(ckpt: str) -> None:
         raise ValueError(
             f"prior: {ckpt} is not a PretrainModule checkpoint (hyper_parameters.config or the alst.* weights missing)"
         )
+
+
+def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:
+    """The (first) data_dir of the DataModule a checkpoint was trained with, else `default`."""
+    hp = torch.load(ckpt, map_location="cpu", weights_only=False).get("datamodule_hyper_parameters") or {}
+    d = hp.get("data_dir", default)
+    return d if isinstance(d, str) else (list(d) or [default])[0]
 
 
 def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]:
@@ -275,7 +284,9 @@ def main(argv: Sequence[str] | None = None) -> Any:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("command", choices=["evaluate", "sample"])
     p.add_argument("--ckpt", required=True, help="a PretrainModule checkpoint")
-    p.add_argument("--data_dir", default="data/carla")
+    p.add_argument(
+        "--data_dir", default=None, help="a prepared dataset; default: the one the checkpoint was trained on"
+    )
     p.add_argument("--split", default="validation")
     p.add_argument("--limit", type=int, default=200, help="scenes, evenly spaced over the split")
     p.add_argument("--drop", type=float, nargs="+", default=[0.0, 0.5], help="raster lane drop rates")
@@ -299,6 +310,10 @@ def main(argv: Sequence[str] | None = None) -> Any:
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
     set_decode_constraints(module, args.order_tol, args.distinct_radius)
+    if args.data_dir is None:
+        args.data_dir = checkpoint_data_dir(args.ckpt)
+    tok = module.tokenizer
+    check_scene_range(args.data_dir, tok.x_range, tok.y_range, f"prior ({args.ckpt})")
     # evenly spread over the split, not one stretch of road
     scenes = spread([g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes], args.limit)
     out = Path(args.out)

@@ -103,6 +103,17 @@ def test_prepared_dir_without_the_split_is_a_clear_error(carla_small):
         dm.prepare_data()
 
 
+def test_bev_ranges_must_agree(carla_small):
+    """Raster and tokenizer share one BEV range, and it is the range the data was cut at (stats.json)."""
+    half = {"x_range": [-26.0, 26.0], "y_range": [-16.0, 16.0]}
+    with pytest.raises(ValueError, match=r"raster x_range=\[-52.0, 52.0\].*differs from tokenizer x_range=\[-26.0"):
+        _dm(carla_small, tokenizer=half)
+    dm = _dm(carla_small, tokenizer=half, raster={**half, "width": 128, "height": 80})
+    assert dm.raster_size == (80, 128)
+    with pytest.raises(ValueError, match=r"stats.json config.scene x_range=\[-52.0, 52.0\].*x_range=\[-26.0, 26.0\]"):
+        dm.setup("fit")
+
+
 def test_augmentation_is_a_function_of_the_batch_not_of_the_worker(carla_small):
     def batches(workers, seed=3):
         dm = LaneGraphDataModule(data_dir=str(carla_small), num_workers=workers, batch_size=8, seed=seed)

@@ -88,6 +88,28 @@ def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+def test_cli_refuses_data_cut_at_another_range(carla_small, tmp_path):
+    """A prior of half the BEV range is not scored on scenes cut at the paper's (its tokens would clip)."""
+    half = dict(max_lanes=12, x_range=(-26.0, 26.0), y_range=(-16.0, 16.0))
+    module = PretrainModule(ModelConfig.from_name("topogpt-debug", raster_size=(80, 128)), tokenizer=half)
+    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.strategy.connect(module)
+    path = tmp_path / "half.ckpt"
+    trainer.save_checkpoint(path)
+    with pytest.raises(ValueError, match=r"stats.json config.scene x_range=\[-52.0, 52.0\]"):
+        prior.main(["evaluate", "--ckpt", str(path), "--data_dir", str(carla_small), "--limit", "2"])
+
+
+def test_checkpoint_data_dir(ckpt, tmp_path):
+    import torch
+
+    assert prior.checkpoint_data_dir(str(ckpt)) == "data/carla"  # saved without a DataModule
+    c = torch.load(ckpt, weights_only=False)
+    c["datamodule_hyper_parameters"] = {"data_dir": ["data/carla_half", "data/av2"]}
+    torch.save(c, tmp_path / "with_dm.ckpt")
+    assert prior.checkpoint_data_dir(str(tmp_path / "with_dm.ckpt")) == "data/carla_half"
+
+
 def test_wrong_checkpoints_are_named(tmp_path):
     import torch
 

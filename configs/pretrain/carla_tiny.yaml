@@ -11,8 +11,8 @@ trainer:
   precision: bf16-mixed
   max_time: "00:00:28:00"
   max_epochs: 100
-  max_steps: 2800
-  val_check_interval: 700
+  max_steps: 6000
+  val_check_interval: 1500
   check_val_every_n_epoch: null
   limit_val_batches: 20  # 320 Town10HD scenes
 model:
@@ -22,7 +22,8 @@ model:
       n_layer: 4
       n_embd: 128
       n_head: 4
-      encoder_channels: [16, 32, 64, 128]  # stride 16: the 10 x 16 scene-token grid of DESIGN.md
+      encoder_channels: [16, 32, 64, 128]  # stride 16: 5 x 8 scene tokens of 6.5 m on the half-range raster
+      attention_kernel: math  # 25 % faster training steps on the CPU than its flash kernel (batch 32)
       # Shared per-column / per-row terms on the point tokens' embedding and logits: with them the
       # tiny prior learns to read its raster within minutes. Single random lanes, 300 steps at lr 1e-3,
       # validation loss with the true raster vs another scene's: 3.55 vs 5.80 with them, 5.28 vs 5.65
@@ -44,8 +45,8 @@ model:
     scheduler:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
-        warmup_steps: 200
-        max_steps: 2800
+        warmup_steps: 300
+        max_steps: 6000
     point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells (metres); val/loss stays one-hot
     # Greedy decoding never repeats a lane (start and end in the same cells as an earlier lane's): the tiny
     # prior otherwise emits duplicates; real scenes hold exact repeats only where the BEV edge cuts a fork.
@@ -54,12 +55,18 @@ model:
     num_eval_samples: 16
 data:
   init_args:
+    # Half the paper's BEV range on each axis (configs/data/carla_half.yaml): 10.7 lanes per validation scene
+    # instead of 19.7, 40 scene tokens instead of 160, 0.8 x 0.5 m bins; a step takes 0.27 s instead of 0.55 s.
+    data_dir: data/carla_half
+    prepare_config: configs/data/carla_half.yaml
+    raster: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], width: 128, height: 80}
     # Tokens as in the paper (lanes sorted on [xmin, ymin, xmax, ymax], Bezier control points). The two tokenizer
     # options lower the teacher-forced loss but not the greedy M-R (whole main job each, 200 Town10HD scenes, M-R
     # from the full / half raster): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0; `point_param: on_curve`
     # 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
+    tokenizer: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], max_lanes: 60}
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250
     # steps and 4.17 for batch 8 x 1000 (whose steps are bound by the data loader, 0.37 s vs 0.27 s compute).

@@ -96,7 +96,11 @@ def test_bad_inputs_named(tmp_path):
 def test_shipped_configs_parse(yaml_file):
     cfg = parse_config(["--config", str(yaml_file)])
     assert cfg.source in ("carla", "lanelet2", "av2", "nuplan", "waymo")
-    assert cfg.scene.k == 20 and cfg.scene.x_range == (-52.0, 52.0)
+    half = yaml_file.stem == "carla_half"  # the CPU main job's scenes: half the paper's range on each axis
+    assert cfg.scene.k == 20
+    assert (cfg.scene.x_range, cfg.scene.y_range) == (
+        ((-26.0, 26.0), (-16.0, 16.0)) if half else ((-52.0, 52.0), (-32.0, 32.0))
+    )
 
 
 @pytest.mark.slow

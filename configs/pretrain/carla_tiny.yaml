@@ -1,8 +1,10 @@
 # The main job: pre-train a small TopoGPT prior on the CARLA towns on 2 CPU cores in <= 30 minutes.
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
-# Prepares data/carla on first use (Town10HD held out for validation), then trains with global
-# augmentation and condition degradation; validates every 700 steps on 320 Town10HD scenes and
-# greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T; images under runs/csv/version_*/samples).
+# Scenes of half the paper's BEV range on each axis (x +-26 m, y +-16 m): prepares data/carla_half on first
+# use (Town10HD held out for validation), then trains with global augmentation and condition degradation;
+# validates every 1500 steps on 320 Town10HD scenes and greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T;
+# images under runs/csv/version_*/samples). 6,000 steps took 26 min 22 s here (2-core Xeon); greedy M-R on 200
+# Town10HD scenes 19.7 % from the full raster, 14.8 % with half its lanes removed (README).
 # bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16: 1.3x a fp32 step here); elsewhere the
 # CLI falls back to fp32 with a warning.
 trainer:
@@ -56,19 +58,22 @@ model:
 data:
   init_args:
     # Half the paper's BEV range on each axis (configs/data/carla_half.yaml): 10.7 lanes per validation scene
-    # instead of 19.7, 40 scene tokens instead of 160, 0.8 x 0.5 m bins; a step takes 0.27 s instead of 0.55 s.
+    # instead of 19.7, 40 scene tokens instead of 160, 0.8 x 0.5 m bins; a step takes 0.26 s instead of 0.6 s.
+    # The whole main job at the paper's range (2,721 steps in 28 min): M-R 5.8 / 7.7 %.
     data_dir: data/carla_half
     prepare_config: configs/data/carla_half.yaml
     raster: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], width: 128, height: 80}
     # Tokens as in the paper (lanes sorted on [xmin, ymin, xmax, ymax], Bezier control points). The two tokenizer
-    # options lower the teacher-forced loss but not the greedy M-R (whole main job each, 200 Town10HD scenes, M-R
-    # from the full / half raster): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0; `point_param: on_curve`
-    # 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
+    # options lower the teacher-forced loss but not the greedy M-R (whole main job each at the paper's range,
+    # 200 Town10HD scenes, M-R from the full / half raster): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0;
+    # `point_param: on_curve` 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
     tokenizer: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], max_lanes: 60}
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250
     # steps and 4.17 for batch 8 x 1000 (whose steps are bound by the data loader, 0.37 s vs 0.27 s compute).
+    # At half the range, the whole main job with batch 32 (3,317 steps in 28 min): M-R 17.7 / 13.8 % against
+    # 19.7 / 14.8 % for batch 16.
     batch_size: 16
     num_workers: 1

@@ -77,3 +77,15 @@ def test_debug_config_instantiates_with_linked_sizes():
     assert model.model_config.vocab_size == data.vocab_size == 4 + 64 * 64
     assert model.model_config.block_size == data.max_length == 2 + 5 * 60
     assert model.model_config.raster_size == data.raster_size
+
+
+def test_main_job_ranges_match_the_scenes_it_prepares():
+    """The main job's tokenizer and raster cover the BEV range its prepare config cuts scenes at."""
+    from topogpt.data.prepare import parse_config
+
+    d = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml").data.init_args
+    scene = parse_config(["--config", str(ROOT / d.prepare_config)]).scene
+    assert (tuple(d.tokenizer["x_range"]), tuple(d.tokenizer["y_range"])) == (scene.x_range, scene.y_range)
+    assert (tuple(d.raster["x_range"]), tuple(d.raster["y_range"])) == (scene.x_range, scene.y_range)
+    assert scene.max_lanes <= d.tokenizer["max_lanes"]
+    assert Path(d.data_dir).name == Path(parse_config(["--config", str(ROOT / d.prepare_config)]).output_dir).name

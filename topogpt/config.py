@@ -86,7 +86,8 @@ class ModelConfig:
     attention_kernel: Literal["auto", "math", "flash", "efficient", "cudnn"] = "auto"
     """`F.scaled_dot_product_attention` backend: "auto" lets PyTorch choose; "math" (softmax of explicit
     matmuls) trains the tiny CPU model 25 % faster than the CPU flash kernel at batch 32 (its backward is
-    slow at head size 32); the choice changes float rounding only."""
+    slow at head size 32); the choice changes float rounding only. A kernel that cannot serve a call fails
+    there ("cudnn" needs CUDA; "flash" takes no explicit mask, which chunked cached decoding uses)."""
     dropout: float = 0.0
     bias: bool = False
     init_std: float = 0.02

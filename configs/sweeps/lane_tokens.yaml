@@ -7,9 +7,8 @@ configs: [configs/pretrain/base.yaml, configs/pretrain/carla_tiny.yaml]
 method: grid
 metric: {name: val/loss, goal: minimize}
 parameters:
-  data.init_args.tokenizer:
-    values:
-      - '{"sort_key": "extent", "point_param": "control"}'
-      - '{"sort_key": "start", "point_param": "control"}'
-      - '{"sort_key": "extent", "point_param": "on_curve"}'
-      - '{"sort_key": "start", "point_param": "on_curve"}'
+  # dotted keys: each merges into the main job's tokenizer dict (its half-range x_range / y_range stay)
+  data.init_args.tokenizer.sort_key:
+    values: [extent, start]
+  data.init_args.tokenizer.point_param:
+    values: [control, on_curve]

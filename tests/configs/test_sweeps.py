@@ -35,6 +35,10 @@ def test_lane_token_grid_reaches_the_tokenizer_of_data_and_model():
     settings = {(c.data.init_args.tokenizer["sort_key"], c.data.init_args.tokenizer["point_param"]) for c in cfgs}
     assert settings == {(s, p) for s in ("extent", "start") for p in ("control", "on_curve")}
     assert all(c.model.init_args.tokenizer == c.data.init_args.tokenizer for c in cfgs)  # linked
+    # the options merge into the main job's tokenizer: its BEV range still matches the raster's
+    for c in cfgs:
+        tok, ras = c.data.init_args.tokenizer, c.data.init_args.raster
+        assert (tok["x_range"], tok["y_range"], tok["max_lanes"]) == (ras["x_range"], ras["y_range"], 60)
 
 
 def test_commands_and_wandb_config():

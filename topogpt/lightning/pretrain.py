@@ -329,8 +329,9 @@ class PretrainModule(L.LightningModule):
         n = min(self.hparams.num_log_images, len(preds))
         image = None
         if n:
+            bev = {"x_range": self.tokenizer.x_range, "y_range": self.tokenizer.y_range}  # the raster's box too
             image = np.concatenate(
-                [render_comparison(rasters[i].float().cpu().numpy(), gts[i], preds[i]) for i in range(n)]
+                [render_comparison(rasters[i].float().cpu().numpy(), gts[i], preds[i], **bev) for i in range(n)]
             )
             self._log_image("val/samples", image)
         self.last_eval = {"scores": scores, "preds": preds, "gts": gts, "image": image}

@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -125,17 +126,25 @@ def main(argv: Sequence[str] | None = None) -> dict[int, dict[str, float]]:
     p.add_argument("--limit", type=int, default=None, help="at most this many scenes from --shards")
     p.add_argument("--bins", type=int, nargs="+", default=[32, 64, 128, 256])
     p.add_argument("--json", help="also write the numbers to this JSON file")
+    p.add_argument("--x_range", type=float, nargs=2, help="BEV x range (default: the shards' prepared range)")
+    p.add_argument("--y_range", type=float, nargs=2, help="BEV y range (default: the shards' prepared range)")
     args = p.parse_args(argv)
+    x_range, y_range = (-52.0, 52.0), (-32.0, 32.0)  # the paper's
     if args.shards:
         graphs = _load_shards(args.shards, args.limit)
         source = args.shards
+        stats = Path(args.shards).parent / "stats.json"
+        if stats.is_file():
+            scene = json.loads(stats.read_text()).get("config", {}).get("scene", {})
+            x_range, y_range = tuple(scene.get("x_range", x_range)), tuple(scene.get("y_range", y_range))
     else:
         from topogpt.data.examples import example_graphs
 
         graphs = example_graphs()
         source = "built-in example graphs"
-    report = tokenizer_report(graphs, args.bins)
-    print(f"Tokenizer round trip on {source} (BEV x [-52, 52] m, y [-32, 32] m, K = 20)\n")
+    x_range, y_range = tuple(args.x_range or x_range), tuple(args.y_range or y_range)
+    report = tokenizer_report(graphs, args.bins, x_range=x_range, y_range=y_range)
+    print(f"Tokenizer round trip on {source} (BEV x {list(x_range)} m, y {list(y_range)} m, K = 20)\n")
     print(format_report(report))
     if args.json:
         with open(args.json, "w") as f:

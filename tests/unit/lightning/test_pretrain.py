@@ -275,3 +275,28 @@ def test_validation_scores_are_the_lane_level_metrics():
     assert r["M-P"] == 1.0 and r["M-R"] == pytest.approx(sum(h.num_lanes for h in half) / sum(g.num_lanes for g in gs))
     empty = module.score_lanes([LaneGraph.empty()], gs[:1])
     assert empty["M-P"] == 0.0 and empty["M-R"] == 0.0 and empty["lane_f1"] == 0.0
+
+
+def test_comparison_image_draws_lanes_over_their_raster_at_any_range():
+    """Validation images draw the lanes in the raster's own box (the main job's is half the paper's range)."""
+    import cv2
+
+    from topogpt.data.raster import Rasterizer
+    from topogpt.lightning.pretrain import render_comparison
+
+    box = {"x_range": (-26.0, 26.0), "y_range": (-16.0, 16.0)}
+    g = max((e.crop(**box) for e in example_graphs()), key=lambda e: e.num_lanes)
+    raster = Rasterizer(**box, width=128, height=80)(g)
+    occupied = (np.abs(raster).sum(0) > 0)[::-1]  # (Y, X), y up like the drawings
+
+    def grow(mask):  # within 2 px
+        return cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
+    def agreement(**kw):
+        """(share of drawn GT pixels near the raster's, share of raster pixels near the drawing)."""
+        gt = render_comparison(raster, g, g, **kw)[:, 129:257, 1] > 0  # the GT panel, green channel
+        return (gt & grow(occupied)).sum() / gt.sum(), (occupied & grow(gt)).sum() / occupied.sum()
+
+    assert g.num_lanes >= 3
+    assert min(agreement(**box)) > 0.95
+    assert agreement()[1] < 0.5  # drawn in the paper's box, the lanes cover a quarter of the picture

@@ -192,6 +192,10 @@ def test_attention_kernels_agree():
     assert torch.allclose(wa, wb, atol=1e-6)
     with pytest.raises(ValueError, match="attention_kernel='fastest'; choose one of"):
         tiny(attention_kernel="fastest")
+    # the option reaches the kernel: cuDNN attention cannot run on the CPU
+    cudnn = ALST(cfg.replace(attention_kernel="cudnn"))
+    with pytest.raises(RuntimeError, match="No viable backend"):
+        cudnn(prefix, tokens, grid)
 
 
 def test_point_axis_embedding_adds_row_and_column():

@@ -29,3 +29,12 @@ def test_cli_writes_json(tmp_path, capsys):
     rep = main(["--bins", "64", "--json", str(out)])
     assert json.loads(out.read_text())["64"]["edges_recovered_share"] == pytest.approx(rep[64]["edges_recovered_share"])
     assert "built-in example graphs" in capsys.readouterr().out
+
+
+def test_cli_takes_the_range_the_shards_were_cut_at(carla_small, capsys):
+    common = ["--shards", str(carla_small / "validation"), "--limit", "4", "--bins", "64"]
+    full = main(common)
+    assert "BEV x [-52.0, 52.0] m, y [-32.0, 32.0] m" in capsys.readouterr().out  # from its stats.json
+    half = main([*common, "--x_range", "-26", "26", "--y_range", "-16", "16"])
+    assert "BEV x [-26.0, 26.0] m, y [-16.0, 16.0] m" in capsys.readouterr().out
+    assert half[64]["clipped_share"] > full[64]["clipped_share"]  # lanes run past the smaller box

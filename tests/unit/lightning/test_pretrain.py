@@ -300,3 +300,23 @@ def test_comparison_image_draws_lanes_over_their_raster_at_any_range():
     assert g.num_lanes >= 3
     assert min(agreement(**box)) > 0.95
     assert agreement()[1] < 0.5  # drawn in the paper's box, the lanes cover a quarter of the picture
+
+
+def test_validation_images_of_a_half_range_prior_line_up_with_their_raster():
+    """The module draws its validation images in its tokenizer's box (checked on the image's own panels)."""
+    import cv2
+
+    from topogpt.data.raster import Rasterizer
+
+    box = {"x_range": (-26.0, 26.0), "y_range": (-16.0, 16.0)}
+    module = PretrainModule(
+        ModelConfig.from_name("topogpt-debug", raster_size=(80, 128)), tokenizer=dict(max_lanes=12, **box)
+    ).eval()
+    g = max((e.crop(**box) for e in example_graphs()), key=lambda e: e.num_lanes)
+    module._eval = [(torch.from_numpy(Rasterizer(**box, width=128, height=80)(g)), g, torch.tensor(False))]
+    with pytest.warns(UserWarning):  # self.log without a Trainer
+        module.on_validation_epoch_end()
+    img = module.last_eval["image"]
+    occupied, gt = img[:, :128, 0] > 0, img[:, 129:257, 1] > 0  # raster panel, GT panel (green)
+    near = cv2.dilate(gt.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert (occupied & near).sum() / occupied.sum() > 0.95

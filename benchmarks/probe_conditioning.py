@@ -24,11 +24,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from topogpt.data.datamodule import check_scene_range
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import ScenePipeline
 from topogpt.data.raster import Rasterizer
-from topogpt.tools.prior import checkpoint_data_dir, load_prior, load_scenes, module_rasterizer, spread
+from topogpt.tools.prior import load_prior, module_rasterizer, prior_scenes
 from topogpt.types import NUM_SPECIAL
 
 
@@ -153,9 +152,7 @@ def main() -> None:
         synthetic(a.steps, a.lr, a.batch_size, {k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
         return
     module = load_prior(a.ckpt)
-    a.data_dir = a.data_dir or checkpoint_data_dir(a.ckpt)
-    check_scene_range(a.data_dir, module.tokenizer.x_range, module.tokenizer.y_range, f"probe ({a.ckpt})")
-    scenes = spread([g for g in load_scenes(a.data_dir, a.split, None) if g.num_lanes], a.limit)
+    a.data_dir, scenes = prior_scenes(module, a.ckpt, a.data_dir, a.split, a.limit)
     out = probe(module, scenes)
     print(f"{Path(a.ckpt).name}: {len(scenes)} scenes of {a.data_dir}/{a.split}")
     for k, v in out.items():

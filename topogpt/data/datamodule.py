@@ -37,30 +37,38 @@ from topogpt.data.tokenizer import LaneTokenizer
 log = logging.getLogger(__name__)
 
 
-def check_scene_range(
-    data_dir: str | Path, x_range: tuple[float, float], y_range: tuple[float, float], who: str
-) -> None:
-    """Refuse a prepared dataset cut at another BEV range than the tokenizer's (its stats.json `config.scene`).
+def prepared_scene_range(data_dir: str | Path) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """(x_range, y_range) a prepared dataset's scenes were cut at (its stats.json `config.scene`), or None.
 
-    Scenes are cropped to `config.scene.x_range` / `y_range` when they are prepared; a tokenizer with another
-    range would clip lanes that cross its border (a larger dataset range) or see an empty margin (a smaller
-    one). A data_dir without stats.json (prepared by hand) is not checked.
+    None for a data_dir without stats.json (prepared by hand) or with an older one that lacks the prepare config.
     """
     stats = Path(data_dir) / "stats.json"
     if not stats.exists():
-        return
+        return None
     try:
         scene = json.loads(stats.read_text())["config"]["scene"]
-        have = (tuple(map(float, scene["x_range"])), tuple(map(float, scene["y_range"])))
+        return tuple(map(float, scene["x_range"])), tuple(map(float, scene["y_range"]))
     except (KeyError, TypeError, ValueError):
-        return  # an older stats.json without the prepare config: nothing to compare
+        return None
+
+
+def check_scene_range(
+    data_dir: str | Path, x_range: tuple[float, float], y_range: tuple[float, float], who: str
+) -> None:
+    """Refuse a prepared dataset cut at another BEV range than the tokenizer's (`prepared_scene_range`).
+
+    Scenes are cropped to `config.scene.x_range` / `y_range` when they are prepared; a tokenizer with another
+    range would clip lanes that cross its border (a larger dataset range) or see an empty margin (a smaller
+    one). A data_dir whose range is unknown is not checked.
+    """
+    have = prepared_scene_range(data_dir)
     want = (tuple(map(float, x_range)), tuple(map(float, y_range)))
-    if have != want:
+    if have is not None and have != want:
         raise ValueError(
-            f"{who}: {stats} config.scene x_range={list(have[0])} y_range={list(have[1])}, but the tokenizer's "
-            f"range is x_range={list(want[0])} y_range={list(want[1])}; set the tokenizer (and raster) ranges to "
-            "the prepared ones, or prepare a data_dir with this range (python -m topogpt.data.prepare "
-            "--scene.x_range ... --scene.y_range ...)"
+            f"{who}: {Path(data_dir) / 'stats.json'} config.scene x_range={list(have[0])} y_range={list(have[1])}, "
+            f"but the tokenizer's range is x_range={list(want[0])} y_range={list(want[1])}; set the tokenizer (and "
+            "raster) ranges to the prepared ones, or prepare a data_dir with this range (python -m "
+            "topogpt.data.prepare --scene.x_range ... --scene.y_range ...)"
         )
 
 

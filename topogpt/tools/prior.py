@@ -75,9 +75,23 @@ def _diagnose_checkpoint(ckpt: str) -> None:
 
 def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:
     """The (first) data_dir of the DataModule a checkpoint was trained with, else `default`."""
-    hp = torch.load(ckpt, map_location="cpu", weights_only=False).get("datamodule_hyper_parameters") or {}
-    d = hp.get("data_dir", default)
+    # mmap: only the hyper-parameters are read, not the weights `load_prior` has already loaded
+    hp = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True).get("datamodule_hyper_parameters")
+    d = (hp or {}).get("data_dir", default)
     return d if isinstance(d, str) else (list(d) or [default])[0]
+
+
+def prior_scenes(module, ckpt: str, data_dir: str | None, split: str, limit: int | None) -> tuple[str, list[LaneGraph]]:
+    """(data_dir, non-empty scenes spread evenly over its split) for probing the prior `module` of `ckpt`.
+
+    `data_dir` None: the one the checkpoint was trained on. A dataset cut at another BEV range than the prior's
+    tokenizer is refused (`check_scene_range`).
+    """
+    data_dir = data_dir or checkpoint_data_dir(ckpt)
+    tok = module.tokenizer
+    check_scene_range(data_dir, tok.x_range, tok.y_range, f"prior ({ckpt})")
+    # evenly spread over the split, not one stretch of road
+    return data_dir, spread([g for g in load_scenes(data_dir, split, None) if g.num_lanes], limit)
 
 
 def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]:
@@ -310,12 +324,7 @@ def main(argv: Sequence[str] | None = None) -> Any:
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
     set_decode_constraints(module, args.order_tol, args.distinct_radius)
-    if args.data_dir is None:
-        args.data_dir = checkpoint_data_dir(args.ckpt)
-    tok = module.tokenizer
-    check_scene_range(args.data_dir, tok.x_range, tok.y_range, f"prior ({args.ckpt})")
-    # evenly spread over the split, not one stretch of road
-    scenes = spread([g for g in load_scenes(args.data_dir, args.split, None) if g.num_lanes], args.limit)
+    args.data_dir, scenes = prior_scenes(module, args.ckpt, args.data_dir, args.split, args.limit)
     out = Path(args.out)
     if args.command == "evaluate":
         rows = evaluate(module, scenes, args.drop, args.seed)

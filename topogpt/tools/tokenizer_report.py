@@ -133,10 +133,9 @@ def main(argv: Sequence[str] | None = None) -> dict[int, dict[str, float]]:
     if args.shards:
         graphs = _load_shards(args.shards, args.limit)
         source = args.shards
-        stats = Path(args.shards).parent / "stats.json"
-        if stats.is_file():
-            scene = json.loads(stats.read_text()).get("config", {}).get("scene", {})
-            x_range, y_range = tuple(scene.get("x_range", x_range)), tuple(scene.get("y_range", y_range))
+        from topogpt.data.datamodule import prepared_scene_range
+
+        x_range, y_range = prepared_scene_range(Path(args.shards).parent) or (x_range, y_range)
     else:
         from topogpt.data.examples import example_graphs
 

@@ -20,6 +20,11 @@ which ignores lane identity: the share of GT centreline points within 1.5 m of a
 for a degraded raster, the share of the undrawn lanes' points covered by generated lanes
 (`undrawn_points_covered`) next to the share already within 1.5 m of a drawn lane
 (`undrawn_points_near_drawn`, what copying the raster would cover).
+
+The lanes a scene's crop cuts at the BEV border on both ends (`border_share` of the GT lanes) are scored
+apart from those with an end inside the box, at a fork, a merge or a dead end (`border_recall` /
+`inner_recall`, M-R against each group alone): where a lane splits has to be read from where two drawn
+lines part, and a right turn leaving a straight lane stays within one raster pixel of it for metres.
 """
 
 from __future__ import annotations
@@ -155,6 +160,14 @@ def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius:
     return share_near(gts, preds, radius), share_near(preds, gts, radius)
 
 
+def border_lanes(graph: LaneGraph, x_range: Sequence[float], y_range: Sequence[float], tol: float = 0.1) -> np.ndarray:
+    """(M,) bool: both ends of the lane within `tol` metres of the BEV border (where the scene crop cuts lanes)."""
+    ends = graph.lanes[:, [0, -1]].astype(np.float64)  # (M, 2 ends, 2)
+    x, y = ends[..., 0], ends[..., 1]
+    gap = np.minimum(np.minimum(x - x_range[0], x_range[1] - x), np.minimum(y - y_range[0], y_range[1] - y))
+    return (gap <= tol).all(axis=-1)
+
+
 def set_decode_constraints(module, order_tol: float | None, distinct_radius: int | None) -> None:
     """Override a prior's decode constraints (None keeps the checkpoint's setting, negative turns one off)."""
     from topogpt.generate import LaneConstraints
@@ -185,14 +198,28 @@ def reconstruct(
 
 
 def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: int = 0) -> list[dict[str, float]]:
-    """Reconstruction metrics for each raster drop rate (see the module docstring)."""
+    """Reconstruction metrics for each raster drop rate (see the module docstring).
+
+    The greedy output is scored as the set it is, score-free (every generated lane counts, METRICS.md): the
+    lanes carry confidences, and the scored mode would report each GT set (all, undrawn, border, inner) at its
+    own best-F1 confidence cut-off instead.
+    """
+
+    def score(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph]) -> dict[str, Any]:
+        return lane_level_metrics(preds, gts, scored=False)
+
     rows = []
+    tok = module.tokenizer
+    on_border = [border_lanes(g, tok.x_range, tok.y_range) for g in graphs]
+    border = [g.subset(b) for g, b in zip(graphs, on_border, strict=True)]
+    inner = [g.subset(~b) for g, b in zip(graphs, on_border, strict=True)]
+    n_border = sum(b.num_lanes for b in border)
     for drop in drops:
         keeps = degrade(graphs, drop, seed)
         preds = []
         for s in tqdm(range(0, len(graphs), 32), desc=f"drop {drop:.0%}", leave=False, disable=not sys.stderr.isatty()):
             preds += reconstruct(module, graphs[s : s + 32], keeps[s : s + 32])
-        m = lane_level_metrics(preds, list(graphs))
+        m = score(preds, list(graphs))
         removed = [g.subset(~k) for g, k in zip(graphs, keeps, strict=False)]
         n_removed = sum(r.num_lanes for r in removed)
         covered, on_gt = point_coverage(preds, graphs)
@@ -203,9 +230,12 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
             "gt_points_covered": covered,
             "gen_points_on_gt": on_gt,
             **{k: float(v) for k, v in m.items() if isinstance(v, (int, float, np.floating)) or torch.is_tensor(v)},
+            "border_share": n_border / max(1, sum(g.num_lanes for g in graphs)),
+            "border_recall": float(score(preds, border)["M-R"]),
+            "inner_recall": float(score(preds, inner)["M-R"]),
         }
         if n_removed:
-            mr = lane_level_metrics(preds, removed)
+            mr = score(preds, removed)
             row["undrawn_recall"] = float(mr["M-R"])
             row["undrawn_R@2.0"] = float(mr["R@2.0"])
             drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
@@ -220,9 +250,10 @@ def format_rows(rows: Sequence[dict[str, float]]) -> str:
     head = (
         "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 "
         "| recall of undrawn lanes (M-R / R@2.0) | GT / generated points within 1.5 m % "
-        "| undrawn points covered: generated / drawn lanes % | lanes/scene |"
+        "| undrawn points covered: generated / drawn lanes % | lanes/scene "
+        "| M-R of lanes cut at the border at both ends / with an end inside (share %) |"
     )
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         und = f"{100 * r['undrawn_recall']:.1f} / {100 * r['undrawn_R@2.0']:.1f}" if "undrawn_recall" in r else "-"
         cov = (
@@ -234,7 +265,8 @@ def format_rows(rows: Sequence[dict[str, float]]) -> str:
             f"| {100 * r['drop']:.0f} % | {100 * r['drawn_share']:.1f} | {100 * r['M-P']:.1f} | {100 * r['M-R']:.1f} | "
             f"{100 * r['R@1.0']:.1f} | {100 * r['R@2.0']:.1f} | {und} | "
             f"{100 * r['gt_points_covered']:.1f} / {100 * r['gen_points_on_gt']:.1f} | {cov} | "
-            f"{r['gen_lanes_per_scene']:.1f} |"
+            f"{r['gen_lanes_per_scene']:.1f} | {100 * r['border_recall']:.1f} / {100 * r['inner_recall']:.1f} "
+            f"({100 * r['border_share']:.0f} / {100 - 100 * r['border_share']:.0f}) |"
         )
     return "\n".join(lines)
 

@@ -11,6 +11,7 @@ from topogpt.config import ModelConfig
 from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.lightning import PretrainModule
+from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import prior
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*does not have many workers.*")
@@ -49,6 +50,51 @@ def test_evaluate_rows(ckpt):
     assert 0.0 <= rows[1]["undrawn_recall"] <= 1.0
     assert 0.0 <= rows[1]["undrawn_points_covered"] <= 1.0 and "undrawn_points_covered" not in rows[0]
     assert prior.format_rows(rows).count("\n") == 3
+
+
+def test_border_lanes_are_cut_by_the_box_at_both_ends():
+    xs = np.linspace(-52, 52, 11)
+    through = np.stack([xs, np.full(11, 3.0)], -1)  # cut by the crop at x = -52 and x = 52
+    fork = np.stack([np.linspace(-52, 0, 11), np.zeros(11)], -1)  # ends at a fork inside the box
+    corner = np.stack([np.linspace(10, 52, 11), np.linspace(32, 20, 11)], -1)  # y = 32 border to x = 52 border
+    inside = np.stack([np.linspace(-5, 5, 11), np.zeros(11)], -1)
+    g = LaneGraph(lanes=np.stack([through, fork, corner, inside]).astype(np.float32), edges=np.zeros((0, 2), np.int64))
+    assert prior.border_lanes(g, (-52, 52), (-32, 32)).tolist() == [True, False, True, False]
+    assert prior.border_lanes(g, (-60, 60), (-32, 32)).tolist() == [False, False, False, False]
+
+
+def test_evaluate_scores_border_and_inner_lanes_apart(ckpt, monkeypatch):
+    """Predicting exactly the lanes cut at the border finds all of them and none of those ending inside."""
+    module = prior.load_prior(str(ckpt))
+    x0, x1 = module.tokenizer.x_range
+    through = np.stack([np.linspace(x0, x1, 21), np.full(21, 3.0)], -1)
+    fork = np.stack([np.linspace(x0, 0, 11), np.full(11, -3.0)], -1)
+    gt = LaneGraph(lanes=np.stack([through[::2], fork]).astype(np.float32), edges=np.zeros((0, 2), np.int64))
+    pred = gt.subset(np.array([True, False]))
+    monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [pred] * len(graphs))
+    (row,) = prior.evaluate(module, [gt], [0.0])
+    assert row["border_share"] == 0.5
+    assert row["border_recall"] == 1.0 and row["inner_recall"] == 0.0
+    assert row["M-R"] == 0.5
+
+
+def test_evaluate_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypatch):
+    """Generated lanes carry confidences; at its best-F1 cut-off the scored mode would drop the low-confidence
+    fork lane (recall 0.5); the reconstruction as a set finds both lanes."""
+    module = prior.load_prior(str(ckpt))
+    x0, x1 = module.tokenizer.x_range
+    through = np.stack([np.linspace(x0, x1, 11), np.full(11, 3.0)], -1)
+    fork = np.stack([np.linspace(x0, 0, 11), np.full(11, -3.0)], -1)
+    junk = [np.stack([np.linspace(-5, 5, 11), np.full(11, y)], -1) for y in (15.0, 20.0, -15.0, -20.0)]
+    none = np.zeros((0, 2), np.int64)
+    gt = LaneGraph(lanes=np.stack([through, fork]).astype(np.float32), edges=none)
+    lanes = np.stack([through, fork, *junk]).astype(np.float32)
+    pred = LaneGraph(lanes=lanes, edges=none, scores=np.float32([0.9, 0.1, 0.1, 0.1, 0.1, 0.1]))
+    assert lane_level_metrics([pred], [gt])["M-R"] == 0.5  # scored mode, for contrast
+    monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [pred] * len(graphs))
+    (row,) = prior.evaluate(module, [gt], [0.0])
+    assert row["M-R"] == 1.0 and row["M-P"] == pytest.approx(2 / 6)
+    assert row["border_recall"] == 1.0 and row["inner_recall"] == 1.0
 
 
 def test_near_polylines_measures_distance_to_segments_not_vertices():

@@ -146,6 +146,13 @@ class PretrainModule(L.LightningModule):
             the one-hot cell, so a prediction one bin off is a near miss rather than as wrong as any other
             cell; the lane metrics score metres, not cells. 0 = the paper's one-hot cross-entropy.
             `val/loss` stays the one-hot cross-entropy either way, comparable across settings.
+        endpoint_loss_weight: > 0 adds an auxiliary loss on the scene point head's cell features (needs
+            `config.point_scene_head`): a linear head scores every point cell as a lane start and as a lane end,
+            trained by cross-entropy over the cells against the scene's start / end cells (each target spread
+            like `point_label_sigma`). Every lane in the scene supervises the cells at once, where the decoder
+            learns one lane per token; starts and ends inside the box (forks, merges) are where the tiny prior
+            fails. Null-condition rows are skipped. Logged as `train/endpoint_loss`; `train/loss` and
+            `val/loss` stay the token cross-entropy. 0 = the paper's loss.
         eval_every_n_epochs: greedy-decode the fixed validation subset every N validation epochs (0 = never).
         num_eval_samples: size of that subset.
         eval_batch_size: decoding batch size.
@@ -177,6 +184,7 @@ class PretrainModule(L.LightningModule):
         predict_top_k: int | None = None,
         decode_order_tol: float | None = None,
         decode_distinct_radius: int | None = None,
+        endpoint_loss_weight: float = 0.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
@@ -203,6 +211,12 @@ class PretrainModule(L.LightningModule):
         self.model_config = config
         self.encoder = SceneEncoder(config)
         self.alst = ALST(config)
+        if endpoint_loss_weight < 0 or not math.isfinite(endpoint_loss_weight):
+            raise ValueError(f"PretrainModule: endpoint_loss_weight must be >= 0, got {endpoint_loss_weight}")
+        if endpoint_loss_weight > 0 and not config.point_scene_head:
+            raise ValueError("PretrainModule: endpoint_loss_weight > 0 needs config.point_scene_head (its cells)")
+        # (start, end) logits per point cell; only with the auxiliary loss, so paper checkpoints keep their keys
+        self.endpoint_head = torch.nn.Linear(config.point_scene_dim, 2) if endpoint_loss_weight > 0 else None
         self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []
@@ -215,10 +229,12 @@ class PretrainModule(L.LightningModule):
         tokens: torch.Tensor,
         null_condition: torch.Tensor | None = None,
         select: torch.Tensor | None = None,
+        return_cells: bool = False,
     ):
-        """(B, 2, Y, X) raster, (B, T) input ids -> (B, T, V) next-token logits ((S, V) at `select`)."""
+        """(B, 2, Y, X) raster, (B, T) input ids -> (B, T, V) next-token logits ((S, V) at `select`);
+        with `return_cells` also the scene point head's (B, C, dp) cell features (`ALST.forward`)."""
         prefix, grid = self.encoder(raster, null_condition)  # (B, 2, Y, X) -> (B, N, D)
-        return self.alst(prefix, tokens, grid, select=select)  # (B, T, V)
+        return self.alst(prefix, tokens, grid, select=select, return_cells=return_cells)  # (B, T, V)
 
     def _check_batch(self, batch: dict[str, Any]) -> None:
         for key in ("tokens", "raster"):
@@ -235,11 +251,14 @@ class PretrainModule(L.LightningModule):
                 f"!= tokens {tuple(t.shape)}"
             )
 
-    def _loss(self, batch: dict[str, Any], soft: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _loss(
+        self, batch: dict[str, Any], soft: bool = False, extra: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Teacher-forced cross-entropy; also the (S, V) logits of the S scored positions and their (B, T-1) mask.
 
         The LM head runs on the scored positions only (not on PAD / masked ones): the same loss, less work.
         `soft` uses the Gaussian point targets of `point_label_sigma` (training); else one-hot targets.
+        With the endpoint head on, a dict `extra` receives the auxiliary loss under "endpoint".
         """
         self._check_batch(batch)
         tokens = batch["tokens"]
@@ -247,7 +266,12 @@ class PretrainModule(L.LightningModule):
         valid = target != self.tokenizer.pad_id
         if "token_mask" in batch:
             valid &= batch["token_mask"][:, 1:].bool()
-        logits = self(batch["raster"], tokens[:, :-1], batch.get("null_condition"), select=valid)  # (S, V)
+        cells_wanted = extra is not None and self.endpoint_head is not None
+        null = batch.get("null_condition")
+        out = self(batch["raster"], tokens[:, :-1], null, select=valid, return_cells=cells_wanted)
+        logits, cells = out if cells_wanted else (out, None)  # (S, V), (B, C, dp) or None
+        if cells is not None:
+            extra["endpoint"] = self.endpoint_loss(cells, tokens, null)
         if logits.shape[0] == 0:  # nothing to score (all PAD / masked): a zero loss, not NaN
             return logits.float().sum() * 0.0, logits, valid
         ls, sigma = self.hparams.label_smoothing, self.hparams.get("point_label_sigma", 0.0)
@@ -259,6 +283,43 @@ class PretrainModule(L.LightningModule):
         if ls:
             loss = (1 - ls) * loss - ls * logp.mean(1)
         return loss.mean(), logits, valid
+
+    def endpoint_loss(
+        self, cells: torch.Tensor, tokens: torch.Tensor, null_condition: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Cross-entropy over the C point cells of each scene's lane start and end cells (`endpoint_loss_weight`).
+
+        Args:
+            cells: (B, C, dp) scene point head features, C = ny * nx in token order.
+            tokens: (B, T) full token sequences; a lane's start follows a SEP, its end precedes a SEP or EOS.
+            null_condition: optional (B,) bool; those rows are not scored.
+
+        Returns:
+            Mean over all start and end targets of -sum_k w_k log softmax_cells(logits)[cell_k] (0 if none).
+        """
+        # B batch, C cells, T tokens, E endpoints in the batch, K neighbour cells per endpoint
+        tok = self.tokenizer
+        logp = self.endpoint_head(cells).float().log_softmax(dim=1)  # (B, C, 2): over the cells, per kind
+        is_point = tokens >= NUM_SPECIAL
+        starts = is_point[:, 1:] & (tokens[:, :-1] == tok.sep_id)  # (B, T-1): token t+1 opens a lane
+        ends = is_point[:, :-1] & ((tokens[:, 1:] == tok.sep_id) | (tokens[:, 1:] == tok.eos_id))  # token t closes one
+        if null_condition is not None:
+            keep = ~null_condition.to(torch.bool)[:, None]
+            starts, ends = starts & keep, ends & keep
+        rows_s, pos_s = starts.nonzero(as_tuple=True)
+        rows_e, pos_e = ends.nonzero(as_tuple=True)
+        rows = torch.cat([rows_s, rows_e])  # (E,)
+        ids = torch.cat([tokens[rows_s, pos_s + 1], tokens[rows_e, pos_e]])  # (E,) point token ids
+        kind = torch.cat([torch.zeros_like(rows_s), torch.ones_like(rows_e)])  # 0 start, 1 end
+        if rows.numel() == 0:
+            return logp.sum() * 0.0
+        sigma = self.hparams.get("point_label_sigma", 0.0)
+        if sigma > 0:
+            nbr, weight = self.point_targets(ids, sigma)  # (E, K), (E, K)
+        else:
+            nbr, weight = ids[:, None], torch.ones_like(ids, dtype=logp.dtype)[:, None]
+        picked = logp[rows[:, None], nbr - NUM_SPECIAL, kind[:, None]]  # (E, K)
+        return -(weight * picked).sum(1).mean()
 
     def point_targets(self, target: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
         """(S,) target ids -> (S, K) neighbour ids and (S, K) weights summing to 1 (`point_label_sigma`).
@@ -285,8 +346,13 @@ class PretrainModule(L.LightningModule):
         return ids, weight / weight.sum(1, keepdim=True)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        loss, _, _ = self._loss(batch, soft=True)
-        self.log("train/loss", loss, prog_bar=True, batch_size=batch["tokens"].shape[0])
+        extra: dict[str, torch.Tensor] = {}
+        loss, _, _ = self._loss(batch, soft=True, extra=extra)
+        b = batch["tokens"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=b)
+        if "endpoint" in extra:
+            self.log("train/endpoint_loss", extra["endpoint"], batch_size=b)
+            loss = loss + self.hparams.endpoint_loss_weight * extra["endpoint"]
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> torch.Tensor:

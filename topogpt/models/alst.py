@@ -399,7 +399,8 @@ class ALST(nn.Module):
         grid: tuple[int, int],
         last_only: bool = False,
         select: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        return_cells: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
         """Teacher-forced logits, no cache.
 
         Args:
@@ -409,9 +410,12 @@ class ALST(nn.Module):
             last_only: LM head on the last position only (uncached decoding), (B, V).
             select: optional (B, T) bool; the LM head runs on those positions only (training skips the
                 padding), (S, V) in row-major order.
+            return_cells: also return the scene point head's (B, ny * nx, dp) cell features (None without
+                the head), for losses on them (`PretrainModule` endpoint_loss_weight).
 
         Returns:
-            (B, T, V) logits at the lane positions: row t predicts lane token t + 1.
+            (B, T, V) logits at the lane positions: row t predicts lane token t + 1; with `return_cells`,
+            (logits, cells).
         """
         # Notation: B batch, N scene tokens, T lane tokens, D width, V vocabulary (unpadded).
         self._check(prefix, tokens, grid)
@@ -423,8 +427,10 @@ class ALST(nn.Module):
         for blk in self.blocks:
             x = blk(x, cos, sin)
         if last_only:
-            return self._head(x[:, -1], cells)  # (B, N + T, D) -> (B, V)
-        return self._head(x[:, n:], cells, select)  # (B, N + T, D) -> (B, T, V) or (S, V)
+            logits = self._head(x[:, -1], cells)  # (B, N + T, D) -> (B, V)
+        else:
+            logits = self._head(x[:, n:], cells, select)  # (B, N + T, D) -> (B, T, V) or (S, V)
+        return (logits, cells) if return_cells else logits
 
     # ------------------------------------------------------------------ cached decoding
     def set_kv_cache(self, batch_size: int, max_seq_length: int | None = None, device=None, dtype=None) -> None:

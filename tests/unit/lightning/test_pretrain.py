@@ -320,3 +320,61 @@ def test_validation_images_of_a_half_range_prior_line_up_with_their_raster():
     occupied, gt = img[:, :128, 0] > 0, img[:, 129:257, 1] > 0  # raster panel, GT panel (green)
     near = cv2.dilate(gt.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     assert (occupied & near).sum() / occupied.sum() > 0.95
+
+
+def endpoint_module(**kw) -> PretrainModule:
+    cfg = ModelConfig.from_name("topogpt-debug").replace(point_grid=(64, 64), point_scene_head=True, point_scene_dim=8)
+    return PretrainModule(cfg, tokenizer=TOKENIZER, **kw)
+
+
+def test_endpoint_loss_scores_each_lanes_start_and_end_cell():
+    """Against a hand count from the graphs: every lane's first and last token cell, rows with a null condition out."""
+    torch.manual_seed(0)
+    module = endpoint_module(endpoint_loss_weight=1.0).eval()
+    graphs = small_graphs()
+    batch = make_batch(graphs)
+    tok = module.tokenizer
+    cells = torch.randn(len(graphs), 64 * 64, 8)
+    logp = module.endpoint_head(cells).log_softmax(dim=1)  # (B, C, 2)
+    expected, n = 0.0, 0
+    for b, g in enumerate(graphs):
+        ids = tok.encode(g)
+        lanes = ids[1:-1].reshape(-1, 5)  # SEP p0 c1 c2 p3 per lane
+        assert len(lanes) == g.num_lanes
+        for kind, col in ((0, 1), (1, 4)):
+            expected -= logp[b, torch.from_numpy(lanes[:, col] - 4), kind].sum().item()
+            n += len(lanes)
+    got = module.endpoint_loss(cells, batch["tokens"])
+    assert got.item() == pytest.approx(expected / n, rel=1e-5)
+    null = torch.tensor([True] + [False] * (len(graphs) - 1))
+    rest = module.endpoint_loss(cells[1:], batch["tokens"][1:])
+    assert module.endpoint_loss(cells, batch["tokens"], null).item() == pytest.approx(rest.item(), rel=1e-5)
+    assert module.endpoint_loss(cells, batch["tokens"], torch.ones(len(graphs), dtype=torch.bool)).item() == 0.0
+
+
+def test_endpoint_loss_trains_the_cells_and_leaves_the_token_loss_alone():
+    torch.manual_seed(0)
+    plain = endpoint_module().eval()
+    torch.manual_seed(0)
+    aux = endpoint_module(endpoint_loss_weight=0.5, point_label_sigma=0.75)
+    assert plain.endpoint_head is None and "endpoint_head.weight" not in plain.state_dict()
+    batch = make_batch(small_graphs())
+    assert torch.allclose(aux.eval()._loss(batch)[0], plain._loss(batch)[0])  # val/loss: tokens only
+    extra = {}
+    token_loss = aux.train()._loss(batch, soft=True, extra=extra)[0]
+    total = aux.training_step(batch, 0)
+    assert total.item() == pytest.approx(token_loss.item() + 0.5 * extra["endpoint"].item(), rel=1e-5)
+    opt = torch.optim.AdamW(aux.parameters(), lr=3e-3)
+    first = extra["endpoint"].item()
+    for _ in range(8):
+        opt.zero_grad()
+        aux.training_step(batch, 0).backward()
+        opt.step()
+    extra = {}
+    aux._loss(batch, soft=True, extra=extra)
+    assert extra["endpoint"].item() < first - 0.5, (first, extra["endpoint"].item())
+    assert aux.encoder.cnn[0].conv1.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="point_scene_head"):
+        make_module(endpoint_loss_weight=1.0)
+    with pytest.raises(ValueError, match="endpoint_loss_weight"):
+        endpoint_module(endpoint_loss_weight=-1.0)

@@ -2,9 +2,10 @@
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
 # Scenes of half the paper's BEV range on each axis (x +-26 m, y +-16 m): prepares data/carla_half on first
 # use (Town10HD held out for validation), then trains with global augmentation and condition degradation;
-# validates every 1500 steps on 320 Town10HD scenes and greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T;
-# images under runs/csv/version_*/samples). 6,000 steps took 26 min 22 s here (2-core Xeon); greedy M-R on 200
-# Town10HD scenes 19.7 % from the full raster, 14.8 % with half its lanes removed (README).
+# validates every 850 steps on 320 Town10HD scenes and greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T;
+# images under runs/csv/version_*/samples). 3,400 steps took 26 min 31 s here (2-core Xeon); greedy M-R on 200
+# Town10HD scenes 21.6 % from the full raster, 18.9 % with half its lanes removed (README; stride 16 without the
+# endpoint loss, 6,000 steps in 26 min 22 s: 21.9 / 16.6 %; configs/sweeps/cpu_prior.yaml).
 # bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16: 1.3x a fp32 step here); elsewhere the
 # CLI falls back to fp32 with a warning.
 trainer:
@@ -13,8 +14,8 @@ trainer:
   precision: bf16-mixed
   max_time: "00:00:28:00"
   max_epochs: 100
-  max_steps: 6000
-  val_check_interval: 1500
+  max_steps: 3400
+  val_check_interval: 850
   check_val_every_n_epoch: null
   limit_val_batches: 20  # 320 Town10HD scenes
 model:
@@ -24,7 +25,9 @@ model:
       n_layer: 4
       n_embd: 128
       n_head: 4
-      encoder_channels: [16, 32, 64, 128]  # stride 16: 5 x 8 scene tokens of 6.5 m on the half-range raster
+      # Stride 8: 10 x 16 scene tokens of 3.25 m on the half-range raster (stride 16: 5 x 8 of 6.5 m). Steps take
+      # 1.55x as long; 1,500-step runs: val/loss 3.27 against 3.52, M-R 14.1 / 12.2 % against 10.2 / 7.8 %.
+      encoder_channels: [32, 64, 128]
       attention_kernel: math  # 25 % faster training steps on the CPU than its flash kernel (batch 32)
       # Shared per-column / per-row terms on the point tokens' embedding and logits: with them the
       # tiny prior learns to read its raster within minutes. Single random lanes, 300 steps at lr 1e-3,
@@ -48,7 +51,11 @@ model:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
         warmup_steps: 300
-        max_steps: 6000
+        max_steps: 3400
+    # Auxiliary start / end heat-map loss on the scene point head's cells (PretrainModule): lanes that end inside
+    # the box, at forks and merges, are 71 % of the Town10HD lanes and the ones the prior misses. 1,500-step runs:
+    # val/loss 3.48 against 3.52, M-R 12.8 / 11.3 % against 10.2 / 7.8 %, for 8 % more time per step.
+    endpoint_loss_weight: 0.5
     point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells (metres); val/loss stays one-hot
     # Greedy decoding never repeats a lane (start and end in the same cells as an earlier lane's): the tiny
     # prior otherwise emits duplicates; real scenes hold exact repeats only where the BEV edge cuts a fork.
@@ -58,14 +65,15 @@ model:
 data:
   init_args:
     # Half the paper's BEV range on each axis (configs/data/carla_half.yaml): 10.7 lanes per validation scene
-    # instead of 19.7, 40 scene tokens instead of 160, 0.8 x 0.5 m bins; a step takes 0.26 s instead of 0.6 s.
-    # The whole main job at the paper's range (2,721 steps in 28 min): M-R 5.8 / 7.7 %.
+    # instead of 19.7, 0.8 x 0.5 m bins; at stride 16 (40 scene tokens instead of 160) a step takes 0.26 s instead
+    # of 0.6 s. The whole main job at the paper's range (2,721 steps in 28 min): M-R 5.8 / 7.7 % (figures marked
+    # "cut-off" here were scored at the best-F1 confidence cut-off that tools.prior used before 2026-12-15).
     data_dir: data/carla_half
     prepare_config: configs/data/carla_half.yaml
     raster: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], width: 128, height: 80}
     # Tokens as in the paper (lanes sorted on [xmin, ymin, xmax, ymax], Bezier control points). The two tokenizer
     # options lower the teacher-forced loss but not the greedy M-R (whole main job each at the paper's range,
-    # 200 Town10HD scenes, M-R from the full / half raster): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0;
+    # 200 Town10HD scenes, M-R from the full / half raster, cut-off): paper 5.8 / 7.7 %; `sort_key: start` 4.4 / 6.0;
     # `point_param: on_curve` 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
@@ -73,7 +81,7 @@ data:
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250
     # steps and 4.17 for batch 8 x 1000 (whose steps are bound by the data loader, 0.37 s vs 0.27 s compute).
-    # At half the range, the whole main job with batch 32 (3,317 steps in 28 min): M-R 17.7 / 13.8 % against
-    # 19.7 / 14.8 % for batch 16.
+    # At half the range and stride 16, the whole main job with batch 32 (3,317 steps in 28 min): M-R 17.7 / 13.8 %
+    # against 19.7 / 14.8 % for batch 16 (cut-off).
     batch_size: 16
     num_workers: 1

@@ -59,7 +59,8 @@ def test_bad_sweep_file(tmp_path):
 def test_cpu_prior_grid_reaches_the_encoder_and_the_loss():
     spec = load_sweep(ROOT / "configs/sweeps/cpu_prior.yaml")
     cfgs = [_parse(*(ROOT / c for c in spec["configs"]), extra=a) for a in grid(spec)]
-    settings = {(len(c.model.init_args.config["encoder_channels"]), c.model.init_args.endpoint_loss_weight) for c in cfgs}
+    init = [c.model.init_args for c in cfgs]
+    settings = {(len(m.config["encoder_channels"]), m.endpoint_loss_weight) for m in init}
     assert settings == {(n, w) for n in (3, 4) for w in (0.0, 0.5)}
     for c in cfgs:  # the rest of the main job's model stays
         assert c.model.init_args.config["point_scene_head"] and c.model.init_args.config["n_embd"] == 128

@@ -213,7 +213,8 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
     on_border = [border_lanes(g, tok.x_range, tok.y_range) for g in graphs]
     border = [g.subset(b) for g, b in zip(graphs, on_border, strict=True)]
     inner = [g.subset(~b) for g, b in zip(graphs, on_border, strict=True)]
-    n_border = sum(b.num_lanes for b in border)
+    n_gt = max(1, sum(g.num_lanes for g in graphs))
+    border_share = sum(b.num_lanes for b in border) / n_gt
     for drop in drops:
         keeps = degrade(graphs, drop, seed)
         preds = []
@@ -225,12 +226,12 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
         covered, on_gt = point_coverage(preds, graphs)
         row = {
             "drop": float(drop),
-            "drawn_share": 1.0 - n_removed / max(1, sum(g.num_lanes for g in graphs)),
+            "drawn_share": 1.0 - n_removed / n_gt,
             "gen_lanes_per_scene": sum(p.num_lanes for p in preds) / max(1, len(preds)),
             "gt_points_covered": covered,
             "gen_points_on_gt": on_gt,
             **{k: float(v) for k, v in m.items() if isinstance(v, (int, float, np.floating)) or torch.is_tensor(v)},
-            "border_share": n_border / max(1, sum(g.num_lanes for g in graphs)),
+            "border_share": border_share,
             "border_recall": float(score(preds, border)["M-R"]),
             "inner_recall": float(score(preds, inner)["M-R"]),
         }

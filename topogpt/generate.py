@@ -123,7 +123,8 @@ class _ConstraintState:
         basis = bernstein(unit_steps(tok.k)) @ tok.token_to_control
         self.basis = torch.as_tensor(basis, dtype=torch.float32, device=device)
         self.by_start = tok.sort_key == "start"
-        self.order_slots = (1,) if self.by_start else (1, 4)  # lane positions the order rule masks
+        self.end_pos = 1 + tok.end_slot  # lane position (1..4) of the end token
+        self.order_slots = (1,) if self.by_start else (1, self.end_pos)  # lane positions the order rule masks
         self.key_x = torch.full((b,), -math.inf, device=device)  # (B,) metres: the last lane's xmin / start x
         self.ends = torch.zeros((b, max_lanes, 2), dtype=torch.long, device=device)  # (B, M, [start, end]) cells
         self.lane = torch.zeros((b, 4), dtype=torch.long, device=device)  # current lane's cells
@@ -138,7 +139,7 @@ class _ConstraintState:
             tok = c.tokenizer
             lo = torch.floor((self.key_x - c.order_tol - tok.x_range[0]) / float(tok.bin_size[0]))  # (B,) lowest qx
             allowed = self.qx[None] >= lo[:, None]  # (B, V)
-        if r == 4 and c.distinct_radius is not None and self.count > 0:
+        if r == self.end_pos and c.distinct_radius is not None and self.count > 0:
             repeat = self._repeats()
             allowed = ~repeat if allowed is None else allowed & ~repeat
         if allowed is None:
@@ -172,7 +173,7 @@ class _ConstraintState:
         self.lane[:, r - 1] = point_cells(tok, self.grid)[0]
         if r == 4:
             if self.count < self.ends.shape[1]:
-                self.ends[:, self.count] = self.lane[:, [0, 3]]
+                self.ends[:, self.count] = self.lane[:, [0, self.end_pos - 1]]
             if self.by_start:
                 self.key_x = self.centre_x[self.lane[:, 0]]  # (B,) the start's bin centre
             else:

@@ -188,22 +188,40 @@ def test_generate_with_model_and_tokenizer(temperature):
 
 
 @pytest.mark.parametrize(
-    ("sort_key", "point_param"), [("extent", "control"), ("start", "control"), ("extent", "on_curve")]
+    ("sort_key", "point_param", "point_order"),
+    [
+        ("extent", "control", "paper"),
+        ("start", "control", "paper"),
+        ("extent", "on_curve", "paper"),
+        ("extent", "control", "ends_first"),
+        ("start", "on_curve", "ends_first"),
+    ],
 )
-def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point_param):
+def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point_param, point_order):
     """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order, either point
-    parameterisation: the xmin is the decoded curve's) at its default tolerance."""
+    parameterisation, either token order: the xmin is the decoded curve's) at its default tolerance, and
+    the distinct constraint."""
     from topogpt.data.dataset import LaneGraphDataset
 
-    tok = LaneTokenizer(sort_key=sort_key, point_param=point_param)
+    tok = LaneTokenizer(sort_key=sort_key, point_param=point_param, point_order=point_order)
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]
     ids = torch.from_numpy(tok.encode_batch(graphs)[0])
     assert (ids >= 4).sum() > 1000  # enough lanes to mean something
     assert not LaneConstraints(tok, distinct_radius=None).violations(ids).any()
+    # the distinct rule flags the same lanes in either token order (real scenes repeat a lane where the crop cuts
+    # a fork), each at its end token
+    paper = LaneTokenizer(sort_key=sort_key, point_param=point_param)
+    ref = torch.from_numpy(paper.encode_batch(graphs)[0])
+    distinct = [LaneConstraints(t, order_tol=None, distinct_radius=0) for t in (tok, paper)]
+    hit, hit_ref = distinct[0].violations(ids).nonzero(), distinct[1].violations(ref).nonzero()  # (n, [row, pos])
+    assert torch.equal(hit[:, 1] % 5, torch.full_like(hit[:, 1], (2 + tok.end_slot) % 5))
+    assert torch.equal(hit[:, 0], hit_ref[:, 0]) and torch.equal((hit[:, 1] - 1) // 5, (hit_ref[:, 1] - 1) // 5)
     # the check can fail: with no tolerance some real endpoints (starts) fall left of the previous lane's xmin (start)
     assert LaneConstraints(tok, order_tol=0.0, distinct_radius=None).violations(ids).any()
     # and a sequence in the other lane order breaks it
-    other = LaneTokenizer(sort_key="start" if sort_key == "extent" else "extent", point_param=point_param)
+    other = LaneTokenizer(
+        sort_key="start" if sort_key == "extent" else "extent", point_param=point_param, point_order=point_order
+    )
     assert LaneConstraints(tok, distinct_radius=None).violations(torch.from_numpy(other.encode_batch(graphs)[0])).any()
 
 
@@ -242,6 +260,23 @@ def test_order_constraint_on_start_points_hand_checked():
     # start is right of lane 1's xmin (bin 0)
     paper = LaneConstraints(LaneTokenizer(n_bins_x=16, n_bins_y=16), order_tol=0.0, distinct_radius=None)
     assert paper.violations(ids)[0].nonzero()[:, 0].tolist() == [10]
+
+
+def test_distinct_constraint_masks_the_end_token_of_either_order():
+    """With point_order="ends_first" the end is a lane's second point token: a repeat is masked there."""
+    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16, point_order="ends_first")
+    lane = [(2, 2), (8, 2), (4, 2), (6, 2)]  # start, end, inner points
+    ids = hand_sequence(tok, [lane, lane, [(2, 2), (8, 3), (4, 2), (6, 2)]])
+
+    def hits(t, radius):
+        return LaneConstraints(t, order_tol=None, distinct_radius=radius).violations(ids)[0].nonzero()[:, 0].tolist()
+
+    assert hits(tok, 0) == [8]
+    assert hits(tok, 1) == [8, 13]
+    # the paper's order reads the last token as the end: there all three lanes end in (6, 2), so lanes 1 and 2
+    # repeat lane 0 at their last tokens
+    paper = LaneTokenizer(n_bins_x=16, n_bins_y=16)
+    assert hits(paper, 0) == [10, 15]
 
 
 def test_distinct_constraint_hand_checked():

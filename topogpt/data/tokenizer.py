@@ -11,6 +11,12 @@ becomes one token ``NUM_SPECIAL + qy * n_bins_x + qx`` with q = Q - 1 in [0, N_b
 (where the raster draws it) rather than off it on a bend. Decoding recovers the control points exactly
 from the four points (the cubic through them, `ON_CURVE_TO_CONTROL`).
 
+`point_order="ends_first"` (our option, not the paper's) emits a lane's four points as p0, p3, p1, p2: its
+start, then its end, then the two inner points. The sequence fixes where a lane ends before its shape, so
+the inner points are conditioned on both endpoints; in the paper's order p0..p3 the lane's extent is
+implicit in p1 (about a third along it) before the end is ever named. The grammar, the vocabulary and the
+decoded lanes are the same; `token_to_control` folds the order into the decoding.
+
 Decoding puts each control point at the centre of its bin (the last bin, which the floor rule only
 reaches at v = vmax, decodes to vmax), so the per-axis error is at most half a bin width
 vmax / (N_bins - 1) / 2. Endpoints shared by connected lanes are the same point, so they quantise to
@@ -41,6 +47,10 @@ GROUP = 5  # tokens per lane: SEP + 4 control points
 #: 2/3, 1 (`LaneTokenizer.point_param`).
 PointParam = Literal["control", "on_curve"]
 POINT_PARAMS: tuple[str, ...] = ("control", "on_curve")
+
+#: Order of a lane's four point tokens (`LaneTokenizer.point_order`): p0 p1 p2 p3 (the paper) or p0 p3 p1 p2.
+PointOrder = Literal["paper", "ends_first"]
+POINT_ORDERS: dict[str, tuple[int, ...]] = {"paper": (0, 1, 2, 3), "ends_first": (0, 3, 1, 2)}
 
 #: (4, 4) control points -> curve points at t = 0, 1/3, 2/3, 1 (rows: the Bernstein basis at those t) ...
 CONTROL_TO_ON_CURVE = bernstein(np.array([0.0, 1.0, 2.0, 3.0]) / 3.0)
@@ -90,6 +100,8 @@ class LaneTokenizer:
             first token comes where the sweep is (our option, not the paper's; see README).
         point_param: what the four point tokens quantise: "control", the Bezier control points (paper), or
             "on_curve", the curve's points at t = 0, 1/3, 2/3, 1 (our option; see the module docstring).
+        point_order: the order of a lane's four point tokens: "paper" (p0 p1 p2 p3) or "ends_first"
+            (p0 p3 p1 p2: start, end, then the inner points; our option, see the module docstring).
     """
 
     pad_id = int(SpecialToken.PAD)
@@ -112,6 +124,7 @@ class LaneTokenizer:
         bezier_param: BezierParam = "chord",
         sort_key: SortKey = "extent",
         point_param: PointParam = "control",
+        point_order: PointOrder = "paper",
     ) -> None:
         if not (x_range[1] > x_range[0] and y_range[1] > y_range[0]):
             raise ValueError(f"LaneTokenizer: empty range x={x_range} y={y_range}")
@@ -125,8 +138,21 @@ class LaneTokenizer:
         if point_param not in POINT_PARAMS:
             raise ValueError(f"LaneTokenizer: field 'point_param' must be one of {POINT_PARAMS}, got {point_param!r}")
         self.point_param = point_param
-        self.token_to_control = np.eye(4) if point_param == "control" else ON_CURVE_TO_CONTROL
+        if point_order not in POINT_ORDERS:
+            raise ValueError(
+                f"LaneTokenizer: field 'point_order' must be one of {tuple(POINT_ORDERS)}, got {point_order!r}"
+            )
+        self.point_order = point_order
+        slots = POINT_ORDERS[point_order]
+        self.end_slot = slots.index(3)
+        """Index among a lane's four point tokens of its end point (3 in the paper's order); the start is 0."""
+        points_to_tokens = np.eye(4)[list(slots)]  # (4, 4): token j = point slots[j]
+        control_to_points = np.eye(4) if point_param == "control" else CONTROL_TO_ON_CURVE
+        self.control_to_token = points_to_tokens @ control_to_points
+        """(4, 4) matrix: the four token points (in sequence order) = control_to_token @ the control points."""
+        self.token_to_control = np.linalg.inv(self.control_to_token)
         """(4, 4) matrix: control points = token_to_control @ the four decoded token points."""
+        self._identity = point_param == "control" and point_order == "paper"
         self.x_range = (float(x_range[0]), float(x_range[1]))
         self.y_range = (float(y_range[0]), float(y_range[1]))
         self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
@@ -159,6 +185,7 @@ class LaneTokenizer:
             "max_lanes": self.max_lanes,
             "sort_key": self.sort_key,
             "point_param": self.point_param,
+            "point_order": self.point_order,
         }
 
     # ------------------------------------------------------------------ quantisation
@@ -183,6 +210,11 @@ class LaneTokenizer:
         cell = np.asarray(tokens, dtype=np.int64) - NUM_SPECIAL
         q = np.stack([cell % self.n_bins_x, cell // self.n_bins_x], axis=-1)
         return self.dequantize(q)
+
+    def tokens_to_control(self, tokens: np.ndarray) -> np.ndarray:
+        """(..., 4) point-token ids of lanes, in sequence order -> (..., 4, 2) Bezier control points, metres."""
+        pts = self.tokens_to_points(tokens)  # (..., 4, 2) bin centres of the four token points
+        return pts if self._identity else np.einsum("ij,...jc->...ic", self.token_to_control, pts)
 
     # ------------------------------------------------------------------ encode
     def encode(self, graph: LaneGraph) -> np.ndarray:
@@ -249,7 +281,7 @@ class LaneTokenizer:
         ctrl = fit_bezier(lanes[idx], param=self.bezier_param) if len(idx) else np.zeros((0, 4, 2))
         # Endpoints are the lanes' own points: connected lanes share them exactly.
         ctrl[:, 0], ctrl[:, 3] = lanes[idx, 0], lanes[idx, -1]
-        pts = ctrl if self.point_param == "control" else np.einsum("ij,mjc->mic", CONTROL_TO_ON_CURVE, ctrl)
+        pts = ctrl if self._identity else np.einsum("ij,mjc->mic", self.control_to_token, ctrl)
         q, out_of_range = self._quantize_counted(pts)
         tok = self.points_to_tokens(q)  # (M', 4)
         clipped = np.bincount(scene[idx], weights=out_of_range, minlength=n).astype(np.int64)
@@ -347,9 +379,7 @@ class LaneTokenizer:
 
     def decode_points(self, tokens: np.ndarray, dropped: int = 0, strict: bool = True, name: str = "") -> LaneGraph:
         """(M, 4) point tokens -> LaneGraph (see `decode`)."""
-        ctrl = self.tokens_to_points(tokens)  # (M, 4, 2) bin centres of the four points
-        if self.point_param != "control":
-            ctrl = np.einsum("ij,mjc->mic", self.token_to_control, ctrl)
+        ctrl = self.tokens_to_control(tokens)  # (M, 4, 2)
         lanes = evaluate_bezier(ctrl, self.k).astype(np.float32)  # (M, k, 2)
         skips = {"malformed_lanes": dropped} if dropped else {}
         if len(lanes):

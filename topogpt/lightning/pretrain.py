@@ -291,7 +291,8 @@ class PretrainModule(L.LightningModule):
 
         Args:
             cells: (B, C, dp) scene point head features, C = ny * nx in token order.
-            tokens: (B, T) full token sequences; a lane's start follows a SEP, its end precedes a SEP or EOS.
+            tokens: (B, T) full token sequences; a lane's start follows a SEP, its end is the tokenizer's
+                `end_slot`-th point token after the start (the last one, before the next SEP, in the paper's order).
             null_condition: optional (B,) bool; those rows are not scored.
 
         Returns:
@@ -301,13 +302,14 @@ class PretrainModule(L.LightningModule):
         tok = self.tokenizer
         logp = self.endpoint_head(cells).float().log_softmax(dim=1)  # (B, C, 2): over the cells, per kind
         is_point = tokens >= NUM_SPECIAL
-        starts = is_point[:, 1:] & (tokens[:, :-1] == tok.sep_id)  # (B, T-1): token t+1 opens a lane
-        ends = is_point[:, :-1] & ((tokens[:, 1:] == tok.sep_id) | (tokens[:, 1:] == tok.eos_id))  # token t closes one
+        # Token t + 1 opens a lane (follows a SEP); its end comes `end_slot` tokens later (3 in the paper's order).
+        starts = is_point[:, 1:] & (tokens[:, :-1] == tok.sep_id)  # (B, T-1)
         if null_condition is not None:
-            keep = ~null_condition.to(torch.bool)[:, None]
-            starts, ends = starts & keep, ends & keep
+            starts = starts & ~null_condition.to(torch.bool)[:, None]
         rows_s, pos_s = starts.nonzero(as_tuple=True)
-        rows_e, pos_e = ends.nonzero(as_tuple=True)
+        pos_e = (pos_s + 1 + tok.end_slot).clamp(max=tokens.shape[1] - 1)
+        full = is_point[rows_s, pos_e]  # (E/2,) the lane group is complete (always, for tokenizer output)
+        rows_e, pos_e = rows_s[full], pos_e[full]
         rows = torch.cat([rows_s, rows_e])  # (E,)
         ids = torch.cat([tokens[rows_s, pos_s + 1], tokens[rows_e, pos_e]])  # (E,) point token ids
         kind = torch.cat([torch.zeros_like(rows_s), torch.ones_like(rows_e)])  # 0 start, 1 end

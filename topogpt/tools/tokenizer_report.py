@@ -40,7 +40,7 @@ def round_trip_stats(graphs: Iterable[LaneGraph], tokenizer: LaneTokenizer) -> d
         if m == 0:
             continue
         tokens, _ = tokenizer.parse(info.ids)
-        dec = evaluate_bezier(tokenizer.tokens_to_points(tokens), g.num_points)  # (M, K, 2), sorted order
+        dec = evaluate_bezier(tokenizer.tokens_to_control(tokens), g.num_points)  # (M, K, 2), sorted order
         orig = g.lanes[info.order].astype(np.float64)
         err = np.linalg.norm(dec[:, [0, -1]] - orig[:, [0, -1]], axis=-1).max(axis=1)
         endpoint.append(err)

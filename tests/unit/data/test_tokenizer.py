@@ -151,6 +151,8 @@ def test_bad_settings_rejected():
         LaneTokenizer(sort_key="xmin")
     with pytest.raises(ValueError, match="field 'point_param' must be one of"):
         LaneTokenizer(point_param="bezier")
+    with pytest.raises(ValueError, match="field 'point_order' must be one of"):
+        LaneTokenizer(point_order="end_first")
     with pytest.raises(ValueError, match="bins"):
         LaneTokenizer(n_bins_x=1)
 
@@ -198,3 +200,22 @@ def test_on_curve_tokens_are_points_of_the_curve(seed):
     ref = TOK.decode(TOK.encode(g))
     assert dec.num_lanes == ref.num_lanes and len(dec.edges) == len(ref.edges)
     assert tok.hparams()["point_param"] == "on_curve"
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds, st.sampled_from(["control", "on_curve"]))
+def test_ends_first_order_is_the_paper_tokens_permuted_and_decodes_the_same_lanes(seed, point_param):
+    """point_order="ends_first": each lane's tokens are the paper order's p0 p3 p1 p2; same lanes, same edges."""
+    g = inside_graph(seed, n_chains=5)
+    paper = LaneTokenizer(point_param=point_param)
+    ends = LaneTokenizer(point_param=point_param, point_order="ends_first")
+    a, b = ends.encode(g), paper.encode(g)
+    ga, gb = a[1:-1].reshape(-1, 5), b[1:-1].reshape(-1, 5)
+    assert (ga[:, 0] == paper.sep_id).all()
+    assert np.array_equal(ga[:, 1:], gb[:, [1, 4, 2, 3]])
+    assert ends.end_slot == 1 and paper.end_slot == 3
+    da, db = ends.decode(a), paper.decode(b)
+    assert np.allclose(da.lanes, db.lanes, atol=1e-4)
+    assert np.array_equal(da.edges, db.edges)
+    assert np.allclose(ends.tokens_to_control(ga[:, 1:]), paper.tokens_to_control(gb[:, 1:]), atol=1e-9)
+    assert ends.hparams()["point_order"] == "ends_first" and paper.hparams()["point_order"] == "paper"

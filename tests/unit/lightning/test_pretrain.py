@@ -322,27 +322,32 @@ def test_validation_images_of_a_half_range_prior_line_up_with_their_raster():
     assert (occupied & near).sum() / occupied.sum() > 0.95
 
 
-def endpoint_module(**kw) -> PretrainModule:
+def endpoint_module(tokenizer: dict | None = None, **kw) -> PretrainModule:
     cfg = ModelConfig.from_name("topogpt-debug").replace(point_grid=(64, 64), point_scene_head=True, point_scene_dim=8)
-    return PretrainModule(cfg, tokenizer=TOKENIZER, **kw)
+    return PretrainModule(cfg, tokenizer=tokenizer or TOKENIZER, **kw)
 
 
-def test_endpoint_loss_scores_each_lanes_start_and_end_cell():
-    """Against a hand count from the graphs: every lane's first and last token cell, rows with a null condition out."""
+@pytest.mark.parametrize("point_order", ["paper", "ends_first"])
+def test_endpoint_loss_scores_each_lanes_start_and_end_cell(point_order):
+    """Against a hand count from the graphs: every lane's start and end cell (taken from the lane's own points, so
+    either token order), rows with a null condition out."""
     torch.manual_seed(0)
-    module = endpoint_module(endpoint_loss_weight=1.0).eval()
+    tokenizer = {**TOKENIZER, "point_order": point_order}
+    module = endpoint_module(tokenizer, endpoint_loss_weight=1.0).eval()
     graphs = small_graphs()
-    batch = make_batch(graphs)
+    ids, _ = LaneTokenizer(**tokenizer).encode_batch(graphs)
+    batch = {**make_batch(graphs), "tokens": torch.from_numpy(ids)}
     tok = module.tokenizer
     cells = torch.randn(len(graphs), 64 * 64, 8)
     logp = module.endpoint_head(cells).log_softmax(dim=1)  # (B, C, 2)
     expected, n = 0.0, 0
     for b, g in enumerate(graphs):
-        ids = tok.encode(g)
-        lanes = ids[1:-1].reshape(-1, 5)  # SEP p0 c1 c2 p3 per lane
-        assert len(lanes) == g.num_lanes
-        for kind, col in ((0, 1), (1, 4)):
-            expected -= logp[b, torch.from_numpy(lanes[:, col] - 4), kind].sum().item()
+        info = tok.encode_with_info(g)
+        assert len(info.order) == g.num_lanes
+        lanes = g.lanes[info.order]  # (M, K, 2) in sequence order
+        for kind, end in ((0, 0), (1, -1)):
+            q, _ = tok.quantize(lanes[:, end])
+            expected -= logp[b, torch.from_numpy(tok.points_to_tokens(q) - 4), kind].sum().item()
             n += len(lanes)
     got = module.endpoint_loss(cells, batch["tokens"])
     assert got.item() == pytest.approx(expected / n, rel=1e-5)

@@ -24,6 +24,16 @@ def test_report_over_bins():
     assert table.count("\n| ") == 2 and "6 scenes" in table
 
 
+def test_report_decodes_through_the_tokenizers_point_meaning():
+    """The decoded lanes are the tokenizer's own (`tokens_to_control`): the token order changes no number, and the
+    on-curve points keep the paper's Frechet error (read as control points they would not)."""
+    graphs = example_graphs()[:6]
+    paper = tokenizer_report(graphs, bins=(64,))[64]
+    assert tokenizer_report(graphs, bins=(64,), point_order="ends_first")[64] == paper
+    on_curve = tokenizer_report(graphs, bins=(64,), point_param="on_curve")[64]
+    assert on_curve["frechet_mean_m"] < 2 * paper["frechet_mean_m"] + 0.1
+
+
 def test_cli_writes_json(tmp_path, capsys):
     out = tmp_path / "rep.json"
     rep = main(["--bins", "64", "--json", str(out)])

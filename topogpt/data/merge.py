@@ -20,6 +20,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.sources.base import GlobalMap
 
 log = logging.getLogger(__name__)
@@ -221,3 +222,28 @@ def endpoint_gaps(g: GlobalMap) -> np.ndarray:
     ends = np.stack([g.lanes[u][-1] for u in g.edges[:, 0]])
     starts = np.stack([g.lanes[v][0] for v in g.edges[:, 1]])
     return np.linalg.norm(ends - starts, axis=1)
+
+
+def merge_graph(graph: LaneGraph) -> LaneGraph:
+    """The SLEDGE rule on one scene's `LaneGraph`: join every non-branching joint, as `merge_lanes` does a map.
+
+    A subset of a merged scene (the lanes a degraded raster still draws) has joints that no longer branch:
+    where a removed branch left a fork, the two remaining lanes meet one to one. This is the graph that a reader
+    of that raster alone would produce: lanes split only where the drawn lanes fork or merge. Lanes are
+    resampled to the graph's point count; a merged ring keeps its closing edge as a self-loop, which `LaneGraph`
+    drops and counts (`self_loop_edges`); duplicate lanes are kept once (`duplicate_lanes`).
+    """
+    if graph.num_lanes == 0 or len(graph.edges) == 0:
+        return graph
+    gm = GlobalMap(
+        name=graph.name,
+        source="scene",
+        lanes=[p.astype(np.float64) for p in graph.lanes],
+        ids=np.arange(graph.num_lanes, dtype=np.int64),
+        edges=graph.edges.astype(np.int64),
+    )
+    merged = merge_lanes(gm, snap=False)
+    out = LaneGraph.from_polylines(merged.lanes, merged.edges, k=graph.lanes.shape[1], name=graph.name)
+    for reason in ("duplicate_lanes", "merged_joints"):
+        _count(out.skips, reason, merged.skips.get(reason, 0))
+    return out

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from topogpt.data.merge import endpoint_gaps, merge_lanes, non_branching_joints
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.merge import endpoint_gaps, merge_graph, merge_lanes, non_branching_joints
 from topogpt.data.sources.base import GlobalMap
 from topogpt.data.sources.carla import TOWNS, fetch_carla_maps
 from topogpt.data.sources.lanelet2 import read_lanelet2
@@ -116,3 +117,17 @@ def test_carla_towns_merge(town):
     assert g.lengths().sum() == pytest.approx(g0.lengths().sum(), rel=1e-6)
     # Merging never changes the forks and merges.
     assert g.count_forks_merges() == g0.count_forks_merges()
+
+
+def test_merge_graph_joins_a_scene_where_a_removed_branch_left_a_one_to_one_joint():
+    """A fork a -> {b, c}, then b -> d: without c the chain a, b, d is one lane; nothing else changes."""
+    a, b, c, d = seg((0, 0), (10, 0)), seg((10, 0), (20, 0)), seg((10, 0), (20, 5)), seg((20, 0), (30, 0))
+    e = (5, 5)
+    g = LaneGraph.from_polylines([a, b, c, d, seg((0, 5), e)], [(0, 1), (0, 2), (1, 3)], k=11)
+    assert merge_graph(g).num_lanes == 4  # a | b + d | c | the lone lane: only b -> d does not branch
+    sub = merge_graph(g.subset(np.array([True, True, False, True, True])))
+    assert sub.num_lanes == 2 and len(sub.edges) == 0 and sub.skips["merged_joints"] == 2
+    joined = sub.lanes[np.argmax(np.ptp(sub.lanes[..., 0], axis=1))]
+    assert np.allclose(joined[[0, -1]], [(0, 0), (30, 0)]) and np.allclose(joined[:, 1], 0)
+    assert np.allclose(np.diff(joined[:, 0]), 3.0)  # resampled to 11 points along the whole 30 m
+    assert merge_graph(LaneGraph.empty(k=11)).num_lanes == 0

@@ -25,6 +25,13 @@ The lanes a scene's crop cuts at the BEV border on both ends (`border_share` of 
 apart from those with an end inside the box, at a fork, a merge or a dead end (`border_recall` /
 `inner_recall`, M-R against each group alone): where a lane splits has to be read from where two drawn
 lines part, and a right turn leaving a straight lane stays within one raster pixel of it for metres.
+
+Each row also scores a perfect reader of its raster (`reader_recall`, `reader_precision`): the lanes still
+drawn, merged along the joints that no longer branch once the other lanes are gone (`merge_graph`: a lane
+whose fork lost its other branch runs on through the fork) and put through the model's tokenizer. It is
+what reading the raster alone can reach, with no prior: on the full raster the tokenizer's ceiling; on a
+degraded one, well below the drawn share, because the drawn lanes are split where the GT splits them only
+where the fork or merge is still drawn.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ from tqdm import tqdm
 from topogpt.data.datamodule import check_scene_range
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.merge import merge_graph
 from topogpt.data.raster import Rasterizer
 from topogpt.metrics.functional import lane_level_metrics
 
@@ -221,6 +229,8 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
         for s in tqdm(range(0, len(graphs), 32), desc=f"drop {drop:.0%}", leave=False, disable=not sys.stderr.isatty()):
             preds += reconstruct(module, graphs[s : s + 32], keeps[s : s + 32])
         m = score(preds, list(graphs))
+        drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
+        reader = score([tok.decode(tok.encode(merge_graph(d)), strict=False) for d in drawn], list(graphs))
         removed = [g.subset(~k) for g, k in zip(graphs, keeps, strict=False)]
         n_removed = sum(r.num_lanes for r in removed)
         covered, on_gt = point_coverage(preds, graphs)
@@ -234,12 +244,13 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
             "border_share": border_share,
             "border_recall": float(score(preds, border)["M-R"]),
             "inner_recall": float(score(preds, inner)["M-R"]),
+            "reader_precision": float(reader["M-P"]),
+            "reader_recall": float(reader["M-R"]),
         }
         if n_removed:
             mr = score(preds, removed)
             row["undrawn_recall"] = float(mr["M-R"])
             row["undrawn_R@2.0"] = float(mr["R@2.0"])
-            drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
             row["undrawn_points_covered"] = share_near(removed, preds)
             row["undrawn_points_near_drawn"] = share_near(removed, drawn)
         rows.append(row)
@@ -252,9 +263,10 @@ def format_rows(rows: Sequence[dict[str, float]]) -> str:
         "| raster lanes removed | lanes drawn % | M-P | M-R | R@1.0 | R@2.0 "
         "| recall of undrawn lanes (M-R / R@2.0) | GT / generated points within 1.5 m % "
         "| undrawn points covered: generated / drawn lanes % | lanes/scene "
-        "| M-R of lanes cut at the border at both ends / with an end inside (share %) |"
+        "| M-R of lanes cut at the border at both ends / with an end inside (share %) "
+        "| perfect reader of the raster, no prior: M-P / M-R |"
     )
-    lines = [head, "|" + "---|" * 11]
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         und = f"{100 * r['undrawn_recall']:.1f} / {100 * r['undrawn_R@2.0']:.1f}" if "undrawn_recall" in r else "-"
         cov = (
@@ -267,7 +279,8 @@ def format_rows(rows: Sequence[dict[str, float]]) -> str:
             f"{100 * r['R@1.0']:.1f} | {100 * r['R@2.0']:.1f} | {und} | "
             f"{100 * r['gt_points_covered']:.1f} / {100 * r['gen_points_on_gt']:.1f} | {cov} | "
             f"{r['gen_lanes_per_scene']:.1f} | {100 * r['border_recall']:.1f} / {100 * r['inner_recall']:.1f} "
-            f"({100 * r['border_share']:.0f} / {100 - 100 * r['border_share']:.0f}) |"
+            f"({100 * r['border_share']:.0f} / {100 - 100 * r['border_share']:.0f}) | "
+            f"{100 * r['reader_precision']:.1f} / {100 * r['reader_recall']:.1f} |"
         )
     return "\n".join(lines)
 

@@ -78,6 +78,30 @@ def test_evaluate_scores_border_and_inner_lanes_apart(ckpt, monkeypatch):
     assert row["M-R"] == 0.5
 
 
+def test_evaluate_scores_a_perfect_reader_of_the_degraded_raster(ckpt, monkeypatch):
+    """A fork a -> {b, c} and a lone lane; without c in the raster, a reader sees a and b as one lane: it finds
+    only the lone lane (M-R 1/4 against a drawn share of 3/4); from the full raster, what the tokenizer keeps."""
+    module = prior.load_prior(str(ckpt))
+    x1, y1 = module.tokenizer.x_range[1] / 2, module.tokenizer.y_range[1] / 2
+    t = np.linspace(0.0, 1.0, 11)[:, None]
+    a = np.hstack([-x1 + x1 * t, 0 * t])
+    b = np.hstack([x1 * t, 0 * t])
+    c = np.hstack([x1 * t, y1 * t**2])
+    lone = np.hstack([-x1 + 2 * x1 * t, -y1 + 0 * t])
+    gt = LaneGraph(lanes=np.stack([a, b, c, lone]).astype(np.float32), edges=np.array([[0, 1], [0, 2]]))
+    monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [gt] * len(graphs))
+    keep = np.array([True, True, False, True])
+    monkeypatch.setattr(prior, "degrade", lambda graphs, drop, seed: [keep if drop else np.ones(4, bool)] * len(graphs))
+    full, half = prior.evaluate(module, [gt], [0.0, 0.5])
+    tok = module.tokenizer
+    ceiling = lane_level_metrics([tok.decode(tok.encode(gt))], [gt], scored=False)  # the tokenizer's round trip
+    assert full["reader_recall"] == ceiling["M-R"] > 0.9 and full["reader_precision"] == ceiling["M-P"]
+    assert half["drawn_share"] == 0.75
+    assert half["reader_recall"] == 0.25 and half["reader_precision"] == 0.5
+    assert half["M-R"] == 1.0  # the (patched) model returned the whole GT
+    assert "perfect reader" in prior.format_rows([full, half])
+
+
 def test_evaluate_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypatch):
     """Generated lanes carry confidences; at its best-F1 cut-off the scored mode would drop the low-confidence
     fork lane (recall 0.5); the reconstruction as a set finds both lanes."""

@@ -14,8 +14,8 @@ trainer:
   precision: bf16-mixed
   max_time: "00:00:28:00"
   max_epochs: 100
-  max_steps: 3400
-  val_check_interval: 850
+  max_steps: 3200
+  val_check_interval: 800
   check_val_every_n_epoch: null
   limit_val_batches: 20  # 320 Town10HD scenes
 model:
@@ -51,7 +51,7 @@ model:
       class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
         warmup_steps: 300
-        max_steps: 3400
+        max_steps: 3200
     # Auxiliary start / end heat-map loss on the scene point head's cells (PretrainModule): lanes that end inside
     # the box, at forks and merges, are 71 % of the Town10HD lanes and the ones the prior misses. 1,500-step runs:
     # val/loss 3.48 against 3.52, M-R 12.8 / 11.3 % against 10.2 / 7.8 %, for 8 % more time per step.
@@ -77,7 +77,13 @@ data:
     # `point_param: on_curve` 5.1 / 5.9; both 4.6 / 6.8 (README, configs/sweeps/lane_tokens.yaml).
     # Town10HD (validation) is a town of junctions; the junction towns are 1/3 of the training scenes by size.
     # Drawn 4 : 1 against the highway towns: val/loss 4.55 vs 4.74 at step 250 (short runs, same seed).
-    tokenizer: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], max_lanes: 60}
+    # `point_order: ends_first` (our option): each lane's tokens are its start, its end, then the inner points, so
+    # the decoder names where a lane ends (a fork, a merge, the border) before it draws the shape; in the paper's
+    # order the end is implicit in the first inner point. The tiny prior gets the start right far more often than
+    # the end (greedy lanes of the paper-order main job: 77 % start within 2 m of a GT start, 55 % end near a GT
+    # end). 1,500-step runs: M-R 16.9 / 17.2 % against 16.3 / 14.8 % (full / half raster), M-P 15.8 / 19.4 against
+    # 11.5 / 12.2 %; the whole main job: see README.
+    tokenizer: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], max_lanes: 60, point_order: ends_first}
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250
     # steps and 4.17 for batch 8 x 1000 (whose steps are bound by the data loader, 0.37 s vs 0.27 s compute).

@@ -2,10 +2,11 @@
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml
 # Scenes of half the paper's BEV range on each axis (x +-26 m, y +-16 m): prepares data/carla_half on first
 # use (Town10HD held out for validation), then trains with global augmentation and condition degradation;
-# validates every 850 steps on 320 Town10HD scenes and greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T;
-# images under runs/csv/version_*/samples). 3,400 steps took 26 min 31 s here (2-core Xeon); greedy M-R on 200
-# Town10HD scenes 21.6 % from the full raster, 18.9 % with half its lanes removed (README; stride 16 without the
-# endpoint loss, 6,000 steps in 26 min 22 s: 21.9 / 16.6 %; configs/sweeps/cpu_prior.yaml).
+# validates every 800 steps on 320 Town10HD scenes and greedy-decodes 16 of them (val/M-P, val/M-R, val/M-T;
+# images under runs/csv/version_*/samples). 3,200 steps took 25 min 54 s here (2-core Xeon); greedy M-P / M-R on
+# 200 Town10HD scenes 28.7 / 23.4 % from the full raster, 30.2 / 23.4 % with half its lanes removed (README; the
+# paper's token order: 18.1 / 21.6 and 16.7 / 18.9 %; also stride 16 without the endpoint loss, 6,000 steps in
+# 26 min 22 s: M-R 21.9 / 16.6 %; configs/sweeps/cpu_prior.yaml).
 # bf16 autocast where the CPU has native bf16 (AMX / AVX512-BF16: 1.3x a fp32 step here); elsewhere the
 # CLI falls back to fp32 with a warning.
 trainer:

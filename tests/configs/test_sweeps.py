@@ -32,8 +32,11 @@ def test_ablation_grid_switches_augmentation_off():
 def test_lane_token_grid_reaches_the_tokenizer_of_data_and_model():
     spec = load_sweep(ROOT / "configs/sweeps/lane_tokens.yaml")
     cfgs = [_parse(*(ROOT / c for c in spec["configs"]), extra=a) for a in grid(spec)]
-    settings = {(c.data.init_args.tokenizer["sort_key"], c.data.init_args.tokenizer["point_param"]) for c in cfgs}
-    assert settings == {(s, p) for s in ("extent", "start") for p in ("control", "on_curve")}
+    keys = ("sort_key", "point_param", "point_order")
+    settings = {tuple(c.data.init_args.tokenizer[k] for k in keys) for c in cfgs}
+    assert settings == {
+        (s, p, o) for s in ("extent", "start") for p in ("control", "on_curve") for o in ("paper", "ends_first")
+    }
     assert all(c.model.init_args.tokenizer == c.data.init_args.tokenizer for c in cfgs)  # linked
     # the options merge into the main job's tokenizer: its BEV range still matches the raster's
     for c in cfgs:

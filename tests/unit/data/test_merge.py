@@ -131,3 +131,6 @@ def test_merge_graph_joins_a_scene_where_a_removed_branch_left_a_one_to_one_join
     assert np.allclose(joined[[0, -1]], [(0, 0), (30, 0)]) and np.allclose(joined[:, 1], 0)
     assert np.allclose(np.diff(joined[:, 0]), 3.0)  # resampled to 11 points along the whole 30 m
     assert merge_graph(LaneGraph.empty(k=11)).num_lanes == 0
+    # an exact repeat (where a crop cuts a fork) is kept once, counted, and the rest still merges
+    dup = merge_graph(LaneGraph.from_polylines([a, a, b], [(0, 2), (1, 2)], k=11))
+    assert dup.num_lanes == 1 and dup.skips == {"duplicate_lanes": 1, "merged_joints": 1}

@@ -304,6 +304,13 @@ def constrained_decode(
     return ids[:, :length], logps[:, :length]
 
 
+def lane_groups(x: torch.Tensor) -> torch.Tensor:
+    """(B, T) per-token values of grammar-conform sequences -> (B, M, 5): lane m's SEP and four point tokens at
+    [:, m], M = (T - 2) // 5 (>= 0). Where ids[:, m, 0] is not SEP the row has fewer lanes."""
+    m = max((x.shape[1] - 2) // GROUP, 0)
+    return x[:, 1 : 1 + GROUP * m].reshape(x.shape[0], m, GROUP)
+
+
 def lane_confidence(
     ids: torch.Tensor, logprobs: torch.Tensor, include_sep: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -317,10 +324,7 @@ def lane_confidence(
     Returns:
         (B, M) confidences (0 where a row has fewer lanes) and (B,) lane counts, M = (T - 2) // 5 (>= 0).
     """
-    b, t = ids.shape
-    m = max((t - 2) // GROUP, 0)
-    groups = ids[:, 1 : 1 + GROUP * m].reshape(b, m, GROUP)  # (B, T) -> (B, M, 5)
-    lp = logprobs[:, 1 : 1 + GROUP * m].reshape(b, m, GROUP)  # (B, T) -> (B, M, 5)
+    groups, lp = lane_groups(ids), lane_groups(logprobs)  # (B, T) -> (B, M, 5) each
     exists = groups[:, :, 0] == SEP  # (B, M)
     lp = lp if include_sep else lp[:, :, 1:]
     conf = lp.mean(dim=-1).exp() * exists  # (B, M)

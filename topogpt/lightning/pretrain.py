@@ -34,7 +34,7 @@ from torch.optim.lr_scheduler import LRScheduler
 from topogpt.config import ModelConfig
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
-from topogpt.generate import LaneConstraints, generate
+from topogpt.generate import LaneConstraints, generate, lane_groups
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.models import ALST, SceneEncoder
 from topogpt.models.alst import point_cells
@@ -291,28 +291,25 @@ class PretrainModule(L.LightningModule):
 
         Args:
             cells: (B, C, dp) scene point head features, C = ny * nx in token order.
-            tokens: (B, T) full token sequences; a lane's start follows a SEP, its end is the tokenizer's
+            tokens: (B, T) full token sequences; a lane's start follows its SEP, its end is the tokenizer's
                 `end_slot`-th point token after the start (the last one, before the next SEP, in the paper's order).
             null_condition: optional (B,) bool; those rows are not scored.
 
         Returns:
             Mean over all start and end targets of -sum_k w_k log softmax_cells(logits)[cell_k] (0 if none).
         """
-        # B batch, C cells, T tokens, E endpoints in the batch, K neighbour cells per endpoint
+        # B batch, C cells, M lanes per row, E endpoints in the batch, K neighbour cells per endpoint
         tok = self.tokenizer
         logp = self.endpoint_head(cells).float().log_softmax(dim=1)  # (B, C, 2): over the cells, per kind
-        is_point = tokens >= NUM_SPECIAL
-        # Token t + 1 opens a lane (follows a SEP); its end comes `end_slot` tokens later (3 in the paper's order).
-        starts = is_point[:, 1:] & (tokens[:, :-1] == tok.sep_id)  # (B, T-1)
+        groups = lane_groups(tokens)  # (B, M, 5): SEP, then the point tokens; the start first, the end at end_slot
+        ends = groups[:, :, [1, 1 + tok.end_slot]]  # (B, M, [start, end])
+        lanes = (groups[:, :, 0] == tok.sep_id) & (ends >= NUM_SPECIAL).all(-1)  # (B, M)
         if null_condition is not None:
-            starts = starts & ~null_condition.to(torch.bool)[:, None]
-        rows_s, pos_s = starts.nonzero(as_tuple=True)
-        pos_e = (pos_s + 1 + tok.end_slot).clamp(max=tokens.shape[1] - 1)
-        full = is_point[rows_s, pos_e]  # (E/2,) the lane group is complete (always, for tokenizer output)
-        rows_e, pos_e = rows_s[full], pos_e[full]
-        rows = torch.cat([rows_s, rows_e])  # (E,)
-        ids = torch.cat([tokens[rows_s, pos_s + 1], tokens[rows_e, pos_e]])  # (E,) point token ids
-        kind = torch.cat([torch.zeros_like(rows_s), torch.ones_like(rows_e)])  # 0 start, 1 end
+            lanes = lanes & ~null_condition.to(torch.bool)[:, None]
+        row, lane = lanes.nonzero(as_tuple=True)  # (E/2,) each
+        rows = torch.cat([row, row])  # (E,)
+        ids = ends[row, lane].T.reshape(-1)  # (E,) point token ids: all starts, then all ends
+        kind = torch.repeat_interleave(torch.arange(2, device=rows.device), len(row))  # 0 start, 1 end
         if rows.numel() == 0:
             return logp.sum() * 0.0
         sigma = self.hparams.get("point_label_sigma", 0.0)

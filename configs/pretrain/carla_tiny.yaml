@@ -83,7 +83,8 @@ data:
     # order the end is implicit in the first inner point. The tiny prior gets the start right far more often than
     # the end (greedy lanes of the paper-order main job: 77 % start within 2 m of a GT start, 55 % end near a GT
     # end). 1,500-step runs: M-R 16.9 / 17.2 % against 16.3 / 14.8 % (full / half raster), M-P 15.8 / 19.4 against
-    # 11.5 / 12.2 %; the whole main job: see README.
+    # 11.5 / 12.2 %; the whole main job: see README. With ends first, `sort_key: start` as well: the whole main job
+    # 23.8 / 23.4 % against 23.4 / 23.4 % (at5agzru against bxoq63nh), so the paper's sort stays.
     tokenizer: {x_range: [-26.0, 26.0], y_range: [-16.0, 16.0], max_lanes: 60, point_order: ends_first}
     weights: [0.8, 0.2]  # train (Town01, 02, 03, 07), highway (Town04, 06)
     # Batch 16: at equal wall time (~5.3 min) val/loss 4.13 after 500 steps, against 4.51 for batch 32 x 250

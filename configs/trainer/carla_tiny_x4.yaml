@@ -8,27 +8,14 @@ trainer:
   max_time: "00:01:35:00"
   max_steps: 12000
   val_check_interval: 3000
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        monitor: val/loss
-        mode: min
-        save_last: true
-        save_top_k: 1
-        filename: "{epoch}-{step}"
+  callbacks+:  # appended to base.yaml's callbacks
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 3000
         save_top_k: -1
         filename: "anytime-{step}"
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: step
-    - class_path: lightning.pytorch.callbacks.RichProgressBar
 model:
   init_args:
     scheduler:
-      class_path: topogpt.lightning.pretrain.WarmupCosineLR
       init_args:
-        warmup_steps: 300
         max_steps: 12000

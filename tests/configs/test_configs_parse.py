@@ -59,6 +59,16 @@ def test_trainer_fragments_parse(trainer):
     assert cfg.trainer.accelerator in ("cpu", "gpu")
 
 
+def test_longer_main_job_appends_its_checkpoints_and_stretches_the_schedule():
+    main = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml")
+    x4 = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", CONFIGS / "trainer" / "carla_tiny_x4.yaml")
+    assert x4.trainer.callbacks[:-1] == main.trainer.callbacks  # base.yaml's callbacks kept, one appended
+    assert x4.trainer.callbacks[-1].init_args.every_n_train_steps == 3000
+    sched, main_sched = x4.model.init_args.scheduler.init_args, main.model.init_args.scheduler.init_args
+    assert sched.max_steps == x4.trainer.max_steps == 12000
+    assert sched.warmup_steps == main_sched.warmup_steps
+
+
 @pytest.mark.parametrize("run", PAPER, ids=lambda p: p.stem)
 def test_paper_model_blocks_equal_the_presets(run):
     block = yaml.safe_load(run.read_text())["model"]["init_args"]["config"]

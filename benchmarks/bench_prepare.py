@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from topogpt.data.merge import merge_lanes, non_branching_joints
-from topogpt.data.scenes import SceneConfig, SceneCutter
+from topogpt.data.scenes import RetrievalConfig, SceneCutter
 from topogpt.data.sources.carla import TOWNS, fetch_carla_maps
 from topogpt.data.sources.lanelet2 import read_lanelet2
 
@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     logging.disable(logging.WARNING)
-    cfg = SceneConfig(pose_spacing=args.pose_spacing, min_pose_distance=args.min_pose_distance)
+    cfg = RetrievalConfig(pose_spacing=args.pose_spacing, min_pose_distance=args.min_pose_distance)
     maps = fetch_carla_maps()
     rows, lanes_per_scene = [], []
     cpu_total = 0.0

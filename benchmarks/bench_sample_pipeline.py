@@ -4,7 +4,7 @@
 
 Scenes are the built-in 4-way junction layouts (44 and 32 lanes x 20 points) seen from random ego
 poses, i.e. about 40 lanes per scene as in the paper's map data. Prints scenes/s per stage, for
-the whole pipeline scene by scene, and for `ScenePipeline`, the batched version that the
+the whole pipeline scene by scene, and for `SampleBuilder`, the batched version that the
 DataModules' collate runs in the loader workers.
 """
 
@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment  # noqa: E402
 from topogpt.data.examples import example_graphs  # noqa: E402
-from topogpt.data.pipeline import ScenePipeline  # noqa: E402
+from topogpt.data.pipeline import SampleBuilder  # noqa: E402
 from topogpt.data.raster import Rasterizer  # noqa: E402
 from topogpt.data.tokenizer import LaneTokenizer  # noqa: E402
 
@@ -47,15 +47,20 @@ def main() -> None:
     aug, cd, ras, tok = GlobalAugment(), ConditionDegradation(), Rasterizer(), LaneTokenizer()
     cv = Rasterizer(backend="opencv")
     rng = np.random.default_rng(0)
-    augmented = [aug(g, rng) for g in scenes]
+    bev = tok.bev
+
+    def crop(g):
+        return g.crop(bev.x_range, bev.y_range)
+
+    augmented = [crop(aug(g, rng)) for g in scenes]
 
     def sample(g):
-        a = aug(g, rng)
+        a = crop(aug(g, rng))
         c = cd(a, rng)
         return ras(c.graph), tok.encode(a)
 
     print(f"{len(scenes)} scenes, {lanes:.1f} lanes x 20 points on average, one core")
-    print(f"  augment (mirror/rotate/shift + crop): {_rate(lambda g: aug(g, rng), scenes):9.0f} scenes/s")
+    print(f"  augment (mirror/rotate/shift + crop): {_rate(lambda g: crop(aug(g, rng)), scenes):9.0f} scenes/s")
     print(f"  condition degradation:                {_rate(lambda g: cd(g, rng), augmented):9.0f} scenes/s")
     print(f"  rasterize, numpy backend:             {_rate(ras, augmented):9.0f} scenes/s")
     print(f"  rasterize, opencv backend (loop):     {_rate(cv, augmented[:300], repeat=1):9.0f} scenes/s")
@@ -63,11 +68,11 @@ def main() -> None:
     print(f"  rasterize, numpy, batches of 64:      {_rate(ras.batch, batch) * 64:9.0f} scenes/s")
     print(f"  tokenize (Bezier fit + quantise):     {_rate(tok.encode, augmented):9.0f} scenes/s")
     print(f"  whole pipeline, scene by scene:       {_rate(sample, scenes):9.0f} scenes/s")
-    pipe = ScenePipeline(tok, ras, aug, cd)
+    pipe = SampleBuilder(tok, aug, cd)
     for bs in (16, 64, 128):
         batches = [scenes[i : i + bs] for i in range(0, len(scenes), bs)]
         rate = _rate(lambda b: pipe(b, rng), batches) * bs
-        print(f"  whole pipeline, ScenePipeline B={bs:<4d}  {rate:9.0f} scenes/s   (what the DataLoader runs)")
+        print(f"  whole pipeline, SampleBuilder B={bs:<4d}  {rate:9.0f} scenes/s   (what the DataLoader runs)")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ import warnings
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from topogpt.config import ModelConfig
 from topogpt.data.examples import example_graphs
 from topogpt.data.raster import rasterize_batch
 from topogpt.data.tokenizer import LaneTokenizer
@@ -68,20 +67,20 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     tok = LaneTokenizer()
-    cfg = ModelConfig.from_name(args.model, vocab_size=tok.vocab_size)
-    module = PretrainModule(cfg).to(device).train()
+    module = PretrainModule(args.model).to(device).train()
+    cfg = module.model_config
     batch = make_batch(args.batch, tok, device)
     opt = torch.optim.AdamW(module.parameters(), lr=1e-4)
 
     def step() -> float:
-        loss, _, _ = module._loss(batch)
+        loss = module.losses(batch)["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         return loss.detach().item()
 
     with FlopCounterMode(display=False) as counter:
-        loss, _, _ = module._loss(batch)
+        loss = module.losses(batch)["loss"]
         loss.backward()
     flops = counter.get_total_flops()
     step()  # warm-up

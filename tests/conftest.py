@@ -27,10 +27,10 @@ def seed():
 def carla_small(tmp_path_factory):
     """A small prepared CARLA dataset (Town01 train, Town06 highway, Town02 validation, sparse poses): its root.
 
-    The split layout of `configs/data/carla.yaml`, so `CarlaDataModule`'s default splits find their folders.
+    The split layout of `configs/prepare/carla.yaml`, so `CarlaDataModule`'s default splits find their folders.
     """
     from topogpt.data.prepare import PrepareConfig, prepare
-    from topogpt.data.scenes import SceneConfig
+    from topogpt.data.scenes import RetrievalConfig
 
     out = tmp_path_factory.mktemp("carla_small")
     prepare(
@@ -39,7 +39,7 @@ def carla_small(tmp_path_factory):
             towns=["Town01", "Town02", "Town06"],
             output_dir=str(out),
             splits={"validation": ["carla_Town02"], "highway": ["carla_Town06"]},
-            scene=SceneConfig(pose_spacing=20.0, min_pose_distance=15.0),
+            scene=RetrievalConfig(pose_spacing=20.0, min_pose_distance=15.0),
             num_workers=1,
             poses_per_unit=16,
             chunk_size=16,

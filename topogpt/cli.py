@@ -2,8 +2,9 @@
 
 Models and DataModules are chosen by class path (subclass modes), so one command line pre-trains on
 any source (`--data CarlaDataModule`, `--data AV2DataModule`, ...). The data side owns the
-tokenizer and raster settings; the model's vocabulary, sequence length and raster size are linked
-from it, so the two cannot disagree. `cli_main(args)` runs the same CLI from tests and notebooks
+BEV grid (box, raster size, point bins) and the tokenizer options; both are linked to the model, which
+derives its vocabulary, sequence length and raster size from them, so the two cannot disagree.
+`cli_main(args)` runs the same CLI from tests and notebooks
 (a list of strings or a dict).
 
 bf16 on CPUs: `trainer.precision: bf16-mixed` (the CARLA main job) is only fast where oneDNN has native
@@ -27,11 +28,10 @@ class TopoGPTCLI(LightningCLI):
     """LightningCLI with the data -> model links of topogpt."""
 
     def add_arguments_to_parser(self, parser) -> None:  # noqa: D102
+        # The data owns the scene geometry; the model gets the same BEV grid and tokenizer (it derives its
+        # vocabulary, sequence length and raster size from them), so the two cannot disagree.
+        parser.link_arguments("data.init_args.bev", "model.init_args.bev", apply_on="parse")
         parser.link_arguments("data.init_args.tokenizer", "model.init_args.tokenizer", apply_on="parse")
-        parser.link_arguments("data.vocab_size", "model.init_args.config.vocab_size", apply_on="instantiate")
-        parser.link_arguments("data.max_length", "model.init_args.config.block_size", apply_on="instantiate")
-        parser.link_arguments("data.raster_size", "model.init_args.config.raster_size", apply_on="instantiate")
-        parser.link_arguments("data.point_grid", "model.init_args.config.point_grid", apply_on="instantiate")
 
     def before_instantiate_classes(self) -> None:  # noqa: D102
         cfg = self.config[self.subcommand] if self.subcommand else self.config

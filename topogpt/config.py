@@ -1,24 +1,29 @@
 """Model-architecture configs and the preset registry (litgpt `config.py` style, without the family sprawl).
 
-`ModelConfig` (alias `ALSTConfig`) holds everything the scene encoder and ALST need; `__post_init__`
-derives and validates the rest (head size, padded vocabulary, GQA groups, M-RoPE sections, scene grid).
-Defaults are the tiny CPU model; presets live in `name_to_config` and are read by
-`ModelConfig.from_name(name, **overrides)`. YAML only overrides fields.
+`ModelConfig` holds everything the scene encoder and the paper's ALST need; `__post_init__` derives and
+validates the rest (head size, padded vocabulary, GQA groups, M-RoPE sections, scene grid). Defaults are the
+tiny CPU model; presets live in `name_to_config` and are read by `ModelConfig.from_name(name, **overrides)`.
+A run names its preset and overrides fields (`PretrainModule(preset=..., config=ModelOverrides(...))`, YAML
+`model.init_args.preset` / `model.init_args.config.<field>`): YAML never re-lists a preset.
 
-Parameter counts of the presets (`count_parameters`): scene encoder + ALST, token embedding and LM head
-included (untied), KV cache excluded (it is not a parameter). The paper gives only the totals
-(24.7 M / 45.9 M / 91.3 M); widths and depths below are our choice (LlamaGen-like shapes, SwiGLU width
-~8/3 D rounded to a multiple of 64) tuned to land within 2 % of those totals with the default
-tokenizer (64 x 64 bins, 4100 ids -> 4160 padded).
+`vocab_size`, `block_size` and `raster_size` belong to the data: the `PretrainModule` sets them from its
+tokenizer and BEV grid (`topogpt.data.bev`); their defaults are the paper's.
+
+Parameter counts of the presets (`topogpt.models.count_parameters`, `python -m topogpt.models`): scene
+encoder + ALST, token embedding and LM head included (untied), KV cache excluded (it is not a parameter). The
+paper gives only the totals (24.7 M / 45.9 M / 91.3 M); widths and depths below are our choice (LlamaGen-like
+shapes, SwiGLU width ~8/3 D rounded to a multiple of 64) tuned to land within 2 % of those totals with the
+default tokenizer (64 x 64 bins, 4100 ids -> 4160 padded).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+import typing
+from dataclasses import dataclass, field, fields, make_dataclass
 from typing import Any, Literal
 
-from topogpt.types import NUM_SPECIAL
+from topogpt.data.bev import NUM_SPECIAL, PAPER_BEV, max_length
 
 #: `ModelConfig.attention_kernel` values ("auto": PyTorch's own choice).
 ATTENTION_KERNELS = ("auto", "math", "flash", "efficient", "cudnn")
@@ -36,37 +41,15 @@ class ModelConfig:
     name: str = "topogpt-tiny"
     """Preset name (informational)."""
 
-    # ---------------------------------------------------------------- vocabulary / sequence
-    vocab_size: int = NUM_SPECIAL + 64 * 64
-    """Token ids (special + point tokens); link it from the tokenizer."""
-    point_grid: tuple[int, int] | None = None
-    """(n_bins_x, n_bins_y) of the point tokens (linked from the tokenizer); needed by the point_axis_* and
-    point_scene_* options."""
-    point_axis_embedding: bool = False
-    """Add learned per-column and per-row embeddings to each point token's own embedding, so tokens of
-    neighbouring cells share what they learn about their place (off: the paper's plain token table)."""
-    point_axis_head: bool = False
-    """Add per-column and per-row logits to each point token's own logit (log-linear in the cell's column
-    and row), so the head learns where a point lies from 64 + 64 shared rows instead of one row per cell
-    (off: the paper's plain head)."""
-    point_scene_head: bool = False
-    """Scene-aligned point logits: every scene token is expanded (one Linear) into features of the point
-    cells it covers, those are sampled at each cell's centre, and a point token's logit gains the dot
-    product of the decoder state with its cell's feature. The head reads its conditioning from the
-    prefix it is given (scene tokens in pre-training, adapted BEV tokens in fine-tuning), so it keeps the
-    paper's interface; it turns "where is a lane in the raster" into a pointer look-up rather than
-    something attention must learn to decode from rotary phases (off: the paper's plain head)."""
-    point_scene_embedding: bool = False
-    """Also add each point token's cell feature (projected to D) to its embedding, so the decoder sees
-    what the condition shows where its last point lies (needs point_scene_head)."""
-    point_scene_dim: int = 32
-    """Width of the cell features of point_scene_head."""
+    # ---------------------------------------------------------------- vocabulary / sequence (the data's)
+    vocab_size: int = PAPER_BEV.vocab_size
+    """Token ids (special + point tokens); set from the tokenizer."""
     padding_multiple: int = 64
     """The embedding / LM head rows are padded to a multiple of this."""
     padded_vocab_size: int = field(init=False)
     """Derived: vocab_size rounded up to padding_multiple."""
-    block_size: int = 2 + 5 * 120
-    """Longest lane-token sequence (tokenizer.max_length); sizes the KV cache with the scene prefix."""
+    block_size: int = max_length(120)
+    """Longest lane-token sequence (tokenizer.max_length, set from it); sizes the KV cache with the scene prefix."""
 
     # ---------------------------------------------------------------- transformer
     n_layer: int = 2
@@ -94,14 +77,10 @@ class ModelConfig:
 
     # ---------------------------------------------------------------- scene encoder
     raster_channels: int = 2
-    raster_size: tuple[int, int] = (160, 256)
-    """(Y, X) pixels of the scene raster."""
+    raster_size: tuple[int, int] = PAPER_BEV.raster_size
+    """(Y, X) pixels of the scene raster (set from the BEV grid)."""
     encoder_channels: tuple[int, ...] = (16, 32, 64, 64)
     """Channels of each stride-2 CNN stage; the stride is 2 ** len(encoder_channels)."""
-    encoder_coords: bool = False
-    """Append two coordinate channels (x, y in [-1, 1]) to the raster (CoordConv), so scene tokens carry
-    their absolute place in their content, not only in the M-RoPE rotation of attention scores (off: the
-    paper's plain encoder)."""
     encoder_stride: int = field(init=False)
     """Derived: 2 ** len(encoder_channels)."""
     scene_grid: tuple[int, int] = field(init=False)
@@ -114,22 +93,6 @@ class ModelConfig:
         if self.vocab_size <= NUM_SPECIAL:
             raise ValueError(f"{where}: vocab_size must exceed the {NUM_SPECIAL} special tokens, got {self.vocab_size}")
         self.padded_vocab_size = find_multiple(self.vocab_size, self.padding_multiple)
-        if self.point_grid is not None:
-            self.point_grid = tuple(int(n) for n in self.point_grid)
-            if len(self.point_grid) != 2 or NUM_SPECIAL + self.point_grid[0] * self.point_grid[1] != self.vocab_size:
-                raise ValueError(
-                    f"{where}: point_grid={self.point_grid} does not match vocab_size={self.vocab_size}"
-                    f" ({NUM_SPECIAL} special + n_bins_x * n_bins_y point tokens)"
-                )
-        elif self.point_axis_embedding or self.point_axis_head or self.point_scene_head:
-            raise ValueError(
-                f"{where}: point_axis_embedding / point_axis_head / point_scene_head need point_grid"
-                " (n_bins_x, n_bins_y)"
-            )
-        if self.point_scene_embedding and not self.point_scene_head:
-            raise ValueError(f"{where}: point_scene_embedding needs point_scene_head")
-        if self.point_scene_head and self.point_scene_dim < 1:
-            raise ValueError(f"{where}: point_scene_dim must be >= 1, got {self.point_scene_dim}")
         if self.n_embd % self.n_head:
             raise ValueError(f"{where}: n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
         self.head_size = self.n_embd // self.n_head
@@ -172,7 +135,7 @@ class ModelConfig:
         return self.n_scene_tokens + self.block_size
 
     @classmethod
-    def from_name(cls, name: str, **overrides: Any) -> ModelConfig:
+    def from_name(cls, name: str, /, **overrides: Any) -> ModelConfig:
         """A preset from `name_to_config`, with field overrides (derived fields are recomputed)."""
         if name not in name_to_config:
             raise ValueError(f"unknown model preset {name!r}; known: {sorted(name_to_config)}")
@@ -191,9 +154,6 @@ class ModelConfig:
         kwargs.update(changes)
         return type(self)(**kwargs)
 
-
-#: The name used in the brief; one class serves both.
-ALSTConfig = ModelConfig
 
 #: Preset registry. S / M / L match the paper's totals (see the module docstring for what is counted).
 name_to_config: dict[str, dict[str, Any]] = {
@@ -214,20 +174,36 @@ name_to_config: dict[str, dict[str, Any]] = {
 PAPER_PARAMETERS: dict[str, float] = {"topogpt-s": 24.7e6, "topogpt-m": 45.9e6, "topogpt-l": 91.3e6}
 
 
-def print_parameter_counts() -> None:
-    """Print every preset's parameter count (and the paper's, where it gives one)."""
-    from topogpt.models import count_parameters  # models import this module
-
-    print(f"{'preset':<15} {'encoder':>9} {'ALST':>9} {'(emb+head)':>11} {'total':>9} {'paper':>7} {'diff':>7}")
-    for name in name_to_config:
-        c = count_parameters(ModelConfig.from_name(name))
-        paper = PAPER_PARAMETERS.get(name)
-        ref = f"{paper / 1e6:6.1f}M {100 * (c['total'] / paper - 1):+6.1f}%" if paper else ""
-        print(
-            f"{name:<15} {c['scene_encoder'] / 1e6:8.2f}M {c['alst'] / 1e6:8.2f}M {c['embeddings'] / 1e6:10.2f}M "
-            f"{c['total'] / 1e6:8.2f}M {ref}"
-        )
+#: `ModelConfig` fields that come from the data (tokenizer, BEV grid), never from a run's model settings.
+DATA_FIELDS = ("vocab_size", "block_size", "raster_size")
 
 
-if __name__ == "__main__":
-    print_parameter_counts()
+def _overrides_of(cls: type, exclude: tuple[str, ...]) -> type:
+    """A dataclass with the constructor fields of `cls` (but `exclude`), typed optional, None = "not set"."""
+    hints = typing.get_type_hints(cls)
+    spec = [
+        (f.name, hints[f.name] | None, field(default=None)) for f in fields(cls) if f.init and f.name not in exclude
+    ]
+    name = f"{cls.__name__.removesuffix('Config')}Overrides"
+    doc = f"Fields of `{cls.__name__}` to override in a preset (None: the preset's value; see `{cls.__name__}`)."
+    return make_dataclass(name, spec, namespace={"__doc__": doc, "__module__": __name__})
+
+
+ModelOverrides = _overrides_of(ModelConfig, DATA_FIELDS)
+"""`ModelConfig` fields that a run sets on top of its preset (`PretrainModule(config=...)`); None = not set."""
+
+
+def overrides_dict(overrides: Any) -> dict[str, Any]:
+    """The fields a `ModelOverrides`, a `ModelConfig` (all of its fields) or a dict sets, as a plain dict."""
+    if overrides is None:
+        return {}
+    if isinstance(overrides, ModelConfig):
+        return overrides.to_dict()
+    if isinstance(overrides, dict):
+        d = dict(overrides)
+    else:
+        d = {f.name: getattr(overrides, f.name) for f in fields(overrides)}
+    known = {f.name for f in fields(ModelConfig) if f.init}
+    if unknown := sorted(set(d) - known):
+        raise ValueError(f"model config: unknown field(s) {unknown}; ModelConfig fields are {sorted(known)}")
+    return {k: v for k, v in d.items() if v is not None}

@@ -17,7 +17,7 @@ Predictions (`--pred`), the devkit's submission format, as pickle or JSON:
 with tokens (split, segment_id, timestamp) in a pickle, "split/segment_id/timestamp" (or str() of
 the tuple) strings in JSON.
 
-Scoring (../shared/METRICS.md): lane level (M-P, M-R, M-T) in scored mode, i.e. at the best-F1
+Scoring (docs/metrics.md): lane level (M-P, M-R, M-T) in scored mode, i.e. at the best-F1
 confidence cut-off of the PR curve over all frames (pass `--score-free` to ignore confidences);
 point level (G-IoU, SDA, G-F1, T-F1, JT-F1, APLS) on the predicted lanes kept at that cut-off, edges
 where topology > 0.5. The table prints x100, like the paper's Table 1.

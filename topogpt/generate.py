@@ -7,7 +7,7 @@ row emits PAD. Every row of a batch sits at the same position (the grammar's per
 KV-cache write position serves the whole batch. The "all rows finished" check costs a device sync,
 so it runs only every `stop_check_every` steps.
 
-Lane confidence (our choice, DESIGN.md "lane confidence"): exp of the mean log-probability of the
+Lane confidence (our choice, docs/design.md "lane confidence"): exp of the mean log-probability of the
 lane's 5 tokens (its SEP and its 4 control points) under the grammar-masked distribution at
 temperature 1 (no top-k), whatever the sampling settings. The SEP term carries the model's belief
 that the lane exists at all; `lane_confidence(..., include_sep=False)` gives the 4-point variant.
@@ -22,13 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, SpecialToken, lane_groups
 from topogpt.data.geometry import bernstein, unit_steps
 from topogpt.data.lane_graph import LaneGraph
-from topogpt.models.alst import point_cells
-from topogpt.types import NUM_SPECIAL, SpecialToken
+from topogpt.data.tokenizer import LaneTokenizer
 
 PAD, SOS, SEP, EOS = (int(t) for t in (SpecialToken.PAD, SpecialToken.SOS, SpecialToken.SEP, SpecialToken.EOS))
-GROUP = 5  # SEP + 4 control-point tokens
 
 #: step_fn(tokens (B,), lane_pos) -> (B, V) logits for lane position lane_pos + 1.
 StepFn = Callable[[torch.Tensor, int], torch.Tensor]
@@ -57,11 +56,11 @@ class LaneConstraints:
 
     Args:
         tokenizer: the `LaneTokenizer` of the model (grid, bin centres, points per decoded lane).
-        order_tol: see above, metres.
-        distinct_radius: see above, bins.
+        order_tol: see above, metres; None (default): off.
+        distinct_radius: see above, bins; None (default): off.
     """
 
-    def __init__(self, tokenizer, order_tol: float | None = 2.0, distinct_radius: int | None = 0) -> None:
+    def __init__(self, tokenizer: LaneTokenizer, order_tol: float | None = None, distinct_radius: int | None = None):
         if order_tol is not None and order_tol < 0:
             raise ValueError(f"LaneConstraints: order_tol must be >= 0 metres or None, got {order_tol}")
         if distinct_radius is not None and distinct_radius < 0:
@@ -86,11 +85,11 @@ class LaneConstraints:
         """
         b, t = ids.shape
         vocab = self.tokenizer.vocab_size
-        state = self.start(b, vocab, max((t - 2) // GROUP, 1), ids.device)
+        state = self.start(b, vocab, max((t - 2) // LANE_TOKENS, 1), ids.device)
         out = torch.zeros_like(ids, dtype=torch.bool)
         rows = torch.arange(b, device=ids.device)
         for p in range(1, t):
-            if (p - 1) % GROUP == 0:
+            if (p - 1) % LANE_TOKENS == 0:
                 continue
             tok = ids[:, p]
             mask = state.mask(p)
@@ -105,7 +104,8 @@ class _ConstraintState:
 
     def __init__(self, c: LaneConstraints, b: int, vocab_size: int, max_lanes: int, device) -> None:
         tok = c.tokenizer
-        self.grid = (tok.n_bins_x, tok.n_bins_y)
+        self.bev = tok.bev
+        self.grid = tok.bev.point_grid
         if vocab_size != tok.vocab_size:
             raise ValueError(
                 f"LaneConstraints: vocab_size {vocab_size} does not match the constraints' grid "
@@ -114,10 +114,10 @@ class _ConstraintState:
             )
         self.c = c
         ids = torch.arange(vocab_size, device=device)
-        self.cell, self.is_point = point_cells(ids, self.grid)  # (V,) each
+        self.cell, self.is_point = self.bev.token_cells(ids)  # (V,) each
         self.qx = self.cell % self.grid[0]  # (V,)
         # x of every cell's centre (the tokenizer's de-quantisation) and the Bezier basis of a decoded lane
-        centre_x = tok.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
+        centre_x = self.bev.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
         self.centre_x = torch.as_tensor(centre_x, dtype=torch.float32, device=device)
         # (K, 4): the decoded curve's points from its four token points (through the control points)
         basis = bernstein(unit_steps(tok.k)) @ tok.token_to_control
@@ -132,12 +132,11 @@ class _ConstraintState:
 
     def mask(self, p: int) -> torch.Tensor | None:
         """(B, V) bool allowed point ids at lane position p (None: unconstrained)."""
-        r = (p - 1) % GROUP
+        r = (p - 1) % LANE_TOKENS
         c = self.c
         allowed = None
         if r in self.order_slots and c.order_tol is not None and self.count > 0:
-            tok = c.tokenizer
-            lo = torch.floor((self.key_x - c.order_tol - tok.x_range[0]) / float(tok.bin_size[0]))  # (B,) lowest qx
+            lo = torch.floor((self.key_x - c.order_tol - self.bev.x_range[0]) / float(self.bev.bin_size[0]))  # (B,)
             allowed = self.qx[None] >= lo[:, None]  # (B, V)
         if r == self.end_pos and c.distinct_radius is not None and self.count > 0:
             repeat = self._repeats()
@@ -167,10 +166,10 @@ class _ConstraintState:
 
     def observe(self, p: int, tok: torch.Tensor) -> None:
         """Record the (B,) tokens chosen at lane position p."""
-        r = (p - 1) % GROUP
+        r = (p - 1) % LANE_TOKENS
         if r == 0:
             return
-        self.lane[:, r - 1] = point_cells(tok, self.grid)[0]
+        self.lane[:, r - 1] = self.bev.token_cells(tok)[0]
         if r == 4:
             if self.count < self.ends.shape[1]:
                 self.ends[:, self.count] = self.lane[:, [0, self.end_pos - 1]]
@@ -210,7 +209,7 @@ def grammar_masks(vocab_size: int, device=None) -> dict[str, torch.Tensor]:
 
 def allowed_at(lane_pos: int, max_lanes: int, masks: dict[str, torch.Tensor]) -> torch.Tensor:
     """(V,) bool mask of the ids allowed at lane position `lane_pos` >= 1 (rows not yet finished)."""
-    r, g = (lane_pos - 1) % GROUP, (lane_pos - 1) // GROUP
+    r, g = (lane_pos - 1) % LANE_TOKENS, (lane_pos - 1) // LANE_TOKENS
     if r == 0:
         return masks["sep"] if g < max_lanes else masks["eos"]
     return masks["point"]
@@ -278,7 +277,7 @@ def constrained_decode(
     Returns:
         (B, T) int64 ids and (B, T) float32 log-probs (0 at SOS and PAD).
     """
-    total = 2 + GROUP * max_lanes
+    total = 2 + LANE_TOKENS * max_lanes
     masks = grammar_masks(vocab_size, device)
     ids = torch.full((batch_size, total), PAD, dtype=torch.long, device=device)
     logps = torch.zeros((batch_size, total), dtype=torch.float32, device=device)
@@ -304,13 +303,6 @@ def constrained_decode(
     return ids[:, :length], logps[:, :length]
 
 
-def lane_groups(x: torch.Tensor) -> torch.Tensor:
-    """(B, T) per-token values of grammar-conform sequences -> (B, M, 5): lane m's SEP and four point tokens at
-    [:, m], M = (T - 2) // 5 (>= 0). Where ids[:, m, 0] is not SEP the row has fewer lanes."""
-    m = max((x.shape[1] - 2) // GROUP, 0)
-    return x[:, 1 : 1 + GROUP * m].reshape(x.shape[0], m, GROUP)
-
-
 def lane_confidence(
     ids: torch.Tensor, logprobs: torch.Tensor, include_sep: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -331,39 +323,25 @@ def lane_confidence(
     return conf, exists.sum(dim=1)
 
 
-def decode_graphs(tokenizer, ids: torch.Tensor, confidence: torch.Tensor | None = None, names=None) -> list[LaneGraph]:
+def decode_graphs(
+    tokenizer: LaneTokenizer, ids: torch.Tensor, confidence: torch.Tensor | None = None, names=None
+) -> list[LaneGraph]:
     """(B, T) ids -> B LaneGraphs through the tokenizer, `scores` = per-lane confidence.
 
-    Rows that follow the grammar (all `generate` outputs) go straight to `tokenizer.decode_points`
-    with their (M, 4) point tokens; any other row goes through the lenient `tokenizer.decode`.
-    Lanes whose four control points share one cell have no length; the tokenizer drops and counts them
+    Each row is parsed leniently (`tokenizer.parse(strict=False)`: the well-formed lanes before the first
+    violation; all of them for `generate` outputs) and decoded by `tokenizer.decode_points`. Lanes whose four
+    control points share one cell have no length; the tokenizer drops and counts them
     (`skips['degenerate_lanes']`), and their confidences are dropped alike.
     """
-    ids_np = ids.detach().cpu().numpy()
-    b, t = ids_np.shape
     conf_np = None if confidence is None else confidence.detach().float().cpu().numpy()
-    is_eos = ids_np == EOS
-    has_eos = is_eos.any(axis=1)
-    eos = np.where(has_eos, is_eos.argmax(axis=1), t)
-    pos = np.arange(t)[None]
-    body = (pos >= 1) & (pos < eos[:, None])
-    sep_slot = (pos - 1) % GROUP == 0
-    ok = has_eos & ((eos - 1) % GROUP == 0) & (ids_np[:, 0] == SOS)
-    ok &= ~(body & sep_slot & (ids_np != SEP)).any(axis=1)
-    ok &= ~(body & ~sep_slot & ((ids_np < NUM_SPECIAL) | (ids_np >= tokenizer.vocab_size))).any(axis=1)
-    ok &= ~((pos > eos[:, None]) & (ids_np != PAD)).any(axis=1)
     out = []
-    for i, row in enumerate(ids_np):
+    for i, row in enumerate(ids.detach().cpu().numpy()):
         name = names[i] if names is not None else f"generated[{i}]"
-        if not ok[i]:
-            out.append(tokenizer.decode(row, strict=False, name=name))
-            continue
-        n = (int(eos[i]) - 1) // GROUP
-        tok = row[1 : 1 + GROUP * n].reshape(n, GROUP)[:, 1:]  # (M, 4)
-        g = tokenizer.decode_points(tok, strict=False, name=name)
-        if conf_np is not None:
+        tok, dropped = tokenizer.parse(row, strict=False)  # (M, 4) point tokens
+        g = tokenizer.decode_points(tok, dropped=dropped, strict=False, name=name)
+        if conf_np is not None and not dropped:
             keep = ~(tok == tok[:, :1]).all(axis=1)
-            scores = conf_np[i, :n][keep].astype(np.float32)
+            scores = conf_np[i, : len(tok)][keep].astype(np.float32)
             if len(scores) == g.num_lanes:  # fresh graph, shape checked: set in place, no re-validation
                 g.scores = scores
         out.append(g)
@@ -389,7 +367,7 @@ def generate(
     """Generate lane sequences conditioned on scene tokens.
 
     Args:
-        alst: an `topogpt.models.ALST`.
+        alst: a `topogpt.models.ALST` (or a variant).
         prefix: (B, N, D) scene tokens (`SceneEncoder` output, its null tokens, or adapted BEV tokens).
         grid: (rows, cols) of the prefix.
         tokenizer: a `LaneTokenizer`; when given, `graphs` holds the decoded LaneGraphs.
@@ -408,27 +386,28 @@ def generate(
     cfg = alst.config
     b = prefix.shape[0]
     if max_lanes is None:
-        max_lanes = tokenizer.max_lanes if tokenizer is not None else (cfg.block_size - 2) // GROUP
-    if 2 + GROUP * max_lanes > cfg.block_size + 1:
+        max_lanes = tokenizer.max_lanes if tokenizer is not None else (cfg.block_size - 2) // LANE_TOKENS
+    if 2 + LANE_TOKENS * max_lanes > cfg.block_size + 1:
         raise ValueError(
-            f"generate: max_lanes={max_lanes} needs {2 + GROUP * max_lanes} tokens, block_size={cfg.block_size}"
+            f"generate: max_lanes={max_lanes} needs {2 + LANE_TOKENS * max_lanes} tokens, block_size={cfg.block_size}"
         )
     was_training = alst.training
     alst.eval()
+    context = alst.condition(prefix, grid)  # what the prefix gives embeddings and head (model variants)
     if use_cache:
         alst.set_kv_cache(b, device=prefix.device)
 
         def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
             if pos == 0:
-                return alst.prefill(prefix, tok[:, None], grid)
-            return alst.decode_step(tok, pos, grid)
+                return alst.prefill(prefix, tok[:, None], grid, context)
+            return alst.decode_step(tok, pos, grid, context)
 
     else:
         history: list[torch.Tensor] = []
 
         def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
             history.append(tok)
-            return alst(prefix, torch.stack(history, dim=1), grid, last_only=True)
+            return alst(prefix, torch.stack(history, dim=1), grid, last_only=True, context=context)
 
     try:
         ids, logps = constrained_decode(

@@ -1,4 +1,4 @@
-"""Small shared types: channel indices of the scene raster and the special token ids."""
+"""Small shared types: the channel indices of the scene raster (token ids live in `topogpt.data.bev`)."""
 
 from enum import IntEnum
 
@@ -8,15 +8,3 @@ class RasterCh(IntEnum):
 
     DX = 0
     DY = 1
-
-
-class SpecialToken(IntEnum):
-    """Special token ids; point tokens follow from `NUM_SPECIAL` on (DESIGN.md vocabulary)."""
-
-    PAD = 0
-    SOS = 1
-    SEP = 2
-    EOS = 3
-
-
-NUM_SPECIAL = len(SpecialToken)

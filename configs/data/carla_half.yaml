@@ -1,22 +1,16 @@
-# The CARLA towns cut into scenes of half the paper's BEV range on each axis: x in [-26, 26] m, y in [-16, 16] m
-# (a quarter of the area; 6.4 / 8.6 / 10.7 lanes per scene in highway / train / validation, against 10.2 / 15.2 /
-# 19.7 at the paper's range). The CPU main job (configs/pretrain/carla_tiny.yaml) trains on it; the paper's
-# range stays in configs/data/carla.yaml for S / M / L.
-# python -m topogpt.data.prepare --config configs/data/carla_half.yaml
-# Splits as in carla.yaml: Town10HD validates; `train` (Town01, 02, 03, 07) and `highway` (Town04, 06) train.
-# About 17k scenes in under 20 s with 2 workers.
-source: carla
-output_dir: data/carla_half
-splits:
-  validation: [carla_Town10HD]
-  highway: [carla_Town04, carla_Town06]
-default_split: train
-scene:
-  x_range: [-26.0, 26.0]
-  y_range: [-16.0, 16.0]
-  max_lanes: 60
-  pose_spacing: 3.0
-  min_pose_distance: 3.0
-num_workers: 2
-poses_per_unit: 128
-chunk_size: 64
+# The CPU main job's data: the CARLA towns cut to half the paper's BEV box on each axis (x +-26 m, y +-16 m, a
+# 128 x 80 px raster), prepared into data/carla_half on first use (Town10HD validates). The main job
+# (configs/pretrain/carla_tiny.yaml) uses it; any other run trains on it with --data configs/data/carla_half.yaml.
+class_path: topogpt.data.datamodule.CarlaDataModule
+init_args:
+  data_dir: data/carla_half
+  bev:
+    x_range: [-26.0, 26.0]
+    y_range: [-16.0, 16.0]
+    raster_size: [80, 128]
+  tokenizer:
+    max_lanes: 60
+    point_order: ends_first  # each lane's start, then its end, then the inner points (our option)
+  weights: [0.8, 0.2]  # draw the junction towns (train) 4 : 1 against the highway towns (highway)
+  batch_size: 16
+  num_workers: 1

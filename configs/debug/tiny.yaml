@@ -11,12 +11,7 @@ trainer:
 model:
   class_path: topogpt.lightning.pretrain.PretrainModule
   init_args:
-    config:
-      name: topogpt-debug
-      n_layer: 2
-      n_embd: 32
-      n_head: 2
-      encoder_channels: [8, 16, 32, 32]
+    preset: topogpt-debug
     num_eval_samples: 2
     eval_batch_size: 2
 data:

@@ -7,7 +7,7 @@ configs: [configs/pretrain/base.yaml, configs/pretrain/carla_tiny.yaml]
 method: grid
 metric: {name: val/loss, goal: minimize}
 parameters:
-  # dotted keys: each merges into the main job's tokenizer dict (its half-range x_range / y_range stay)
+  # dotted keys: each merges into the main job's tokenizer dict (its max_lanes stays)
   data.init_args.tokenizer.sort_key:
     values: [extent, start]
   data.init_args.tokenizer.point_param:

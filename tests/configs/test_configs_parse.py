@@ -6,7 +6,6 @@ import pytest
 import yaml
 
 from topogpt.cli import TopoGPTCLI, cli_main
-from topogpt.config import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs"
@@ -41,16 +40,43 @@ def test_every_config_is_covered_by_a_test():
         CONFIGS / "debug" / "tiny.yaml",
         *CONFIGS.glob("trainer/*.yaml"),
         *CONFIGS.glob("sweeps/*.yaml"),
+        *CONFIGS.glob("model/*.yaml"),  # parsed through the runs that include them (test below)
+        *CONFIGS.glob("data/*.yaml"),
+        *CONFIGS.glob("experiment/*.yaml"),
     }
-    covered |= set(CONFIGS.glob("data/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
+    covered |= set(CONFIGS.glob("prepare/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
     assert set(CONFIGS.rglob("*.yaml")) == covered
 
 
-@pytest.mark.parametrize("run", RUNS, ids=lambda p: p.stem)
+def test_every_yaml_opens_with_a_comment_saying_what_it_is_for():
+    for path in CONFIGS.rglob("*.yaml"):
+        first = path.read_text().splitlines()[0]
+        assert first.startswith("# ") and len(first) > 20, path
+
+
+@pytest.mark.parametrize("run", [p for p in RUNS if p.stem not in ("S", "M", "L")], ids=lambda p: p.stem)
 def test_pretrain_runs_parse(run):
     cfg = _parse(BASE, run)
     assert cfg.model.class_path == "topogpt.lightning.pretrain.PretrainModule"
     assert cfg.data.class_path.startswith("topogpt.data.datamodule.")
+
+
+@pytest.mark.parametrize("run", PAPER, ids=lambda p: p.stem)
+def test_paper_sizes_name_their_preset_on_the_paper_recipe(run):
+    cfg = _parse(BASE, CONFIGS / "pretrain" / "paper.yaml", run)
+    m = cfg.model.init_args
+    assert m.preset == f"topogpt-{run.stem.lower()}" and m.point_heads is None  # the paper's ALST
+    assert m.config is None  # nothing overridden: the preset as it is
+    assert m.optimizer.init_args.lr == 0.0003 and cfg.trainer.max_epochs == 16
+    assert cfg.data.init_args.data_dir == ["data/av2", "data/nuplan", "data/waymo"]
+    assert yaml.safe_load(run.read_text()) == {"model": {"init_args": {"preset": m.preset}}}  # nothing copied
+
+
+@pytest.mark.parametrize("data", sorted(CONFIGS.glob("data/*.yaml")), ids=lambda p: p.stem)
+def test_data_fragments_swap_into_a_run(data):
+    cfg = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", extra=["--data", str(data)])
+    assert cfg.data.init_args.data_dir == yaml.safe_load(data.read_text())["init_args"]["data_dir"]
+    assert cfg.model.init_args.bev == cfg.data.init_args.bev  # linked, whichever data fragment
 
 
 @pytest.mark.parametrize("trainer", sorted(CONFIGS.glob("trainer/*.yaml")), ids=lambda p: p.stem)
@@ -61,41 +87,46 @@ def test_trainer_fragments_parse(trainer):
 
 def test_longer_main_job_appends_its_checkpoints_and_stretches_the_schedule():
     main = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml")
-    x4 = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", CONFIGS / "trainer" / "carla_tiny_x4.yaml")
+    x4 = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", CONFIGS / "experiment" / "carla_tiny_x4.yaml")
     assert x4.trainer.callbacks[:-1] == main.trainer.callbacks  # base.yaml's callbacks kept, one appended
     assert x4.trainer.callbacks[-1].init_args.every_n_train_steps == 3000
     sched, main_sched = x4.model.init_args.scheduler.init_args, main.model.init_args.scheduler.init_args
-    assert sched.max_steps == x4.trainer.max_steps == 12000
+    assert sched.max_steps is None and x4.trainer.max_steps == 12000  # the cosine ends at trainer.max_steps
     assert sched.warmup_steps == main_sched.warmup_steps
+    assert x4.model == main.model and x4.data == main.data
 
 
-@pytest.mark.parametrize("run", PAPER, ids=lambda p: p.stem)
-def test_paper_model_blocks_equal_the_presets(run):
-    block = yaml.safe_load(run.read_text())["model"]["init_args"]["config"]
-    preset = ModelConfig.from_name(block["name"])
-    assert ModelConfig(**block).to_dict() == preset.to_dict()
-
-
-def test_links_carry_tokenizer_settings_to_the_model():
+def test_links_carry_the_bev_grid_and_tokenizer_settings_to_the_model():
     cfg = _parse(BASE, CONFIGS / "debug" / "tiny.yaml")
     assert cfg.model.init_args.tokenizer == cfg.data.init_args.tokenizer == {"max_lanes": 60}
+    cfg = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml")
+    assert cfg.model.init_args.bev == cfg.data.init_args.bev
+    assert tuple(cfg.data.init_args.bev.x_range) == (-26.0, 26.0)
+    # the model's copy is a link target: the data's settings win over anything a run writes there
+    other = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", extra=["--model.init_args.bev.x_range=[-52, 52]"])
+    assert other.model.init_args.bev == cfg.data.init_args.bev
 
 
-def test_debug_config_instantiates_with_linked_sizes():
+def test_debug_config_instantiates_with_sizes_from_the_data():
     cli = cli_main(["--config", str(BASE), "--config", str(CONFIGS / "debug" / "tiny.yaml")], run=False)
     model, data = cli.model, cli.datamodule
-    assert model.model_config.vocab_size == data.vocab_size == 4 + 64 * 64
-    assert model.model_config.block_size == data.max_length == 2 + 5 * 60
-    assert model.model_config.raster_size == data.raster_size
+    assert model.bev == data.bev and model.tokenizer.options() == data.tokenizer.options()
+    assert model.model_config.vocab_size == data.tokenizer.vocab_size == 4 + 64 * 64
+    assert model.model_config.block_size == data.tokenizer.max_length == 2 + 5 * 60
+    assert model.model_config.raster_size == data.bev.raster_size
 
 
-def test_main_job_ranges_match_the_scenes_it_prepares():
-    """The main job's tokenizer and raster cover the BEV range its prepare config cuts scenes at."""
-    from topogpt.data.prepare import parse_config
+def test_main_job_prepares_its_scenes_at_its_own_box(monkeypatch, tmp_path):
+    """The main job's DataModule hands its BEV box and lane cap to the prepare run it starts."""
+    import topogpt.data.prepare as prepare
 
-    d = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml").data.init_args
-    scene = parse_config(["--config", str(ROOT / d.prepare_config)]).scene
-    assert (tuple(d.tokenizer["x_range"]), tuple(d.tokenizer["y_range"])) == (scene.x_range, scene.y_range)
-    assert (tuple(d.raster["x_range"]), tuple(d.raster["y_range"])) == (scene.x_range, scene.y_range)
-    assert scene.max_lanes <= d.tokenizer["max_lanes"]
-    assert Path(d.data_dir).name == Path(parse_config(["--config", str(ROOT / d.prepare_config)]).output_dir).name
+    d = cli_main(["--config", str(BASE), "--config", str(CONFIGS / "pretrain" / "carla_tiny.yaml")], run=False)
+    dm = d.datamodule
+    calls = []
+    monkeypatch.setattr(prepare, "main", lambda argv: calls.append(argv))
+    dm.data_dirs = [str(tmp_path / "carla_half")]
+    dm.prepare_data()
+    (argv,) = calls
+    scene = prepare.parse_config(argv).scene
+    assert (scene.x_range, scene.y_range, scene.max_lanes) == ((-26.0, 26.0), (-16.0, 16.0), 60)
+    assert prepare.parse_config(argv).output_dir == str(tmp_path / "carla_half")

@@ -1,7 +1,8 @@
 """Every sweep parameter expands into a command line that LightningCLI parses (W&B agents pass the same)."""
 
+import json
+
 import pytest
-import yaml
 
 from tests.configs.test_configs_parse import ROOT, _parse
 from topogpt.tools.sweep import commands, grid, load_sweep, wandb_config
@@ -18,7 +19,7 @@ def test_every_grid_point_parses(path):
     for args in points:
         cfg = _parse(*(ROOT / c for c in spec["configs"]), extra=args)
         cfg.pop("config", None)  # the config-file paths themselves
-        seen.add(yaml.safe_dump(cfg.as_dict(), sort_keys=True))
+        seen.add(json.dumps(cfg.as_dict(), sort_keys=True, default=str))  # included files' paths as text
     assert len(seen) == len(points)  # every point is a different run
 
 
@@ -38,10 +39,9 @@ def test_lane_token_grid_reaches_the_tokenizer_of_data_and_model():
         (s, p, o) for s in ("extent", "start") for p in ("control", "on_curve") for o in ("paper", "ends_first")
     }
     assert all(c.model.init_args.tokenizer == c.data.init_args.tokenizer for c in cfgs)  # linked
-    # the options merge into the main job's tokenizer: its BEV range still matches the raster's
+    # the options merge into the main job's tokenizer (its lane cap stays) and leave its BEV grid alone
     for c in cfgs:
-        tok, ras = c.data.init_args.tokenizer, c.data.init_args.raster
-        assert (tok["x_range"], tok["y_range"], tok["max_lanes"]) == (ras["x_range"], ras["y_range"], 60)
+        assert c.data.init_args.tokenizer["max_lanes"] == 60 and tuple(c.data.init_args.bev.x_range) == (-26.0, 26.0)
 
 
 def test_commands_and_wandb_config():
@@ -63,7 +63,7 @@ def test_cpu_prior_grid_reaches_the_encoder_and_the_loss():
     spec = load_sweep(ROOT / "configs/sweeps/cpu_prior.yaml")
     cfgs = [_parse(*(ROOT / c for c in spec["configs"]), extra=a) for a in grid(spec)]
     init = [c.model.init_args for c in cfgs]
-    settings = {(len(m.config["encoder_channels"]), m.endpoint_loss_weight) for m in init}
+    settings = {(len(m.config.encoder_channels), m.endpoint_loss_weight) for m in init}
     assert settings == {(n, w) for n in (3, 4) for w in (0.0, 0.5)}
     for c in cfgs:  # the rest of the main job's model stays
-        assert c.model.init_args.config["point_scene_head"] and c.model.init_args.config["n_embd"] == 128
+        assert c.model.init_args.point_heads.pointer_dim == 32 and c.model.init_args.config.n_embd == 128

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from topogpt.config import ModelConfig
+from topogpt.data.bev import BEVGrid
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import (
@@ -59,8 +60,8 @@ def check_grammar(ids: torch.Tensor, max_lanes: int) -> None:
 def check_graph(g: LaneGraph, tok: LaneTokenizer) -> None:
     assert isinstance(g, LaneGraph)
     assert g.lanes.shape[1:] == (tok.k, 2) and np.isfinite(g.lanes).all()
-    assert (g.lanes[..., 0] >= tok.x_range[0] - 1e-3).all() and (g.lanes[..., 0] <= tok.x_range[1] + 1e-3).all()
-    assert (g.lanes[..., 1] >= tok.y_range[0] - 1e-3).all() and (g.lanes[..., 1] <= tok.y_range[1] + 1e-3).all()
+    assert (g.lanes[..., 0] >= tok.bev.x_range[0] - 1e-3).all() and (g.lanes[..., 0] <= tok.bev.x_range[1] + 1e-3).all()
+    assert (g.lanes[..., 1] >= tok.bev.y_range[0] - 1e-3).all() and (g.lanes[..., 1] <= tok.bev.y_range[1] + 1e-3).all()
     assert g.scores is not None and len(g.scores) == g.num_lanes
     assert ((g.scores > 0) & (g.scores <= 1)).all()
     assert g.edges.shape[1] == 2 and (g.edges < max(g.num_lanes, 1)).all()
@@ -68,7 +69,7 @@ def check_graph(g: LaneGraph, tok: LaneTokenizer) -> None:
 
 def test_10000_random_decodes_all_parse():
     """10,000 batched decodes from random logits (greedy and sampled) all give valid LaneGraphs."""
-    tok = LaneTokenizer(n_bins_x=8, n_bins_y=8, max_lanes=8)  # small vocab keeps 10k rows fast
+    tok = LaneTokenizer(BEVGrid(n_bins_x=8, n_bins_y=8), max_lanes=8)  # small vocab keeps 10k rows fast
     gen = torch.Generator().manual_seed(0)
     n = 10_000
     sep_bias = torch.randn(n, generator=gen) * 3  # rows from "stop at once" to "always the cap"
@@ -156,7 +157,7 @@ def test_lane_confidence_hand_computed():
 
 
 def test_degenerate_lane_scores_stay_aligned():
-    tok = LaneTokenizer(n_bins_x=8, n_bins_y=8)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=8, n_bins_y=8))
     a, b = 4 + 9, 4 + 20
     ids = torch.tensor([[SOS, SEP, a, a + 1, a + 2, a + 3, SEP, b, b, b, b, SEP, b, b + 1, b + 9, b + 10, EOS]])
     conf = torch.tensor([[0.9, 0.5, 0.7]])
@@ -199,7 +200,7 @@ def test_generate_with_model_and_tokenizer(temperature):
 )
 def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point_param, point_order):
     """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order, either point
-    parameterisation, either token order: the xmin is the decoded curve's) at its default tolerance, and
+    parameterisation, either token order: the xmin is the decoded curve's) at a 2.0 m tolerance, and
     the distinct constraint."""
     from topogpt.data.dataset import LaneGraphDataset
 
@@ -207,7 +208,7 @@ def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]
     ids = torch.from_numpy(tok.encode_batch(graphs)[0])
     assert (ids >= 4).sum() > 1000  # enough lanes to mean something
-    assert not LaneConstraints(tok, distinct_radius=None).violations(ids).any()
+    assert not LaneConstraints(tok, order_tol=2.0, distinct_radius=None).violations(ids).any()
     # the distinct rule flags the same lanes in either token order (real scenes repeat a lane where the crop cuts
     # a fork), each at its end token
     paper = LaneTokenizer(sort_key=sort_key, point_param=point_param)
@@ -222,31 +223,32 @@ def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point
     other = LaneTokenizer(
         sort_key="start" if sort_key == "extent" else "extent", point_param=point_param, point_order=point_order
     )
-    assert LaneConstraints(tok, distinct_radius=None).violations(torch.from_numpy(other.encode_batch(graphs)[0])).any()
+    order = LaneConstraints(tok, order_tol=2.0, distinct_radius=None)
+    assert order.violations(torch.from_numpy(other.encode_batch(graphs)[0])).any()
 
 
 def hand_sequence(tok: LaneTokenizer, lanes_q: list[list[tuple[int, int]]]) -> torch.Tensor:
     """(1, T) ids from lanes given as four (qx, qy) cells each."""
     ids = [SOS]
     for lane in lanes_q:
-        ids += [SEP] + [int(tok.points_to_tokens(np.array(q))) for q in lane]
+        ids += [SEP] + [int(tok.bev.bins_to_tokens(np.array(q))) for q in lane]
     return torch.tensor([ids + [EOS]])
 
 
 def test_order_constraint_hand_checked():
-    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16)  # bin_x = 104 / 15 m
+    tok = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16))  # bin_x = 104 / 15 m
     c = LaneConstraints(tok, order_tol=0.0, distinct_radius=None)
     # lane 0 runs along qx 5..9 (xmin at the centre of bin 5); lane 1 starts in bin 5 (allowed), ends in bin 4
     ids = hand_sequence(tok, [[(5, 1), (6, 1), (8, 1), (9, 1)], [(5, 3), (5, 4), (4, 6), (4, 7)]])
     v = c.violations(ids)[0]
     assert v.nonzero()[:, 0].tolist() == [10]  # lane 1's end only; its inner control point in bin 4 is not masked
-    loose = LaneConstraints(tok, order_tol=tok.bin_size[0], distinct_radius=None)
+    loose = LaneConstraints(tok, order_tol=tok.bev.bin_size[0], distinct_radius=None)
     assert not loose.violations(ids).any()
 
 
 def test_order_constraint_on_start_points_hand_checked():
     """Under sort_key="start" only start tokens are masked: by the previous lane's start, not its xmin."""
-    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16, sort_key="start")
+    tok = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16), sort_key="start")
     c = LaneConstraints(tok, order_tol=0.0, distinct_radius=None)
     # lane 0 starts in bin 6 and runs to bin 2; lane 1 starts in bin 6 (allowed), ends in bin 0 (allowed);
     # lane 2 starts in bin 5, left of lane 1's start
@@ -255,16 +257,16 @@ def test_order_constraint_on_start_points_hand_checked():
         [[(6, 1), (5, 1), (3, 1), (2, 1)], [(6, 3), (4, 3), (2, 3), (0, 3)], [(5, 5), (7, 5), (9, 5), (11, 5)]],
     )
     assert c.violations(ids)[0].nonzero()[:, 0].tolist() == [12]  # lane 2's start
-    assert not LaneConstraints(tok, order_tol=tok.bin_size[0], distinct_radius=None).violations(ids).any()
+    assert not LaneConstraints(tok, order_tol=tok.bev.bin_size[0], distinct_radius=None).violations(ids).any()
     # the same lanes under the paper's order: lane 1's end (bin 0) lies left of lane 0's xmin (bin 2); lane 2's
     # start is right of lane 1's xmin (bin 0)
-    paper = LaneConstraints(LaneTokenizer(n_bins_x=16, n_bins_y=16), order_tol=0.0, distinct_radius=None)
+    paper = LaneConstraints(LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16)), order_tol=0.0, distinct_radius=None)
     assert paper.violations(ids)[0].nonzero()[:, 0].tolist() == [10]
 
 
 def test_distinct_constraint_masks_the_end_token_of_either_order():
     """With point_order="ends_first" the end is a lane's second point token: a repeat is masked there."""
-    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16, point_order="ends_first")
+    tok = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16), point_order="ends_first")
     lane = [(2, 2), (8, 2), (4, 2), (6, 2)]  # start, end, inner points
     ids = hand_sequence(tok, [lane, lane, [(2, 2), (8, 3), (4, 2), (6, 2)]])
 
@@ -275,12 +277,12 @@ def test_distinct_constraint_masks_the_end_token_of_either_order():
     assert hits(tok, 1) == [8, 13]
     # the paper's order reads the last token as the end: there all three lanes end in (6, 2), so lanes 1 and 2
     # repeat lane 0 at their last tokens
-    paper = LaneTokenizer(n_bins_x=16, n_bins_y=16)
+    paper = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16))
     assert hits(paper, 0) == [10, 15]
 
 
 def test_distinct_constraint_hand_checked():
-    tok = LaneTokenizer(n_bins_x=16, n_bins_y=16)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16))
     lane = [(2, 2), (4, 2), (6, 2), (8, 2)]
     near = [(3, 2), (4, 5), (6, 5), (8, 3)]  # start and end one bin off, other inner points
     ids = hand_sequence(tok, [lane, lane, near])
@@ -290,20 +292,22 @@ def test_distinct_constraint_hand_checked():
     assert r1.nonzero()[:, 0].tolist() == [10, 15]
     with pytest.raises(ValueError, match="distinct_radius"):
         LaneConstraints(tok, distinct_radius=-1)
-    other = LaneTokenizer(n_bins_x=8, n_bins_y=8)
+    off = LaneConstraints(tok)  # both constraints are off unless asked for
+    assert (off.order_tol, off.distinct_radius) == (None, None) and not off.active
+    other = LaneTokenizer(BEVGrid(n_bins_x=8, n_bins_y=8))
     with pytest.raises(ValueError, match="does not match the constraints' grid 16 x 16"):
         constrained_decode(
             random_step(2, other.vocab_size, torch.Generator()),
             2,
             other.vocab_size,
             3,
-            constraints=LaneConstraints(tok),
+            constraints=LaneConstraints(tok, order_tol=2.0, distinct_radius=0),
         )
 
 
 def test_constrained_decode_obeys_constraints_and_parses():
     """Random-logit decodes under both constraints: grammar intact, no violation, and they did bind."""
-    tok = LaneTokenizer(n_bins_x=8, n_bins_y=8, max_lanes=12)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=8, n_bins_y=8), max_lanes=12)
     c = LaneConstraints(tok, order_tol=0.0, distinct_radius=1)
     gen = torch.Generator().manual_seed(5)
     b = 256
@@ -326,7 +330,7 @@ def test_constrained_decode_obeys_constraints_and_parses():
 
 def test_constraint_with_nothing_left_falls_back_to_grammar():
     """A row whose every end cell is excluded keeps the grammar's point set instead of an empty one."""
-    tok = LaneTokenizer(n_bins_x=2, n_bins_y=2, max_lanes=6)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=2, n_bins_y=2), max_lanes=6)
     c = LaneConstraints(tok, order_tol=None, distinct_radius=1)  # radius 1 covers the whole grid
     gen = torch.Generator().manual_seed(6)
     ids, _ = constrained_decode(

@@ -1,8 +1,9 @@
 """Pre-training augmentation (TopoGPT section 3.5).
 
 - `GlobalAugment`: one random mirror / rotation / translation applied to the LaneGraph *before* the
-  raster and the tokens are made from it, so the two always agree; the result is cropped back to the
-  BEV range (a lane leaving the range is cut there, edges survive only where both endpoints stay).
+  raster and the tokens are made from it, so the two always agree. The sample builder
+  (`topogpt.data.pipeline.SampleBuilder`) then crops the result back to its BEV box (a lane leaving the box
+  is cut there, edges survive only where both endpoints stay).
 - `ConditionDegradation`: degrade only the raster condition; the token target keeps every lane.
   With probability `p_null` the condition is dropped entirely (null condition: zero raster and the
   scene encoder's null path); otherwise each lane is removed from the raster with a rate
@@ -27,21 +28,17 @@ class GlobalAugment:
 
     Defaults (the paper gives none): mirror with p = 0.5, rotation U(-15 deg, 15 deg), translation
     U(-4, 4) m along x and U(-2, 2) m along y; chosen so the BEV window keeps most of a scene whose
-    lanes were cut to that same window.
+    lanes were cut to that same window. The result is not cropped: crop it to the box it is drawn in.
 
     Args:
         p_mirror: probability of the left-right mirror (y -> -y).
         max_rotation: rotation drawn from U(-max_rotation, max_rotation), radians.
         max_translation: (tx, ty) maxima, metres, drawn from U(-t, t) per axis.
-        x_range: BEV range to crop back to, x.
-        y_range: BEV range to crop back to, y.
     """
 
     p_mirror: float = 0.5
     max_rotation: float = float(np.deg2rad(15.0))
     max_translation: tuple[float, float] = (4.0, 2.0)
-    x_range: tuple[float, float] = (-52.0, 52.0)
-    y_range: tuple[float, float] = (-32.0, 32.0)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.p_mirror <= 1.0:
@@ -57,11 +54,11 @@ class GlobalAugment:
         return mirror, theta, shift
 
     def apply(self, graph: LaneGraph, mirror: bool, theta: float, translation: tuple[float, float]) -> LaneGraph:
-        """Mirror (optional), then rotate and translate, then crop to the BEV range."""
+        """Mirror (optional), then rotate and translate."""
         g = graph.mirror() if mirror else graph
         if theta or translation[0] or translation[1]:
             g = g.transform(theta, translation)
-        return g.crop(self.x_range, self.y_range)
+        return g
 
     def __call__(self, graph: LaneGraph, rng: np.random.Generator) -> LaneGraph:
         """Augment one scene with freshly drawn parameters."""
@@ -69,7 +66,7 @@ class GlobalAugment:
         return self.apply(graph, bool(mirror[0]), float(theta[0]), (float(shift[0, 0]), float(shift[0, 1])))
 
     def union(self, union: LaneGraph, n: int, rng: np.random.Generator) -> LaneGraph:
-        """Augment the n scenes of a `LaneGraph.union` at once, each with its own draw; one crop for all."""
+        """Augment the n scenes of a `LaneGraph.union` at once, each with its own draw."""
         mirror, theta, shift = self.sample(rng, n)
         return self.apply_union(union, mirror, theta, shift)
 
@@ -80,8 +77,7 @@ class GlobalAugment:
         y = np.where(mirror[s][:, None], -pts[..., 1], pts[..., 1])
         c, si = np.cos(theta)[s][:, None], np.sin(theta)[s][:, None]
         out = np.stack([c * pts[..., 0] - si * y, si * pts[..., 0] + c * y], axis=-1) + shift[s][:, None, :]
-        moved = LaneGraph._raw(out.astype(np.float32), union.edges, union.z, union.ids, union.scores, union.name)
-        return moved.crop(self.x_range, self.y_range)
+        return LaneGraph._raw(out.astype(np.float32), union.edges, union.z, union.ids, union.scores, union.name)
 
 
 @dataclass(frozen=True)
@@ -101,7 +97,7 @@ class ConditionDegradation:
     """Degrade the scene condition, never the target.
 
     Args:
-        p_null: probability of a null condition (DESIGN.md default 0.1).
+        p_null: probability of a null condition (default 0.1).
         max_drop_rate: per-sample lane drop rate r ~ U(0, max_drop_rate) (default 0.5).
         enabled: False turns it off (ablation "without C.D."): every lane drawn, never null.
     """

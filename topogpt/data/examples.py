@@ -3,18 +3,18 @@
 They are the map-independent stand-ins for when no map is at hand (the real maps come from
 `topogpt.data.sources`). Every layout follows the conventions a merged HD-map scene has: right-hand
 traffic, 3.5 m lanes, connected lanes share their endpoint exactly, lanes split only at forks and
-merges, K = 20 points per lane, cropped to the BEV range.
+merges, K = 20 points per lane, cropped to the paper's BEV box.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from topogpt.data.bev import PAPER_BEV
 from topogpt.data.geometry import evaluate_bezier
 from topogpt.data.lane_graph import LaneGraph
 
 LANE_WIDTH = 3.5
-BEV_X, BEV_Y = (-52.0, 52.0), (-32.0, 32.0)
 
 
 def _unit(a: float) -> np.ndarray:
@@ -50,7 +50,7 @@ class _Builder:
 
     def graph(self, name: str, k: int = 20, theta: float = 0.0, shift: tuple[float, float] = (0.0, 0.0)) -> LaneGraph:
         g = LaneGraph.from_polylines(self.lanes, self.edges, k=k, name=name)
-        return g.transform(theta, shift).crop(BEV_X, BEV_Y, k=k)
+        return g.transform(theta, shift).crop(PAPER_BEV.x_range, PAPER_BEV.y_range, k=k)
 
 
 def intersection(

@@ -5,7 +5,7 @@ flat point array plus offsets for polylines of different lengths. No Python loop
 points; the only loops are over the anti-diagonals of the Frechet recursion (K1 + K2 - 1 steps, each
 vectorised over all pairs).
 
-Shape letters (DESIGN.md): M lanes, K points per lane, P pairs of lanes, C = 2 or 3 coordinates.
+Shape letters (docs/design.md): M lanes, K points per lane, P pairs of lanes, C = 2 or 3 coordinates.
 """
 
 from __future__ import annotations
@@ -304,3 +304,57 @@ def chamfer_distance(a: np.ndarray, b: np.ndarray, dist: np.ndarray | None = Non
     """
     d = pairwise_point_distances(a, b) if dist is None else dist
     return 0.5 * (d.min(axis=2).mean(axis=1) + d.min(axis=1).mean(axis=1))
+
+
+def clip_polylines(
+    lanes: np.ndarray,
+    z: np.ndarray | None,
+    x_range: tuple[float, float],
+    y_range: tuple[float, float],
+    inside: np.ndarray,
+) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """Liang-Barsky clip of every segment of (M, K, 2) polylines to a box, split into inside pieces.
+
+    `inside` (M, K) marks the points inside the box; only segments with an endpoint outside are clipped.
+
+    Returns:
+        ((flat points (N, C), offsets (P + 1,)), piece_lane (P,)) with pieces grouped by lane in travel order.
+    """
+    pts = lanes.astype(np.float64)
+    if z is not None:
+        pts = np.concatenate([pts, z[..., None].astype(np.float64)], axis=-1)
+    a, b = pts[:, :-1], pts[:, 1:]  # (M, S, C)
+    d = b - a
+    m, s, c = a.shape
+    (x0, x1), (y0, y1) = x_range, y_range
+    valid = inside[:, :-1] & inside[:, 1:]  # (M, S) segments entirely inside: t in [0, 1]
+    t0 = np.zeros((m, s))
+    t1 = np.ones((m, s))
+    cm, cs = np.nonzero(~valid)
+    ca, cd = a[cm, cs], d[cm, cs]  # (C', C) segments that cross or lie outside
+    p = np.stack([-cd[:, 0], cd[:, 0], -cd[:, 1], cd[:, 1]], axis=-1)  # (C', 4)
+    q = np.stack([ca[:, 0] - x0, x1 - ca[:, 0], ca[:, 1] - y0, y1 - ca[:, 1]], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = q / p
+    lo = np.maximum(np.max(np.where(p < 0, r, 0.0), axis=-1), 0.0)
+    hi = np.minimum(np.min(np.where(p > 0, r, 1.0), axis=-1), 1.0)
+    parallel_out = ((p == 0) & (q < 0)).any(axis=-1)
+    t0[cm, cs], t1[cm, cs] = lo, hi
+    valid[cm, cs] = (lo <= hi) & ~parallel_out
+    # A segment continues the previous piece when both are valid and meet at an inside vertex.
+    cont = np.zeros((m, s), bool)
+    cont[:, 1:] = valid[:, 1:] & valid[:, :-1] & (t0[:, 1:] == 0.0) & (t1[:, :-1] == 1.0)
+    begins = valid & ~cont
+    vm, vs = np.nonzero(valid)  # row-major: grouped by lane, in travel order
+    begin_v = begins[vm, vs]
+    start_pts = a[vm, vs] + t0[vm, vs, None] * d[vm, vs]
+    end_pts = a[vm, vs] + t1[vm, vs, None] * d[vm, vs]
+    emit = np.stack([begin_v, np.ones_like(begin_v)], axis=1).reshape(-1)  # (2V,)
+    both = np.stack([start_pts, end_pts], axis=1).reshape(-1, c)  # (2V, C)
+    flat = both[emit]
+    piece_of_point = np.repeat(np.cumsum(begin_v) - 1, 1 + begin_v.astype(np.int64))
+    n_piece = int(begin_v.sum())
+    counts = np.bincount(piece_of_point, minlength=n_piece) if n_piece else np.zeros(0, np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    piece_lane = vm[begin_v]
+    return (flat, offsets), piece_lane

@@ -1,48 +1,58 @@
 """From LaneGraphs to a training batch: augmentation, condition degradation, raster and tokens, batched.
 
-`ScenePipeline` is what a DataLoader's `collate_fn` runs in the worker processes. It processes the
-whole batch as one `LaneGraph.union` (one crop, one Bezier solve, one sort, one raster scatter for
-all scenes) instead of scene by scene, which is what makes it fast; every step is the same code
-that the per-scene API (`GlobalAugment.__call__`, `LaneTokenizer.encode`, `rasterize`) runs.
+`SampleBuilder` is what a DataLoader's `collate_fn` (`BatchCollator`) runs in the worker processes. It
+processes the whole batch as one `LaneGraph.union` (one crop, one Bezier solve, one sort, one raster
+scatter for all scenes) instead of scene by scene, which is what makes it fast; every step is the same
+code that the per-scene API (`GlobalAugment.__call__`, `LaneTokenizer.encode`, `rasterize`) runs. Tokens,
+raster and the crop after augmentation share one box: the tokenizer's `BEVGrid`.
 
-Output keys follow the batch contract of DESIGN.md: `tokens` (B, T) int64, `token_mask` (B, T)
+Output keys follow the batch contract of docs/design.md: `tokens` (B, T) int64, `token_mask` (B, T)
 bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of the augmented
 target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch.
 """
 
 from __future__ import annotations
 
+import zlib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Rasterizer
+from topogpt.data.raster import Backend, Rasterizer
 from topogpt.data.tokenizer import LaneTokenizer
 
 
 @dataclass
-class ScenePipeline:
+class SampleBuilder:
     """Batched sample construction.
 
     Args:
-        tokenizer: the lane tokenizer (its `k` is the points per lane scenes are resampled to).
-        rasterizer: raster settings.
+        tokenizer: the lane tokenizer (its `k` is the points per lane scenes are resampled to; its `bev` is the box
+            of the raster and of the crop after augmentation).
         augment: global augmentation, None for none (validation, ablation "without G.A.").
         degradation: condition degradation, None for none (validation, ablation "without C.D.").
         max_length: pad tokens to this length (default: the longest sequence of the batch).
         keep_graphs: also return the augmented target graphs (metrics need them).
+        raster_backend: `Rasterizer` backend ("numpy"; "opencv" is the reference).
     """
 
     tokenizer: LaneTokenizer = field(default_factory=LaneTokenizer)
-    rasterizer: Rasterizer = field(default_factory=Rasterizer)
     augment: GlobalAugment | None = None
     degradation: ConditionDegradation | None = None
     max_length: int | None = None
     keep_graphs: bool = True
+    raster_backend: Backend = "numpy"
+
+    @property
+    def rasterizer(self) -> Rasterizer:
+        """The raster of the tokenizer's box."""
+        return Rasterizer(self.tokenizer.bev, self.raster_backend)
 
     def __call__(self, graphs: Sequence[LaneGraph], rng: np.random.Generator) -> dict[str, Any]:
         """B scenes -> batch dict of numpy arrays (see the module docstring)."""
@@ -50,7 +60,8 @@ class ScenePipeline:
         k = self.tokenizer.k
         union = LaneGraph.union([g if g.num_points == k else g.resample(k) for g in graphs])
         if self.augment is not None:
-            union = self.augment.union(union, n, rng)
+            bev = self.tokenizer.bev
+            union = self.augment.union(union, n, rng).crop(bev.x_range, bev.y_range)  # back into the box
         if self.degradation is not None:
             cond, null = self.degradation.union(union, n, rng)
         else:
@@ -71,3 +82,35 @@ class ScenePipeline:
         if self.keep_graphs:
             out["graph"] = union.split(n, names=[g.name for g in graphs])
         return out
+
+
+class BatchCollator:
+    """`collate_fn` turning a list of LaneGraphs into a torch batch via a `SampleBuilder`.
+
+    The augmentation of a batch is drawn from a generator seeded by `seed` and the batch's scene ids,
+    so it does not depend on the worker that builds the batch, on the number of workers, or on
+    whether the run was resumed from a checkpoint: the same scenes in the same batch always get the
+    same augmentation, and shuffling makes every epoch's batches (so their draws) new.
+    """
+
+    def __init__(self, builder: SampleBuilder, seed: int = 0) -> None:
+        self.builder = builder
+        self.seed = seed
+        self.skips: Counter[str] = Counter()
+
+    def generator(self, graphs: list[LaneGraph]) -> np.random.Generator:
+        """The batch's generator (see the class docstring)."""
+        key = zlib.crc32("\0".join(g.name for g in graphs).encode())
+        sizes = zlib.crc32(np.array([g.num_lanes for g in graphs], np.int64).tobytes())
+        return np.random.default_rng([self.seed, key, sizes])
+
+    def __call__(self, graphs: list[LaneGraph]) -> dict[str, Any]:
+        out = self.builder(graphs, self.generator(graphs))
+        self.skips.update(out["skips"])
+        return {
+            "tokens": torch.from_numpy(out["tokens"]),
+            "token_mask": torch.from_numpy(out["token_mask"]),
+            "raster": torch.from_numpy(out["raster"]),
+            "null_condition": torch.from_numpy(out["null_condition"]),
+            "graph": out.get("graph", []),
+        }

@@ -1,6 +1,6 @@
 """Prepare a pre-training dataset: map files -> merged maps -> scenes -> litdata shards + stats.json.
 
-    python -m topogpt.data.prepare --config configs/data/carla.yaml [--num_workers 4 ...]
+    python -m topogpt.data.prepare --config configs/prepare/carla.yaml [--num_workers 4 ...]
 
 Work is split into units that are written atomically under `<output_dir>/.work/` and skipped when a
 rerun finds them, so a run killed at any point (even kill -9) resumes and ends with exactly the
@@ -18,7 +18,6 @@ patterns); other maps go to `default_split`. CARLA default: Town10HD is the vali
 
 from __future__ import annotations
 
-import fnmatch
 import glob
 import hashlib
 import json
@@ -36,8 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 from topogpt.data.merge import merge_lanes
-from topogpt.data.scenes import SceneConfig, SceneCutter
-from topogpt.data.shards import atomic_pickle, load_pickle, scene_record, write_shards
+from topogpt.data.scenes import RetrievalConfig, SceneCutter
+from topogpt.data.shards import atomic_pickle, load_pickle, scene_record, split_of, write_shards
 from topogpt.data.sources import read_map
 
 log = logging.getLogger(__name__)
@@ -62,7 +61,7 @@ class PrepareConfig:
     splits: dict[str, list[str]] = field(default_factory=lambda: {"validation": ["carla_Town10HD"]})
     default_split: str = "train"
     #: How scenes are cut.
-    scene: SceneConfig = field(default_factory=SceneConfig)
+    scene: RetrievalConfig = field(default_factory=RetrievalConfig)
     #: Parallel worker processes (1: in-process).
     num_workers: int = 2
     #: Poses per scene work unit (the resumable grain).
@@ -75,8 +74,6 @@ class PrepareConfig:
     towns: list[str] | None = None
     #: Start from scratch (delete `output_dir` first).
     overwrite: bool = False
-    #: Sleep this long after each scene unit (tests of resumability only).
-    throttle_s: float = 0.0
 
 
 # ---------------------------------------------------------------------------------------------- inputs
@@ -107,19 +104,12 @@ def file_key(path: str) -> str:
     return f"{p.stem}-{h}"
 
 
-def split_of(map_name: str, splits: dict[str, list[str]], default: str) -> str:
-    for split, patterns in splits.items():
-        if any(fnmatch.fnmatchcase(map_name, pat) for pat in patterns):
-            return split
-    return default
-
-
 # ---------------------------------------------------------------------------------------------- stage 1
 def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
     reader, path, out, scene_kw, read_kw = args
     if os.path.exists(out):
         return out
-    scene_cfg = SceneConfig(**scene_kw)
+    scene_cfg = RetrievalConfig(**scene_kw)
     entries = []
     for raw in read_map(reader, path, **read_kw):
         merged = merge_lanes(raw)
@@ -151,13 +141,13 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
 _CACHE: dict[tuple, tuple[Any, SceneCutter]] = {}
 
 
-def _scene_unit(args: tuple[str, int, int, str, dict, float]) -> str:
+def _scene_unit(args: tuple[str, int, int, str, dict]) -> str:
     """Cut the scenes of poses [start, stop) of one map file (its maps' poses counted one after another).
 
     Writes `<out>.json` (counts, for stats) and then `<out>` (the records); the latter's existence
     marks the unit done, so a killed unit is simply redone.
     """
-    map_file, start, stop, out, scene_kw, throttle = args
+    map_file, start, stop, out, scene_kw = args
     if os.path.exists(out):
         return out
     file_id = (map_file, os.stat(map_file).st_mtime_ns)  # a rewritten map file is not the cached one
@@ -174,7 +164,7 @@ def _scene_unit(args: tuple[str, int, int, str, dict, float]) -> str:
         entry = entries[mi]
         key = (file_id, int(mi), json.dumps(scene_kw, sort_keys=True))
         if key not in _CACHE:
-            _CACHE[key] = (entry, SceneCutter(entry["map"], SceneConfig(**scene_kw)))
+            _CACHE[key] = (entry, SceneCutter(entry["map"], RetrievalConfig(**scene_kw)))
         _, cutter = _CACHE[key]
         gmap = entry["map"]
         a, b = max(start - first[mi], 0), min(stop - first[mi], len(entry["poses"]))
@@ -202,8 +192,6 @@ def _scene_unit(args: tuple[str, int, int, str, dict, float]) -> str:
         json.dump(summary, f)
     os.replace(tmp, f"{out}.json")
     atomic_pickle({"records": records}, out)
-    if throttle:
-        time.sleep(throttle)
     return out
 
 
@@ -270,7 +258,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         n = sum(len(e["poses"]) for e in entries)
         for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
             unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}.pkl")
-            scene_tasks.append((mf, start, min(start + cfg.poses_per_unit, n), unit, scene_kw, cfg.throttle_s))
+            scene_tasks.append((mf, start, min(start + cfg.poses_per_unit, n), unit, scene_kw))
     todo = [t for t in scene_tasks if not os.path.exists(t[3])]
     log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
     _run(_scene_unit, todo, cfg.num_workers, "scenes")
@@ -344,7 +332,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         "scene_cpu_seconds": round(scene_seconds, 3),
         "scenes_per_second_per_core": round(n_scenes_total / scene_seconds, 1) if scene_seconds > 0 else None,
         "wall_seconds_this_run": round(time.perf_counter() - t_start, 2),
-        "config": {**asdict(cfg), "throttle_s": 0.0},
+        "config": asdict(cfg),
     }
     tmp = out / ".stats.json.tmp"
     tmp.write_text(json.dumps(stats, indent=1))
@@ -361,12 +349,12 @@ def parse_config(args: list[str] | None = None) -> PrepareConfig:
     parser.add_class_arguments(PrepareConfig, nested_key=None, as_group=False)
     d = parser.parse_args(args).as_dict()
     d.pop("config", None)
-    d["scene"] = SceneConfig(**(d.get("scene") or {}))
+    d["scene"] = RetrievalConfig(**(d.get("scene") or {}))
     return PrepareConfig(**d)
 
 
 def main(args: list[str] | None = None) -> dict[str, Any]:
-    """Command line (jsonargparse): `python -m topogpt.data.prepare --config configs/data/<source>.yaml`."""
+    """Command line (jsonargparse): `python -m topogpt.data.prepare --config configs/prepare/<source>.yaml`."""
     cfg = parse_config(args)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stats = prepare(cfg)

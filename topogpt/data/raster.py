@@ -2,8 +2,8 @@
 
 Every pixel that a lane segment passes holds the unit direction (dx, dy) of that segment, i.e.
 towards the lane's next point; background pixels are 0. Layout (2, Y, X) float32, channel order
-`RasterCh.DX, RasterCh.DY`; row r covers y in [y0 + r * res_y, y0 + (r + 1) * res_y) (row index grows
-with y, ego left), column c covers x likewise (x forward). Where lanes overlap, the one drawn last
+`RasterCh.DX, RasterCh.DY`; the box, the size and the pixel convention are the `BEVGrid`'s
+(`topogpt.data.bev`: row index grows with y, ego left; column with x, forward). Where lanes overlap, the one drawn last
 (higher lane index, later segment) wins, exactly as sequential OpenCV drawing.
 
 Two backends:
@@ -27,6 +27,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.types import RasterCh
 
@@ -38,33 +39,22 @@ class Rasterizer:
     """Rasterisation settings; call it on a LaneGraph.
 
     Args:
-        x_range: metres covered along x (columns).
-        y_range: metres covered along y (rows).
-        width: X, columns (DESIGN.md default 256, ~0.41 m/px).
-        height: Y, rows (default 160, 0.4 m/px).
+        bev: the box and raster size (`topogpt.data.bev.BEVGrid`; the paper's 256 x 160 px over 104 m x 64 m).
         backend: "numpy" (vectorised) or "opencv" (reference).
     """
 
-    x_range: tuple[float, float] = (-52.0, 52.0)
-    y_range: tuple[float, float] = (-32.0, 32.0)
-    width: int = 256
-    height: int = 160
+    bev: BEVGrid = PAPER_BEV
     backend: Backend = "numpy"
 
     @property
-    def resolution(self) -> tuple[float, float]:
-        """(metres per column, metres per row)."""
-        return (
-            (self.x_range[1] - self.x_range[0]) / self.width,
-            (self.y_range[1] - self.y_range[0]) / self.height,
-        )
+    def height(self) -> int:
+        """Y, raster rows."""
+        return self.bev.raster_size[0]
 
-    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
-        """(..., 2) metres -> (..., 2) continuous (col, row), pixel centres at integers."""
-        rx, ry = self.resolution
-        col = (xy[..., 0] - self.x_range[0]) / rx - 0.5
-        row = (xy[..., 1] - self.y_range[0]) / ry - 0.5
-        return np.stack([col, row], axis=-1)
+    @property
+    def width(self) -> int:
+        """X, raster columns."""
+        return self.bev.raster_size[1]
 
     def __call__(self, graph: LaneGraph) -> np.ndarray:
         """LaneGraph -> (2, Y, X) float32 raster."""
@@ -85,7 +75,7 @@ class Rasterizer:
         """Pixel start/end (S, 2) float64, unit metric directions (S, 2) and lane index (S,) of the
         non-degenerate segments of (M, K, 2) lanes."""
         m, k = lanes.shape[:2]
-        pix = self.to_pixels(lanes.astype(np.float64))  # (M, K, 2)
+        pix = self.bev.to_pixels(lanes.astype(np.float64))  # (M, K, 2)
         d = np.diff(lanes, axis=1).reshape(-1, 2)  # (M*(K-1), 2)
         norm = np.hypot(d[:, 0], d[:, 1])
         ok = norm > 0
@@ -170,7 +160,7 @@ _DEFAULT = Rasterizer()
 
 
 def rasterize(graph: LaneGraph, rasterizer: Rasterizer = _DEFAULT) -> np.ndarray:
-    """LaneGraph -> (2, Y, X) float32 direction raster with the DESIGN.md defaults."""
+    """LaneGraph -> (2, Y, X) float32 direction raster (the paper's box and size by default)."""
     return rasterizer(graph)
 
 

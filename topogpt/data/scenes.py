@@ -25,6 +25,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
+from topogpt.data.bev import PAPER_BEV
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.sources.base import GlobalMap
 
@@ -32,11 +33,12 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class SceneConfig:
-    """How scenes are cut (defaults: DESIGN.md BEV range, K = 20, 120 lanes)."""
+class RetrievalConfig:
+    """How scenes are cut (defaults: the paper's BEV box, K = 20, 120 lanes)."""
 
-    x_range: tuple[float, float] = (-52.0, 52.0)
-    y_range: tuple[float, float] = (-32.0, 32.0)
+    #: The BEV box scenes are cut to, metres (a DataModule prepares with its own `BEVGrid`'s box).
+    x_range: tuple[float, float] = PAPER_BEV.x_range
+    y_range: tuple[float, float] = PAPER_BEV.y_range
     k: int = 20
     #: Lanelet2 (no logs): a pose every this many metres along every merged centerline.
     pose_spacing: float = 20.0
@@ -188,9 +190,9 @@ def validate_scene(g: LaneGraph, x_range, y_range, atol: float = 1e-4) -> str | 
 class SceneCutter:
     """Cuts scenes from one merged GlobalMap; build once per map, then call `poses()` and `cut()`."""
 
-    def __init__(self, gmap: GlobalMap, cfg: SceneConfig | None = None) -> None:
+    def __init__(self, gmap: GlobalMap, cfg: RetrievalConfig | None = None) -> None:
         self.map = gmap
-        self.cfg = cfg = cfg or SceneConfig()
+        self.cfg = cfg = cfg or RetrievalConfig()
         flat, offsets = gmap.flat()
         if cfg.simplify_tol > 0 and gmap.num_lanes:
             flat, offsets = simplify(flat, offsets, cfg.simplify_tol)

@@ -11,7 +11,7 @@ One record per scene, a flat dict that litdata serialises field by field:
     pose_id int                 index of the pose among the map's poses
     scene_id str                '<map>/<pose_id:06d>', unique in a dataset
 
-With `SceneConfig.with_boundaries`, records of sources with boundaries also hold (SceneCutter.boundaries):
+With `RetrievalConfig.with_boundaries`, records of sources with boundaries also hold (SceneCutter.boundaries):
 
     bound_ids             int64   (B,)       distinct map lane ids of the scene
     left_points / right_points    float32 (N, 2)   clipped boundary parts, ego frame
@@ -24,6 +24,7 @@ With `SceneConfig.with_boundaries`, records of sources with boundaries also hold
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import pickle
 from pathlib import Path
@@ -91,13 +92,19 @@ def load_pickle(path: str | Path) -> Any:
         return pickle.load(f)
 
 
+def split_of(map_name: str, splits: dict[str, list[str]], default: str) -> str:
+    """The split of a map / log name: the first split with a matching fnmatch pattern, else `default`."""
+    for split, patterns in splits.items():
+        if any(fnmatch.fnmatchcase(map_name, pat) for pat in patterns):
+            return split
+    return default
+
+
 def unit_records(item: tuple[str, str, dict[str, list[str]], str]):
     """litdata `optimize` fn: yield the records of one finished work unit that belong to one split.
 
-    `item` = (unit pickle, split, split patterns, default split) (see prepare.split_of).
+    `item` = (unit pickle, split, split patterns, default split) (see `split_of`).
     """
-    from topogpt.data.prepare import split_of
-
     path, split, splits, default = item
     for rec in load_pickle(path)["records"]:
         if split_of(rec["map"], splits, default) == split:

@@ -2,9 +2,8 @@
 
 Grammar: ``<SOS> <SEP> t0 t1 t2 t3 <SEP> t0 t1 t2 t3 ... <EOS>`` then PAD, 5 tokens per lane.
 Each lane is a cubic Bezier with c0 = first point, c3 = last point and c1, c2 from a least-squares
-fit (`topogpt.data.geometry.fit_bezier`); every control point is quantised per axis with the paper's
-Q(v, vmax) = floor(v / vmax * (N_bins - 1)) + 1 (coordinates shifted so the range starts at 0) and
-becomes one token ``NUM_SPECIAL + qy * n_bins_x + qx`` with q = Q - 1 in [0, N_bins - 1].
+fit (`topogpt.data.geometry.fit_bezier`); every control point is quantised on the point grid of the
+tokenizer's `BEVGrid` (`topogpt.data.bev`: the paper's Q(v, vmax), bins, token ids and special ids).
 
 `point_param="on_curve"` (our option, not the paper's) quantises the curve's own points at t = 0, 1/3,
 2/3, 1 instead of its control points: the same endpoints, but the two inner tokens lie on the lane
@@ -17,13 +16,10 @@ the inner points are conditioned on both endpoints; in the paper's order p0..p3 
 implicit in p1 (about a third along it) before the end is ever named. The grammar, the vocabulary and the
 decoded lanes are the same; `token_to_control` folds the order into the decoding.
 
-Decoding puts each control point at the centre of its bin (the last bin, which the floor rule only
-reaches at v = vmax, decodes to vmax), so the per-axis error is at most half a bin width
-vmax / (N_bins - 1) / 2. Endpoints shared by connected lanes are the same point, so they quantise to
-the same token and decode to the same point; edges are recovered by the endpoint rule
+Decoding puts each control point at the centre of its bin (`BEVGrid.dequantize`), so the per-axis error
+is at most half a bin width vmax / (N_bins - 1) / 2. Endpoints shared by connected lanes are the same point,
+so they quantise to the same token and decode to the same point; edges are recovered by the endpoint rule
 (end(i) within `endpoint_eps` of start(j)).
-
-Vocabulary: PAD=0, SOS=1, SEP=2, EOS=3, then n_bins_x * n_bins_y point tokens.
 """
 
 from __future__ import annotations
@@ -35,22 +31,20 @@ from typing import Literal
 
 import numpy as np
 
-from topogpt.data.geometry import BezierParam, bernstein, evaluate_bezier, fit_bezier
+from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, PAPER_BEV, POINT_ORDERS, BEVGrid, SpecialToken, max_length
+from topogpt.data.geometry import bernstein, evaluate_bezier, fit_bezier
 from topogpt.data.lane_graph import MIN_LANE_LENGTH, SORT_KEYS, LaneGraph, SortKey, spatial_order
-from topogpt.types import NUM_SPECIAL, SpecialToken
 
 log = logging.getLogger(__name__)
 
-GROUP = 5  # tokens per lane: SEP + 4 control points
 
 #: What a lane's four point tokens quantise: its Bezier control points (the paper) or its points at t = 0, 1/3,
 #: 2/3, 1 (`LaneTokenizer.point_param`).
 PointParam = Literal["control", "on_curve"]
 POINT_PARAMS: tuple[str, ...] = ("control", "on_curve")
 
-#: Order of a lane's four point tokens (`LaneTokenizer.point_order`): p0 p1 p2 p3 (the paper) or p0 p3 p1 p2.
+#: Order of a lane's four point tokens (`LaneTokenizer.point_order`, slots in `topogpt.data.bev.POINT_ORDERS`).
 PointOrder = Literal["paper", "ends_first"]
-POINT_ORDERS: dict[str, tuple[int, ...]] = {"paper": (0, 1, 2, 3), "ends_first": (0, 3, 1, 2)}
 
 #: (4, 4) control points -> curve points at t = 0, 1/3, 2/3, 1 (rows: the Bernstein basis at those t) ...
 CONTROL_TO_ON_CURVE = bernstein(np.array([0.0, 1.0, 2.0, 3.0]) / 3.0)
@@ -86,15 +80,11 @@ class LaneTokenizer:
     """Bezier lane tokenizer.
 
     Args:
-        x_range: BEV range along x (forward), metres.
-        y_range: BEV range along y (left), metres.
-        n_bins_x: quantisation bins along x (paper: 64).
-        n_bins_y: quantisation bins along y (paper: 64).
+        bev: the BEV box and its point grid (bins per axis), `topogpt.data.bev.BEVGrid`.
         max_lanes: lane cap; beyond it the lanes farthest from the ego are dropped and counted.
         endpoint_eps: decoding topology rule, metres: j succeeds i when |end(i) - start(j)| <= eps.
         k: points per decoded lane.
         sort_tol: tie tolerance of the spatial sort, metres.
-        bezier_param: parameterisation of the fit (see `fit_bezier`).
         sort_key: lane order of the sequence (`spatial_order`): "extent", the paper's
             [xmin, ymin, xmax, ymax]; or "start", [start x, start y, end x, end y], so that every lane's
             first token comes where the sweep is (our option, not the paper's; see README).
@@ -109,27 +99,22 @@ class LaneTokenizer:
     sep_id = int(SpecialToken.SEP)
     eos_id = int(SpecialToken.EOS)
     num_special = NUM_SPECIAL
-    group_size = GROUP
+    group_size = LANE_TOKENS
 
     def __init__(
         self,
-        x_range: tuple[float, float] = (-52.0, 52.0),
-        y_range: tuple[float, float] = (-32.0, 32.0),
-        n_bins_x: int = 64,
-        n_bins_y: int = 64,
+        bev: BEVGrid = PAPER_BEV,
         max_lanes: int = 120,
         endpoint_eps: float = 0.5,
         k: int = 20,
         sort_tol: float = 0.5,
-        bezier_param: BezierParam = "chord",
         sort_key: SortKey = "extent",
         point_param: PointParam = "control",
         point_order: PointOrder = "paper",
     ) -> None:
-        if not (x_range[1] > x_range[0] and y_range[1] > y_range[0]):
-            raise ValueError(f"LaneTokenizer: empty range x={x_range} y={y_range}")
-        if n_bins_x < 2 or n_bins_y < 2:
-            raise ValueError(f"LaneTokenizer: need >= 2 bins per axis, got {n_bins_x} x {n_bins_y}")
+        if not isinstance(bev, BEVGrid):
+            raise TypeError(f"LaneTokenizer: bev must be a topogpt.data.bev.BEVGrid, got {type(bev).__name__}")
+        self.bev = bev
         if max_lanes < 1 or k < 2:
             raise ValueError(f"LaneTokenizer: max_lanes >= 1 and k >= 2 required, got {max_lanes}, {k}")
         if sort_key not in SORT_KEYS:
@@ -153,67 +138,35 @@ class LaneTokenizer:
         self.token_to_control = np.linalg.inv(self.control_to_token)
         """(4, 4) matrix: control points = token_to_control @ the four decoded token points."""
         self._identity = point_param == "control" and point_order == "paper"
-        self.x_range = (float(x_range[0]), float(x_range[1]))
-        self.y_range = (float(y_range[0]), float(y_range[1]))
-        self.n_bins_x, self.n_bins_y = int(n_bins_x), int(n_bins_y)
         self.max_lanes, self.endpoint_eps, self.k = int(max_lanes), float(endpoint_eps), int(k)
-        self.sort_tol, self.bezier_param = float(sort_tol), bezier_param
-        self._lo = np.array([self.x_range[0], self.y_range[0]])
-        self._span = np.array([self.x_range[1] - self.x_range[0], self.y_range[1] - self.y_range[0]])
-        self._nbins = np.array([self.n_bins_x, self.n_bins_y])
-        self.bin_size = self._span / (self._nbins - 1)
-        """(2,) bin width per axis, metres (vmax / (N_bins - 1))."""
+        self.sort_tol = float(sort_tol)
 
     # ------------------------------------------------------------------ vocabulary
     @property
     def vocab_size(self) -> int:
-        """Special tokens plus one token per (qx, qy) cell."""
-        return NUM_SPECIAL + self.n_bins_x * self.n_bins_y
+        """Special tokens plus one token per point cell of the BEV grid."""
+        return self.bev.vocab_size
 
     @property
     def max_length(self) -> int:
         """Longest sequence: SOS + 5 * max_lanes + EOS."""
-        return 2 + GROUP * self.max_lanes
+        return max_length(self.max_lanes)
 
-    def hparams(self) -> dict:
-        """Settings that must agree between a checkpoint and the data (checkpoint handoff)."""
+    def options(self) -> dict:
+        """The constructor's keywords besides `bev` (with the BEV grid: all a checkpoint and its data must share)."""
         return {
-            "x_range": self.x_range,
-            "y_range": self.y_range,
-            "n_bins_x": self.n_bins_x,
-            "n_bins_y": self.n_bins_y,
             "max_lanes": self.max_lanes,
+            "endpoint_eps": self.endpoint_eps,
+            "k": self.k,
+            "sort_tol": self.sort_tol,
             "sort_key": self.sort_key,
             "point_param": self.point_param,
             "point_order": self.point_order,
         }
 
-    # ------------------------------------------------------------------ quantisation
-    def quantize(self, xy: np.ndarray) -> tuple[np.ndarray, int]:
-        """Continuous (..., 2) points -> (..., 2) int bin indices q in [0, N-1]; also the clipped count."""
-        v = (np.asarray(xy, dtype=np.float64) - self._lo) / self._span  # in [0, 1] inside the range
-        clipped = int(((v < 0) | (v > 1)).sum())
-        q = np.floor(np.clip(v, 0.0, 1.0) * (self._nbins - 1)).astype(np.int64)
-        return q, clipped
-
-    def dequantize(self, q: np.ndarray) -> np.ndarray:
-        """(..., 2) bin indices -> (..., 2) bin-centre coordinates, metres (last bin -> the range end)."""
-        v = np.minimum((q + 0.5) * self.bin_size, self._span)
-        return v + self._lo
-
-    def points_to_tokens(self, q: np.ndarray) -> np.ndarray:
-        """(..., 2) bin indices -> (...) token ids."""
-        return NUM_SPECIAL + q[..., 1] * self.n_bins_x + q[..., 0]
-
-    def tokens_to_points(self, tokens: np.ndarray) -> np.ndarray:
-        """(...) point-token ids -> (..., 2) bin-centre coordinates, metres."""
-        cell = np.asarray(tokens, dtype=np.int64) - NUM_SPECIAL
-        q = np.stack([cell % self.n_bins_x, cell // self.n_bins_x], axis=-1)
-        return self.dequantize(q)
-
     def tokens_to_control(self, tokens: np.ndarray) -> np.ndarray:
         """(..., 4) point-token ids of lanes, in sequence order -> (..., 4, 2) Bezier control points, metres."""
-        pts = self.tokens_to_points(tokens)  # (..., 4, 2) bin centres of the four token points
+        pts = self.bev.tokens_to_points(tokens)  # (..., 4, 2) bin centres of the four token points
         return pts if self._identity else np.einsum("ij,...jc->...ic", self.token_to_control, pts)
 
     # ------------------------------------------------------------------ encode
@@ -278,12 +231,13 @@ class LaneTokenizer:
             idx = idx[rank < self.max_lanes]
         dropped = counts - np.bincount(scene[idx], minlength=n)
         idx = idx[spatial_order(lanes[idx], self.sort_tol, group=scene[idx], key=self.sort_key)]
-        ctrl = fit_bezier(lanes[idx], param=self.bezier_param) if len(idx) else np.zeros((0, 4, 2))
+        ctrl = fit_bezier(lanes[idx]) if len(idx) else np.zeros((0, 4, 2))
         # Endpoints are the lanes' own points: connected lanes share them exactly.
         ctrl[:, 0], ctrl[:, 3] = lanes[idx, 0], lanes[idx, -1]
         pts = ctrl if self._identity else np.einsum("ij,mjc->mic", self.control_to_token, ctrl)
-        q, out_of_range = self._quantize_counted(pts)
-        tok = self.points_to_tokens(q)  # (M', 4)
+        q, outside = self.bev.quantize(pts)  # (M', 4, 2) bins, clipped coordinates
+        out_of_range = outside.sum(axis=(1, 2))  # (M',)
+        tok = self.bev.bins_to_tokens(q)  # (M', 4)
         clipped = np.bincount(scene[idx], weights=out_of_range, minlength=n).astype(np.int64)
         collapsed = (tok == tok[:, :1]).all(axis=1)
         n_collapsed = np.bincount(scene[idx][collapsed], minlength=n)
@@ -291,7 +245,7 @@ class LaneTokenizer:
         idx, ctrl, tok = idx[keep], ctrl[keep], tok[keep]
         s = scene[idx]
         per = np.bincount(s, minlength=n)
-        lengths = 2 + GROUP * per
+        lengths = 2 + LANE_TOKENS * per
         t = int(lengths.max(initial=2)) if max_length is None else int(max_length)
         if lengths.max(initial=2) > t:
             raise ValueError(f"encode: a sequence of {lengths.max()} tokens exceeds max_length={t}")
@@ -299,17 +253,10 @@ class LaneTokenizer:
         ids[:, 0] = self.sos_id
         ids[np.arange(n), lengths - 1] = self.eos_id
         rank = np.arange(len(idx)) - (np.cumsum(per) - per)[s]  # position of each lane in its scene
-        col = 1 + GROUP * rank
+        col = 1 + LANE_TOKENS * rank
         ids[s, col] = self.sep_id
-        ids[s[:, None], col[:, None] + np.arange(1, GROUP)] = tok
+        ids[s[:, None], col[:, None] + np.arange(1, LANE_TOKENS)] = tok
         return ids, lengths, idx, np.stack([dropped, clipped, n_collapsed]), ctrl
-
-    def _quantize_counted(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`quantize` with per-lane counts of clipped coordinates: (M, 4, 2) -> (q, (M,))."""
-        v = (np.asarray(xy, dtype=np.float64) - self._lo) / self._span
-        out = ((v < 0) | (v > 1)).sum(axis=(1, 2))
-        q = np.floor(np.clip(v, 0.0, 1.0) * (self._nbins - 1)).astype(np.int64)
-        return q, out
 
     # ------------------------------------------------------------------ decode
     def parse(self, ids: np.ndarray, strict: bool = True) -> tuple[np.ndarray, int]:
@@ -345,21 +292,22 @@ class LaneTokenizer:
             if (ids[end + 1 :] != self.pad_id).any():
                 raise TokenizerError(f"token sequence (length {n}): non-PAD tokens after EOS at {end}")
         body = ids[1:end]
-        n_full = len(body) // GROUP
-        groups = body[: n_full * GROUP].reshape(n_full, GROUP)
+        n_full = len(body) // LANE_TOKENS
+        groups = body[: n_full * LANE_TOKENS].reshape(n_full, LANE_TOKENS)
         ok = (groups[:, 0] == self.sep_id) & (groups[:, 1:] >= NUM_SPECIAL).all(axis=1)
         ok &= (groups[:, 1:] < self.vocab_size).all(axis=1)
-        tail = len(body) - n_full * GROUP
+        tail = len(body) - n_full * LANE_TOKENS
         if strict:
             if tail:
                 raise TokenizerError(
-                    f"token sequence (length {n}): EOS at position {end} breaks the period of {GROUP} "
+                    f"token sequence (length {n}): EOS at position {end} breaks the period of {LANE_TOKENS} "
                     f"({tail} stray tokens)"
                 )
             if not ok.all():
                 g = int(np.flatnonzero(~ok)[0])
                 raise TokenizerError(
-                    f"token sequence (length {n}): lane group {g} (positions {1 + g * GROUP}..{g * GROUP + GROUP}) "
+                    f"token sequence (length {n}): lane group {g} "
+                    f"(positions {1 + g * LANE_TOKENS}..{g * LANE_TOKENS + LANE_TOKENS}) "
                     f"is {groups[g].tolist()}, expected SEP then 4 point tokens"
                 )
             return groups[:, 1:], 0

@@ -1,5 +1,6 @@
-"""LightningModules (losses, logging, optimisation); layers live in `topogpt.models`."""
+"""LightningModules (steps, logging, optimisation); layers live in `topogpt.models`, losses in `topogpt.losses`."""
 
-from topogpt.lightning.pretrain import PretrainModule, WarmupCosineLR
+from topogpt.lightning.pretrain import PretrainModule
+from topogpt.lightning.schedule import WarmupCosineLR
 
 __all__ = ["PretrainModule", "WarmupCosineLR"]

@@ -1,6 +1,6 @@
 """Lane-level (M-P, M-R, M-T) and point-level (G-IoU, SDA, G-F1, T-F1, JT-F1, APLS) metrics.
 
-Definitions: ../shared/METRICS.md. Stateful torchmetrics classes here, functional twins in
+Definitions: docs/metrics.md. Stateful torchmetrics classes here, functional twins in
 `topogpt.metrics.functional`.
 """
 

@@ -1,10 +1,10 @@
-"""ALST, the Autoregressive Lane Sequence Transformer (TopoGPT section 3.4).
+"""ALST, the Autoregressive Lane Sequence Transformer (TopoGPT section 3.4): the paper's model.
 
 A decoder-only LLaMA-style transformer (as LlamaGen): RMSNorm, SwiGLU MLP, rotary attention through
 `F.scaled_dot_product_attention` with optional grouped-query attention, a standard causal mask over the
 sequence ``[scene prefix (N tokens) ; lane tokens (T)]``.
 
-M-RoPE (Qwen2-VL, DESIGN.md): every position carries three ids (t, h, w). Scene token (i, j) of the
+M-RoPE (Qwen2-VL, docs/design.md): every position carries three ids (t, h, w). Scene token (i, j) of the
 (rows, cols) grid gets (0, i, j); lane token k (k = 0 is SOS) gets t = h = w = max(rows, cols) + k,
 i.e. it continues right after the largest scene id, as Qwen2-VL does for text after an image. The
 rotary pairs of each head are split 1/4 : 3/8 : 3/8 between the t, h and w ids
@@ -18,13 +18,10 @@ drops them. `prefill` fills the cache and computes logits for the last position 
 appends one token per sample (every sample of a batch sits at the same position, which the fixed-period
 lane grammar makes natural).
 
-Scene-aligned point logits (`ModelConfig.point_scene_head`, off by default, on in the CARLA main job):
-`ScenePointHead` expands each prefix token into features of the point cells its patch covers and adds
-``query(h_t) . feature(cell)`` to every point token's logit, so pointing at a place the condition shows
-is one dot product. It is computed from the prefix alone (never from the raster), so a fine-tuned model
-whose prefix comes from the perception adapter uses it unchanged (on the same token grid, `scene_grid`).
-`prefill` keeps the cell features for the following `decode_step` calls next to the KV cache;
-`set_kv_cache` and `clear_kv_cache` drop them.
+Variants (`topogpt.models.point_heads`) subclass `ALST` and override three hooks: `condition` (what the
+prefix gives the embeddings and the head besides attention: nothing here), `embed` and `head`. The caller of
+`prefill` / `decode_step` keeps the condition's output with the prefix (`generate` does), so the model holds
+no state besides the KV cache.
 """
 
 from __future__ import annotations
@@ -38,7 +35,6 @@ import torch.nn.functional as F
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from topogpt.config import ModelConfig
-from topogpt.types import NUM_SPECIAL
 
 
 # ---------------------------------------------------------------------------- M-RoPE
@@ -228,69 +224,16 @@ class Block(nn.Module):
         return x + self.drop(self.mlp(self.norm_2(x)))
 
 
-def point_cells(tokens: torch.Tensor, point_grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(...) token ids -> (...) grid cell index qy * nx + qx (clamped into the grid) and (...) is-a-point mask."""
-    nx, ny = point_grid
-    cell = tokens - NUM_SPECIAL
-    point = (cell >= 0) & (cell < nx * ny)
-    return cell.clamp(0, nx * ny - 1), point
-
-
-class ScenePointHead(nn.Module):
-    """Point-cell features from the scene prefix, and the logits / embeddings they give point tokens.
-
-    Scene token (i, j) covers a patch of the BEV range; one Linear expands it into a (sy, sx) block of
-    `point_scene_dim` features (sy, sx = point bins per token, rounded up), the blocks tile a fine map
-    over the whole range, and bilinear sampling at the centre of every point bin (the tokenizer's
-    de-quantisation rule) gives (B, ny * nx, dp) cell features in token order (qy * nx + qx).
-    """
-
-    def __init__(self, config: ModelConfig) -> None:
-        super().__init__()
-        self.config = config
-        rows, cols = config.scene_grid
-        nx, ny = config.point_grid
-        self.sub = (math.ceil(ny / rows), math.ceil(nx / cols))
-        dp = config.point_scene_dim
-        self.expand = nn.Linear(config.n_embd, self.sub[0] * self.sub[1] * dp)
-        self.query = nn.Linear(config.n_embd, dp, bias=False)
-        self.embed = nn.Linear(dp, config.n_embd, bias=False) if config.point_scene_embedding else None
-
-    def _centres(self, device, dtype) -> torch.Tensor:
-        """(1, ny, nx, 2) grid_sample coordinates (x, y in [-1, 1]) of the point-bin centres."""
-        nx, ny = self.config.point_grid
-
-        def axis(n: int) -> torch.Tensor:  # bin q's centre as a fraction of the range: (q + 0.5) / (n - 1), <= 1
-            return (((torch.arange(n, device=device, dtype=dtype) + 0.5) / (n - 1)).clamp(max=1.0)) * 2 - 1
-
-        gy, gx = torch.meshgrid(axis(ny), axis(nx), indexing="ij")
-        return torch.stack([gx, gy], dim=-1)[None]
-
-    def cells(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-        """(B, N, D) prefix on `grid` -> (B, ny * nx, dp) point-cell features."""
-        # B batch, N = rows * cols tokens, sy / sx sub-cells per token, dp feature width
-        rows, cols = grid
-        if (rows, cols) != tuple(self.config.scene_grid):
-            raise ValueError(f"ScenePointHead: prefix grid {tuple(grid)} != scene_grid {self.config.scene_grid}")
-        b, dp = prefix.shape[0], self.config.point_scene_dim
-        sy, sx = self.sub
-        f = self.expand(prefix).view(b, rows, cols, sy, sx, dp)  # (B, N, D) -> (B, rows, cols, sy, sx, dp)
-        f = f.permute(0, 5, 1, 3, 2, 4).reshape(b, dp, rows * sy, cols * sx)  # fine map (B, dp, rows sy, cols sx)
-        centres = self._centres(f.device, torch.float32).expand(b, -1, -1, -1)  # fp32: bf16 would shift them
-        cells = F.grid_sample(f.float(), centres, mode="bilinear", padding_mode="border", align_corners=False)
-        return cells.to(f.dtype).flatten(2).transpose(1, 2)  # (B, dp, ny, nx) -> (B, ny * nx, dp)
-
-    def logits(self, x: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """(B, L, D) normed states, (B, C, dp) cells -> (B, L, C) point logits."""
-        return torch.matmul(self.query(x), cells.transpose(1, 2)) * self.config.point_scene_dim**-0.5
-
-    def embedding(self, cell: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """(B, T) cell indices, (B, C, dp) cells -> (B, T, D) embeddings of those cells' features."""
-        picked = torch.gather(cells, 1, cell[..., None].expand(-1, -1, cells.shape[-1]))  # (B, T, dp)
-        return self.embed(picked)
-
-
 # ---------------------------------------------------------------------------- model
+def init_normal(modules, std: float) -> None:
+    """N(0, std) weights and zero biases for every Linear / Embedding among `modules` (GPT-2 / LlamaGen)."""
+    for m in modules:
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=std)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+
 class ALST(nn.Module):
     """Scene-prefixed causal decoder over lane tokens."""
 
@@ -298,14 +241,6 @@ class ALST(nn.Module):
         super().__init__()
         self.config = config
         self.wte = nn.Embedding(config.padded_vocab_size, config.n_embd)
-        if config.point_axis_embedding:
-            nx, ny = config.point_grid
-            self.wte_x = nn.Embedding(nx, config.n_embd)  # column of a point token
-            self.wte_y = nn.Embedding(ny, config.n_embd)  # row of a point token
-        if config.point_axis_head:
-            self.head_xy = nn.Linear(config.n_embd, sum(config.point_grid), bias=False)  # column, row logits
-        self.scene_point = ScenePointHead(config) if config.point_scene_head else None
-        self._cells: torch.Tensor | None = None  # prefill's point-cell features for decode_step (not state)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.norm_f = RMSNorm(config.n_embd, config.norm_eps)
         self.lm_head = nn.Linear(config.n_embd, config.padded_vocab_size, bias=False)
@@ -314,11 +249,7 @@ class ALST(nn.Module):
     def reset_parameters(self) -> None:
         """N(0, init_std) everywhere; residual projections scaled by 1 / sqrt(2 n_layer) (GPT-2)."""
         std = self.config.init_std
-        for m in self.modules():
-            if isinstance(m, (nn.Linear, nn.Embedding)):
-                nn.init.normal_(m.weight, std=std)
-                if getattr(m, "bias", None) is not None:
-                    nn.init.zeros_(m.bias)
+        init_normal(self.modules(), std)
         for blk in self.blocks:
             for p in (blk.attn.proj.weight, blk.mlp.proj.weight):
                 nn.init.normal_(p, std=std / math.sqrt(2 * self.config.n_layer))
@@ -341,55 +272,23 @@ class ALST(nn.Module):
         if tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: {tokens.shape[1]} lane tokens exceed block_size={self.config.block_size}")
 
-    def _embed(self, tokens: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, T) ids -> (B, T, D): the token table, plus column + row embeddings and the scene-cell
-        feature (when configured) for point tokens."""
-        x = self.wte(tokens)
-        cfg = self.config
-        if not (cfg.point_axis_embedding or cfg.point_scene_embedding):
-            return x
-        cell, point = point_cells(tokens, cfg.point_grid)
-        extra = 0
-        if cfg.point_axis_embedding:
-            nx = cfg.point_grid[0]
-            extra = self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
-        if cfg.point_scene_embedding:
-            extra = extra + self.scene_point.embedding(cell, cells).to(x.dtype)  # (B, T, D)
-        return x + extra * point[..., None].to(x.dtype)
+    # ------------------------------------------------------------------ hooks of the variants
+    def condition(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor | None:
+        """What the (B, N, D) prefix gives `embed` and `head` besides attention: nothing in the paper's model."""
+        return None
 
-    def _head(
-        self, x: torch.Tensor, cells: torch.Tensor | None = None, select: torch.Tensor | None = None
+    def embed(self, tokens: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T) ids -> (B, T, D) token embeddings."""
+        return self.wte(tokens)
+
+    def head(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, select: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """(B, L, D) or (B, D) states -> logits (B, L, V) / (B, V), or (S, V) for the `select`ed (B, L) positions.
-
-        The point-token terms (per-axis logits, scene pointer logits) are summed into one (..., C) block and
-        padded onto the LM head's output out of place (an in-place add into a slice would cost a copy of the
-        whole (B, L, V) gradient in backward). `select` spares the LM head and the per-axis terms at the other
-        positions; the scene pointer logits are one (B, L, C) batched matmul, computed for all and then selected.
-        """
-        cfg = self.config
+        """(B, L, D) or (B, D) states -> logits (B, L, V) / (B, V), or (S, V) for the `select`ed (B, L) positions."""
         x = self.norm_f(x)
-        scene = None
-        if cfg.point_scene_head:
-            scene = self.scene_point.logits(x[:, None] if x.ndim == 2 else x, cells)  # (B, L, C)
-            scene = scene[:, 0] if x.ndim == 2 else scene
         if select is not None:
             x = x[select]  # (B, L, D) -> (S, D): only the positions that are scored
-            scene = None if scene is None else scene[select]
-        logits = self.lm_head(x)  # (..., Vp)
-        extra = scene
-        if cfg.point_axis_head:
-            nx, ny = cfg.point_grid
-            lx, ly = self.head_xy(x).split([nx, ny], dim=-1)  # (..., nx), (..., ny)
-            axes = (ly[..., :, None] + lx[..., None, :]).flatten(-2)  # (..., ny * nx); token = qy * nx + qx
-            extra = axes if extra is None else extra + axes
-        if extra is not None:
-            c = extra.shape[-1]
-            logits = logits + F.pad(extra, (NUM_SPECIAL, cfg.padded_vocab_size - NUM_SPECIAL - c))
-        return logits[..., : cfg.vocab_size]
-
-    def _scene_cells(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor | None:
-        return self.scene_point.cells(prefix, grid) if self.scene_point is not None else None
+        return self.lm_head(x)[..., : self.config.vocab_size]  # (..., Vp) -> (..., V)
 
     # ------------------------------------------------------------------ full recompute (training)
     def forward(
@@ -399,8 +298,8 @@ class ALST(nn.Module):
         grid: tuple[int, int],
         last_only: bool = False,
         select: torch.Tensor | None = None,
-        return_cells: bool = False,
-    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+        context: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Teacher-forced logits, no cache.
 
         Args:
@@ -410,27 +309,24 @@ class ALST(nn.Module):
             last_only: LM head on the last position only (uncached decoding), (B, V).
             select: optional (B, T) bool; the LM head runs on those positions only (training skips the
                 padding), (S, V) in row-major order.
-            return_cells: also return the scene point head's (B, ny * nx, dp) cell features (None without
-                the head), for losses on them (`PretrainModule` endpoint_loss_weight).
+            context: `condition(prefix, grid)`, when the caller has it already (computed here otherwise).
 
         Returns:
-            (B, T, V) logits at the lane positions: row t predicts lane token t + 1; with `return_cells`,
-            (logits, cells).
+            (B, T, V) logits at the lane positions: row t predicts lane token t + 1.
         """
         # Notation: B batch, N scene tokens, T lane tokens, D width, V vocabulary (unpadded).
         self._check(prefix, tokens, grid)
         n = prefix.shape[1]
         prefix = prefix.to(self.wte.weight.dtype)
-        cells = self._scene_cells(prefix, grid)  # (B, ny * nx, dp) or None
-        x = torch.cat([prefix, self._embed(tokens, cells)], dim=1)  # (B, N + T, D)
+        if context is None:
+            context = self.condition(prefix, grid)
+        x = torch.cat([prefix, self.embed(tokens, context)], dim=1)  # (B, N + T, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin)
         if last_only:
-            logits = self._head(x[:, -1], cells)  # (B, N + T, D) -> (B, V)
-        else:
-            logits = self._head(x[:, n:], cells, select)  # (B, N + T, D) -> (B, T, V) or (S, V)
-        return (logits, cells) if return_cells else logits
+            return self.head(x[:, -1], context)  # (B, N + T, D) -> (B, V)
+        return self.head(x[:, n:], context, select)  # (B, N + T, D) -> (B, T, V) or (S, V)
 
     # ------------------------------------------------------------------ cached decoding
     def set_kv_cache(self, batch_size: int, max_seq_length: int | None = None, device=None, dtype=None) -> None:
@@ -441,53 +337,49 @@ class ALST(nn.Module):
         shape = (batch_size, self.config.n_query_groups, s, self.config.head_size)
         for blk in self.blocks:
             blk.attn.kv_cache = KVCache(shape, device=device, dtype=dtype)
-        self._cells = None  # a new cache needs its own prefill
 
     def clear_kv_cache(self) -> None:
         """Free the caches."""
         for blk in self.blocks:
             blk.attn.kv_cache = None
-        self._cells = None
 
-    def prefill(self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    def prefill(
+        self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int], context: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Fill the cache with [prefix ; tokens] and return (B, V) logits of the last position only.
 
         Args:
             prefix: (B, N, D) scene tokens.
             tokens: (B, T0) first lane tokens (usually just SOS, T0 = 1).
             grid: (rows, cols).
+            context: `condition(prefix, grid)`; pass the same to every following `decode_step`.
         """
         self._check(prefix, tokens, grid)
         prefix = prefix.to(self.wte.weight.dtype)
-        self._cells = self._scene_cells(prefix, grid)  # kept for decode_step, like the KV cache
-        x = torch.cat([prefix, self._embed(tokens, self._cells)], dim=1)  # (B, N + T0, D)
+        x = torch.cat([prefix, self.embed(tokens, context)], dim=1)  # (B, N + T0, D)
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin, start=0)
-        return self._head(x[:, -1], self._cells)  # (B, N + T0, D) -> (B, V)
+        return self.head(x[:, -1], context)  # (B, N + T0, D) -> (B, V)
 
-    def decode_step(self, tokens: torch.Tensor, lane_pos: int, grid: tuple[int, int]) -> torch.Tensor:
+    def decode_step(
+        self, tokens: torch.Tensor, lane_pos: int, grid: tuple[int, int], context: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Append lane tokens at lane index `lane_pos` (all rows alike) and return (B, V) last logits.
 
         Args:
             tokens: (B,) or (B, L) lane token ids; the first sits at lane index `lane_pos`.
             lane_pos: index k of that token in the lane sequence (SOS is 0).
             grid: (rows, cols) of the prefix that was prefilled.
+            context: the `condition` output given to `prefill`.
         """
         if tokens.ndim == 1:
             tokens = tokens[:, None]  # (B,) -> (B, 1)
         if lane_pos + tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: lane position {lane_pos + tokens.shape[1]} exceeds block_size")
-        cells = self._cells
-        if self.scene_point is not None:
-            if cells is None:
-                raise RuntimeError("ALST.decode_step: call prefill first (the scene point head needs its cells)")
-            if tokens.shape[0] > cells.shape[0]:
-                raise ValueError(f"ALST.decode_step: batch {tokens.shape[0]} > the prefilled batch {cells.shape[0]}")
-            cells = cells[: tokens.shape[0]]
-        x = self._embed(tokens, cells)  # (B, L) -> (B, L, D)
+        x = self.embed(tokens, context)  # (B, L) -> (B, L, D)
         cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)
         start = grid[0] * grid[1] + lane_pos
         for blk in self.blocks:
             x = blk(x, cos, sin, start=start)
-        return self._head(x[:, -1], cells)  # (B, L, D) -> (B, V)
+        return self.head(x[:, -1], context)  # (B, L, D) -> (B, V)

@@ -5,11 +5,6 @@ feature map is flattened row-major, projected to the ALST width D by a Linear la
 by LayerNorm (the paper's vision-language style alignment). The token grid (rows, cols) goes with the
 tokens so that M-RoPE can place token (i, j) at (t=0, h=i, w=j).
 
-CoordConv (optional, `ModelConfig.encoder_coords`, off by default): two constant coordinate channels
-are appended to the raster, so each scene token's content says where it is (M-RoPE puts position only
-into the attention scores). In a short CPU test (tiny preset, single random lanes, 800 steps) it did not
-speed up learning, so the paper's plain encoder stays the default.
-
 Condition dropout: samples flagged `null_condition` get a learned null-token sequence instead of
 their encoded raster (classifier-free-guidance style), so "no condition" is a state the model knows
 rather than the encoding of an all-zero raster.
@@ -55,7 +50,7 @@ class SceneEncoder(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        chans = (config.raster_channels + 2 * config.encoder_coords, *config.encoder_channels)
+        chans = (config.raster_channels, *config.encoder_channels)
         self.cnn = nn.Sequential(*[DownBlock(a, b) for a, b in zip(chans[:-1], chans[1:], strict=False)])
         self.proj = nn.Linear(chans[-1], config.n_embd)
         self.norm = nn.LayerNorm(config.n_embd)
@@ -76,15 +71,6 @@ class SceneEncoder(nn.Module):
         """(rows, cols) of the scene-token grid."""
         return self.config.scene_grid
 
-    @staticmethod
-    def _coords(raster: torch.Tensor) -> torch.Tensor:
-        """(B, 2, Y, X) pixel-centre coordinates in [-1, 1]: channel 0 x (columns), channel 1 y (rows)."""
-        b, _, y, x = raster.shape
-        xs = torch.linspace(-1, 1, x, device=raster.device, dtype=raster.dtype)
-        ys = torch.linspace(-1, 1, y, device=raster.device, dtype=raster.dtype)
-        grid = torch.stack([xs[None].expand(y, x), ys[:, None].expand(y, x)])  # (2, Y, X)
-        return grid[None].expand(b, -1, -1, -1)
-
     def forward(
         self, raster: torch.Tensor, null_condition: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -104,8 +90,6 @@ class SceneEncoder(nn.Module):
                 f"SceneEncoder: raster must be (B, {cfg.raster_channels}, {cfg.raster_size[0]}, {cfg.raster_size[1]}),"
                 f" got {tuple(raster.shape)}"
             )
-        if cfg.encoder_coords:
-            raster = torch.cat([raster, self._coords(raster)], dim=1)  # (B, C, Y, X) -> (B, C + 2, Y, X)
         f = self.cnn(raster)  # (B, C, Y, X) -> (B, Cf, rows, cols)
         x = f.flatten(2).transpose(1, 2)  # (B, Cf, rows, cols) -> (B, N, Cf)
         x = self.norm(self.proj(x))  # (B, N, Cf) -> (B, N, D)

@@ -3,18 +3,19 @@
     # Lane-level precision / recall of greedy reconstruction on the held-out split, for rasters with
     # 0 % and 50 % of the lanes removed (the removed lanes stay in the target):
     # (--data_dir: the checkpoint's own dataset unless given; a dataset cut at another BEV range is refused)
-    python -m topogpt.tools.prior evaluate --ckpt runs/.../last.ckpt --drop 0.0 0.5
+    python -m topogpt.tools.prior reconstruct --ckpt runs/.../last.ckpt --drop 0.0 0.5
 
     # Generated lane graphs as JSON + PNG for a full, a degraded (50 % removed) and no condition:
     python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --out runs/samples
 
-`evaluate` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
+`reconstruct` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
 (scored against those lanes alone): above zero, and overall recall above the drawn share, means the
 model completes the scene from its geometry prior rather than copying the raster.
 
 The lane-level metrics need a generated lane to match a GT lane as a whole (same split at forks and
-merges, same direction, Frechet within 1 / 2 / 3 m). `evaluate` therefore also reports point coverage,
+merges, same direction, Frechet within 1 / 2 / 3 m). `reconstruct` therefore also reports point coverage
+(`topogpt.metrics.coverage`),
 which ignores lane identity: the share of GT centreline points within 1.5 m of a generated lane
 (`gt_points_covered`), the share of generated points within 1.5 m of a GT lane (`gen_points_on_gt`), and,
 for a degraded raster, the share of the undrawn lanes' points covered by generated lanes
@@ -48,12 +49,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from topogpt.data.datamodule import check_scene_range
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.merge import merge_graph
 from topogpt.data.raster import Rasterizer
+from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
+from topogpt.viz import draw_lane_graph
 
 
 def load_prior(ckpt: str, device: str = "cpu"):
@@ -97,19 +99,17 @@ def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:
 def prior_scenes(module, ckpt: str, data_dir: str | None, split: str, limit: int | None) -> tuple[str, list[LaneGraph]]:
     """(data_dir, non-empty scenes spread evenly over its split) for probing the prior `module` of `ckpt`.
 
-    `data_dir` None: the one the checkpoint was trained on. A dataset cut at another BEV range than the prior's
-    tokenizer is refused (`check_scene_range`).
+    `data_dir` None: the one the checkpoint was trained on. A dataset cut at another BEV box than the prior's
+    is refused (`topogpt.data.dataset.check_scene_range`).
     """
     data_dir = data_dir or checkpoint_data_dir(ckpt)
-    tok = module.tokenizer
-    check_scene_range(data_dir, tok.x_range, tok.y_range, f"prior ({ckpt})")
     # evenly spread over the split, not one stretch of road
-    return data_dir, spread([g for g in load_scenes(data_dir, split, None) if g.num_lanes], limit)
+    return data_dir, spread([g for g in load_scenes(data_dir, split, None, module.bev) if g.num_lanes], limit)
 
 
-def load_scenes(data_dir: str, split: str, limit: int | None) -> list[LaneGraph]:
-    """The first `limit` scenes of a prepared split (a fixed, unshuffled subset)."""
-    ds = LaneGraphDataset(Path(data_dir) / split, drop_last=False)
+def load_scenes(data_dir: str, split: str, limit: int | None, bev=None) -> list[LaneGraph]:
+    """The first `limit` scenes of a prepared split (a fixed, unshuffled subset), checked against `bev`'s box."""
+    ds = LaneGraphDataset(Path(data_dir) / split, bev=bev, drop_last=False)
     n = len(ds) if limit is None else min(limit, len(ds))
     return [ds[i] for i in range(n)]
 
@@ -132,50 +132,6 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
     return masks
 
 
-def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float, chunk: int = 1024) -> np.ndarray:
-    """(P, 2) points, (M, K, 2) polylines -> (P,) bool: within `radius` metres of some segment.
-
-    Points are taken `chunk` at a time, so memory stays O(chunk * M * K) for any scene size; a one-point
-    polyline (K = 1) counts as a zero-length segment.
-    """
-    if len(points) == 0 or len(lanes) == 0:
-        return np.zeros(len(points), bool)
-    lanes = np.asarray(lanes, np.float64)
-    if lanes.shape[1] == 1:
-        lanes = np.repeat(lanes, 2, axis=1)
-    a = lanes[:, :-1].reshape(-1, 2)  # (S, 2) segment starts
-    ab = lanes[:, 1:].reshape(-1, 2) - a  # (S, 2)
-    ab2 = np.maximum((ab * ab).sum(-1), 1e-12)  # (S,)
-    out = np.empty(len(points), bool)
-    for s in range(0, len(points), chunk):
-        ap = np.asarray(points[s : s + chunk], np.float64)[:, None] - a[None]  # (p, S, 2)
-        t = np.clip((ap * ab).sum(-1) / ab2, 0.0, 1.0)  # (p, S)
-        out[s : s + chunk] = ((ap - t[..., None] * ab) ** 2).sum(-1).min(1) <= radius**2
-    return out
-
-
-def share_near(points_of: Sequence[LaneGraph], lanes_of: Sequence[LaneGraph], radius: float = 1.5) -> float:
-    """Share of the lane points of `points_of` within `radius` of a lane of `lanes_of` (scene by scene)."""
-    near = total = 0
-    for a, b in zip(points_of, lanes_of, strict=True):
-        near += int(near_polylines(a.lanes.reshape(-1, 2), b.lanes, radius).sum())
-        total += a.lanes.shape[0] * a.lanes.shape[1]
-    return near / max(1, total)
-
-
-def point_coverage(preds: Sequence[LaneGraph], gts: Sequence[LaneGraph], radius: float = 1.5) -> tuple[float, float]:
-    """(share of GT points within `radius` of a generated lane, share of generated points within it of GT)."""
-    return share_near(gts, preds, radius), share_near(preds, gts, radius)
-
-
-def border_lanes(graph: LaneGraph, x_range: Sequence[float], y_range: Sequence[float], tol: float = 0.1) -> np.ndarray:
-    """(M,) bool: both ends of the lane within `tol` metres of the BEV border (where the scene crop cuts lanes)."""
-    ends = graph.lanes[:, [0, -1]].astype(np.float64)  # (M, 2 ends, 2)
-    x, y = ends[..., 0], ends[..., 1]
-    gap = np.minimum(np.minimum(x - x_range[0], x_range[1] - x), np.minimum(y - y_range[0], y_range[1] - y))
-    return (gap <= tol).all(axis=-1)
-
-
 def set_decode_constraints(module, order_tol: float | None, distinct_radius: int | None) -> None:
     """Override a prior's decode constraints (None keeps the checkpoint's setting, negative turns one off)."""
     from topogpt.generate import LaneConstraints
@@ -187,10 +143,8 @@ def set_decode_constraints(module, order_tol: float | None, distinct_radius: int
 
 
 def module_rasterizer(module) -> Rasterizer:
-    """The rasterizer a prior was trained with: its tokenizer's BEV range, its model's raster size."""
-    tok = module.tokenizer
-    ry, rx = module.model_config.raster_size
-    return Rasterizer(x_range=tok.x_range, y_range=tok.y_range, height=ry, width=rx)
+    """The rasterizer a prior was trained with: its BEV grid's."""
+    return Rasterizer(module.bev)
 
 
 @torch.no_grad()
@@ -205,10 +159,12 @@ def reconstruct(
     return module.generate_graphs(raster, nc)
 
 
-def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: int = 0) -> list[dict[str, float]]:
+def reconstruction_scores(
+    module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: int = 0
+) -> list[dict[str, float]]:
     """Reconstruction metrics for each raster drop rate (see the module docstring).
 
-    The greedy output is scored as the set it is, score-free (every generated lane counts, METRICS.md): the
+    The greedy output is scored as the set it is, score-free (every generated lane counts, docs/metrics.md): the
     lanes carry confidences, and the scored mode would report each GT set (all, undrawn, border, inner) at its
     own best-F1 confidence cut-off instead.
     """
@@ -218,7 +174,7 @@ def evaluate(module, graphs: Sequence[LaneGraph], drops: Sequence[float], seed: 
 
     rows = []
     tok = module.tokenizer
-    on_border = [border_lanes(g, tok.x_range, tok.y_range) for g in graphs]
+    on_border = [border_lanes(g, module.bev) for g in graphs]
     border = [g.subset(b) for g, b in zip(graphs, on_border, strict=True)]
     inner = [g.subset(~b) for g, b in zip(graphs, on_border, strict=True)]
     n_gt = max(1, sum(g.num_lanes for g in graphs))
@@ -295,16 +251,13 @@ def graph_to_json(g: LaneGraph) -> dict[str, Any]:
 
 def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, seed: int = 0) -> Path:
     """Write GT and generated graphs for full / degraded / null conditions as JSON and one PNG per scene."""
-    from topogpt.lightning.pretrain import draw_lane_graph
-
     out.mkdir(parents=True, exist_ok=True)
     keeps = degrade(graphs, drop, seed)
     full = reconstruct(module, graphs, [np.ones(g.num_lanes, bool) for g in graphs])
     part = reconstruct(module, graphs, keeps)
     none = reconstruct(module, graphs, [np.zeros(g.num_lanes, bool) for g in graphs], null=True)
     records = []
-    tok = module.tokenizer
-    kw = {"x_range": tok.x_range, "y_range": tok.y_range, "size": tuple(module.model_config.raster_size)}
+    bev = module.bev
     for i, g in enumerate(graphs):
         panels = []
         for title, cond, pred in (
@@ -312,13 +265,13 @@ def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, se
             (f"{drop:.0%} of lanes removed", g.subset(keeps[i]), part[i]),
             ("no condition", None, none[i]),
         ):
-            img = draw_lane_graph(g, color=(90, 90, 90), **kw)
+            img = draw_lane_graph(g, bev, (90, 90, 90))
             if cond is not None:
-                img = draw_lane_graph(cond, color=(0, 160, 255), canvas=img, **kw)
-            img = draw_lane_graph(pred, color=(255, 80, 80), canvas=img, **kw)
+                img = draw_lane_graph(cond, bev, (0, 160, 255), canvas=img)
+            img = draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
             cv2.putText(img, title, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
             panels.append(img)
-        sep = np.full((kw["size"][0], 2, 3), 255, np.uint8)
+        sep = np.full((bev.raster_size[0], 2, 3), 255, np.uint8)
         cv2.imwrite(
             str(out / f"scene_{i:03d}.png"), np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)[..., ::-1]
         )
@@ -342,7 +295,7 @@ def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, se
 def main(argv: Sequence[str] | None = None) -> Any:
     """Command-line entry point."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["evaluate", "sample"])
+    p.add_argument("command", choices=["reconstruct", "sample"])
     p.add_argument("--ckpt", required=True, help="a PretrainModule checkpoint")
     p.add_argument(
         "--data_dir", default=None, help="a prepared dataset; default: the one the checkpoint was trained on"
@@ -372,8 +325,8 @@ def main(argv: Sequence[str] | None = None) -> Any:
     set_decode_constraints(module, args.order_tol, args.distinct_radius)
     args.data_dir, scenes = prior_scenes(module, args.ckpt, args.data_dir, args.split, args.limit)
     out = Path(args.out)
-    if args.command == "evaluate":
-        rows = evaluate(module, scenes, args.drop, args.seed)
+    if args.command == "reconstruct":
+        rows = reconstruction_scores(module, scenes, args.drop, args.seed)
         c = module.decode_constraints
         print(
             f"Greedy reconstruction of {len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt}; "
@@ -381,7 +334,7 @@ def main(argv: Sequence[str] | None = None) -> Any:
         )
         print(format_rows(rows))
         out.mkdir(parents=True, exist_ok=True)
-        (out / "evaluate.json").write_text(json.dumps(rows, indent=2))
+        (out / "reconstruct.json").write_text(json.dumps(rows, indent=2))
         return rows
     path = sample(module, scenes, out, drop=args.drop[-1], seed=args.seed)
     print(f"wrote {path} and {len(scenes)} PNGs to {out}")

@@ -16,11 +16,14 @@ import argparse
 import json
 import sys
 from collections.abc import Iterable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.dataset import LaneGraphDataset, prepared_scene_range
 from topogpt.data.geometry import evaluate_bezier, frechet_distance
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
@@ -74,12 +77,12 @@ def round_trip_stats(graphs: Iterable[LaneGraph], tokenizer: LaneTokenizer) -> d
 
 
 def tokenizer_report(
-    graphs: Sequence[LaneGraph], bins: Sequence[int] = (32, 64, 128, 256), **tokenizer_kwargs
+    graphs: Sequence[LaneGraph], bins: Sequence[int] = (32, 64, 128, 256), bev: BEVGrid = PAPER_BEV, **tokenizer_kwargs
 ) -> dict[int, dict[str, float]]:
-    """`round_trip_stats` for each bin count (same bins on both axes)."""
+    """`round_trip_stats` for each bin count (same bins on both axes) in the box of `bev`."""
     out = {}
     for n in tqdm(bins, desc="tokenizer report", leave=False, disable=not sys.stderr.isatty()):
-        tok = LaneTokenizer(n_bins_x=n, n_bins_y=n, **tokenizer_kwargs)
+        tok = LaneTokenizer(replace(bev, n_bins_x=n, n_bins_y=n), **tokenizer_kwargs)
         out[int(n)] = round_trip_stats(graphs, tok)
     return out
 
@@ -112,8 +115,6 @@ def format_report(report: dict[int, dict[str, float]]) -> str:
 
 
 def _load_shards(path: str, limit: int | None) -> list[LaneGraph]:
-    from topogpt.data.dataset import LaneGraphDataset  # the map pipeline's reader
-
     ds = LaneGraphDataset(path)
     n = len(ds) if limit is None else min(limit, len(ds))
     return [ds[i] for i in range(n)]
@@ -129,12 +130,10 @@ def main(argv: Sequence[str] | None = None) -> dict[int, dict[str, float]]:
     p.add_argument("--x_range", type=float, nargs=2, help="BEV x range (default: the shards' prepared range)")
     p.add_argument("--y_range", type=float, nargs=2, help="BEV y range (default: the shards' prepared range)")
     args = p.parse_args(argv)
-    x_range, y_range = (-52.0, 52.0), (-32.0, 32.0)  # the paper's
+    x_range, y_range = PAPER_BEV.x_range, PAPER_BEV.y_range
     if args.shards:
         graphs = _load_shards(args.shards, args.limit)
         source = args.shards
-        from topogpt.data.datamodule import prepared_scene_range
-
         x_range, y_range = prepared_scene_range(Path(args.shards).parent) or (x_range, y_range)
     else:
         from topogpt.data.examples import example_graphs
@@ -142,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> dict[int, dict[str, float]]:
         graphs = example_graphs()
         source = "built-in example graphs"
     x_range, y_range = tuple(args.x_range or x_range), tuple(args.y_range or y_range)
-    report = tokenizer_report(graphs, args.bins, x_range=x_range, y_range=y_range)
+    report = tokenizer_report(graphs, args.bins, BEVGrid(x_range, y_range))
     print(f"Tokenizer round trip on {source} (BEV x {list(x_range)} m, y {list(y_range)} m, K = 20)\n")
     print(format_report(report))
     if args.json:

@@ -3,6 +3,7 @@ import pytest
 
 from tests.graphs import inside_graph
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.examples import example_graphs
 from topogpt.data.raster import occupancy, rasterize
 from topogpt.data.tokenizer import LaneTokenizer
@@ -22,7 +23,7 @@ def test_global_augment_stays_in_range_and_keeps_topology_consistent():
     aug = GlobalAugment(max_rotation=np.pi, max_translation=(20.0, 10.0))
     rng = np.random.default_rng(0)
     for seed in range(30):
-        g = aug(inside_graph(seed, n_chains=6), rng)
+        g = aug(inside_graph(seed, n_chains=6), rng).crop(PAPER_BEV.x_range, PAPER_BEV.y_range)
         if g.num_lanes:
             assert (np.abs(g.lanes[..., 0]) <= 52).all() and (np.abs(g.lanes[..., 1]) <= 32).all()
         for a, b in g.edges.tolist():
@@ -33,18 +34,20 @@ def test_global_augment_parameters_apply_in_order():
     g = example_graphs()[4]
     aug = GlobalAugment()
     mirror, theta, t = True, 0.1, (1.0, -0.5)
-    expected = g.mirror().transform(theta, t).crop(aug.x_range, aug.y_range)
+    expected = g.mirror().transform(theta, t)  # the augmentation no longer crops: its caller does
     assert aug.apply(g, mirror, theta, t).allclose(expected, atol=0)
+    box = (PAPER_BEV.x_range, PAPER_BEV.y_range)
+    assert aug.apply(g, mirror, theta, t).crop(*box).allclose(expected.crop(*box), atol=0)
     assert aug.apply(g, False, 0.0, (0.0, 0.0)).allclose(g, atol=0)
 
 
 def test_raster_and_tokens_of_an_augmented_graph_agree():
     """Both come from the same augmented LaneGraph, so decoded tokens land on the raster's lanes."""
-    tok = LaneTokenizer(n_bins_x=256, n_bins_y=256)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=256, n_bins_y=256))
     aug = GlobalAugment()
     rng = np.random.default_rng(3)
     for g in example_graphs()[::3]:
-        a = aug(g, rng)
+        a = aug(g, rng).crop(tok.bev.x_range, tok.bev.y_range)  # as the SampleBuilder crops
         occ = occupancy(rasterize(a))
         dec = occupancy(rasterize(tok.decode(tok.encode(a))))
         grown = np.zeros_like(occ)

@@ -1,8 +1,15 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+import yaml
 
+from topogpt.data.bev import BEVGrid
 from topogpt.data.datamodule import CarlaDataModule, LaneGraphDataModule
+from topogpt.data.prepare import parse_config
+
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _dm(root, **kw):
@@ -28,8 +35,9 @@ def test_batches_follow_the_contract(carla_small):
 
 
 def test_links_for_the_model(carla_small):
-    dm = _dm(carla_small, tokenizer={"n_bins_x": 32, "n_bins_y": 16, "max_lanes": 50})
-    assert dm.vocab_size == 4 + 32 * 16 and dm.max_length == 252 and dm.raster_size == (160, 256)
+    dm = _dm(carla_small, bev=BEVGrid(n_bins_x=32, n_bins_y=16), tokenizer={"max_lanes": 50})
+    assert dm.tokenizer.vocab_size == 4 + 32 * 16 and dm.tokenizer.max_length == 252
+    assert dm.bev.raster_size == (160, 256) and dm.bev.point_grid == (32, 16) and dm.tokenizer.bev is dm.bev
 
 
 def test_data_fraction_subsamples_training_only(carla_small):
@@ -106,11 +114,13 @@ def test_prepared_dir_without_the_split_is_a_clear_error(carla_small):
 def test_bev_ranges_must_agree(carla_small):
     """Raster and tokenizer share one BEV range, and it is the range the data was cut at (stats.json)."""
     half = {"x_range": [-26.0, 26.0], "y_range": [-16.0, 16.0]}
-    with pytest.raises(ValueError, match=r"raster x_range=\[-52.0, 52.0\].*differs from tokenizer x_range=\[-26.0"):
-        _dm(carla_small, tokenizer=half)
-    dm = _dm(carla_small, tokenizer=half, raster={**half, "width": 128, "height": 80})
-    assert dm.raster_size == (80, 128)
-    with pytest.raises(ValueError, match=r"stats.json config.scene x_range=\[-52.0, 52.0\].*x_range=\[-26.0, 26.0\]"):
+    dm = _dm(carla_small, bev=BEVGrid(**half, raster_size=(80, 128)))
+    assert dm.bev.raster_size == (80, 128) and dm.tokenizer.bev is dm.bev
+    assert (dm.tokenizer.bev.x_range, dm.tokenizer.bev.y_range) == ((-26.0, 26.0), (-16.0, 16.0))
+    with pytest.raises(
+        ValueError,
+        match=r"stats.json config.scene x_range=\[-52.0, 52.0\].*but the BEV grid is x_range=\[-26.0, 26.0\]",
+    ):
         dm.setup("fit")
 
 
@@ -127,5 +137,25 @@ def test_augmentation_is_a_function_of_the_batch_not_of_the_worker(carla_small):
 
 def test_carla_module_defaults():
     dm = CarlaDataModule()
-    assert dm.hparams.prepare_config == "configs/data/carla.yaml" and dm.data_dirs == ["data/carla"]
-    assert np.isclose(dm.train_collate.pipeline.augment.max_rotation, np.deg2rad(15))
+    assert dm.hparams.prepare_config == "configs/prepare/carla.yaml" and dm.data_dirs == ["data/carla"]
+    assert np.isclose(dm.train_collate.builder.augment.max_rotation, np.deg2rad(15))
+
+
+def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
+    """The CPU main job's data (configs/data/carla_half.yaml): half the paper's range on each axis.
+
+    `CarlaDataModule` prepares with configs/prepare/carla.yaml and its own box and lane cap as overrides.
+    """
+    init = yaml.safe_load((ROOT / "configs" / "data" / "carla_half.yaml").read_text())["init_args"]
+    bev = BEVGrid(**init["bev"])
+    assert (bev.x_range, bev.y_range, bev.raster_size) == ((-26.0, 26.0), (-16.0, 16.0), (80, 128))
+    calls = []
+    monkeypatch.setattr("topogpt.data.prepare.main", calls.append)
+    monkeypatch.chdir(ROOT)  # prepare_config is relative to the repository root
+    dm = CarlaDataModule(data_dir=str(tmp_path / "carla_half"), bev=bev, tokenizer=init["tokenizer"])
+    dm.prepare_data()
+    assert len(calls) == 1 and calls[0][:2] == ["--config", "configs/prepare/carla.yaml"]
+    cfg = parse_config(calls[0])
+    assert cfg.source == "carla" and cfg.output_dir == str(tmp_path / "carla_half") and cfg.scene.k == 20
+    assert (cfg.scene.x_range, cfg.scene.y_range) == ((-26.0, 26.0), (-16.0, 16.0))
+    assert cfg.scene.max_lanes == init["tokenizer"]["max_lanes"] == 60

@@ -5,7 +5,7 @@ import torch
 from topogpt.data.dataset import LaneGraphDataset, collate_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import SceneConfig
+from topogpt.data.scenes import RetrievalConfig
 from topogpt.data.shards import record_boundaries
 
 
@@ -17,7 +17,7 @@ def split_dir(tmp_path_factory):
         towns=["Town02"],
         output_dir=str(out),
         splits={},
-        scene=SceneConfig(pose_spacing=10.0, min_pose_distance=10.0, with_boundaries=True),
+        scene=RetrievalConfig(pose_spacing=10.0, min_pose_distance=10.0, with_boundaries=True),
         num_workers=1,
         poses_per_unit=32,
         chunk_size=8,  # several chunks so that ranks get different ones

@@ -2,9 +2,10 @@ import numpy as np
 
 from tests.graphs import inside_graph
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.bev import PAPER_BEV
 from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import ScenePipeline
+from topogpt.data.pipeline import SampleBuilder
 from topogpt.data.raster import Rasterizer, rasterize
 from topogpt.data.tokenizer import LaneTokenizer
 
@@ -27,9 +28,10 @@ def test_batched_steps_equal_the_per_scene_steps():
     n = len(gs)
     aug = GlobalAugment()
     mirror, theta, shift = aug.sample(np.random.default_rng(0), n)
-    union_aug = aug.apply_union(LaneGraph.union(gs), mirror, theta, shift).split(n)
+    box = (PAPER_BEV.x_range, PAPER_BEV.y_range)  # the augmentation does not crop; the SampleBuilder does
+    union_aug = aug.apply_union(LaneGraph.union(gs), mirror, theta, shift).crop(*box).split(n)
     for i, g in enumerate(gs):
-        one = aug.apply(g, bool(mirror[i]), float(theta[i]), tuple(shift[i]))
+        one = aug.apply(g, bool(mirror[i]), float(theta[i]), tuple(shift[i])).crop(*box)
         assert one.allclose(union_aug[i], atol=1e-4)
     tok = LaneTokenizer()
     ids, mask = tok.encode_batch(union_aug)
@@ -42,7 +44,7 @@ def test_batched_steps_equal_the_per_scene_steps():
 
 def test_scene_pipeline_batch_contract_and_reproducibility():
     gs = _scenes()
-    pipe = ScenePipeline(augment=GlobalAugment(), degradation=ConditionDegradation(p_null=0.3), max_length=602)
+    pipe = SampleBuilder(augment=GlobalAugment(), degradation=ConditionDegradation(p_null=0.3), max_length=602)
     a = pipe(gs, np.random.default_rng(1))
     b = pipe(gs, np.random.default_rng(1))
     n = len(gs)
@@ -65,7 +67,7 @@ def test_scene_pipeline_batch_contract_and_reproducibility():
 
 def test_scene_pipeline_without_augmentation_is_plain_encoding():
     gs = _scenes()
-    out = ScenePipeline()(gs, np.random.default_rng(0))
+    out = SampleBuilder()(gs, np.random.default_rng(0))
     tok = LaneTokenizer()
     ids, mask = tok.encode_batch(gs)
     assert np.array_equal(out["tokens"], ids) and np.array_equal(out["token_mask"], mask)

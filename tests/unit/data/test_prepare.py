@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from topogpt.data.dataset import LaneGraphDataset
-from topogpt.data.prepare import PrepareConfig, parse_config, prepare, split_of
-from topogpt.data.scenes import SceneConfig, validate_scene
-from topogpt.data.shards import record_to_graph
+from topogpt.data.prepare import PrepareConfig, parse_config, prepare
+from topogpt.data.scenes import RetrievalConfig, validate_scene
+from topogpt.data.shards import record_to_graph, split_of
 
 ROOT = Path(__file__).resolve().parents[3]
 TOWNS = ["Town02", "Town01"]
@@ -24,7 +24,7 @@ def small_cfg(out, **kw) -> PrepareConfig:
         towns=TOWNS,
         output_dir=str(out),
         splits={"validation": ["carla_Town02"]},
-        scene=SceneConfig(pose_spacing=20.0, min_pose_distance=15.0),
+        scene=RetrievalConfig(pose_spacing=20.0, min_pose_distance=15.0),
         num_workers=1,
         poses_per_unit=8,
         chunk_size=16,
@@ -92,29 +92,44 @@ def test_bad_inputs_named(tmp_path):
         prepare(PrepareConfig(source="av2", paths=[str(tmp_path / "nothing-here*.json")], output_dir=str(tmp_path)))
 
 
-@pytest.mark.parametrize("yaml_file", sorted((ROOT / "configs" / "data").glob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("yaml_file", sorted((ROOT / "configs" / "prepare").glob("*.yaml")), ids=lambda p: p.name)
 def test_shipped_configs_parse(yaml_file):
     cfg = parse_config(["--config", str(yaml_file)])
     assert cfg.source in ("carla", "lanelet2", "av2", "nuplan", "waymo")
-    half = yaml_file.stem == "carla_half"  # the CPU main job's scenes: half the paper's range on each axis
+    # Every prepare config cuts at the paper's box. The CPU main job's half box (configs/data/carla_half.yaml) is
+    # passed as overrides by CarlaDataModule: test_datamodule.py::test_carla_half_prepares_at_half_the_box.
     assert cfg.scene.k == 20
-    assert (cfg.scene.x_range, cfg.scene.y_range) == (
-        ((-26.0, 26.0), (-16.0, 16.0)) if half else ((-52.0, 52.0), (-32.0, 32.0))
-    )
+    assert (cfg.scene.x_range, cfg.scene.y_range) == ((-52.0, 52.0), (-32.0, 32.0))
+
+
+# `python -m topogpt.data.prepare`, each scene unit followed by a 0.3 s sleep so that the run can be killed midway
+# (with num_workers 1 the units run in this process, and `prepare` looks `_scene_unit` up at call time).
+SLOW_PREPARE = """
+import sys, time
+import topogpt.data.prepare as p
+unit = p._scene_unit
+def slow_unit(args):
+    out = unit(args)
+    time.sleep(0.3)
+    return out
+p._scene_unit = slow_unit
+p.main(sys.argv[1:])
+"""
 
 
 @pytest.mark.slow
 def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
     ref_out, _ = reference
     out = tmp_path / "killed"
-    cmd = [
-        sys.executable, "-m", "topogpt.data.prepare", "--source", "carla", "--towns", json.dumps(TOWNS),
+    args = [
+        "--source", "carla", "--towns", json.dumps(TOWNS),
         "--output_dir", str(out), "--splits", json.dumps({"validation": ["carla_Town02"]}),
         "--scene.pose_spacing", "20", "--scene.min_pose_distance", "15",
         "--num_workers", "1", "--poses_per_unit", "8", "--chunk_size", "16",
     ]  # fmt: skip
+    cmd = [sys.executable, "-m", "topogpt.data.prepare", *args]
     proc = subprocess.Popen(
-        cmd + ["--throttle_s", "0.3"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [sys.executable, "-c", SLOW_PREPARE, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     units = out / ".work" / "scenes"
     deadline = time.time() + 60
@@ -136,7 +151,7 @@ def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
 def test_changed_settings_refused(reference):
     out, _ = reference
     cfg = small_cfg(out)
-    cfg.scene = SceneConfig(pose_spacing=7.0, min_pose_distance=15.0)
+    cfg.scene = RetrievalConfig(pose_spacing=7.0, min_pose_distance=15.0)
     with pytest.raises(ValueError, match=r"other settings \(changed: \['scene'\]\)"):
         prepare(cfg)
     # another split assignment is refused too: the finished split folders would stay as they are

@@ -104,8 +104,8 @@ def test_raster_of_rotated_graph_is_the_rotated_raster(seed):
 def test_raster_of_shifted_graph_is_the_shifted_raster(seed):
     g = inside_graph(seed, n_chains=6)
     dc, dr = 7, -4  # whole pixels
-    res_x, res_y = R.resolution
-    moved = g.transform(0.0, (dc * res_x, dr * res_y)).crop(R.x_range, R.y_range)
+    res_x, res_y = R.bev.resolution
+    moved = g.transform(0.0, (dc * res_x, dr * res_y)).crop(R.bev.x_range, R.bev.y_range)
     direct = occupancy(R(moved))
     shifted = np.zeros_like(direct)
     src = occupancy(R(g))
@@ -122,9 +122,9 @@ def test_small_rotation_keeps_lanes_within_a_pixel(seed):
 
     g = inside_graph(seed, n_chains=6)
     theta = 0.2
-    direct = occupancy(R(g.transform(theta).crop(R.x_range, R.y_range)))
+    direct = occupancy(R(g.transform(theta).crop(R.bev.x_range, R.bev.y_range)))
     # Rotate the raster image about the ego origin (pixel (127.5, 79.5)); rows grow with y.
-    res_x, res_y = R.resolution
+    res_x, res_y = R.bev.resolution
     c, s = np.cos(theta), np.sin(theta)
     scale = np.array([[1 / res_x, 0], [0, 1 / res_y]])
     lin = scale @ np.array([[c, -s], [s, c]]) @ np.linalg.inv(scale)

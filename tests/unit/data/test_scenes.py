@@ -4,7 +4,7 @@ import pytest
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.merge import merge_lanes
 from topogpt.data.scenes import (
-    SceneConfig,
+    RetrievalConfig,
     SceneCutter,
     densify,
     sample_lane_poses,
@@ -63,7 +63,7 @@ def test_thin_and_log_subsample():
 
 def test_scene_frame_crop_and_edges():
     g = fork_map()
-    cut = SceneCutter(g, SceneConfig())
+    cut = SceneCutter(g, RetrievalConfig())
     pose = np.array([100.0, 0.0, 0.0])
     s = cut.cut(pose, cut.query(pose[None])[0])
     assert isinstance(s, LaneGraph) and s.num_points == 20
@@ -91,7 +91,7 @@ def test_far_pose_is_empty_and_counted():
 def test_lane_cap_drops_farthest():
     lanes = [seg([-50, y], [50, y], 2) for y in np.arange(-30, 31, 2.0)]
     g = merge_lanes(GlobalMap.build("many", "t", list(range(len(lanes))), lanes, [[] for _ in lanes]))
-    cut = SceneCutter(g, SceneConfig(max_lanes=5))
+    cut = SceneCutter(g, RetrievalConfig(max_lanes=5))
     s = cut.cut(np.zeros(3), cut.query(np.zeros((1, 3)))[0])
     assert s.num_lanes == 5 and cut.skips["lanes_over_cap"] == len(lanes) - 5
     assert np.abs(s.lanes[..., 1]).max() <= 4 + 1e-5
@@ -125,7 +125,7 @@ def test_boundaries_in_ego_frame_and_clipped():
             "b", "t", [7], lanes, [[]], left=left, right=right, left_marks=["solid"], right_marks=["dashed"]
         )
     )
-    cut = SceneCutter(g, SceneConfig(with_boundaries=True))
+    cut = SceneCutter(g, RetrievalConfig(with_boundaries=True))
     pose = np.array([100.0, 0.0, np.pi])  # facing -x: the map's left bound is on the ego's right
     s = cut.cut(pose, cut.query(pose[None])[0])
     b = cut.boundaries(pose, s.ids)

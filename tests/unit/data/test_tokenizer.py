@@ -4,6 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.graphs import inside_graph, seeds
+from topogpt.data.bev import BEVGrid
 from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer, TokenizerError
@@ -28,23 +29,23 @@ def test_vocabulary_and_grammar():
 
 def test_quantisation_follows_the_paper():
     # Q(v, vmax) = floor(v / vmax * (N - 1)) + 1 on the shifted coordinate; token = 4 + qy * Nx + qx, q = Q - 1
-    q, _ = TOK.quantize(np.array([[-52.0, -32.0], [52.0, 32.0], [0.0, 0.0]]))
+    q, _ = TOK.bev.quantize(np.array([[-52.0, -32.0], [52.0, 32.0], [0.0, 0.0]]))
     assert q.tolist() == [[0, 0], [63, 63], [31, 31]]
-    assert TOK.points_to_tokens(q).tolist() == [4, 4 + 63 * 64 + 63, 4 + 31 * 64 + 31]
-    assert np.allclose(TOK.dequantize(np.array([63, 63])), [52.0, 32.0])
+    assert TOK.bev.bins_to_tokens(q).tolist() == [4, 4 + 63 * 64 + 63, 4 + 31 * 64 + 31]
+    assert np.allclose(TOK.bev.dequantize(np.array([63, 63])), [52.0, 32.0])
 
 
 @settings(max_examples=50, deadline=None)
 @given(seeds, st.sampled_from([32, 64, 128]))
 def test_round_trip_endpoint_error_within_half_a_bin(seed, bins):
-    tok = LaneTokenizer(n_bins_x=bins, n_bins_y=bins)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=bins, n_bins_y=bins))
     g = inside_graph(seed, n_chains=5)
     info = tok.encode_with_info(g)
     dec = tok.decode(info.ids)
     assert dec.num_lanes == g.num_lanes - info.collapsed_lanes == len(info.order)
     orig = g.lanes[info.order]
     err = np.abs(dec.lanes[:, [0, -1]] - orig[:, [0, -1]])  # (M, 2, 2)
-    assert (err <= tok.bin_size / 2 + 1e-4).all()
+    assert (err <= tok.bev.bin_size / 2 + 1e-4).all()
 
 
 @settings(max_examples=50, deadline=None)
@@ -71,7 +72,7 @@ def test_examples_round_trip(graph):
     assert dec.num_lanes == graph.num_lanes
     found = {(int(info.order[a]), int(info.order[b])) for a, b in dec.edges.tolist()}
     assert set(map(tuple, graph.edges.tolist())) <= found
-    assert (np.abs(dec.lanes[:, [0, -1]] - graph.lanes[info.order][:, [0, -1]]) <= TOK.bin_size / 2 + 1e-4).all()
+    assert (np.abs(dec.lanes[:, [0, -1]] - graph.lanes[info.order][:, [0, -1]]) <= TOK.bev.bin_size / 2 + 1e-4).all()
 
 
 def test_too_many_lanes_drops_the_farthest_and_counts():
@@ -84,7 +85,7 @@ def test_too_many_lanes_drops_the_farthest_and_counts():
 
 
 def test_lanes_shorter_than_a_bin_are_left_out_and_counted():
-    tok = LaneTokenizer(n_bins_x=32, n_bins_y=32)
+    tok = LaneTokenizer(BEVGrid(n_bins_x=32, n_bins_y=32))
     lanes = np.stack([_line(0.1, 0.1, 0.4, 0.3), _line(-10, 0, 10, 0)])
     info = tok.encode_with_info(LaneGraph(lanes))
     assert info.collapsed_lanes == 1 and info.order.tolist() == [1]
@@ -145,8 +146,8 @@ def test_degenerate_decoded_lane_is_dropped_when_lenient():
 
 
 def test_bad_settings_rejected():
-    with pytest.raises(ValueError, match="empty range"):
-        LaneTokenizer(x_range=(5, 5))
+    with pytest.raises(ValueError, match="empty or malformed box"):
+        LaneTokenizer(BEVGrid(x_range=(5, 5)))
     with pytest.raises(ValueError, match="field 'sort_key' must be one of"):
         LaneTokenizer(sort_key="xmin")
     with pytest.raises(ValueError, match="field 'point_param' must be one of"):
@@ -154,7 +155,7 @@ def test_bad_settings_rejected():
     with pytest.raises(ValueError, match="field 'point_order' must be one of"):
         LaneTokenizer(point_order="end_first")
     with pytest.raises(ValueError, match="bins"):
-        LaneTokenizer(n_bins_x=1)
+        LaneTokenizer(BEVGrid(n_bins_x=1))
 
 
 @settings(max_examples=30, deadline=None)
@@ -171,7 +172,7 @@ def test_start_sort_key_orders_lanes_by_start_and_decodes_the_same_lanes(seed):
     key = lambda d: sorted(map(tuple, np.round(d.lanes.reshape(d.num_lanes, -1), 4).tolist()))  # noqa: E731
     assert key(a) == key(b)
     assert len(a.edges) == len(b.edges)
-    assert by_start.hparams()["sort_key"] == "start"
+    assert by_start.options()["sort_key"] == "start"
 
 
 @settings(max_examples=30, deadline=None)
@@ -187,19 +188,19 @@ def test_on_curve_tokens_are_points_of_the_curve(seed):
     groups = info.ids[1:-1].reshape(-1, 5)[:, 1:]  # (M, 4)
     on_curve = evaluate_bezier(info.control_points, np.array([0.0, 1 / 3, 2 / 3, 1.0]))  # (M, 4, 2)
     keep = ~(groups == groups[:, :1]).all(axis=1)
-    q, _ = tok.quantize(on_curve[keep])
-    assert np.array_equal(tok.points_to_tokens(q), groups)
+    q, _ = tok.bev.quantize(on_curve[keep])
+    assert np.array_equal(tok.bev.bins_to_tokens(q), groups)
     dec = tok.decode(info.ids)
-    centres = tok.tokens_to_points(groups)  # (M, 4, 2)
+    centres = tok.bev.tokens_to_points(groups)  # (M, 4, 2)
     ctrl = np.einsum("ij,mjc->mic", tok.token_to_control, centres)
     through = evaluate_bezier(ctrl, np.array([0.0, 1 / 3, 2 / 3, 1.0]))
     assert np.allclose(through, centres, atol=1e-6)
     assert np.allclose(dec.lanes, evaluate_bezier(ctrl, tok.k), atol=1e-4)
     err = np.abs(dec.lanes[:, [0, -1]] - g.lanes[info.order][:, [0, -1]])
-    assert (err <= tok.bin_size / 2 + 1e-4).all()
+    assert (err <= tok.bev.bin_size / 2 + 1e-4).all()
     ref = TOK.decode(TOK.encode(g))
     assert dec.num_lanes == ref.num_lanes and len(dec.edges) == len(ref.edges)
-    assert tok.hparams()["point_param"] == "on_curve"
+    assert tok.options()["point_param"] == "on_curve"
 
 
 @settings(max_examples=30, deadline=None)
@@ -218,4 +219,4 @@ def test_ends_first_order_is_the_paper_tokens_permuted_and_decodes_the_same_lane
     assert np.allclose(da.lanes, db.lanes, atol=1e-4)
     assert np.array_equal(da.edges, db.edges)
     assert np.allclose(ends.tokens_to_control(ga[:, 1:]), paper.tokens_to_control(gb[:, 1:]), atol=1e-9)
-    assert ends.hparams()["point_order"] == "ends_first" and paper.hparams()["point_order"] == "paper"
+    assert ends.options()["point_order"] == "ends_first" and paper.options()["point_order"] == "paper"

@@ -5,7 +5,7 @@ before the speed work (Python DFS per TOPO start, list-based sub-graph matching,
 ball-query snapping). test_point_level_fast.py checks that the current code gives the same bits;
 benchmarks/bench_metrics.py times it. Do not edit.
 
-Definitions: ../shared/METRICS.md, "Point level"; reference: CGNet's evaluator (XiaoMi/CGNet,
+Definitions: docs/metrics.md, "Point level"; reference: CGNet's evaluator (XiaoMi/CGNet,
 `projects/mmdet3d_plugin/datasets/topo_eval/`), which uses networkx, rtree and Python loops over point
 pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)); distances use cKDTree and
 broadcasting, shortest paths scipy.sparse.csgraph, the greedy one-to-one matcher runs as rounds of

@@ -1,9 +1,12 @@
-"""ModelConfig derivations, validation and the preset registry (parameter counts vs the paper)."""
+"""ModelConfig derivations, validation and the preset registry (parameter counts vs the paper); the point-heads
+variant's settings and their validation."""
 
 import pytest
 
 from topogpt.config import PAPER_PARAMETERS, ModelConfig, name_to_config
+from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.models import count_parameters
+from topogpt.models.point_heads import ALSTWithPointHeads, PointHeadsConfig
 
 
 @pytest.mark.parametrize("name", ["topogpt-s", "topogpt-m", "topogpt-l"])
@@ -13,12 +16,14 @@ def test_paper_presets_within_5_percent(name):
     assert abs(n / target - 1) < 0.05, f"{name}: {n / 1e6:.2f} M vs paper {target / 1e6:.1f} M"
 
 
-def test_count_parameters_matches_real_modules():
+@pytest.mark.parametrize("point_heads", [None, PointHeadsConfig(pointer_dim=8)], ids=["paper", "point-heads"])
+def test_count_parameters_matches_real_modules(point_heads):
     from topogpt.models import ALST, SceneEncoder
 
     cfg = ModelConfig.from_name("topogpt-debug")
-    counted = count_parameters(cfg)
-    real = sum(p.numel() for m in (SceneEncoder(cfg), ALST(cfg)) for p in m.parameters())
+    counted = count_parameters(cfg, point_heads, PAPER_BEV)
+    alst = ALST(cfg) if point_heads is None else ALSTWithPointHeads(cfg, point_heads, PAPER_BEV)
+    real = sum(p.numel() for m in (SceneEncoder(cfg), alst) for p in m.parameters())
     assert counted["total"] == real
     assert counted["embeddings"] == 2 * cfg.padded_vocab_size * cfg.n_embd
 
@@ -51,17 +56,22 @@ def test_from_name_overrides_and_roundtrip():
         (dict(raster_size=(150, 256)), "not divisible by the encoder stride"),
         (dict(vocab_size=3), "special tokens"),
         (dict(mrope_section=(1, 1, 1)), "mrope_section"),
-        (dict(point_grid=(64, 32)), "does not match vocab_size"),
-        (dict(point_axis_embedding=True), "need point_grid"),
-        (dict(point_axis_head=True), "need point_grid"),
-        (dict(point_scene_head=True), "need point_grid"),
-        (dict(point_grid=(64, 64), point_scene_embedding=True), "needs point_scene_head"),
-        (dict(point_grid=(64, 64), point_scene_head=True, point_scene_dim=0), "point_scene_dim"),
     ],
 )
 def test_invalid_configs_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ModelConfig(**kwargs)
+
+
+def test_invalid_point_heads_raise():
+    """The point grid is the BEV grid's, and it must give the config's vocabulary; the pointer needs a width."""
+    with pytest.raises(ValueError, match="pointer_dim must be >= 1"):
+        PointHeadsConfig(pointer_dim=0)
+    cfg = ModelConfig.from_name("topogpt-debug")  # vocab_size 4100: 64 x 64 bins
+    with pytest.raises(ValueError, match="64 x 32 bins give vocab_size 2052, the config has vocab_size=4100"):
+        ALSTWithPointHeads(cfg, PointHeadsConfig(), BEVGrid(n_bins_x=64, n_bins_y=32))
+    with pytest.raises(TypeError, match="point_grid"):  # the paper's config has no point options any more
+        ModelConfig(point_grid=(64, 64))
 
 
 def test_unknown_preset():

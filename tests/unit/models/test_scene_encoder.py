@@ -58,11 +58,9 @@ def test_bad_inputs_raise(cfg):
         enc(torch.randn(2, 2, 160, 256), torch.tensor([True]))
 
 
-def test_coord_channels_option():
-    cfg = ModelConfig.from_name("topogpt-debug", encoder_coords=True)
+def test_first_stage_reads_the_raster_channels_only(cfg):
+    """The CoordConv option (`encoder_coords`) is gone: the first conv takes the raster's channels alone."""
     enc = SceneEncoder(cfg)
-    assert enc.cnn[0].conv1.in_channels == 4
-    x, grid = enc(torch.zeros(2, 2, 160, 256))
-    assert x.shape == (2, cfg.n_scene_tokens, cfg.n_embd)
-    # with an empty raster the tokens still differ by place (the coordinates reach the features)
-    assert (x[0, 0] - x[0, -1]).abs().max() > 1e-3
+    assert enc.cnn[0].conv1.in_channels == cfg.raster_channels == 2
+    with pytest.raises(TypeError, match="encoder_coords"):
+        ModelConfig.from_name("topogpt-debug", encoder_coords=True)

@@ -1,4 +1,5 @@
-"""The prior probe: raster degradation masks, evaluate rows, sample JSON/PNG, CLI over real shards, bad checkpoint."""
+"""The prior probe: raster degradation masks, reconstruction scores, point coverage, sample JSON/PNG, CLI over real
+shards, bad checkpoint."""
 
 import json
 
@@ -7,10 +8,11 @@ import lightning as L
 import numpy as np
 import pytest
 
-from topogpt.config import ModelConfig
+from topogpt.data.bev import BEVGrid
 from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.lightning import PretrainModule
+from topogpt.metrics import coverage
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import prior
 
@@ -19,7 +21,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*does not have many workers.*")
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    module = PretrainModule(ModelConfig.from_name("topogpt-debug"), tokenizer=dict(max_lanes=12))
+    module = PretrainModule("topogpt-debug", tokenizer=dict(max_lanes=12))
     trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
     trainer.strategy.connect(module)
     path = tmp_path_factory.mktemp("prior") / "random.ckpt"
@@ -36,10 +38,10 @@ def test_degrade_keeps_the_rounded_share():
     assert all((x == y).all() for x, y in zip(a, b, strict=True))
 
 
-def test_evaluate_rows(ckpt):
+def test_reconstruction_score_rows(ckpt):
     module = prior.load_prior(str(ckpt))
     graphs = [g for g in example_graphs() if g.num_lanes <= 12][:3]
-    rows = prior.evaluate(module, graphs, [0.0, 0.5])
+    rows = prior.reconstruction_scores(module, graphs, [0.0, 0.5])
     assert [r["drop"] for r in rows] == [0.0, 0.5]
     assert rows[0]["drawn_share"] == 1.0 and "undrawn_recall" not in rows[0]
     n = sum(g.num_lanes for g in graphs)
@@ -59,30 +61,31 @@ def test_border_lanes_are_cut_by_the_box_at_both_ends():
     corner = np.stack([np.linspace(10, 52, 11), np.linspace(32, 20, 11)], -1)  # y = 32 border to x = 52 border
     inside = np.stack([np.linspace(-5, 5, 11), np.zeros(11)], -1)
     g = LaneGraph(lanes=np.stack([through, fork, corner, inside]).astype(np.float32), edges=np.zeros((0, 2), np.int64))
-    assert prior.border_lanes(g, (-52, 52), (-32, 32)).tolist() == [True, False, True, False]
-    assert prior.border_lanes(g, (-60, 60), (-32, 32)).tolist() == [False, False, False, False]
+    box = BEVGrid(x_range=(-52, 52), y_range=(-32, 32))
+    assert coverage.border_lanes(g, box).tolist() == [True, False, True, False]
+    assert coverage.border_lanes(g, BEVGrid(x_range=(-60, 60), y_range=(-32, 32))).tolist() == [False] * 4
 
 
-def test_evaluate_scores_border_and_inner_lanes_apart(ckpt, monkeypatch):
+def test_reconstruction_scores_border_and_inner_lanes_apart(ckpt, monkeypatch):
     """Predicting exactly the lanes cut at the border finds all of them and none of those ending inside."""
     module = prior.load_prior(str(ckpt))
-    x0, x1 = module.tokenizer.x_range
+    x0, x1 = module.bev.x_range
     through = np.stack([np.linspace(x0, x1, 21), np.full(21, 3.0)], -1)
     fork = np.stack([np.linspace(x0, 0, 11), np.full(11, -3.0)], -1)
     gt = LaneGraph(lanes=np.stack([through[::2], fork]).astype(np.float32), edges=np.zeros((0, 2), np.int64))
     pred = gt.subset(np.array([True, False]))
     monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [pred] * len(graphs))
-    (row,) = prior.evaluate(module, [gt], [0.0])
+    (row,) = prior.reconstruction_scores(module, [gt], [0.0])
     assert row["border_share"] == 0.5
     assert row["border_recall"] == 1.0 and row["inner_recall"] == 0.0
     assert row["M-R"] == 0.5
 
 
-def test_evaluate_scores_a_perfect_reader_of_the_degraded_raster(ckpt, monkeypatch):
+def test_reconstruction_scores_a_perfect_reader_of_the_degraded_raster(ckpt, monkeypatch):
     """A fork a -> {b, c} and a lone lane; without c in the raster, a reader sees a and b as one lane: it finds
     only the lone lane (M-R 1/4 against a drawn share of 3/4); from the full raster, what the tokenizer keeps."""
     module = prior.load_prior(str(ckpt))
-    x1, y1 = module.tokenizer.x_range[1] / 2, module.tokenizer.y_range[1] / 2
+    x1, y1 = module.bev.x_range[1] / 2, module.bev.y_range[1] / 2
     t = np.linspace(0.0, 1.0, 11)[:, None]
     a = np.hstack([-x1 + x1 * t, 0 * t])
     b = np.hstack([x1 * t, 0 * t])
@@ -92,7 +95,7 @@ def test_evaluate_scores_a_perfect_reader_of_the_degraded_raster(ckpt, monkeypat
     monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [gt] * len(graphs))
     keep = np.array([True, True, False, True])
     monkeypatch.setattr(prior, "degrade", lambda graphs, drop, seed: [keep if drop else np.ones(4, bool)] * len(graphs))
-    full, half = prior.evaluate(module, [gt], [0.0, 0.5])
+    full, half = prior.reconstruction_scores(module, [gt], [0.0, 0.5])
     tok = module.tokenizer
     ceiling = lane_level_metrics([tok.decode(tok.encode(gt))], [gt], scored=False)  # the tokenizer's round trip
     assert full["reader_recall"] == ceiling["M-R"] > 0.9 and full["reader_precision"] == ceiling["M-P"]
@@ -102,11 +105,11 @@ def test_evaluate_scores_a_perfect_reader_of_the_degraded_raster(ckpt, monkeypat
     assert "perfect reader" in prior.format_rows([full, half])
 
 
-def test_evaluate_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypatch):
+def test_reconstruction_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypatch):
     """Generated lanes carry confidences; at its best-F1 cut-off the scored mode would drop the low-confidence
     fork lane (recall 0.5); the reconstruction as a set finds both lanes."""
     module = prior.load_prior(str(ckpt))
-    x0, x1 = module.tokenizer.x_range
+    x0, x1 = module.bev.x_range
     through = np.stack([np.linspace(x0, x1, 11), np.full(11, 3.0)], -1)
     fork = np.stack([np.linspace(x0, 0, 11), np.full(11, -3.0)], -1)
     junk = [np.stack([np.linspace(-5, 5, 11), np.full(11, y)], -1) for y in (15.0, 20.0, -15.0, -20.0)]
@@ -116,7 +119,7 @@ def test_evaluate_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypat
     pred = LaneGraph(lanes=lanes, edges=none, scores=np.float32([0.9, 0.1, 0.1, 0.1, 0.1, 0.1]))
     assert lane_level_metrics([pred], [gt])["M-R"] == 0.5  # scored mode, for contrast
     monkeypatch.setattr(prior, "reconstruct", lambda module, graphs, keeps, null=False: [pred] * len(graphs))
-    (row,) = prior.evaluate(module, [gt], [0.0])
+    (row,) = prior.reconstruction_scores(module, [gt], [0.0])
     assert row["M-R"] == 1.0 and row["M-P"] == pytest.approx(2 / 6)
     assert row["border_recall"] == 1.0 and row["inner_recall"] == 1.0
 
@@ -124,11 +127,11 @@ def test_evaluate_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypat
 def test_near_polylines_measures_distance_to_segments_not_vertices():
     lanes = np.array([[[0.0, 0.0], [10.0, 0.0]]])  # one 10 m segment, vertices 10 m apart
     pts = np.array([[5.0, 1.4], [5.0, 1.6], [-1.4, 0.0], [11.0, 1.2], [3.0, -0.5]])
-    assert prior.near_polylines(pts, lanes, 1.5).tolist() == [True, False, True, False, True]
-    assert prior.near_polylines(pts, lanes[:0], 1.5).tolist() == [False] * 5
-    assert prior.near_polylines(pts[:0], lanes, 1.5).shape == (0,)
-    assert prior.near_polylines(pts, lanes, 1.5, chunk=2).tolist() == [True, False, True, False, True]
-    assert prior.near_polylines(pts, lanes[:, :1], 1.5).tolist() == [False, False, True, False, False]  # K = 1
+    assert coverage.near_polylines(pts, lanes, 1.5).tolist() == [True, False, True, False, True]
+    assert coverage.near_polylines(pts, lanes[:0], 1.5).tolist() == [False] * 5
+    assert coverage.near_polylines(pts[:0], lanes, 1.5).shape == (0,)
+    assert coverage.near_polylines(pts, lanes, 1.5, chunk=2).tolist() == [True, False, True, False, True]
+    assert coverage.near_polylines(pts, lanes[:, :1], 1.5).tolist() == [False, False, True, False, False]  # K = 1
 
 
 def test_point_coverage_ignores_lane_identity():
@@ -137,16 +140,16 @@ def test_point_coverage_ignores_lane_identity():
     halves = np.stack([straight[0, :11], straight[0, 10:]])  # (2, 11, 2), split at x = 0
     gt = LaneGraph(lanes=halves, edges=np.array([[0, 1]]))
     pred = LaneGraph(lanes=straight, edges=np.zeros((0, 2), np.int64))
-    covered, on_gt = prior.point_coverage([pred], [gt])
+    covered, on_gt = coverage.point_coverage([pred], [gt])
     assert covered == 1.0 and on_gt == 1.0
     far = LaneGraph(lanes=straight + np.float32([0.0, 3.5]), edges=np.zeros((0, 2), np.int64))  # the next lane over
-    assert prior.point_coverage([far], [gt]) == (0.0, 0.0)
+    assert coverage.point_coverage([far], [gt]) == (0.0, 0.0)
 
 
 def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
     common = ["--ckpt", str(ckpt), "--data_dir", str(carla_small), "--limit", "2", "--out", str(tmp_path)]
-    rows = prior.main(["evaluate", *common, "--drop", "0.5"])
-    assert len(rows) == 1 and json.loads((tmp_path / "evaluate.json").read_text())[0]["drop"] == 0.5
+    rows = prior.main(["reconstruct", *common, "--drop", "0.5"])
+    assert len(rows) == 1 and json.loads((tmp_path / "reconstruct.json").read_text())[0]["drop"] == 0.5
     path = prior.main(["sample", *common])
     recs = json.loads(path.read_text())
     assert len(recs) == 2
@@ -160,14 +163,14 @@ def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
 
 def test_cli_refuses_data_cut_at_another_range(carla_small, tmp_path):
     """A prior of half the BEV range is not scored on scenes cut at the paper's (its tokens would clip)."""
-    half = dict(max_lanes=12, x_range=(-26.0, 26.0), y_range=(-16.0, 16.0))
-    module = PretrainModule(ModelConfig.from_name("topogpt-debug", raster_size=(80, 128)), tokenizer=half)
+    half = BEVGrid(x_range=(-26.0, 26.0), y_range=(-16.0, 16.0), raster_size=(80, 128))
+    module = PretrainModule("topogpt-debug", bev=half, tokenizer=dict(max_lanes=12))
     trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
     trainer.strategy.connect(module)
     path = tmp_path / "half.ckpt"
     trainer.save_checkpoint(path)
     with pytest.raises(ValueError, match=r"stats.json config.scene x_range=\[-52.0, 52.0\]"):
-        prior.main(["evaluate", "--ckpt", str(path), "--data_dir", str(carla_small), "--limit", "2"])
+        prior.main(["reconstruct", "--ckpt", str(path), "--data_dir", str(carla_small), "--limit", "2"])
 
 
 def test_checkpoint_data_dir(ckpt, tmp_path):

@@ -1,6 +1,6 @@
 """Lane-level metrics M-P, M-R, M-T (OpenLane-V2 devkit v2.1 semantics, made score-free) and DET_l.
 
-Definitions: ../shared/METRICS.md, "Lane level". The reference is the OpenLane-V2 devkit
+Definitions: docs/metrics.md, "Lane level". The reference is the OpenLane-V2 devkit
 (`openlanev2==2.1.0`, `openlanev2/centerline/evaluation/{distance,evaluate}.py`); the test
 `tests/unit/metrics/test_lane_level_devkit.py` checks this module against it.
 

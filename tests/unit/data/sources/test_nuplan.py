@@ -6,7 +6,7 @@ import shapely
 
 from topogpt.data.merge import merge_lanes
 from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import SceneConfig
+from topogpt.data.scenes import RetrievalConfig
 from topogpt.data.sources.nuplan import (
     CONNECTOR_ID_OFFSET,
     gpkg_header,
@@ -179,7 +179,7 @@ def test_logs_give_poses_and_prepare(tmp_path):
             log_paths=[str(tmp_path / "*.db")],
             output_dir=str(tmp_path / "out"),
             splits={},
-            scene=SceneConfig(min_pose_distance=10.0),
+            scene=RetrievalConfig(min_pose_distance=10.0),
             num_workers=1,
         )
     )

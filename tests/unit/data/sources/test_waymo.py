@@ -8,7 +8,7 @@ import pytest
 
 from topogpt.data.merge import merge_lanes
 from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import SceneConfig
+from topogpt.data.scenes import RetrievalConfig
 from topogpt.data.sources.waymo import _crc32c_small, crc32c, iter_tfrecord, masked_crc32c, read_waymo
 
 
@@ -172,7 +172,7 @@ def test_prepare_waymo_splits_by_scenario(tmp_path):
             paths=[str(p)],
             output_dir=str(tmp_path / "out"),
             splits={"validation": ["scn-b"]},
-            scene=SceneConfig(min_pose_distance=10.0),
+            scene=RetrievalConfig(min_pose_distance=10.0),
             num_workers=1,
         )
     )

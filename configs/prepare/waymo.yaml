@@ -1,5 +1,5 @@
 # Pre-training scenes from Waymo Open Motion Scenario TFRecords (your own copy; no TensorFlow needed).
-# python -m topogpt.data.prepare --config configs/data/waymo.yaml \
+# python -m topogpt.data.prepare --config configs/prepare/waymo.yaml \
 #   --paths '["/data/womd/scenario/training/training.tfrecord-*"]'
 # One map per scenario, ego poses = the SDC's valid states subsampled every min_pose_distance metres.
 # Splits go by scenario id (fnmatch patterns); prepare the official validation files into another output_dir.

@@ -1,0 +1,41 @@
+"""topogpt.viz: lanes drawn in the box of their BEV grid line up with their raster."""
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.examples import example_graphs
+from topogpt.data.raster import Rasterizer
+from topogpt.viz import draw_lane_graph, render_comparison
+
+
+def test_comparison_image_draws_lanes_over_their_raster_at_any_range():
+    """Validation images draw the lanes in the raster's own box (the main job's is half the paper's range)."""
+    bev = BEVGrid(x_range=(-26.0, 26.0), y_range=(-16.0, 16.0), raster_size=(80, 128))
+    g = max((e.crop(bev.x_range, bev.y_range) for e in example_graphs()), key=lambda e: e.num_lanes)
+    raster = Rasterizer(bev)(g)
+    occupied = (np.abs(raster).sum(0) > 0)[::-1]  # (Y, X), y up like the drawings
+
+    def grow(mask):  # within 2 px
+        return cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
+    def agreement(box=PAPER_BEV):
+        """(share of drawn GT pixels near the raster's, share of raster pixels near the drawing)."""
+        gt = render_comparison(raster, g, g, box)[:, 129:257, 1] > 0  # the GT panel, green channel
+        return (gt & grow(occupied)).sum() / gt.sum(), (occupied & grow(gt)).sum() / occupied.sum()
+
+    assert g.num_lanes >= 3
+    assert min(agreement(bev)) > 0.95
+    assert agreement(replace(PAPER_BEV, raster_size=bev.raster_size))[1] < 0.5  # in the paper's box: a quarter
+
+
+def test_draw_lane_graph_puts_starts_and_lanes_where_the_box_says():
+    g = example_graphs()[0]
+    img = draw_lane_graph(g, PAPER_BEV, (255, 0, 0))
+    assert img.shape == (*PAPER_BEV.raster_size, 3) and img[..., 0].any() and not img[..., 1].any()
+    on = draw_lane_graph(g, PAPER_BEV, (0, 255, 0), canvas=img.copy())
+    assert on[..., 1].any() and (on[..., 0] >= img[..., 0] * 0).all()
+    small = draw_lane_graph(g, PAPER_BEV, size=(40, 64))
+    assert small.shape == (40, 64, 3)

@@ -1,0 +1,115 @@
+"""Training losses of the pre-training stage: next-token cross-entropy (one-hot or with Gaussian point targets)
+and the auxiliary endpoint loss of the point-heads variant.
+
+Both take the point grid from the tokenizer's `BEVGrid` (`topogpt.data.bev`): bins, cell <-> token ids and bin
+sizes in metres, so a target spread over neighbouring cells is spread over metres, not cells.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from topogpt.data.bev import NUM_SPECIAL, BEVGrid, lane_groups
+from topogpt.data.tokenizer import LaneTokenizer
+
+
+def point_targets(target: torch.Tensor, sigma: float, bev: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """(S,) target ids -> (S, K) neighbour ids and (S, K) weights summing to 1.
+
+    Point tokens spread over the cells up to ceil(2 sigma / bin) away (clipped to the grid), with weights
+    exp(-d^2 / 2 sigma^2) by the distance d between cell centres, metres; special tokens keep one-hot.
+    """
+    nx, ny = bev.point_grid
+    bx, by = (float(b) for b in bev.bin_size)
+    rx, ry = (math.ceil(2 * sigma / b) for b in (bx, by))  # neighbour radius in cells
+    dev = target.device
+    offsets_y, offsets_x = torch.arange(-ry, ry + 1, device=dev), torch.arange(-rx, rx + 1, device=dev)
+    dy, dx = torch.meshgrid(offsets_y, offsets_x, indexing="ij")
+    dx, dy = dx.flatten(), dy.flatten()  # (K,)
+    w0 = torch.exp(-0.5 * ((dx * bx) ** 2 + (dy * by) ** 2) / sigma**2)  # (K,)
+    cell, point = bev.token_cells(target)
+    qx, qy = (cell % nx)[:, None] + dx, (cell // nx)[:, None] + dy  # (S, K)
+    inside = (qx >= 0) & (qx < nx) & (qy >= 0) & (qy < ny) & point[:, None]
+    centre = (dx == 0) & (dy == 0)  # (K,)
+    ids = torch.where(inside, NUM_SPECIAL + qy * nx + qx, target[:, None])  # (S, K)
+    weight = torch.where(inside, w0, torch.zeros((), device=target.device))
+    weight = torch.where(point[:, None], weight, centre.to(weight.dtype))  # specials: one-hot
+    return ids, weight / weight.sum(1, keepdim=True)
+
+
+def token_loss(logits: torch.Tensor, target: torch.Tensor, bev: BEVGrid, sigma: float = 0.0) -> torch.Tensor:
+    """Mean next-token cross-entropy of (S, V) logits against (S,) targets.
+
+    Args:
+        logits: (S, V) logits of the scored positions.
+        target: (S,) target ids.
+        bev: the point grid of the ids.
+        sigma: metres; > 0 spreads every point target over its neighbouring cells (`point_targets`), so a
+            prediction one bin off is a near miss rather than as wrong as any other cell; 0: one-hot (the paper).
+
+    Returns:
+        The scalar loss; 0 (not NaN) when S = 0.
+    """
+    if logits.shape[0] == 0:  # nothing to score (all PAD / masked)
+        return logits.float().sum() * 0.0
+    if sigma <= 0:
+        return F.cross_entropy(logits.float(), target)
+    ids, weight = point_targets(target, sigma, bev)  # (S, K), (S, K)
+    logp = logits.float().log_softmax(-1)  # (S, V)
+    return -(weight * logp.gather(1, ids)).sum(1).mean()
+
+
+class EndpointLoss(nn.Module):
+    """Auxiliary start / end heat-map loss on the pointer cells of `ALSTWithPointHeads`.
+
+    A linear head scores every point cell as a lane start and as a lane end; the loss is the cross-entropy over
+    the cells against each scene's start / end cells (each target spread like the token loss's `sigma`). Every
+    lane in the scene supervises the cells at once, where the decoder learns one lane per token; starts and
+    ends inside the box (forks, merges) are where the tiny prior fails. Null-condition rows are skipped.
+
+    Args:
+        pointer_dim: width dp of the pointer cell features.
+        tokenizer: the lane tokenizer (its BEV grid, and the slot of a lane's end token).
+        sigma: metres, as for `token_loss`.
+    """
+
+    def __init__(self, pointer_dim: int, tokenizer: LaneTokenizer, sigma: float = 0.0) -> None:
+        super().__init__()
+        self.head = nn.Linear(pointer_dim, 2)  # (start, end) logits per point cell
+        self.tokenizer, self.sigma = tokenizer, float(sigma)
+
+    def forward(
+        self, cells: torch.Tensor, tokens: torch.Tensor, null_condition: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Mean over all start and end targets of -sum_k w_k log softmax_cells(logits)[cell_k] (0 if none).
+
+        Args:
+            cells: (B, C, dp) pointer cell features, C = ny * nx in token order.
+            tokens: (B, T) full token sequences; a lane's start follows its SEP, its end is the tokenizer's
+                `end_slot`-th point token after the start (the last one, before the next SEP, in the paper's order).
+            null_condition: optional (B,) bool; those rows are not scored.
+        """
+        # B batch, C cells, M lanes per row, E endpoints in the batch, K neighbour cells per endpoint
+        tok = self.tokenizer
+        logp = self.head(cells).float().log_softmax(dim=1)  # (B, C, 2): over the cells, per kind
+        groups = lane_groups(tokens)  # (B, M, 5): SEP, then the point tokens; the start first, the end at end_slot
+        ends = groups[:, :, [1, 1 + tok.end_slot]]  # (B, M, [start, end])
+        lanes = (groups[:, :, 0] == tok.sep_id) & (ends >= NUM_SPECIAL).all(-1)  # (B, M)
+        if null_condition is not None:
+            lanes = lanes & ~null_condition.to(torch.bool)[:, None]
+        row, lane = lanes.nonzero(as_tuple=True)  # (E/2,) each
+        rows = torch.cat([row, row])  # (E,)
+        ids = ends[row, lane].T.reshape(-1)  # (E,) point token ids: all starts, then all ends
+        kind = torch.repeat_interleave(torch.arange(2, device=rows.device), len(row))  # 0 start, 1 end
+        if rows.numel() == 0:
+            return logp.sum() * 0.0
+        if self.sigma > 0:
+            nbr, weight = point_targets(ids, self.sigma, tok.bev)  # (E, K), (E, K)
+        else:
+            nbr, weight = ids[:, None], torch.ones_like(ids, dtype=logp.dtype)[:, None]
+        picked = logp[rows[:, None], nbr - NUM_SPECIAL, kind[:, None]]  # (E, K)
+        return -(weight * picked).sum(1).mean()

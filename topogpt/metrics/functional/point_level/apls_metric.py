@@ -1,0 +1,172 @@
+"""APLS (average path length similarity): unique undirected edges with lengths (`_undirected`),
+snapping one graph's nodes into the other (`_snap`: reuse a nearby node, else split the nearest edge
+within `apls_snap`), shortest paths with scipy's Dijkstra (`_shortest`), the one-way path score
+C = 1 - mean |L - L'| / L (`_path_score`) and `apls`, the harmonic mean of both directions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from topogpt.metrics.functional.point_level.config import PointLevelConfig
+from topogpt.metrics.functional.point_level.graphs import PointGraph
+from topogpt.metrics.functional.point_level.matching import _grid_pairs
+
+
+def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Unique undirected edges (E', 2) with u < v and their lengths."""
+    if len(graph.edges) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    e = np.sort(graph.edges, axis=1)
+    n = max(graph.num_nodes, 1)
+    key = np.unique(e[:, 0] * n + e[:, 1])  # lexicographic (u, v) order
+    e = np.stack([key // n, key % n], axis=1)
+    return e, np.linalg.norm(graph.nodes[e[:, 0]] - graph.nodes[e[:, 1]], axis=1)
+
+
+def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLevelConfig):
+    """Insert `points` into a graph (nodes, undirected edges): nearest edge within `apls_snap`.
+
+    A point within `apls_reuse` of a node (first: any node; else an endpoint of its nearest edge)
+    becomes that node; otherwise its nearest edge is split at the projection.
+
+    Returns:
+        (nodes', edges', lengths', node id of every point or -1).
+    """
+    n = len(nodes)
+    where = np.full(len(points), -1, np.int64)
+    if len(edges) == 0 or len(points) == 0:
+        e, length = (
+            edges,
+            np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0),
+        )
+        return nodes, e, length, where
+    a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, 2)
+    ab = b - a
+    den = (ab**2).sum(1)
+    # Candidate (point, edge) pairs from KD-trees: every edge is cut into pieces of at most h; a
+    # point within `apls_snap` of an edge lies within h / 2 + `apls_snap` of one piece's midpoint.
+    # Exact distances for the candidates only (a superset of the edges within `apls_snap`).
+    length = np.sqrt(den)
+    h = 2.0 * cfg.apls_snap
+    pieces = np.maximum(1, np.ceil(length / h)).astype(np.int64)
+    piece_edge = np.repeat(np.arange(len(edges)), pieces)
+    j = np.arange(len(piece_edge)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    frac = (j + 0.5) / pieces[piece_edge]
+    mids = a[piece_edge] + frac[:, None] * ab[piece_edge]
+    half = (length / pieces)[piece_edge] / 2
+    radius = float(half.max()) + cfg.apls_snap + 1e-9
+    grid = _grid_pairs(points, mids, radius)
+    if grid is None:
+        near = cKDTree(points).sparse_distance_matrix(cKDTree(mids), radius, output_type="ndarray")
+        cq, cm = near["i"].astype(np.int64), near["j"].astype(np.int64)
+    else:
+        cq, cm = grid
+        d = mids[cm] - points[cq]
+        close = d[:, 0] ** 2 + d[:, 1] ** 2 <= radius * radius
+        cq, cm = cq[close], cm[close]
+    ce = piece_edge[cm]  # (point, edge) candidates; repeats (several pieces) change no choice below
+    if len(cq) == 0:
+        return nodes, edges, length, where
+    ap = points[cq] - a[ce]
+    t = np.clip(np.divide((ap * ab[ce]).sum(-1), den[ce], out=np.zeros(len(cq)), where=den[ce] > 0), 0.0, 1.0)
+    proj = a[ce] + t[:, None] * ab[ce]
+    dist = np.linalg.norm(points[cq] - proj, axis=1)
+    order = np.lexsort((ce, dist, cq))  # per point: nearest edge first (lowest edge index on ties)
+    first = order[np.flatnonzero(np.append(True, cq[order][1:] != cq[order][:-1]))]
+    q = cq[first]
+    best = np.zeros(len(points), np.int64)
+    t_b = np.zeros(len(points))
+    proj_b = np.zeros((len(points), 2))
+    d_b = np.full(len(points), np.inf)
+    best[q], t_b[q], proj_b[q], d_b[q] = ce[first], t[first], proj[first], dist[first]
+    ok = d_b <= cfg.apls_snap
+    ea, eb = edges[best, 0], edges[best, 1]
+    near_a = np.linalg.norm(proj_b - nodes[ea], axis=1) <= cfg.apls_reuse
+    near_b = np.linalg.norm(proj_b - nodes[eb], axis=1) <= cfg.apls_reuse
+    where[ok & near_a] = ea[ok & near_a]
+    where[ok & ~near_a & near_b] = eb[ok & ~near_a & near_b]
+    # A node of the graph within `apls_reuse` wins over any edge: with clipped lanes, border
+    # segments overlap, and splitting another lane's edge under an existing node would cut paths.
+    d_node, nearest = cKDTree(nodes).query(points)
+    on_node = ok & (d_node <= cfg.apls_reuse)
+    where[on_node] = nearest[on_node]
+    split = np.flatnonzero(ok & ~near_a & ~near_b & ~on_node)
+    new_nodes = proj_b[split]
+    where[split] = n + np.arange(len(split))
+    nodes2 = np.concatenate([nodes, new_nodes])
+    keep_edge = np.ones(len(edges), bool)
+    keep_edge[best[split]] = False
+    # each split edge becomes a chain a - new points (sorted by t) - b
+    order = np.lexsort((t_b[split], best[split]))
+    s_edge, s_node = best[split][order], where[split][order]
+    first = np.ones(len(order), bool)
+    first[1:] = s_edge[1:] != s_edge[:-1]
+    last = np.ones(len(order), bool)
+    last[:-1] = s_edge[1:] != s_edge[:-1]
+    prev = np.where(first, edges[s_edge, 0], np.roll(s_node, 1))
+    chain = [np.stack([prev, s_node], axis=1), np.stack([s_node[last], edges[s_edge[last], 1]], axis=1)]
+    edges2 = np.concatenate([edges[keep_edge], *chain])
+    length2 = np.linalg.norm(nodes2[edges2[:, 0]] - nodes2[edges2[:, 1]], axis=1)
+    return nodes2, edges2, length2, where
+
+
+def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
+    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
+    if len(sources) == 0:
+        return np.zeros((0, n))
+    # zero-length edges would vanish from a sparse matrix: keep them as the smallest positive weight
+    w = np.maximum(length, np.finfo(np.float64).tiny)
+    m = coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    return dijkstra(m, directed=False, indices=sources, limit=limit)
+
+
+def _path_score(
+    src: PointGraph,
+    dst: PointGraph,
+    cfg: PointLevelConfig,
+    src_und: tuple[np.ndarray, np.ndarray] | None = None,
+    dst_und: tuple[np.ndarray, np.ndarray] | None = None,
+) -> float:
+    """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length.
+
+    Pairs in row-major order (as np.nonzero lists them). Paths in `dst` longer than twice the
+    longest `src` path cost 1 whatever their length (|L - L'| / L >= 1), so the second Dijkstra
+    stops there.
+    """
+    e_s, l_s = src_und if src_und is not None else _undirected(src)
+    n = src.num_nodes
+    d_src = _shortest(n, e_s, l_s, np.arange(n))  # (N, N)
+    mask = (d_src >= cfg.apls_min_length) & (d_src < np.inf)
+    np.fill_diagonal(mask, False)
+    if not mask.any():
+        return float("nan")
+    e_d = dst_und[0] if dst_und is not None else _undirected(dst)[0]
+    nodes2, edges2, len2, where = _snap(src.nodes, dst.nodes, e_d, cfg)
+    snapped = np.unique(where[where >= 0])
+    limit = 2.0 * float(d_src[mask].max())
+    d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=limit)  # (S, N2)
+    row_of = np.full(len(nodes2), -1, np.int64)
+    row_of[snapped] = np.arange(len(snapped))
+    l_gt = d_src[mask]  # pairs (s, t) in row-major order
+    ws = np.broadcast_to(where[:, None], (n, n))[mask]
+    wt = np.broadcast_to(where[None, :], (n, n))[mask]
+    ok = (ws >= 0) & (wt >= 0)
+    l_pred = np.full(len(l_gt), np.inf)
+    l_pred[ok] = d_dst.ravel()[row_of[ws[ok]] * len(nodes2) + wt[ok]]
+    cost = np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt)  # unreachable: inf -> 1
+    return 1.0 - float(cost.mean())
+
+
+def apls(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> float:
+    """APLS = harmonic mean of C1 (GT paths in the prediction) and C2 (the reverse); 0 if either <= 0 / NaN."""
+    if gt.num_nodes == 0 or pred.num_nodes == 0:
+        return 0.0
+    und_g, und_p = _undirected(gt), _undirected(pred)
+    c1, c2 = _path_score(gt, pred, cfg, und_g, und_p), _path_score(pred, gt, cfg, und_p, und_g)
+    if not (c1 > 0 and c2 > 0):
+        return 0.0
+    return 2 * c1 * c2 / (c1 + c2)

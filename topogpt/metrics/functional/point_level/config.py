@@ -1,0 +1,103 @@
+"""Parameters of the point-level metrics: `PointLevelConfig` (every threshold, window and reference
+quirk, any field settable by name), the named `PRESETS` ("openlanev2": our defaults on the paper's BEV
+box `topogpt.data.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator) and `resolve_config`, which
+picks a preset and replaces fields. Definitions: docs/metrics.md, "Point level".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+from topogpt.data.bev import PAPER_BEV
+
+
+@dataclass(frozen=True)
+class PointLevelConfig:
+    """Parameters of the point-level metrics; presets in `PRESETS`, any field settable by name.
+
+    Attributes:
+        bev_x: BEV box x range (metres); lane points are clipped (clamped) to it.
+        bev_y: BEV box y range.
+        iou_resolution: metres per pixel of the G-IoU raster.
+        iou_width: line thickness, pixels (cv2.line, LINE_8).
+        iou_image: (rows, cols) of the raster; None: the whole BEV box.
+        iou_shift: shift coordinates so the BEV box starts at pixel 0 (False: CGNet's raw int(x), int(y)).
+        sda_threshold: SDA match distance, metres.
+        geo_window_x: GEO/TOPO window x range [lo, hi), metres; None: the BEV box.
+        geo_window_y: GEO/TOPO window y range.
+        interp_dist: GEO/TOPO edge interpolation step, metres.
+        match_radius: GEO/TOPO node match radius (strict), metres.
+        prop_dist: TOPO sub-graph depth, metres.
+        topo_every: TOPO grows sub-graphs at every n-th accepted pair (0th, n-th, ...).
+        directed: GEO/TOPO directed mode (one-way adjacency).
+        apls_snap: APLS snapping distance node -> nearest edge, metres.
+        apls_reuse: APLS reuses an edge endpoint within this distance of the projection, metres.
+        apls_min_length: APLS path length below which a node pair is ignored, metres.
+        sequential_junctions: CGNet's sequential endpoint averaging of predictions, which can lose
+            an edge into a lane with two predecessors (reference quirk); False: average each junction.
+        topo_nan_without_match: CGNet gives TOPO NaN (dropped from the mean) for a frame with
+            predicted nodes but no match (reference quirk); False: 0.
+    """
+
+    bev_x: tuple[float, float] = PAPER_BEV.x_range
+    bev_y: tuple[float, float] = PAPER_BEV.y_range
+    iou_resolution: float = 1.0
+    iou_width: int = 1
+    iou_image: tuple[int, int] | None = None
+    iou_shift: bool = True
+    sda_threshold: float = 1.0
+    geo_window_x: tuple[float, float] | None = None
+    geo_window_y: tuple[float, float] | None = None
+    interp_dist: float = 0.25
+    match_radius: float = 0.5
+    prop_dist: float = 8.0
+    topo_every: int = 10
+    directed: bool = True
+    apls_snap: float = 0.5
+    apls_reuse: float = 0.05
+    apls_min_length: float = 5.0
+    sequential_junctions: bool = False
+    topo_nan_without_match: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("iou_resolution", "interp_dist", "match_radius", "prop_dist", "sda_threshold", "apls_snap"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PointLevelConfig: {name} must be > 0, got {getattr(self, name)}")
+        if self.iou_width < 1 or self.topo_every < 1:
+            raise ValueError("PointLevelConfig: iou_width and topo_every must be >= 1")
+        for name in ("bev_x", "bev_y"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"PointLevelConfig: {name} must be (lo, hi) with lo < hi, got {(lo, hi)}")
+
+
+PRESETS: dict[str, PointLevelConfig] = {
+    # METRICS.md defaults for the OpenLane-V2 BEV range.
+    "openlanev2": PointLevelConfig(),
+    # CGNet's evaluator: nuScenes 30 m x 60 m patch, image 30 x 60 px without offset, its quirks.
+    "cgnet_reference": PointLevelConfig(
+        bev_x=(-15.0, 15.0),
+        bev_y=(-30.0, 30.0),
+        iou_image=(30, 60),
+        iou_shift=False,
+        geo_window_x=(-15.0, 15.0),
+        geo_window_y=(-30.0, 30.0),
+        sequential_junctions=True,
+        topo_nan_without_match=True,
+    ),
+}
+
+
+def resolve_config(preset: str | PointLevelConfig = "openlanev2", **overrides) -> PointLevelConfig:
+    """A preset by name (or a config) with some fields replaced."""
+    if isinstance(preset, PointLevelConfig):
+        cfg = preset
+    elif preset in PRESETS:
+        cfg = PRESETS[preset]
+    else:
+        raise ValueError(f"point-level metrics: unknown preset {preset!r} (choose from {sorted(PRESETS)})")
+    known = {f.name for f in fields(PointLevelConfig)}
+    bad = set(overrides) - known
+    if bad:
+        raise ValueError(f"point-level metrics: unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
+    return replace(cfg, **overrides) if overrides else cfg

@@ -1,0 +1,249 @@
+"""GEO / TOPO building blocks: CGNet's interpolated neighbour-list graph in decimetres
+(`_InterpGraph`, `interpolate_graph`), candidate (pred, GT) node pairs within the match radius in
+priority order (`_candidate_pairs`, from a uniform grid or KD-trees), the greedy one-to-one matcher
+run as rounds of locally dominant pairs (`greedy_one_to_one`) and the greedy matching of all
+(pred sub-graph, GT sub-graph) couples at once (`_subgraph_match`). The sub-graph propagation and
+`geo_topo` itself live in the package `__init__`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from topogpt.metrics.functional.point_level.config import PointLevelConfig
+from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occurrence
+
+#: Largest (sub-graph x node) lookup table built as a dense array (else sorted search).
+_DENSE_TABLE = 1 << 25
+
+
+# -------------------------------------------------------------------------------- GEO / TOPO
+@dataclass
+class _InterpGraph:
+    """CGNet's interpolated neighbour-list graph as arrays (decimetres)."""
+
+    pos: np.ndarray  # (N, 2) float64 decimetres, insertion order
+    indptr: np.ndarray  # (N + 1,) CSR of the neighbour lists, list order kept
+    indices: np.ndarray  # (A,)
+    steps: np.ndarray  # (A,) length of every neighbour step, decimetres
+
+
+def _neighbour_pairs(graph: PointGraph) -> np.ndarray:
+    """CGNet `nx_to_geo_topo_format` + the unordered dedupe of `interpolateGraph` as key pairs.
+
+    Returns:
+        (L, 4) int64 rows (x1, y1, x2, y2) of decimetre keys, in CGNet's iteration order.
+    """
+    if len(graph.edges) == 0:
+        return np.zeros((0, 4), np.int64)
+    keys = np.trunc(graph.nodes * 10.0).astype(np.int64)  # int(x * 10), toward zero
+    e = graph.edges[np.argsort(graph.edges[:, 0], kind="stable")]  # nx: grouped by source node
+    pairs = np.concatenate([keys[e[:, 0]], keys[e[:, 1]]], axis=1)  # (E, 4)
+    # dict keys k1 in first-appearance order, each key's neighbours in order, duplicates dropped
+    src_key = pairs[:, :2]
+    src_rank = _first_occurrence(src_key)[1]
+    pairs = pairs[np.argsort(src_rank, kind="stable")]
+    pairs = pairs[_first_occurrence(pairs)[0]]
+    # each unordered pair once: drop (b, a) when (a, b) came earlier
+    a, b = pairs[:, :2], pairs[:, 2:]
+    swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
+    canon = np.where(swap[:, None], pairs[:, [2, 3, 0, 1]], pairs)
+    return pairs[_first_occurrence(canon)[0]]
+
+
+def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
+    """CGNet `interpolateGraph`: every edge cut into max(1, int(len / step)) pieces inside the window."""
+    step = cfg.interp_dist * 10.0
+    wx = np.asarray(cfg.geo_window_x or cfg.bev_x, dtype=np.float64) * 10.0
+    wy = np.asarray(cfg.geo_window_y or cfg.bev_y, dtype=np.float64) * 10.0
+    pairs = _neighbour_pairs(graph).astype(np.float64)
+    empty = _InterpGraph(np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    if len(pairs) == 0:
+        return empty
+    x1, y1, x2, y2 = pairs.T
+    n_pts = np.maximum(2, (np.sqrt((x1 - x2) ** 2 + (y1 - y2) ** 2) / step).astype(np.int64) + 1)  # L
+    n_pieces = n_pts - 1
+    pair_of = np.repeat(np.arange(len(pairs)), n_pieces)
+    start = np.concatenate([[0], np.cumsum(n_pieces)[:-1]])
+    i = np.arange(len(pair_of)) - start[pair_of] + 1  # 1..L-1
+    a = 1.0 - i / (n_pts[pair_of] - 1)
+    x = x1[pair_of] * a + x2[pair_of] * (1 - a)
+    y = y1[pair_of] * a + y2[pair_of] * (1 - a)
+    first = i == 1
+    px = np.where(first, x1[pair_of], np.roll(x, 1))
+    py = np.where(first, y1[pair_of], np.roll(y, 1))
+
+    def inside(u, v):
+        return (u >= wx[0]) & (u < wx[1]) & (v >= wy[0]) & (v < wy[1])
+
+    keep = inside(x, y) & inside(px, py)
+    p1 = np.stack([px[keep], py[keep]], axis=1)
+    p2 = np.stack([x[keep], y[keep]], axis=1)
+    if len(p1) == 0:
+        return empty
+    # node insertion order: nk1, nk2, nk1, nk2, ... (first occurrence); -0.0 == 0.0 as in a dict
+    seq = np.stack([p1, p2], axis=1).reshape(-1, 2) + 0.0
+    first_occ, ids = _first_occurrence(seq)
+    ids = ids.reshape(-1, 2)
+    pos = seq[first_occ]
+    src, dst = ids[:, 0], ids[:, 1]
+    if not cfg.directed:
+        # newgraph[nk1] gets nk2, then newgraph[nk2] gets nk1: interleave to keep the list order
+        src, dst = np.stack([src, dst], axis=1).ravel(), np.stack([dst, src], axis=1).ravel()
+    adj = np.stack([src, dst], axis=1)
+    adj = adj[_first_occurrence(adj)[0]]
+    order = np.argsort(adj[:, 0], kind="stable")
+    adj = adj[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(adj[:, 0], minlength=len(pos)))])
+    d = pos[adj[:, 0]] - pos[adj[:, 1]]
+    steps = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    return _InterpGraph(pos, indptr, adj[:, 1].copy(), steps)
+
+
+def _grid_pairs(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every (a, b) index pair in the same or neighbouring cells of a grid of cells slightly larger
+    than `radius` (a superset of the pairs closer than `radius`); None when the grid is too large."""
+    cell = radius * (1.0 + 1e-9)
+    cb = np.floor(b / cell).astype(np.int64)
+    ca = np.floor(a / cell).astype(np.int64)
+    lo = np.minimum(cb.min(axis=0), ca.min(axis=0)) - 1
+    cb, ca = cb - lo, ca - lo
+    ny = int(max(cb[:, 1].max(), ca[:, 1].max())) + 2
+    kb = cb[:, 0] * ny + cb[:, 1]
+    ka = ca[:, 0] * ny + ca[:, 1]
+    n_cells = int(max(kb.max(), ka.max())) + ny + 2
+    if n_cells > _DENSE_TABLE:
+        return None
+    order_b = np.argsort(kb, kind="stable")
+    count = np.bincount(kb, minlength=n_cells)  # b points per cell, cells in order_b
+    start = np.cumsum(count) - count
+    ias, ibs = [], []
+    for dk in (-ny - 1, -ny, -ny + 1, -1, 0, 1, ny - 1, ny, ny + 1):  # the 3 x 3 neighbouring cells
+        q = ka + dk
+        first, cnt = start[q], count[q]
+        ias.append(np.repeat(np.arange(len(ka)), cnt))
+        ibs.append(order_b[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - first, cnt)])
+    return np.concatenate(ias), np.concatenate(ibs)
+
+
+def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
+
+    Candidates from a uniform grid (`_grid_pairs`); KD-trees when the grid would be too large.
+    """
+    if len(pred_pos) == 0 or len(gt_pos) == 0:
+        z = np.zeros(0, np.int64)
+        return z, z
+    grid = _grid_pairs(pred_pos, gt_pos, radius)
+    if grid is None:  # a tiny radius over a large box
+        coo = cKDTree(pred_pos).sparse_distance_matrix(cKDTree(gt_pos), radius * (1 + 1e-9), output_type="coo_matrix")
+        grid = coo.row.astype(np.int64), coo.col.astype(np.int64)
+    return _sorted_pairs(pred_pos, gt_pos, grid[0], grid[1], radius)
+
+
+def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs (a superset) -> those with d^2 < radius^2, sorted by (d^2, pred, gt)."""
+    r = (gt_pos[gi, 0] - pred_pos[pi, 0]) ** 2 + (gt_pos[gi, 1] - pred_pos[pi, 1]) ** 2
+    ok = r < radius * radius
+    pi, gi, r = pi[ok], gi[ok], r[ok]
+    order = np.argsort(pi * len(gt_pos) + gi, kind="stable")
+    order = order[np.argsort(r[order], kind="stable")]  # = lexsort((gi, pi, r))
+    return pi[order], gi[order]
+
+
+def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64, dense: bool = False) -> np.ndarray:
+    """Sequential greedy matching of pairs given in priority order, without a loop over the pairs.
+
+    A pair is accepted iff neither of its nodes was taken by an earlier accepted pair. Each round
+    accepts every pair that comes first at both its nodes among the pairs still possible ("locally
+    dominant"), which the sequential greedy accepts too; after `max_rounds` the rest runs
+    sequentially (adversarial chains only).
+
+    Args:
+        a: (Q,) node ids on one side (any non-negative ints).
+        b: (Q,) node ids on the other side.
+        max_rounds: parallel rounds before the sequential tail.
+        dense: the ids are already small (< a few times Q): skip renumbering them.
+
+    Returns:
+        (Q,) bool, accepted pairs.
+    """
+    q = len(a)
+    accepted = np.zeros(q, bool)
+    if q == 0:
+        return accepted
+    if not dense:
+        _, a = np.unique(a, return_inverse=True)
+        _, b = np.unique(b, return_inverse=True)
+    used_a, used_b = np.zeros(a.max() + 1, bool), np.zeros(b.max() + 1, bool)
+    alive = np.arange(q)
+    for _ in range(max_rounds):
+        if len(alive) == 0:
+            return accepted
+        fa = np.full(len(used_a), q)
+        fb = np.full(len(used_b), q)
+        fa[a[alive[::-1]]] = alive[::-1]  # first (lowest) alive pair of every node
+        fb[b[alive[::-1]]] = alive[::-1]
+        win = alive[(fa[a[alive]] == alive) & (fb[b[alive]] == alive)]
+        accepted[win] = True
+        used_a[a[win]] = True
+        used_b[b[win]] = True
+        alive = alive[~(used_a[a[alive]] | used_b[b[alive]])]
+    for k in alive.tolist():
+        if not used_a[a[k]] and not used_b[b[k]]:
+            accepted[k] = used_a[a[k]] = used_b[b[k]] = True
+    return accepted
+
+
+def _subgraph_match(
+    n_s: int,
+    pred_sub: tuple[np.ndarray, np.ndarray],
+    gt_sub: tuple[np.ndarray, np.ndarray],
+    pairs: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy matching of every (pred sub-graph, GT sub-graph) couple at once; returns (p, r) per couple.
+
+    Args:
+        n_s: number of couples.
+        pred_sub: (sub id, pred node) of every predicted sub-graph's nodes (each set once).
+        gt_sub: (sub id, GT node) likewise.
+        pairs: the frame's candidate (pred, GT) pairs in priority order.
+    """
+    pp, gg = pairs
+    sub_p, node_p = pred_sub
+    sub_g, node_g = gt_sub
+    size_p = np.bincount(sub_p, minlength=n_s)
+    size_g = np.bincount(sub_g, minlength=n_s)
+    matched = np.zeros(n_s, np.int64)
+    if len(pp) and n_s:
+        n_pred = int(max(pp.max(), node_p.max(initial=0))) + 1
+        n_gt = int(max(gg.max(), node_g.max(initial=0))) + 1
+        # CSR of the global candidate pairs by pred node (pairs keep their global rank)
+        by_pred = np.argsort(pp, kind="stable")
+        ptr = np.concatenate([[0], np.cumsum(np.bincount(pp, minlength=n_pred))])
+        cnt = ptr[node_p + 1] - ptr[node_p]
+        owner = np.repeat(np.arange(len(node_p)), cnt)  # (sub, pred node) entry of every candidate
+        offs = np.arange(len(owner)) - np.repeat(np.cumsum(cnt) - cnt - ptr[node_p], cnt)
+        pair = by_pred[offs]  # global pair index
+        s_of = sub_p[owner]
+        # (sub, GT node) entry of every candidate's GT node, -1 when it is not in the GT sub-graph
+        gt_key = sub_g * n_gt + node_g
+        key = s_of * n_gt + gg[pair]
+        if n_s * n_gt <= _DENSE_TABLE:
+            table = np.zeros(n_s * n_gt, np.int32)
+            table[gt_key] = np.arange(1, len(gt_key) + 1)
+            entry_g = table[key] - 1
+        else:
+            srt = np.argsort(gt_key, kind="stable")
+            hit = np.minimum(np.searchsorted(gt_key[srt], key), max(len(gt_key) - 1, 0))
+            entry_g = np.where(gt_key[srt][hit] == key, srt[hit], -1) if len(gt_key) else np.full(len(key), -1)
+        ok = entry_g >= 0
+        s_of, pair, owner, entry_g = s_of[ok], pair[ok], owner[ok], entry_g[ok]
+        # s_of is non-decreasing (sub-graphs come grouped): priority = (sub, global pair rank)
+        order = np.argsort(s_of * len(pp) + pair)
+        acc = greedy_one_to_one(owner[order], entry_g[order], dense=True)
+        matched = np.bincount(s_of[order][acc], minlength=n_s)
+    return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)

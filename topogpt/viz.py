@@ -1,0 +1,83 @@
+"""Pictures of lane graphs in their BEV box (OpenCV, RGB uint8): for validation images, tools and notebooks.
+
+Every drawing takes the `BEVGrid` (`topogpt.data.bev`) whose box it shows, with y up (left of the ego at the
+top), x to the right; the picture has the raster's size unless `size` says otherwise.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.raster import occupancy
+
+
+def draw_lane_graph(
+    graph: LaneGraph,
+    bev: BEVGrid = PAPER_BEV,
+    color: tuple[int, int, int] = (255, 255, 255),
+    canvas: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """Draw lanes as polylines with a dot at each start, on an (H, W, 3) uint8 RGB image (y up).
+
+    Args:
+        graph: the lanes, metres in the box of `bev`.
+        bev: the box drawn.
+        color: RGB.
+        canvas: draw onto this (H, W, 3) image (its size wins); else a black one.
+        size: (H, W) of a new image; default: the raster size of `bev`.
+    """
+    h, w = canvas.shape[:2] if canvas is not None else (size or bev.raster_size)
+    img = np.zeros((h, w, 3), np.uint8) if canvas is None else canvas
+    if graph.num_lanes:
+        (x0, x1), (y0, y1) = bev.x_range, bev.y_range
+        xy = graph.lanes.astype(np.float64)
+        col = (xy[..., 0] - x0) / (x1 - x0) * w
+        row = (1.0 - (xy[..., 1] - y0) / (y1 - y0)) * h  # y up in the picture
+        pts = np.round(np.stack([col, row], axis=-1)).astype(np.int32)  # (M, K, 2)
+        cv2.polylines(img, list(pts), False, color, 1, cv2.LINE_AA)
+        for p in pts[:, 0]:
+            cv2.circle(img, (int(p[0]), int(p[1])), 2, color, -1)
+    return img
+
+
+def render_comparison(raster: np.ndarray, gt: LaneGraph, pred: LaneGraph, bev: BEVGrid = PAPER_BEV) -> np.ndarray:
+    """One row [raster occupancy | GT (green) | generated (red) | overlay] as (H, 4 W + 3, 3) uint8.
+
+    Args:
+        raster: (2, Y, X) direction raster of the scene, drawn in the box of `bev`.
+        gt: ground-truth lanes.
+        pred: generated lanes.
+        bev: the box of the raster and the lanes.
+    """
+    occ = occupancy(raster)[::-1]  # (Y, X), flipped so y points up like the drawings
+    h, w = occ.shape
+    ras = np.repeat((occ * 200).astype(np.uint8)[..., None], 3, axis=2)
+    g = draw_lane_graph(gt, bev, (0, 220, 0), size=(h, w))
+    p = draw_lane_graph(pred, bev, (255, 60, 60), size=(h, w))
+    both = draw_lane_graph(pred, bev, (255, 60, 60), canvas=g.copy())
+    sep = np.full((h, 1, 3), 128, np.uint8)
+    return np.concatenate([ras, sep, g, sep, p, sep, both], axis=1)
+
+
+def raster_to_rgb(raster: np.ndarray) -> np.ndarray:
+    """(2, Y, X) direction raster -> (Y, X, 3) uint8 RGB, y up: hue = the lanes' direction, black = no lane."""
+    hue = (np.degrees(np.arctan2(raster[1], raster[0])) % 360 / 2).astype(np.uint8)
+    value = occupancy(raster).astype(np.uint8) * 255
+    hsv = np.stack([hue, np.full_like(hue, 255), value], axis=-1)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[::-1]
+
+
+def show(image: np.ndarray) -> np.ndarray:
+    """Display an (H, W, 3) RGB uint8 image inline when running in a notebook (IPython); return it either way."""
+    try:
+        from IPython import get_ipython
+        from IPython.display import Image, display
+    except ImportError:
+        return image
+    if get_ipython() is not None:
+        display(Image(data=cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))[1].tobytes()))
+    return image

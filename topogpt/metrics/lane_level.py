@@ -24,7 +24,7 @@ _STATES = ("sizes", "conf", "match", "gt_topology", "pred_topology")
 
 
 class LaneLevelMetrics(Metric):
-    """Lane-level M-P, M-R, M-T and P@t / R@t over frames of LaneGraphs (METRICS.md, lane level).
+    """Lane-level M-P, M-R, M-T and P@t / R@t over frames of LaneGraphs (docs/metrics.md, lane level).
 
     `update` does the distances and the greedy matchings and keeps one compact record per frame
     (confidences, matches, both topologies) in list states reduced with "cat"; `compute` pools the

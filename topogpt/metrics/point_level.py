@@ -21,7 +21,7 @@ from topogpt.metrics.functional.point_level import (
 
 
 class PointLevelMetrics(Metric):
-    """Point-level graph metrics per frame, then the NaN-skipping mean over frames (METRICS.md).
+    """Point-level graph metrics per frame, then the NaN-skipping mean over frames (docs/metrics.md).
 
     States are per-metric sums and counts of the defined (non-NaN) per-frame values, reduced with
     "sum", so DDP gives the same means as one process.

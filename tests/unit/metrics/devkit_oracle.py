@@ -6,7 +6,7 @@ longer ships; the lane-level functions never use it, so a stand-in module takes 
 `devkit_pinned()` gives the same evaluation module with two numeric details pinned, so that the
 comparison can be exact: float32 promoted to float64 (the devkit keeps tp/fp and per-vertex APs in
 float32) and a stable `argsort` (its default quicksort orders ties machine-dependently, SIMD on x86;
-METRICS.md fixes ties by ascending index).
+docs/metrics.md fixes ties by ascending index).
 """
 
 from __future__ import annotations

@@ -101,7 +101,7 @@ class PointLevelConfig:
 
 
 PRESETS: dict[str, PointLevelConfig] = {
-    # METRICS.md defaults for the OpenLane-V2 BEV range.
+    # docs/metrics.md defaults for the OpenLane-V2 BEV range.
     "openlanev2": PointLevelConfig(),
     # CGNet's evaluator: nuScenes 30 m x 60 m patch, image 30 x 60 px without offset, its quirks.
     "cgnet_reference": PointLevelConfig(
@@ -685,7 +685,7 @@ def point_level_metrics(
     Args:
         preds: predicted LaneGraphs.
         targets: GT LaneGraphs, one per prediction.
-        preset: "openlanev2" (METRICS.md defaults) or "cgnet_reference" (CGNet's parameters and quirks).
+        preset: "openlanev2" (docs/metrics.md defaults) or "cgnet_reference" (CGNet's parameters and quirks).
         **params: any `PointLevelConfig` field, overriding the preset.
 
     Returns:

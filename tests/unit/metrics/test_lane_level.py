@@ -1,4 +1,4 @@
-"""Hand-computed cases for every lane-level rule of METRICS.md, and the metric class contract."""
+"""Hand-computed cases for every lane-level rule of docs/metrics.md, and the metric class contract."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Hand-computed cases for the point-level metrics (METRICS.md, point level) and the class contract."""
+"""Hand-computed cases for the point-level metrics (docs/metrics.md, point level) and the class contract."""
 
 from __future__ import annotations
 

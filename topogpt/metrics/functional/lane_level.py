@@ -121,7 +121,7 @@ def lane_distance_matrix(
 ) -> np.ndarray:
     """Relaxed, Chamfer-masked discrete Frechet distances between GT and predicted lanes (devkit `pairwise`).
 
-    Rules (METRICS.md lane level 1-3): f_g = max(0.5, 1 - 0.005 * min_k |gt_g[k]|); Chamfer (GT's last
+    Rules (docs/metrics.md lane level 1-3): f_g = max(0.5, 1 - 0.005 * min_k |gt_g[k]|); Chamfer (GT's last
     point dropped when it equals its first) times f_g masks the pairs; masked pairs get the Frechet
     distance times f_g, the others `fill`.
 
@@ -306,7 +306,7 @@ def topology_vertex_aps(record: LaneFrameRecord, keep: np.ndarray | None = None)
     """All per-vertex APs of TOP_ll for one frame: thresholds x (rows then columns) x GT vertices.
 
     The (G, G) matrix in GT index space copies pred_topology[p_a, p_b] for every pair of matched GT
-    lanes (a, b); the rest is (1 - GT) * (0.5 + float32 eps) (METRICS.md lane level 6).
+    lanes (a, b); the rest is (1 - GT) * (0.5 + float32 eps) (docs/metrics.md lane level 6).
 
     Args:
         record: the frame.

@@ -318,7 +318,7 @@ def point_level_metrics(
     Args:
         preds: predicted LaneGraphs.
         targets: GT LaneGraphs, one per prediction.
-        preset: "openlanev2" (METRICS.md defaults) or "cgnet_reference" (CGNet's parameters and quirks).
+        preset: "openlanev2" (docs/metrics.md defaults) or "cgnet_reference" (CGNet's parameters and quirks).
         **params: any `PointLevelConfig` field, overriding the preset.
 
     Returns:

@@ -72,7 +72,7 @@ class PointLevelConfig:
 
 
 PRESETS: dict[str, PointLevelConfig] = {
-    # METRICS.md defaults for the OpenLane-V2 BEV range.
+    # docs/metrics.md defaults for the OpenLane-V2 BEV range.
     "openlanev2": PointLevelConfig(),
     # CGNet's evaluator: nuScenes 30 m x 60 m patch, image 30 x 60 px without offset, its quirks.
     "cgnet_reference": PointLevelConfig(

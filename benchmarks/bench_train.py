@@ -3,7 +3,7 @@
 The batch is real: the built-in example scenes (`topogpt.data.examples`), tokenised and rasterised, the
 same tensors a DataModule yields. FLOPs per step (forward + backward) are counted once by
 `torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions, attention); the timed loop is
-`PretrainModule._loss` + backward + AdamW step. The peak is the best of a few square fp32 `torch.mm`
+`PretrainModule.losses` + backward + AdamW step. The peak is the best of a few square fp32 `torch.mm`
 runs with the same thread count (nanoGPT `estimate_mfu` style, but measured rather than a data-sheet
 number). Numbers only, no assertions.
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, SpecialToken, lane_groups
+from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, SpecialToken, lane_groups, max_length
 from topogpt.data.geometry import bernstein, unit_steps
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
@@ -85,7 +85,7 @@ class LaneConstraints:
         """
         b, t = ids.shape
         vocab = self.tokenizer.vocab_size
-        state = self.start(b, vocab, max((t - 2) // LANE_TOKENS, 1), ids.device)
+        state = self.start(b, vocab, max(lane_groups(ids).shape[1], 1), ids.device)
         out = torch.zeros_like(ids, dtype=torch.bool)
         rows = torch.arange(b, device=ids.device)
         for p in range(1, t):
@@ -115,7 +115,7 @@ class _ConstraintState:
         self.c = c
         ids = torch.arange(vocab_size, device=device)
         self.cell, self.is_point = self.bev.token_cells(ids)  # (V,) each
-        self.qx = self.cell % self.grid[0]  # (V,)
+        self.qx = self.bev.cell_bins(self.cell)[0]  # (V,)
         # x of every cell's centre (the tokenizer's de-quantisation) and the Bezier basis of a decoded lane
         centre_x = self.bev.tokens_to_points(np.arange(NUM_SPECIAL, vocab_size))[:, 0]  # (C,) metres
         self.centre_x = torch.as_tensor(centre_x, dtype=torch.float32, device=device)
@@ -148,16 +148,17 @@ class _ConstraintState:
 
     def _repeats(self) -> torch.Tensor:
         """(B, V) bool: end tokens that would repeat an earlier lane of the row (scattered, O(B m r^2))."""
-        (nx, ny), rad = self.grid, int(self.c.distinct_radius)
+        (nx, ny), rad, bev = self.grid, int(self.c.distinct_radius), self.bev
         prev = self.ends[:, : self.count]  # (B, m, 2) start / end cells
-        sx, sy = prev[..., 0] % nx, prev[..., 0] // nx  # (B, m)
-        start = self.lane[:, :1]  # (B, 1)
-        near_start = torch.maximum((sx - start % nx).abs(), (sy - start // nx).abs()) <= rad  # (B, m)
+        sx, sy = bev.cell_bins(prev[..., 0])  # (B, m)
+        qx, qy = bev.cell_bins(self.lane[:, :1])  # (B, 1): this lane's start
+        near_start = torch.maximum((sx - qx).abs(), (sy - qy).abs()) <= rad  # (B, m)
         off = torch.arange(-rad, rad + 1, device=prev.device)
-        ex = (prev[..., 1] % nx)[..., None, None] + off[:, None]  # (B, m, 2r+1, 1): cells around each earlier end
-        ey = (prev[..., 1] // nx)[..., None, None] + off[None, :]  # (B, m, 1, 2r+1)
+        ex, ey = bev.cell_bins(prev[..., 1])  # (B, m) each earlier end
+        ex = ex[..., None, None] + off[:, None]  # (B, m, 2r+1, 1): cells around each earlier end
+        ey = ey[..., None, None] + off[None, :]  # (B, m, 1, 2r+1)
         ok = near_start[..., None, None] & (ex >= 0) & (ex < nx) & (ey >= 0) & (ey < ny)
-        ids = NUM_SPECIAL + ey.clamp(0, ny - 1) * nx + ex.clamp(0, nx - 1)  # (B, m, ., .)
+        ids = bev.bins_to_ids(ex.clamp(0, nx - 1), ey.clamp(0, ny - 1))  # (B, m, ., .)
         ids, ok = torch.broadcast_tensors(ids, ok)
         b = ids.shape[0]
         hits = torch.zeros((b, self.is_point.shape[0]), dtype=torch.int32, device=prev.device)
@@ -277,7 +278,7 @@ def constrained_decode(
     Returns:
         (B, T) int64 ids and (B, T) float32 log-probs (0 at SOS and PAD).
     """
-    total = 2 + LANE_TOKENS * max_lanes
+    total = max_length(max_lanes)
     masks = grammar_masks(vocab_size, device)
     ids = torch.full((batch_size, total), PAD, dtype=torch.long, device=device)
     logps = torch.zeros((batch_size, total), dtype=torch.float32, device=device)
@@ -386,45 +387,36 @@ def generate(
     cfg = alst.config
     b = prefix.shape[0]
     if max_lanes is None:
-        max_lanes = tokenizer.max_lanes if tokenizer is not None else (cfg.block_size - 2) // LANE_TOKENS
-    if 2 + LANE_TOKENS * max_lanes > cfg.block_size + 1:
+        max_lanes = tokenizer.max_lanes if tokenizer is not None else (cfg.block_size - 2) // LANE_TOKENS  # SOS, EOS
+    if max_length(max_lanes) > cfg.block_size + 1:
         raise ValueError(
-            f"generate: max_lanes={max_lanes} needs {2 + LANE_TOKENS * max_lanes} tokens, block_size={cfg.block_size}"
+            f"generate: max_lanes={max_lanes} needs {max_length(max_lanes)} tokens, block_size={cfg.block_size}"
         )
     was_training = alst.training
-    alst.eval()
-    context = alst.condition(prefix, grid)  # what the prefix gives embeddings and head (model variants)
-    if use_cache:
-        alst.set_kv_cache(b, device=prefix.device)
-
-        def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
-            if pos == 0:
-                return alst.prefill(prefix, tok[:, None], grid, context)
-            return alst.decode_step(tok, pos, grid, context)
-
-    else:
-        history: list[torch.Tensor] = []
-
-        def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
-            history.append(tok)
-            return alst(prefix, torch.stack(history, dim=1), grid, last_only=True, context=context)
-
     try:
-        ids, logps = constrained_decode(
-            step,
-            b,
-            cfg.vocab_size,
-            max_lanes,
-            prefix.device,
-            temperature,
-            top_k,
-            stop_check_every,
-            generator,
-            constraints,
-        )
-    finally:
+        alst.eval()
+        context = alst.condition(prefix, grid)  # what the prefix gives embeddings and head (model variants)
         if use_cache:
-            alst.clear_kv_cache()
+            alst.set_kv_cache(b, device=prefix.device)
+
+            def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
+                if pos == 0:
+                    return alst.prefill(prefix, tok[:, None], grid, context)
+                return alst.decode_step(tok, pos, grid, context)
+
+        else:
+            history: list[torch.Tensor] = []
+
+            def step(tok: torch.Tensor, pos: int) -> torch.Tensor:
+                history.append(tok)
+                return alst(prefix, torch.stack(history, dim=1), grid, last_only=True, context=context)
+
+        ids, logps = constrained_decode(
+            step, b, cfg.vocab_size, max_lanes, prefix.device, temperature, top_k, stop_check_every, generator,
+            constraints,
+        )  # fmt: skip
+    finally:
+        alst.clear_kv_cache()
         alst.train(was_training)
     conf, n = lane_confidence(ids, logps, include_sep)
     graphs = decode_graphs(tokenizer, ids, conf) if tokenizer is not None else None

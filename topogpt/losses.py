@@ -32,10 +32,11 @@ def point_targets(target: torch.Tensor, sigma: float, bev: BEVGrid) -> tuple[tor
     dx, dy = dx.flatten(), dy.flatten()  # (K,)
     w0 = torch.exp(-0.5 * ((dx * bx) ** 2 + (dy * by) ** 2) / sigma**2)  # (K,)
     cell, point = bev.token_cells(target)
-    qx, qy = (cell % nx)[:, None] + dx, (cell // nx)[:, None] + dy  # (S, K)
+    cx, cy = bev.cell_bins(cell)
+    qx, qy = cx[:, None] + dx, cy[:, None] + dy  # (S, K)
     inside = (qx >= 0) & (qx < nx) & (qy >= 0) & (qy < ny) & point[:, None]
     centre = (dx == 0) & (dy == 0)  # (K,)
-    ids = torch.where(inside, NUM_SPECIAL + qy * nx + qx, target[:, None])  # (S, K)
+    ids = torch.where(inside, bev.bins_to_ids(qx, qy), target[:, None])  # (S, K)
     weight = torch.where(inside, w0, torch.zeros((), device=target.device))
     weight = torch.where(point[:, None], weight, centre.to(weight.dtype))  # specials: one-hot
     return ids, weight / weight.sum(1, keepdim=True)

@@ -10,7 +10,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: bf16-mixed
-  max_time: "00:00:28:00"  # a guard: the run takes about 26 minutes on a quiet 2-core machine
+  max_time: "00:00:28:00"  # a guard: on a slower machine the run stops here, wherever it got
   max_epochs: 100
   max_steps: 3200
   val_check_interval: 800

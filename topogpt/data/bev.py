@@ -96,6 +96,11 @@ class BEVGrid:
         if self.n_bins_x < 2 or self.n_bins_y < 2:
             raise ValueError(f"BEVGrid: need >= 2 bins per axis, got n_bins_x={self.n_bins_x} n_bins_y={self.n_bins_y}")
 
+    @classmethod
+    def coerce(cls, value: BEVGrid | dict) -> BEVGrid:
+        """A BEVGrid from itself or from its fields as a dict (hyper-parameters, YAML)."""
+        return value if isinstance(value, cls) else cls(**value)
+
     # ------------------------------------------------------------------ box and raster
     @property
     def lo(self) -> np.ndarray:
@@ -160,16 +165,23 @@ class BEVGrid:
 
     def bins_to_tokens(self, q: np.ndarray) -> np.ndarray:
         """(..., 2) bins -> (...) point-token ids."""
-        return NUM_SPECIAL + q[..., 1] * self.n_bins_x + q[..., 0]
+        return self.bins_to_ids(q[..., 0], q[..., 1])
 
     def tokens_to_bins(self, tokens: np.ndarray) -> np.ndarray:
         """(...) point-token ids -> (..., 2) bins (qx, qy)."""
-        cell = np.asarray(tokens, dtype=np.int64) - NUM_SPECIAL
-        return np.stack([cell % self.n_bins_x, cell // self.n_bins_x], axis=-1)
+        return np.stack(self.cell_bins(np.asarray(tokens, dtype=np.int64) - NUM_SPECIAL), axis=-1)
 
     def tokens_to_points(self, tokens: np.ndarray) -> np.ndarray:
         """(...) point-token ids -> (..., 2) bin-centre coordinates, metres."""
         return self.dequantize(self.tokens_to_bins(tokens))
+
+    def cell_bins(self, cell):
+        """(...) cell indices (numpy or torch) -> their bins (qx, qy), each (...)."""
+        return cell % self.n_bins_x, cell // self.n_bins_x
+
+    def bins_to_ids(self, qx, qy):
+        """Bins (qx, qy) (numpy or torch, broadcast) -> (...) point-token ids."""
+        return NUM_SPECIAL + qy * self.n_bins_x + qx
 
     def token_cells(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(...) token ids -> (...) cell index qy * nx + qx (clipped into the grid) and (...) is-a-point mask."""

@@ -94,7 +94,7 @@ class LaneGraphDataModule(L.LightningDataModule):
                 f"{type(self).__name__}: weights must be {n_sets} non-negative numbers, not all 0 (one per "
                 f"data_dir x train_split: {len(self.data_dirs)} x {len(self.train_splits)}), got {weights}"
             )
-        self.bev = bev if isinstance(bev, BEVGrid) else BEVGrid(**bev)
+        self.bev = BEVGrid.coerce(bev)
         self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
         max_length = self.tokenizer.max_length if pad_to_max_length else None
         train = SampleBuilder(self.tokenizer, augment, degradation, max_length=max_length, keep_graphs=False)

@@ -24,7 +24,7 @@ import torch
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Backend, Rasterizer
+from topogpt.data.raster import Rasterizer
 from topogpt.data.tokenizer import LaneTokenizer
 
 
@@ -39,7 +39,6 @@ class SampleBuilder:
         degradation: condition degradation, None for none (validation, ablation "without C.D.").
         max_length: pad tokens to this length (default: the longest sequence of the batch).
         keep_graphs: also return the augmented target graphs (metrics need them).
-        raster_backend: `Rasterizer` backend ("numpy"; "opencv" is the reference).
     """
 
     tokenizer: LaneTokenizer = field(default_factory=LaneTokenizer)
@@ -47,12 +46,11 @@ class SampleBuilder:
     degradation: ConditionDegradation | None = None
     max_length: int | None = None
     keep_graphs: bool = True
-    raster_backend: Backend = "numpy"
 
     @property
     def rasterizer(self) -> Rasterizer:
         """The raster of the tokenizer's box."""
-        return Rasterizer(self.tokenizer.bev, self.raster_backend)
+        return Rasterizer(self.tokenizer.bev)
 
     def __call__(self, graphs: Sequence[LaneGraph], rng: np.random.Generator) -> dict[str, Any]:
         """B scenes -> batch dict of numpy arrays (see the module docstring)."""

@@ -87,7 +87,7 @@ class LaneTokenizer:
         sort_tol: tie tolerance of the spatial sort, metres.
         sort_key: lane order of the sequence (`spatial_order`): "extent", the paper's
             [xmin, ymin, xmax, ymax]; or "start", [start x, start y, end x, end y], so that every lane's
-            first token comes where the sweep is (our option, not the paper's; see README).
+            first token comes where the sweep is (our option, not the paper's; measured in docs/results.md).
         point_param: what the four point tokens quantise: "control", the Bezier control points (paper), or
             "on_curve", the curve's points at t = 0, 1/3, 2/3, 1 (our option; see the module docstring).
         point_order: the order of a lane's four point tokens: "paper" (p0 p1 p2 p3) or "ends_first"

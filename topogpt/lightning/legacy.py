@@ -9,7 +9,7 @@
 - `config.point_axis_embedding`, `point_axis_head`, `point_scene_head`, `point_scene_embedding` (all four true)
   -> `point_heads` (the `ALSTWithPointHeads` variant); `config.point_scene_dim` -> `point_heads.pointer_dim`;
 - state `alst.scene_point.*` -> `alst.pointer.*`; state `endpoint_head.*` -> `endpoint_loss.head.*`;
-- optimizer states, in the old parameter order -> the same states, in the new order (resuming continues exactly).
+- optimizer states stay as they are: the parameters keep their order (resuming continues exactly).
 
 Options that were removed refuse a checkpoint that used them: `config.encoder_coords`, `tokenizer.bezier_param`
 other than "chord", `label_smoothing` other than 0, and point-head flags other than all four together.
@@ -17,7 +17,6 @@ other than "chord", `label_smoothing` other than 0, and point-head flags other t
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 from typing import Any
 
 from topogpt.config import DATA_FIELDS
@@ -74,51 +73,8 @@ def rename_state(state_dict: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def reorder_optimizer_state(
-    state: dict[str, Any], old_groups: Sequence[Sequence[str]], new_groups: Sequence[Sequence[str]]
-) -> dict[str, Any]:
-    """An optimizer state dict whose groups list parameters `old_groups` (names, in order), re-indexed for
-    `new_groups` (the same names per group, another order). torch keys the per-parameter states by position."""
-    old_index = {name: i for i, name in enumerate(n for g in old_groups for n in g)}
-    new_index = {name: i for i, name in enumerate(n for g in new_groups for n in g)}
-    groups = state["param_groups"]
-    if len(groups) != len(new_groups) or any(
-        sorted(o) != sorted(n) for o, n in zip(old_groups, new_groups, strict=True)
-    ):
-        raise ValueError("optimizer state: the checkpoint's parameter groups do not hold this model's parameters")
-    per_param = state["state"]
-    moved = {new_index[n]: per_param[old_index[n]] for n in new_index if old_index[n] in per_param}
-    new_param_groups = [
-        {**g, "params": [new_index[n] for n in names]} for g, names in zip(groups, new_groups, strict=True)
-    ]
-    return {"state": moved, "param_groups": new_param_groups}
-
-
-def upgrade_checkpoint(
-    checkpoint: dict[str, Any],
-    group_names: Callable[[Sequence[tuple[str, int]]], list[list[str]]],
-    new_groups: list[list[str]] | None = None,
-    where: str = "checkpoint",
-) -> dict[str, Any]:
-    """Upgrade a legacy checkpoint dict in place: hyper-parameters, state names and (given `new_groups`, the
-    model's optimizer groups by name) the optimizer states.
-
-    Args:
-        checkpoint: a Lightning checkpoint dict with `is_legacy(checkpoint)`.
-        group_names: the module's grouping rule: (name, ndim) pairs in parameter order -> names per group.
-        new_groups: the names per optimizer group of the model the states are for (None: drop nothing, keep the
-            optimizer states as they are, e.g. when only the weights are loaded).
-        where: the file, for error messages.
-    """
+def upgrade_checkpoint(checkpoint: dict[str, Any], where: str = "checkpoint") -> dict[str, Any]:
+    """Upgrade a legacy checkpoint dict in place: its hyper-parameters and its state names (`is_legacy` first)."""
     checkpoint["hyper_parameters"] = upgrade_hparams(checkpoint["hyper_parameters"], where)
-    old = checkpoint["state_dict"]
-    old_params = [(k, v.ndim) for k, v in old.items()]  # no persistent buffers: every entry is a parameter
-    checkpoint["state_dict"] = rename_state(old)
-    if new_groups is not None and checkpoint.get("optimizer_states"):
-        renamed = [(next(iter(rename_state({k: None}))), nd) for k, nd in old_params]
-        old_groups = group_names(renamed)
-        checkpoint["optimizer_states"] = [
-            reorder_optimizer_state(s, old_groups, new_groups) for s in checkpoint["optimizer_states"]
-        ]
-    checkpoint["topogpt_upgraded_from_legacy"] = True
+    checkpoint["state_dict"] = rename_state(checkpoint["state_dict"])
     return checkpoint

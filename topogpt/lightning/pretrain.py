@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, name_to_config, overrides_dict
+from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
@@ -117,9 +117,7 @@ class PretrainModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
-        if preset not in name_to_config:
-            raise ValueError(f"PretrainModule: unknown preset {preset!r}; known: {sorted(name_to_config)}")
-        self.bev = bev if isinstance(bev, BEVGrid) else BEVGrid(**bev)
+        self.bev = BEVGrid.coerce(bev)
         self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
         self.model_config = self._resolve_config(preset, config)
         if point_heads is not None and not isinstance(point_heads, PointHeadsConfig):
@@ -166,21 +164,25 @@ class PretrainModule(L.LightningModule):
     # ------------------------------------------------------------------ checkpoints of earlier versions
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path, *args: Any, **kwargs: Any):  # noqa: D102
-        # A checkpoint from before the BEV grid is upgraded in memory first (`topogpt.lightning.legacy`).
-        peek = torch.load(checkpoint_path, map_location="cpu", weights_only=False, mmap=True)
-        if isinstance(peek, dict) and is_legacy(peek):
-            ckpt = upgrade_checkpoint(peek, param_groups, where=str(checkpoint_path))
-            buf = io.BytesIO()
-            torch.save(ckpt, buf)
-            buf.seek(0)
-            checkpoint_path = buf
+        # A local checkpoint from before the BEV grid is upgraded in memory first (`topogpt.lightning.legacy`).
+        if isinstance(checkpoint_path, (str, os.PathLike)) and os.path.isfile(checkpoint_path):
+            peek = torch.load(checkpoint_path, map_location="cpu", weights_only=False, mmap=True)  # no weights read
+            if isinstance(peek, dict) and is_legacy(peek):
+                buf = io.BytesIO()
+                torch.save(upgrade_checkpoint(peek, where=str(checkpoint_path)), buf)
+                buf.seek(0)
+                checkpoint_path = buf
         return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Resuming (`--ckpt_path`) a checkpoint of an earlier version: its names and optimizer states mapped."""
+        """Resuming (`--ckpt_path`) a checkpoint of an earlier version: its names mapped, its optimizer states kept
+        (the parameters are in the same order, which is checked)."""
         if is_legacy(checkpoint):
-            new_groups = param_groups([(n, p.ndim) for n, p in self.named_parameters() if p.requires_grad])
-            upgrade_checkpoint(checkpoint, param_groups, new_groups, where="--ckpt_path checkpoint")
+            upgrade_checkpoint(checkpoint, where="--ckpt_path checkpoint")
+            if checkpoint.get("optimizer_states") and list(checkpoint["state_dict"]) != [
+                n for n, _ in self.named_parameters()
+            ]:
+                raise ValueError("--ckpt_path checkpoint: its parameters are not this model's, in this order")
 
     # ------------------------------------------------------------------ core
     def forward(
@@ -268,8 +270,10 @@ class PretrainModule(L.LightningModule):
         self._eval = []
 
     def on_validation_epoch_end(self) -> None:
-        if not self._eval_epoch():
+        if not self._eval_epoch() or self.hparams.num_eval_samples <= 0:
             return
+        if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
+            return  # nothing decoded (no `graph` in the batches); under DDP the ranks still meet in `compute`
         # every rank decodes its own subset; the metric pools them (a collective: every rank gets here)
         rasters = [r for r, _, _ in self._eval]
         gts = [g for _, g, _ in self._eval]

@@ -225,15 +225,6 @@ class Block(nn.Module):
 
 
 # ---------------------------------------------------------------------------- model
-def init_normal(modules, std: float) -> None:
-    """N(0, std) weights and zero biases for every Linear / Embedding among `modules` (GPT-2 / LlamaGen)."""
-    for m in modules:
-        if isinstance(m, (nn.Linear, nn.Embedding)):
-            nn.init.normal_(m.weight, std=std)
-            if getattr(m, "bias", None) is not None:
-                nn.init.zeros_(m.bias)
-
-
 class ALST(nn.Module):
     """Scene-prefixed causal decoder over lane tokens."""
 
@@ -249,7 +240,11 @@ class ALST(nn.Module):
     def reset_parameters(self) -> None:
         """N(0, init_std) everywhere; residual projections scaled by 1 / sqrt(2 n_layer) (GPT-2)."""
         std = self.config.init_std
-        init_normal(self.modules(), std)
+        for m in self.modules():
+            if isinstance(m, (nn.Linear, nn.Embedding)):
+                nn.init.normal_(m.weight, std=std)
+                if getattr(m, "bias", None) is not None:
+                    nn.init.zeros_(m.bias)
         for blk in self.blocks:
             for p in (blk.attn.proj.weight, blk.mlp.proj.weight):
                 nn.init.normal_(p, std=std / math.sqrt(2 * self.config.n_layer))

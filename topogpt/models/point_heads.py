@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from topogpt.config import ModelConfig
 from topogpt.data.bev import NUM_SPECIAL, BEVGrid
-from topogpt.models.alst import ALST, init_normal
+from topogpt.models.alst import ALST, Block, RMSNorm
 
 
 @dataclass
@@ -97,18 +97,24 @@ class ALSTWithPointHeads(ALST):
     """
 
     def __init__(self, config: ModelConfig, heads: PointHeadsConfig, bev: BEVGrid) -> None:
-        super().__init__(config)
+        # Built here rather than by ALST.__init__ (litgpt's adapter / lora pattern), so the point terms sit between
+        # the token table and the blocks, as they always have: a seed gives the same initial weights as before.
+        nn.Module.__init__(self)
         if bev.vocab_size != config.vocab_size:
             raise ValueError(
                 f"ALSTWithPointHeads: the BEV grid's {bev.n_bins_x} x {bev.n_bins_y} bins give vocab_size "
                 f"{bev.vocab_size}, the config has vocab_size={config.vocab_size}"
             )
-        self.bev = bev
+        self.config, self.bev = config, bev
+        self.wte = nn.Embedding(config.padded_vocab_size, config.n_embd)
         self.wte_x = nn.Embedding(bev.n_bins_x, config.n_embd)  # column of a point token
         self.wte_y = nn.Embedding(bev.n_bins_y, config.n_embd)  # row of a point token
         self.head_xy = nn.Linear(config.n_embd, bev.n_bins_x + bev.n_bins_y, bias=False)  # column, row logits
         self.pointer = PointerHead(config, heads, bev)
-        init_normal([self.wte_x, self.wte_y, self.head_xy, *self.pointer.modules()], config.init_std)
+        self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
+        self.norm_f = RMSNorm(config.n_embd, config.norm_eps)
+        self.lm_head = nn.Linear(config.n_embd, config.padded_vocab_size, bias=False)
+        self.reset_parameters()  # N(0, init_std) for every Linear / Embedding, the point terms' included
 
     def condition(self, prefix: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
         """(B, N, D) prefix -> (B, ny * nx, dp) pointer cell features."""
@@ -127,8 +133,8 @@ class ALSTWithPointHeads(ALST):
         cells = self._cells_of(context, tokens.shape[0])
         x = self.wte(tokens)
         cell, point = self.bev.token_cells(tokens)
-        nx = self.bev.n_bins_x
-        extra = self.wte_x(cell % nx) + self.wte_y(cell // nx)  # (B, T, D)
+        qx, qy = self.bev.cell_bins(cell)
+        extra = self.wte_x(qx) + self.wte_y(qy)  # (B, T, D)
         extra = extra + self.pointer.embedding(cell, cells).to(x.dtype)  # (B, T, D)
         return x + extra * point[..., None].to(x.dtype)
 

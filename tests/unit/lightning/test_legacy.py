@@ -127,3 +127,27 @@ def test_removed_options_refuse_the_checkpoint_by_name():
             legacy.upgrade_hparams(hp, "old.ckpt")
     with pytest.raises(ValueError, match="label_smoothing"):
         legacy.upgrade_hparams({**ckpt["hyper_parameters"], "label_smoothing": 0.1}, "old.ckpt")
+
+
+def test_the_point_heads_variant_at_seed_0_gives_the_same_logits_and_endpoint_loss():
+    """The CPU main job's model family starts from the same weights for a seed as before the restructure."""
+    ref = np.load(FIXTURES / "point_heads_seed0_logits.npz")
+    torch.manual_seed(0)
+    module = PretrainModule(
+        "topogpt-debug",
+        point_heads={"pointer_dim": 8},
+        tokenizer=dict(max_lanes=60, point_order="ends_first"),
+        endpoint_loss_weight=0.5,
+        point_label_sigma=0.75,
+    ).eval()
+    assert sum(p.numel() for p in module.parameters()) == int(ref["parameters"])
+    batch = SampleBuilder(module.tokenizer)([example_graphs()[0], example_graphs()[8]], np.random.default_rng(0))
+    np.testing.assert_array_equal(batch["tokens"], ref["tokens"])
+    tokens, raster = torch.from_numpy(batch["tokens"]), torch.from_numpy(batch["raster"])
+    with torch.no_grad():
+        logits = module(raster, tokens[:, :-1]).float()
+        prefix, grid = module.encoder(raster)
+        endpoint = module.endpoint_loss(module.alst.condition(prefix, grid), tokens)
+    np.testing.assert_allclose(logits[tuple(torch.from_numpy(ref["index"]))].numpy(), ref["values"], atol=1e-5)
+    np.testing.assert_allclose(logits.logsumexp(-1).numpy(), ref["logsumexp"], atol=1e-5)
+    assert float(endpoint) == pytest.approx(float(ref["endpoint_loss"]), abs=1e-5)

@@ -131,7 +131,7 @@ def test_bad_batch_and_a_model_config_that_contradicts_the_data():
     module = make_module()
     with pytest.raises(ValueError, match="'tokens'"):
         module.losses({"raster": torch.zeros(1, 2, 160, 256)})
-    with pytest.raises(ValueError, match="unknown preset"):
+    with pytest.raises(ValueError, match="unknown model preset"):
         PretrainModule("topogpt-xl")
     with pytest.raises(ValueError, match="unknown field"):
         PretrainModule("topogpt-debug", {"n_layers": 3})

@@ -34,7 +34,7 @@ def draw_lane_graph(
     img = np.zeros((h, w, 3), np.uint8) if canvas is None else canvas
     if graph.num_lanes:
         (x0, x1), (y0, y1) = bev.x_range, bev.y_range
-        xy = graph.lanes.astype(np.float64)
+        xy = graph.lanes.astype(np.float64)  # a picture of any size: the box spans it edge to edge, y up
         col = (xy[..., 0] - x0) / (x1 - x0) * w
         row = (1.0 - (xy[..., 1] - y0) / (y1 - y0)) * h  # y up in the picture
         pts = np.round(np.stack([col, row], axis=-1)).astype(np.int32)  # (M, K, 2)

@@ -98,8 +98,6 @@ class LaneTokenizer:
     sos_id = int(SpecialToken.SOS)
     sep_id = int(SpecialToken.SEP)
     eos_id = int(SpecialToken.EOS)
-    num_special = NUM_SPECIAL
-    group_size = LANE_TOKENS
 
     def __init__(
         self,

@@ -38,7 +38,10 @@ where the fork or merge is still drawn.
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import pickle
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,31 +61,61 @@ from topogpt.metrics.functional import lane_level_metrics
 from topogpt.viz import draw_lane_graph
 
 
+def read_checkpoint(ckpt: str, mmap: bool = False) -> Any:
+    """The object saved in a checkpoint file, loaded so that it cannot run code: `torch.load(weights_only=True)`.
+
+    A pickle that names anything beyond tensors and plain data (a function, a class to call on load: what a
+    malicious file uses to run code) is refused with a ValueError naming the file and the global. Our checkpoints
+    need no allow-listed class (`torch.serialization.safe_globals`): Lightning's keys, the hyper-parameters as
+    dicts / lists / tuples / strings / numbers, the state and optimizer tensors. `mmap`: map the tensors instead of
+    reading them (zip-format checkpoints).
+    """
+    try:
+        return torch.load(ckpt, map_location="cpu", weights_only=True, mmap=mmap)
+    except pickle.UnpicklingError as e:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if found:
+            raise ValueError(
+                f"prior: {ckpt} refused: its pickle names {found.group(1)}, not tensors or plain data; loading it "
+                "could run code, so it is not loaded (torch.load weights_only=True)"
+            ) from None
+        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from None
+    except Exception as e:  # noqa: BLE001 - any other failure to read it: not a checkpoint file
+        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from e
+
+
 def load_prior(ckpt: str, device: str = "cpu"):
-    """A `PretrainModule` from a checkpoint, in eval mode; a file that is not one gets a clear error."""
+    """A `PretrainModule` from a checkpoint, in eval mode; a file that is not one gets a clear error.
+
+    The file is read once, by `read_checkpoint` (refusing code), checked (`_check_prior_checkpoint`), upgraded in
+    memory when it predates the BEV grid (`topogpt.lightning.legacy`) and handed to Lightning as bytes with
+    `weights_only=True`: `PretrainModule.load_from_checkpoint` given the path would first peek at it with
+    `weights_only=False`.
+    """
+    from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
     from topogpt.lightning.pretrain import PretrainModule
 
     if not Path(ckpt).is_file():
         raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
-    try:
-        module = PretrainModule.load_from_checkpoint(ckpt, map_location=device)
-    except Exception:
-        _diagnose_checkpoint(ckpt)  # names the file and the field when the file is not a prior
-        raise
-    return module.eval()
+    raw = read_checkpoint(ckpt)
+    _check_prior_checkpoint(ckpt, raw)
+    if is_legacy(raw):
+        upgrade_checkpoint(raw, where=str(ckpt))
+    buf = io.BytesIO()
+    torch.save(raw, buf)
+    del raw
+    buf.seek(0)
+    return PretrainModule.load_from_checkpoint(buf, map_location=device, weights_only=True).eval()
 
 
-def _diagnose_checkpoint(ckpt: str) -> None:
-    """Raise a ValueError naming what `ckpt` lacks to be a PretrainModule checkpoint; return if nothing."""
-    try:
-        raw = torch.load(ckpt, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure: not a checkpoint file
-        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from e
+def _check_prior_checkpoint(ckpt: str, raw: Any) -> None:
+    """Raise a ValueError naming what the loaded `raw` of `ckpt` lacks to be a PretrainModule checkpoint."""
     fields = ("state_dict", "hyper_parameters", "pytorch-lightning_version")
     missing = [k for k in fields if k not in raw] if isinstance(raw, dict) else list(fields)
     if missing:
         raise ValueError(f"prior: {ckpt} is not a Lightning checkpoint (missing field(s) {missing})")
-    if "config" not in raw["hyper_parameters"] or not any(k.startswith("alst.") for k in raw["state_dict"]):
+    hp, state = raw["hyper_parameters"], raw["state_dict"]
+    if not isinstance(hp, dict) or "config" not in hp or not any(str(k).startswith("alst.") for k in state):
         raise ValueError(
             f"prior: {ckpt} is not a PretrainModule checkpoint (hyper_parameters.config or the alst.* weights missing)"
         )
@@ -91,7 +124,8 @@ def _diagnose_checkpoint(ckpt: str) -> None:
 def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:
     """The (first) data_dir of the DataModule a checkpoint was trained with, else `default`."""
     # mmap: only the hyper-parameters are read, not the weights `load_prior` has already loaded
-    hp = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True).get("datamodule_hyper_parameters")
+    raw = read_checkpoint(ckpt, mmap=True)
+    hp = raw.get("datamodule_hyper_parameters") if isinstance(raw, dict) else None
     d = (hp or {}).get("data_dir", default)
     return d if isinstance(d, str) else (list(d) or [default])[0]
 

@@ -2,6 +2,7 @@
 shards, bad checkpoint."""
 
 import json
+from pathlib import Path
 
 import cv2
 import lightning as L
@@ -177,7 +178,7 @@ def test_checkpoint_data_dir(ckpt, tmp_path):
     import torch
 
     assert prior.checkpoint_data_dir(str(ckpt)) == "data/carla"  # saved without a DataModule
-    c = torch.load(ckpt, weights_only=False)
+    c = torch.load(ckpt, weights_only=True)
     c["datamodule_hyper_parameters"] = {"data_dir": ["data/carla_half", "data/av2"]}
     torch.save(c, tmp_path / "with_dm.ckpt")
     assert prior.checkpoint_data_dir(str(tmp_path / "with_dm.ckpt")) == "data/carla_half"
@@ -203,3 +204,46 @@ def test_wrong_checkpoints_are_named(tmp_path):
     )
     with pytest.raises(ValueError, match="not a PretrainModule checkpoint"):
         prior.load_prior(str(other))
+
+
+class _RunsCode:
+    """Unpickling this runs `code` (what a malicious checkpoint does with `__reduce__`)."""
+
+    def __init__(self, code: str):
+        self.code = code
+
+    def __reduce__(self):
+        return (exec, (self.code,))
+
+
+def test_checkpoints_whose_pickle_runs_code_are_refused(ckpt, tmp_path):
+    """A checkpoint of a prior with a payload that writes a marker file on unpickling: every load in prior.py
+    refuses it with an error naming the file, and the marker never appears (it would with weights_only=False)."""
+    import torch
+
+    marker = tmp_path / "marker"
+    raw = torch.load(ckpt, weights_only=True)
+    raw["hyper_parameters"]["payload"] = _RunsCode(f"open({str(marker)!r}, 'w').write('ran')")
+    evil = tmp_path / "evil.ckpt"
+    torch.save(raw, evil)
+    with pytest.raises(ValueError, match=r"evil\.ckpt refused: its pickle names .*exec.*could run code"):
+        prior.load_prior(str(evil))
+    with pytest.raises(ValueError, match=r"evil\.ckpt refused"):
+        prior.checkpoint_data_dir(str(evil))
+    with pytest.raises(ValueError, match=r"evil\.ckpt refused"):
+        prior.main(["reconstruct", "--ckpt", str(evil), "--limit", "1"])
+    assert not marker.exists()
+    torch.load(evil, weights_only=False)  # the payload is real: an unsafe load runs it
+    assert marker.read_text() == "ran"
+
+
+def test_load_prior_matches_lightning_and_upgrades_legacy_checkpoints(ckpt):
+    """The safe load gives the module Lightning's own load gives, for a current and a legacy checkpoint."""
+    import torch
+
+    legacy = Path(__file__).parents[2] / "fixtures" / "legacy" / "main_job_small.ckpt"
+    for path in (str(ckpt), str(legacy)):
+        safe, plain = prior.load_prior(path), PretrainModule.load_from_checkpoint(path, map_location="cpu")
+        a, b = safe.state_dict(), plain.state_dict()
+        assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+        assert dict(safe.hparams) == dict(plain.hparams) and not safe.training

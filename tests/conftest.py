@@ -1,9 +1,42 @@
 import os
+from typing import NoReturn
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("WANDB_MODE", "offline")
+
+REQUIRE_DEVKIT = "TOPOGPT_REQUIRE_DEVKIT"
+
+
+def devkit_missing(why: str) -> NoReturn:
+    """The OpenLane-V2 devkit is not importable (why): skip the test, or fail it where TOPOGPT_REQUIRE_DEVKIT=1.
+
+    CI (.ci/run) sets TOPOGPT_REQUIRE_DEVKIT=1, so the devkit exactness tests cannot skip there; a developer without
+    the devkit gets a skip that says why.
+    """
+    if os.environ.get(REQUIRE_DEVKIT, "").strip() not in ("", "0"):
+        pytest.fail(f"{REQUIRE_DEVKIT}=1, but {why}", pytrace=False)
+    pytest.skip(why)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "devkit(why): needs the OpenLane-V2 devkit; why is None where it imported, else why not"
+    )
+
+
+def pytest_runtest_setup(item):
+    """Tests marked `devkit(why)` with a reason skip or fail (`devkit_missing`) before any fixture is built."""
+    mark = item.get_closest_marker("devkit")
+    if mark is not None and mark.args and mark.args[0] is not None:
+        devkit_missing(mark.args[0])
+
+
+@pytest.fixture(name="devkit_missing")
+def devkit_missing_fixture():
+    """`devkit_missing`, for a test that finds the devkit missing in its body."""
+    return devkit_missing
 
 
 @pytest.fixture(autouse=True)

@@ -260,13 +260,13 @@ def test_split_folder_and_tuple_string_tokens(tmp_path, gt_frames):
     assert res["frames"] == 3 and res["M-R"] == pytest.approx(1.0)
 
 
-def test_lane_level_of_files_equals_devkit(tmp_path, gt_frames):
+def test_lane_level_of_files_equals_devkit(tmp_path, gt_frames, devkit_missing):
     import devkit_oracle
     from metric_frames import perturb
 
     kit, why = devkit_oracle.load_devkit()
     if kit is None:
-        pytest.skip(why)
+        devkit_missing(why)  # skip, or fail where TOPOGPT_REQUIRE_DEVKIT=1 (CI)
     rng = np.random.default_rng(5)
     sub = submission(gt_frames)
     for tok, (lanes, topo) in gt_frames.items():

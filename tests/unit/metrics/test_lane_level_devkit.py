@@ -28,7 +28,7 @@ from topogpt.metrics.functional.lane_level import (
 )
 
 EV, WHY = devkit.load_devkit()
-pytestmark = pytest.mark.skipif(EV is None, reason=WHY or "")
+pytestmark = pytest.mark.devkit(WHY)  # skips without the devkit, fails where TOPOGPT_REQUIRE_DEVKIT=1 (CI)
 
 N_FRAMES = 240
 

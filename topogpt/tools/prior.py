@@ -1,12 +1,19 @@
-"""Probe a pre-trained geometry prior: reconstruct held-out scenes from full and degraded rasters, or sample.
+"""Probe a pre-trained geometry prior: reconstruct held-out scenes from full and degraded rasters, measure what
+the prior adds to a reader of the raster, or sample.
 
     # Lane-level precision / recall of greedy reconstruction on the held-out split, for rasters with
     # 0 % and 50 % of the lanes removed (the removed lanes stay in the target):
     # (--data_dir: the checkpoint's own dataset unless given; a dataset cut at another BEV range is refused)
     python -m topogpt.tools.prior reconstruct --ckpt runs/.../last.ckpt --drop 0.0 0.5
 
-    # Generated lane graphs as JSON + PNG for a full, a degraded (50 % removed) and no condition:
-    python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --out runs/samples
+    # The prior's value: recall of the lanes removed from the raster (50 % by default), the prior's against a
+    # perfect reader of the raster with no prior, and their ratio:
+    python -m topogpt.tools.prior evaluate --ckpt runs/.../last.ckpt
+
+    # Sampled lane graphs (3 draws per scene and condition) as JSON + PNG for a full, a degraded (50 % removed)
+    # and no condition, and 64 unconditional samples scored for plausibility against every scene of the split:
+    python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --limit 16 --num_samples 3 \\
+        --temperature 1.0 --top_k 0 --seed 0 --num_unconditional 64 --out runs/samples
 
 `reconstruct` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
@@ -33,6 +40,23 @@ whose fork lost its other branch runs on through the fork) and put through the m
 what reading the raster alone can reach, with no prior: on the full raster the tokenizer's ceiling; on a
 degraded one, well below the drawn share, because the drawn lanes are split where the GT splits them only
 where the fork or merge is still drawn.
+
+`evaluate` is `reconstruct` at the degraded rate(s) (`--drop`, default 0.5) read for one question: how many of the
+lanes the raster no longer shows does the prior recover (`undrawn_recall`), against how many of them the perfect
+reader finds (`reader_undrawn_recall`: its lanes scored against the removed lanes alone, which it matches only
+where a drawn lane, or a merge of drawn lanes, coincides with a removed one), and the ratio (`prior_value`). The
+whole-scene M-P / M-R of both stand beside it, so that recall bought with extra lanes shows.
+
+`sample` draws from the prior with `--temperature` and `--top_k` (`topogpt.generate.select_tokens`; temperature 0
+is greedy and every draw alike) from a torch.Generator seeded with `--seed`, `--num_samples` draws per scene and
+condition (samples.json, one PNG per scene: a row per draw). With `--num_unconditional` N > 0 it also draws N
+scenes from the null condition and scores them against every scene of the split (`topogpt.tools.plausibility`:
+lanes per scene, lane length, curvature, forks and merges per scene, each by the 1-D Wasserstein distance; the
+share of samples that decode into valid graphs), next to N real scenes through the tokenizer (what a perfect prior's
+N draws would score); plausibility.json, plausibility.png (real vs sampled histograms), unconditional.json / .png.
+
+Every checkpoint is read with `torch.load(weights_only=True)` (`read_checkpoint`): a file whose pickle would run
+code is refused with an error naming it.
 """
 
 from __future__ import annotations
@@ -58,6 +82,7 @@ from topogpt.data.merge import merge_graph
 from topogpt.data.raster import Rasterizer
 from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
+from topogpt.tools import plausibility
 from topogpt.viz import draw_lane_graph
 
 
@@ -183,14 +208,62 @@ def module_rasterizer(module) -> Rasterizer:
 
 @torch.no_grad()
 def reconstruct(
-    module, graphs: Sequence[LaneGraph], keeps: Sequence[np.ndarray] | None, null: bool = False
+    module,
+    graphs: Sequence[LaneGraph],
+    keeps: Sequence[np.ndarray] | None,
+    null: bool = False,
+    temperature: float = 0.0,
+    top_k: int | None = None,
+    generator: torch.Generator | None = None,
 ) -> list[LaneGraph]:
-    """Greedy generation from the rasters of the kept lanes (or the null condition)."""
+    """Generation from the rasters of the kept lanes (or the null condition): greedy at temperature 0 (default),
+    else sampled (`topogpt.generate.select_tokens`: logits / temperature, the `top_k` most likely allowed ids)."""
     ras = module_rasterizer(module)
     cond = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)] if keeps is not None else list(graphs)
     raster = torch.from_numpy(ras.batch(cond)).to(module.device)
     nc = torch.full((len(graphs),), bool(null), dtype=torch.bool, device=module.device)
-    return module.generate_graphs(raster, nc)
+    if temperature <= 0:
+        return module.generate_graphs(raster, nc)
+    return module.generate_graphs(raster, nc, temperature, top_k, generator)
+
+
+def sampler(module, seed: int) -> torch.Generator:
+    """The seeded RNG of a prior's sampling, on its device."""
+    return torch.Generator(device=module.device).manual_seed(int(seed))
+
+
+@torch.no_grad()
+def draw(
+    module,
+    graphs: Sequence[LaneGraph],
+    keeps: Sequence[np.ndarray] | None,
+    num_samples: int,
+    null: bool = False,
+    temperature: float = 1.0,
+    top_k: int | None = None,
+    generator: torch.Generator | None = None,
+    desc: str = "sampling",
+) -> list[list[LaneGraph]]:
+    """`num_samples` draws per scene from its condition (`reconstruct`): [scene][draw], in batches of 32 rows."""
+    if num_samples < 1:
+        raise ValueError(f"prior: num_samples must be >= 1, got {num_samples}")
+    rows = [(g, None if keeps is None else keeps[i]) for i, g in enumerate(graphs) for _ in range(num_samples)]
+    out: list[LaneGraph] = []
+    for s in tqdm(range(0, len(rows), 32), desc=desc, leave=False, disable=not sys.stderr.isatty()):
+        chunk = rows[s : s + 32]
+        k = None if keeps is None else [c[1] for c in chunk]
+        out += reconstruct(module, [c[0] for c in chunk], k, null, temperature, top_k, generator)
+    return [out[i : i + num_samples] for i in range(0, len(out), num_samples)]
+
+
+@torch.no_grad()
+def unconditional(
+    module, num: int, temperature: float = 1.0, top_k: int | None = None, generator: torch.Generator | None = None
+) -> list[LaneGraph]:
+    """`num` samples from the null condition (the encoder's learned null tokens, no raster)."""
+    empty = LaneGraph(lanes=np.zeros((0, 2, 2), np.float32), edges=np.zeros((0, 2), np.int64), name="null")
+    draws = draw(module, [empty], None, num, True, temperature, top_k, generator, desc="unconditional")
+    return [g for row in draws for g in row]
 
 
 def reconstruction_scores(
@@ -220,7 +293,8 @@ def reconstruction_scores(
             preds += reconstruct(module, graphs[s : s + 32], keeps[s : s + 32])
         m = score(preds, list(graphs))
         drawn = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)]
-        reader = score([tok.decode(tok.encode(merge_graph(d)), strict=False) for d in drawn], list(graphs))
+        read = [tok.decode(tok.encode(merge_graph(d)), strict=False) for d in drawn]
+        reader = score(read, list(graphs))
         removed = [g.subset(~k) for g, k in zip(graphs, keeps, strict=False)]
         n_removed = sum(r.num_lanes for r in removed)
         covered, on_gt = point_coverage(preds, graphs)
@@ -240,6 +314,7 @@ def reconstruction_scores(
         if n_removed:
             mr = score(preds, removed)
             row["undrawn_recall"] = float(mr["M-R"])
+            row["reader_undrawn_recall"] = float(score(read, removed)["M-R"])
             row["undrawn_R@2.0"] = float(mr["R@2.0"])
             row["undrawn_points_covered"] = share_near(removed, preds)
             row["undrawn_points_near_drawn"] = share_near(removed, drawn)
@@ -283,42 +358,61 @@ def graph_to_json(g: LaneGraph) -> dict[str, Any]:
     return out
 
 
-def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, seed: int = 0) -> Path:
-    """Write GT and generated graphs for full / degraded / null conditions as JSON and one PNG per scene."""
+def sample(
+    module,
+    graphs: Sequence[LaneGraph],
+    out: Path,
+    drop: float = 0.5,
+    seed: int = 0,
+    num_samples: int = 1,
+    temperature: float = 1.0,
+    top_k: int | None = None,
+) -> Path:
+    """Write GT and `num_samples` generated draws per scene for the full / degraded / null conditions as JSON
+    (samples.json: per scene, each condition's `draws`) and one PNG per scene (a row per draw, a column per
+    condition). Sampled with `temperature` and `top_k` from the RNG seeded with `seed` (temperature 0: greedy,
+    every draw alike); the degraded rasters are `degrade(graphs, drop, seed)`."""
     out.mkdir(parents=True, exist_ok=True)
     keeps = degrade(graphs, drop, seed)
-    full = reconstruct(module, graphs, [np.ones(g.num_lanes, bool) for g in graphs])
-    part = reconstruct(module, graphs, keeps)
-    none = reconstruct(module, graphs, [np.zeros(g.num_lanes, bool) for g in graphs], null=True)
+    rng = sampler(module, seed)
+    settings = (temperature, top_k, rng)
+    full = draw(module, graphs, [np.ones(g.num_lanes, bool) for g in graphs], num_samples, False, *settings, "full")
+    part = draw(module, graphs, keeps, num_samples, False, *settings, f"{drop:.0%} removed")
+    none = draw(module, graphs, [np.zeros(g.num_lanes, bool) for g in graphs], num_samples, True, *settings, "null")
     records = []
     bev = module.bev
+    font = cv2.FONT_HERSHEY_SIMPLEX
     for i, g in enumerate(graphs):
-        panels = []
-        for title, cond, pred in (
-            ("full condition", g, full[i]),
-            (f"{drop:.0%} of lanes removed", g.subset(keeps[i]), part[i]),
-            ("no condition", None, none[i]),
-        ):
-            img = draw_lane_graph(g, bev, (90, 90, 90))
-            if cond is not None:
-                img = draw_lane_graph(cond, bev, (0, 160, 255), canvas=img)
-            img = draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
-            cv2.putText(img, title, (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
-            panels.append(img)
-        sep = np.full((bev.raster_size[0], 2, 3), 255, np.uint8)
-        cv2.imwrite(
-            str(out / f"scene_{i:03d}.png"), np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1)[..., ::-1]
-        )
+        rows = []
+        for d in range(num_samples):
+            panels = []
+            for title, cond, pred in (
+                ("full condition", g, full[i][d]),
+                (f"{drop:.0%} of lanes removed", g.subset(keeps[i]), part[i][d]),
+                ("no condition", None, none[i][d]),
+            ):
+                img = draw_lane_graph(g, bev, (90, 90, 90))
+                if cond is not None:
+                    img = draw_lane_graph(cond, bev, (0, 160, 255), canvas=img)
+                img = draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
+                label = title if d == 0 else f"draw {d + 1}"
+                cv2.putText(img, label, (4, 12), font, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+                panels.append(img)
+            sep = np.full((bev.raster_size[0], 2, 3), 255, np.uint8)
+            rows.append(np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1))
+        gap = np.full((2, rows[0].shape[1], 3), 255, np.uint8)
+        picture = np.concatenate([x for r in rows for x in (r, gap)][:-1], 0)
+        cv2.imwrite(str(out / f"scene_{i:03d}.png"), picture[..., ::-1])
         records.append(
             {
                 "scene": g.name,
                 "ground_truth": graph_to_json(g),
-                "full": graph_to_json(full[i]),
+                "full": {"draws": [graph_to_json(x) for x in full[i]]},
                 f"degraded_{int(round(100 * drop))}": {
                     "drawn_lanes": np.flatnonzero(keeps[i]).tolist(),
-                    **graph_to_json(part[i]),
+                    "draws": [graph_to_json(x) for x in part[i]],
                 },
-                "none": graph_to_json(none[i]),
+                "none": {"draws": [graph_to_json(x) for x in none[i]]},
             }
         )
     path = out / "samples.json"
@@ -326,18 +420,119 @@ def sample(module, graphs: Sequence[LaneGraph], out: Path, drop: float = 0.5, se
     return path
 
 
+def plausibility_scores(
+    module,
+    real: Sequence[LaneGraph],
+    out: Path,
+    num: int = 64,
+    seed: int = 0,
+    temperature: float = 1.0,
+    top_k: int | None = None,
+) -> dict[str, Any]:
+    """Score `num` unconditional samples against the `real` scenes (`topogpt.tools.plausibility`) and write
+    plausibility.json (the scores), plausibility.png (real vs sampled histograms), unconditional.json (the
+    samples) and unconditional.png (the first 16).
+
+    The reference column: `num` real scenes (drawn with `seed`) through the tokenizer, what a perfect prior's
+    `num` draws would score (the tokenizer's quantisation and Bezier fit, and the noise of `num` draws).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    samples = unconditional(module, num, temperature, top_k, sampler(module, seed))
+    tok = module.tokenizer
+    pick = np.random.default_rng(seed).choice(len(real), size=min(num, len(real)), replace=False)
+    reference = [tok.decode(tok.encode(real[i]), strict=False) for i in sorted(pick)]
+    scores = plausibility.plausibility(samples, real, reference)
+    scores["settings"] = {"temperature": temperature, "top_k": top_k, "seed": seed}
+    (out / "plausibility.json").write_text(json.dumps(scores, indent=2))
+    stats = plausibility.scene_statistics(samples), plausibility.scene_statistics(real)
+    plausibility.plot_histograms(*stats, scores, out / "plausibility.png")
+    (out / "unconditional.json").write_text(json.dumps([graph_to_json(g) for g in samples]))
+    tiles = []
+    for i, g in enumerate(samples[:16]):
+        img = draw_lane_graph(g, module.bev, (255, 80, 80))
+        cv2.putText(img, f"sample {i}", (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(np.pad(img, ((1, 1), (1, 1), (0, 0)), constant_values=255))
+    while len(tiles) % 4:
+        tiles.append(np.full_like(tiles[0], 255))
+    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
+    cv2.imwrite(str(out / "unconditional.png"), grid[..., ::-1])
+    return scores
+
+
+def prior_value(rows: Sequence[dict[str, float]]) -> list[dict[str, float | None]]:
+    """Per drop rate of `reconstruction_scores` rows: the recall of the removed lanes for the prior
+    (`undrawn_recall`) and for the perfect reader of the raster with no prior (`reader_undrawn_recall`: the drawn
+    lanes merged by `merge_graph`, scored against the removed lanes alone), their ratio (None where the reader finds
+    none), and the whole-scene M-P / M-R of both for context."""
+    out = []
+    for r in rows:
+        if "undrawn_recall" not in r:
+            continue
+        prior_r, reader_r = r["undrawn_recall"], r["reader_undrawn_recall"]
+        out.append(
+            {
+                "drop": r["drop"],
+                "drawn_share": r["drawn_share"],
+                "prior_removed_recall": prior_r,
+                "reader_removed_recall": reader_r,
+                "ratio": prior_r / reader_r if reader_r > 0 else None,
+                "prior_M-P": r["M-P"],
+                "prior_M-R": r["M-R"],
+                "reader_M-P": r["reader_precision"],
+                "reader_M-R": r["reader_recall"],
+                "gen_lanes_per_scene": r["gen_lanes_per_scene"],
+            }
+        )
+    return out
+
+
+def format_value(value: Sequence[dict[str, float | None]]) -> str:
+    """Markdown table of `prior_value`, x100 like the paper."""
+    lines = [
+        "| raster lanes removed | lanes drawn % | recall of removed lanes: prior | no-prior reader | ratio "
+        "| all lanes M-P / M-R: prior | no-prior reader | lanes/scene (prior) |",
+        "|" + "---|" * 8,
+    ]
+    for v in value:
+        ratio = "inf (reader 0)" if v["ratio"] is None else f"{v['ratio']:.2f}x"
+        lines.append(
+            f"| {100 * v['drop']:.0f} % | {100 * v['drawn_share']:.1f} | {100 * v['prior_removed_recall']:.1f} | "
+            f"{100 * v['reader_removed_recall']:.1f} | {ratio} | "
+            f"{100 * v['prior_M-P']:.1f} / {100 * v['prior_M-R']:.1f} | "
+            f"{100 * v['reader_M-P']:.1f} / {100 * v['reader_M-R']:.1f} | {v['gen_lanes_per_scene']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> Any:
     """Command-line entry point."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=["reconstruct", "sample"])
+    p.add_argument("command", choices=["reconstruct", "evaluate", "sample"])
     p.add_argument("--ckpt", required=True, help="a PretrainModule checkpoint")
     p.add_argument(
         "--data_dir", default=None, help="a prepared dataset; default: the one the checkpoint was trained on"
     )
     p.add_argument("--split", default="validation")
     p.add_argument("--limit", type=int, default=200, help="scenes, evenly spaced over the split")
-    p.add_argument("--drop", type=float, nargs="+", default=[0.0, 0.5], help="raster lane drop rates")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--drop",
+        type=float,
+        nargs="+",
+        default=None,
+        help="raster lane drop rates; default: 0.0 0.5 (reconstruct), 0.5 (evaluate; sample uses the last)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="degradation masks and the sampling RNG")
+    p.add_argument(
+        "--temperature", type=float, default=1.0, help="sample: logits / temperature are sampled; 0 = greedy"
+    )
+    p.add_argument("--top_k", type=int, default=None, help="sample: keep the k most likely allowed ids; 0 = all")
+    p.add_argument("--num_samples", type=int, default=1, help="sample: draws per scene and condition")
+    p.add_argument(
+        "--num_unconditional",
+        type=int,
+        default=64,
+        help="sample: unconditional samples scored for plausibility against every scene of the split; 0 = none",
+    )
     p.add_argument(
         "--order_tol",
         type=float,
@@ -354,24 +549,48 @@ def main(argv: Sequence[str] | None = None) -> Any:
     )
     p.add_argument("--out", default="runs/prior", help="output folder")
     args = p.parse_args(argv)
+    drops = args.drop or ([0.5] if args.command == "evaluate" else [0.0, 0.5])
+    top_k = args.top_k or None
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
     set_decode_constraints(module, args.order_tol, args.distinct_radius)
-    args.data_dir, scenes = prior_scenes(module, args.ckpt, args.data_dir, args.split, args.limit)
+    args.data_dir = args.data_dir or checkpoint_data_dir(args.ckpt)
+    real = load_scenes(args.data_dir, args.split, None, module.bev)
+    scenes = spread([g for g in real if g.num_lanes], args.limit)  # evenly spread, not one stretch of road
     out = Path(args.out)
-    if args.command == "reconstruct":
-        rows = reconstruction_scores(module, scenes, args.drop, args.seed)
-        c = module.decode_constraints
-        print(
-            f"Greedy reconstruction of {len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt}; "
-            f"decode constraints: order_tol {c.order_tol}, distinct_radius {c.distinct_radius})\n"
-        )
-        print(format_rows(rows))
+    c = module.decode_constraints
+    where = (
+        f"{len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt}; "
+        f"decode constraints: order_tol {c.order_tol}, distinct_radius {c.distinct_radius})"
+    )
+    if args.command in ("reconstruct", "evaluate"):
+        rows = reconstruction_scores(module, scenes, drops, args.seed)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "reconstruct.json").write_text(json.dumps(rows, indent=2))
-        return rows
-    path = sample(module, scenes, out, drop=args.drop[-1], seed=args.seed)
+        if args.command == "reconstruct":
+            print(f"Greedy reconstruction of {where}\n")
+            print(format_rows(rows))
+            (out / "reconstruct.json").write_text(json.dumps(rows, indent=2))
+            return rows
+        value = prior_value(rows)
+        if not value:
+            raise ValueError(f"prior evaluate: no lanes removed at --drop {drops}; give a rate above 0")
+        print(f"The prior's value: recall of the lanes removed from the raster, greedy, {where}\n")
+        print(format_value(value))
+        (out / "evaluate.json").write_text(json.dumps({"value": value, "rows": rows}, indent=2))
+        return value
+    path = sample(module, scenes, out, drops[-1], args.seed, args.num_samples, args.temperature, top_k)
     print(f"wrote {path} and {len(scenes)} PNGs to {out}")
+    if args.num_unconditional <= 0:
+        return path
+    scores = plausibility_scores(module, real, out, args.num_unconditional, args.seed, args.temperature, top_k)
+    print(
+        f"\nPlausibility of {args.num_unconditional} unconditional samples (temperature {args.temperature}, "
+        f"top_k {top_k}, seed {args.seed}) against the {len(real)} scenes of {args.data_dir}/{args.split}; "
+        f"W1: 1-D Wasserstein distance; reference: {min(args.num_unconditional, len(real))} real scenes through "
+        "the tokenizer\n"
+    )
+    print(plausibility.format_table(scores))
+    print(f"wrote {out / 'plausibility.png'}, {out / 'plausibility.json'}, {out / 'unconditional.json'}")
     return path
 
 

@@ -151,15 +151,24 @@ def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
     common = ["--ckpt", str(ckpt), "--data_dir", str(carla_small), "--limit", "2", "--out", str(tmp_path)]
     rows = prior.main(["reconstruct", *common, "--drop", "0.5"])
     assert len(rows) == 1 and json.loads((tmp_path / "reconstruct.json").read_text())[0]["drop"] == 0.5
-    path = prior.main(["sample", *common])
+    path = prior.main(["sample", *common, "--num_samples", "2", "--num_unconditional", "4", "--top_k", "50"])
     recs = json.loads(path.read_text())
     assert len(recs) == 2
     assert set(recs[0]) == {"scene", "ground_truth", "full", "degraded_50", "none"}
     gt = recs[0]["ground_truth"]
     assert len(recs[0]["degraded_50"]["drawn_lanes"]) == round(0.5 * len(gt["lanes"]))
+    assert all(len(recs[0][c]["draws"]) == 2 for c in ("full", "degraded_50", "none"))
     img = cv2.imread(str(tmp_path / "scene_000.png"))
-    assert img is not None and img.shape[1] > 3 * img.shape[0]  # three panels side by side
-    assert "wrote" in capsys.readouterr().out
+    assert img is not None and img.shape[1] > 3 * img.shape[0] / 2  # three panels side by side, two draws stacked
+    scores = json.loads((tmp_path / "plausibility.json").read_text())
+    assert scores["num_samples"] == 4 and scores["valid_share"] == 1.0 and scores["settings"]["top_k"] == 50
+    assert len(json.loads((tmp_path / "unconditional.json").read_text())) == 4
+    assert cv2.imread(str(tmp_path / "plausibility.png")) is not None
+    out = capsys.readouterr().out
+    assert "wrote" in out and "| lane_curvature | rad/m |" in out
+    value = prior.main(["evaluate", *common])
+    assert [v["drop"] for v in value] == [0.5] and (tmp_path / "evaluate.json").is_file()
+    assert "recall of removed lanes" in capsys.readouterr().out
 
 
 def test_cli_refuses_data_cut_at_another_range(carla_small, tmp_path):

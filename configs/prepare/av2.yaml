@@ -1,12 +1,13 @@
 # Pre-training scenes from Argoverse 2 map archives (your own copy of AV2 Motion Forecasting / Sensor).
 # python -m topogpt.data.prepare --config configs/prepare/av2.yaml --paths '["/data/av2/train/*/log_map_archive_*.json"]'
 # One map per log; poses are sampled along the centerlines (the archives cover each log's surroundings).
-# Splits go by log id: list validation logs (fnmatch patterns) under splits.validation.
+# Validation holds out whole logs: a stable 2 % of the log ids (by hash, `share:0.02`; at least one log), so no
+# validation scene shares a map with a training scene. List logs instead (fnmatch patterns) to choose them yourself.
 source: av2
 paths: []
 output_dir: data/av2
 splits:
-  validation: []
+  validation: ["share:0.02"]
 default_split: train
 scene:
   pose_spacing: 10.0

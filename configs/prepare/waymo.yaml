@@ -2,11 +2,14 @@
 # python -m topogpt.data.prepare --config configs/prepare/waymo.yaml \
 #   --paths '["/data/womd/scenario/training/training.tfrecord-*"]'
 # One map per scenario, ego poses = the SDC's valid states subsampled every min_pose_distance metres.
-# Splits go by scenario id (fnmatch patterns); prepare the official validation files into another output_dir.
+# Validation holds out whole scenarios (each its own map): a stable 2 % of the scenario ids (by hash,
+# `share:0.02`; at least one). Nearby scenarios of one city can share roads; for a held-out set of other places,
+# prepare the official validation files instead (--splits '{}' --default_split validation, another output_dir).
 source: waymo
 paths: []
 output_dir: data/waymo
-splits: {}
+splits:
+  validation: ["share:0.02"]
 default_split: train
 scene:
   min_pose_distance: 10.0

@@ -27,6 +27,7 @@ import torch
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.dataset import LaneGraphDataset
+from topogpt.data.mixture import MixtureDataset
 from topogpt.data.pipeline import BatchCollator, SampleBuilder
 from topogpt.data.tokenizer import LaneTokenizer
 
@@ -38,7 +39,7 @@ class LaneGraphDataModule(L.LightningDataModule):
 
     Args:
         data_dir: a prepared dataset directory (holding `<split>/` shard folders), or several for a
-            weighted mixture (litdata `CombinedStreamingDataset`).
+            weighted mixture (`MixtureDataset`: an epoch is one pass over the summed lengths of its members).
         weights: sampling weight of each training set in the mixture (default: by size), one per
             (data_dir, train split) pair, data_dir-major: `[d0/s0, d0/s1, ..., d1/s0, ...]`. A mixture resumes
             from a checkpoint with its step count and weights, but not batch for batch (litdata 0.2.76 restores
@@ -153,10 +154,11 @@ class LaneGraphDataModule(L.LightningDataModule):
                 )
         if len(sets) == 1:
             return sets[0]
+        if train:  # epochs of one pass over all members, so fractional val intervals and the LR schedule work
+            return MixtureDataset(sets, seed=self.hparams.seed, weights=self.hparams.weights)
         from litdata import CombinedStreamingDataset
 
-        weights = self.hparams.weights if train else None
-        return CombinedStreamingDataset(sets, seed=self.hparams.seed, weights=weights, iterate_over_all=not train)
+        return CombinedStreamingDataset(sets, seed=self.hparams.seed, iterate_over_all=True)
 
     def setup(self, stage: str | None = None) -> None:
         """Open the train / validation shards."""

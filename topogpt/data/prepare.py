@@ -13,7 +13,8 @@ scenes of an uninterrupted run:
    split's `.complete` marker is there; then `<output_dir>/stats.json`.
 
 Splits are by map / log name, never by scene: `splits` maps split names to map names (fnmatch
-patterns); other maps go to `default_split`. CARLA default: Town10HD is the validation split.
+patterns, or `share:F` for a stable share F of the names by hash, never empty while there are two names);
+other maps go to `default_split`. CARLA default: Town10HD is the validation split.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from tqdm import tqdm
 
 from topogpt.data.merge import merge_lanes
 from topogpt.data.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.shards import atomic_pickle, load_pickle, scene_record, split_of, write_shards
+from topogpt.data.shards import atomic_pickle, load_pickle, assign_splits, scene_record, write_shards
 from topogpt.data.sources import read_map
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,8 @@ class PrepareConfig:
     log_paths: list[str] = field(default_factory=list)
     #: Where the splits, the work units and stats.json go.
     output_dir: str = "data/carla"
-    #: Split name -> map/log names (fnmatch patterns); maps matching none go to `default_split`.
+    #: Split name -> map/log names (fnmatch patterns, or `share:F`: a stable share F of the names, by hash);
+    #: maps matching none go to `default_split`.
     splits: dict[str, list[str]] = field(default_factory=lambda: {"validation": ["carla_Town10HD"]})
     default_split: str = "train"
     #: How scenes are cut.
@@ -251,10 +253,11 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
 
     # Scene units: `poses_per_unit` consecutive poses of one map file (a Waymo file holds many maps).
     scene_tasks, summaries = [], []
-    for mf in map_files:
-        entries = load_pickle(mf)["entries"]
+    map_entries = [(mf, load_pickle(mf)["entries"]) for mf in map_files]
+    assignment = assign_splits([e["map"].name for _, es in map_entries for e in es], cfg.splits, cfg.default_split)
+    for mf, entries in map_entries:
         for entry in entries:
-            summaries.append({**entry["summary"], "split": split_of(entry["map"].name, cfg.splits, cfg.default_split)})
+            summaries.append({**entry["summary"], "split": assignment[entry["map"].name]})
         n = sum(len(e["poses"]) for e in entries)
         for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
             unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}.pkl")
@@ -277,7 +280,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         scene_seconds += u["seconds"]
         n_scenes_total += u["scenes"]
         for m, c in u["lanes_per_scene"].items():
-            split = split_of(m, cfg.splits, cfg.default_split)
+            split = assignment[m]
             if c:
                 units_of_split.setdefault(split, [])
                 if not units_of_split[split] or units_of_split[split][-1] != unit:
@@ -297,7 +300,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
             continue
         if dest.exists():
             shutil.rmtree(dest)
-        inputs = [(u, split, cfg.splits, cfg.default_split) for u in units]
+        inputs = [(u, split, assignment) for u in units]
         write_shards(inputs, dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
         marker.write_text(json.dumps({"units": len(units)}))
 

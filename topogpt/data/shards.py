@@ -25,6 +25,7 @@ With `RetrievalConfig.with_boundaries`, records of sources with boundaries also 
 from __future__ import annotations
 
 import fnmatch
+import hashlib
 import os
 import pickle
 from pathlib import Path
@@ -92,22 +93,68 @@ def load_pickle(path: str | Path) -> Any:
         return pickle.load(f)
 
 
+SHARE_PREFIX = "share:"
+
+
+def name_share(map_name: str) -> float:
+    """A stable number in [0, 1) per map / log name (SHA-1), so a held-out share never moves as data grows."""
+    return int.from_bytes(hashlib.sha1(map_name.encode()).digest()[:8], "big") / 2**64
+
+
+def _matches(map_name: str, pattern: str) -> bool:
+    if pattern.startswith(SHARE_PREFIX):
+        return name_share(map_name) < _share(pattern)
+    return fnmatch.fnmatchcase(map_name, pattern)
+
+
+def _share(pattern: str) -> float:
+    try:
+        f = float(pattern[len(SHARE_PREFIX) :])
+    except ValueError:
+        f = -1.0
+    if not 0.0 < f < 1.0:
+        raise ValueError(f"splits: pattern {pattern!r} must be 'share:F' with 0 < F < 1 (a share of the names)")
+    return f
+
+
 def split_of(map_name: str, splits: dict[str, list[str]], default: str) -> str:
-    """The split of a map / log name: the first split with a matching fnmatch pattern, else `default`."""
+    """The split of a map / log name: the first split with a matching pattern, else `default`.
+
+    A pattern is an fnmatch pattern of names, or `share:F`: the names whose stable hash (`name_share`) is below F,
+    about a share F of all names, the same ones however many other names the dataset holds.
+    """
     for split, patterns in splits.items():
-        if any(fnmatch.fnmatchcase(map_name, pat) for pat in patterns):
+        if any(_matches(map_name, pat) for pat in patterns):
             return split
     return default
 
 
-def unit_records(item: tuple[str, str, dict[str, list[str]], str]):
+def assign_splits(names: list[str], splits: dict[str, list[str]], default: str) -> dict[str, str]:
+    """The split of every map / log name (`split_of`), with no `share:` split left empty.
+
+    A split with a `share:` pattern that no name falls into (a small dataset: 2 % of 10 logs) gets the one name with
+    the lowest hash among those of the default split, while that leaves the default split at least one name.
+    """
+    names = sorted(set(names))
+    out = {n: split_of(n, splits, default) for n in names}
+    for split, patterns in splits.items():
+        if split == default or not any(p.startswith(SHARE_PREFIX) for p in patterns):
+            continue
+        if split not in out.values():
+            rest = [n for n in names if out[n] == default]
+            if len(rest) >= 2:
+                out[min(rest, key=name_share)] = split
+    return out
+
+
+def unit_records(item: tuple[str, str, dict[str, str]]):
     """litdata `optimize` fn: yield the records of one finished work unit that belong to one split.
 
-    `item` = (unit pickle, split, split patterns, default split) (see `split_of`).
+    `item` = (unit pickle, split, map / log name -> split (`assign_splits`)).
     """
-    path, split, splits, default = item
+    path, split, assignment = item
     for rec in load_pickle(path)["records"]:
-        if split_of(rec["map"], splits, default) == split:
+        if assignment[rec["map"]] == split:
             yield rec
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import io
 import math
 import os
-import warnings
 from dataclasses import asdict
 from typing import Any
 
@@ -357,6 +356,22 @@ class PretrainModule(L.LightningModule):
         )
 
     # ------------------------------------------------------------------ optimisation
+    def _schedule_end(self) -> int:
+        """The optimizer steps of the run (`trainer.max_steps`, else max_epochs x batches per epoch): the cosine's end."""
+        try:
+            steps = float(self.trainer.estimated_stepping_batches)
+        except Exception as err:  # noqa: BLE001 - Lightning raises for data without a length
+            steps, why = -1.0, f" ({err})"
+        else:
+            why = ""
+        if not math.isfinite(steps) or steps <= 0:
+            raise ValueError(
+                f"WarmupCosineLR: the run's length is unknown{why} (estimated_stepping_batches={steps:g}): set "
+                "trainer.max_steps, or trainer.max_epochs with training data of a known length, or the scheduler's "
+                "max_steps"
+            )
+        return int(steps)
+
     def configure_optimizers(self):
         params = dict(self.named_parameters())
         names = param_groups([(n, p.ndim) for n, p in params.items() if p.requires_grad])
@@ -367,9 +382,5 @@ class PretrainModule(L.LightningModule):
         optimizer = self.optimizer_fn(groups)
         scheduler = self.scheduler_fn(optimizer)
         if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
-            try:
-                scheduler.set_max_steps_from_trainer(int(self.trainer.estimated_stepping_batches))
-            except Exception as err:  # e.g. an infinite iterable dataset without max_steps
-                msg = f"WarmupCosineLR: no max_steps and none estimable ({err}); constant LR after warm-up"
-                warnings.warn(msg, stacklevel=2)
+            scheduler.set_max_steps_from_trainer(self._schedule_end())
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

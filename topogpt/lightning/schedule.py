@@ -15,8 +15,8 @@ class WarmupCosineLR(LRScheduler):
     Args:
         optimizer: wrapped optimizer.
         warmup_steps: steps of linear warm-up.
-        max_steps: end of the cosine; None = `trainer.estimated_stepping_batches` (set by `PretrainModule`
-            in `configure_optimizers`, also on resume), constant after warm-up until then.
+        max_steps: end of the cosine; None = the run's length, `trainer.estimated_stepping_batches` (set by
+            `PretrainModule` in `configure_optimizers`, also on resume; a run of unknown length is refused there).
         min_lr_ratio: final LR as a fraction of the base LR.
     """
 

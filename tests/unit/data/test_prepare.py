@@ -12,7 +12,7 @@ import pytest
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.prepare import PrepareConfig, parse_config, prepare
 from topogpt.data.scenes import RetrievalConfig, validate_scene
-from topogpt.data.shards import record_to_graph, split_of
+from topogpt.data.shards import assign_splits, name_share, record_to_graph, split_of
 
 ROOT = Path(__file__).resolve().parents[3]
 TOWNS = ["Town02", "Town01"]
@@ -83,6 +83,23 @@ def test_split_patterns():
     assert split_of("carla_Town10HD", splits, "train") == "validation"
     assert split_of("log_942", splits, "train") == "test"
     assert split_of("carla_Town01", splits, "train") == "train"
+
+
+def test_share_split_holds_out_a_stable_share_of_whole_names():
+    names = [f"log_{i:05d}" for i in range(4000)]
+    out = assign_splits(names, {"validation": ["share:0.05"]}, "train")
+    held = sorted(n for n, s in out.items() if s == "validation")
+    assert 0.04 < len(held) / len(names) < 0.06
+    # the same names are held out however many others the dataset has (a hash of the name, not of its rank)
+    more = assign_splits([*names, *(f"extra_{i}" for i in range(500))], {"validation": ["share:0.05"]}, "train")
+    assert all(more[n] == "validation" for n in held) and all(more[n] == "train" for n in names if n not in held)
+    # a small dataset still gets one validation name (the lowest hash), and never loses its last training name
+    few = assign_splits(["a", "b", "c"], {"validation": ["share:0.02"]}, "train")
+    assert sorted(few.values()) == ["train", "train", "validation"]
+    assert few[min("abc", key=name_share)] == "validation"
+    assert assign_splits(["a"], {"validation": ["share:0.02"]}, "train") == {"a": "train"}
+    with pytest.raises(ValueError, match="share:F"):
+        split_of("a", {"validation": ["share:1.5"]}, "train")
 
 
 def test_bad_inputs_named(tmp_path):

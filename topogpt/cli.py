@@ -10,18 +10,36 @@ derives its vocabulary, sequence length and raster size from them, so the two ca
 bf16 on CPUs: `trainer.precision: bf16-mixed` (the CARLA main job) is only fast where oneDNN has native
 bf16 kernels (AVX512-BF16 / AMX; 1.3x a fp32 step of the main job on the project's Xeon). On a CPU-only run whose CPU
 lacks them, the CLI warns and trains in fp32 instead of emulating bf16 slowly.
+
+`--ckpt_path`: the command line says what the model is, and the checkpoint must be that model. LightningCLI's own
+step (`LightningCLI._parse_ckpt_path`) reads the file without a word about what is wrong with it (a text file fails
+with `KeyError: 101`) and puts the checkpoint's hyper-parameters over the model's init args, so
+`--model.init_args.config.n_embd=64` with a checkpoint of width 32 trained at 32 silently. TopoGPTCLI does not
+merge them (a command line without the run's model settings does not pick them up from the checkpoint: give the
+run's config). It reads a local checkpoint file with `topogpt.checkpoints.load_checkpoint` before anything is built
+(weights_only: a text file, a truncated one or one whose pickle would run code is refused, naming the file), and
+before fit / validate / test / predict compares it with the model the command line built (`check_model_matches`):
+each architecture field that differs is named with both values. `last` / `hpc` / `best` / `registry:...` and
+remote URLs stay Lightning's to resolve; `last` is checked too where it finds a local file.
 """
 
 from __future__ import annotations
 
+import os
 import warnings
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
+from topogpt.checkpoints import check_model_matches, load_checkpoint
 from topogpt.data.datamodule import LaneGraphDataModule
+
+CKPT_KEYWORDS = ("last", "hpc", "best")
+"""`ckpt_path` values Lightning resolves itself (and `registry` / `registry:<name>`, the model registry's)."""
 
 
 class TopoGPTCLI(LightningCLI):
@@ -36,6 +54,63 @@ class TopoGPTCLI(LightningCLI):
     def before_instantiate_classes(self) -> None:  # noqa: D102
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         cpu_bf16_fallback(cfg.trainer)
+
+    def _parse_ckpt_path(self) -> None:
+        # Replaces LightningCLI's (see the module docstring): the command line builds the model, and a local
+        # checkpoint file is refused here, before anything is built, when it is not a safe, readable checkpoint.
+        subcommand = self.config.get("subcommand")
+        if subcommand:
+            path = local_ckpt_path(self.config[subcommand].get("ckpt_path"))
+            if path is not None:
+                load_checkpoint(path)
+
+    def before_fit(self) -> None:  # noqa: D102
+        self.check_ckpt_path("fit")
+
+    def before_validate(self) -> None:  # noqa: D102
+        self.check_ckpt_path("validate")
+
+    def before_test(self) -> None:  # noqa: D102
+        self.check_ckpt_path("test")
+
+    def before_predict(self) -> None:  # noqa: D102
+        self.check_ckpt_path("predict")
+
+    def check_ckpt_path(self, subcommand: str) -> None:
+        """Refuse a `--ckpt_path` checkpoint whose model is not the instantiated one (`check_model_matches`)."""
+        given = self.config_init[subcommand].get("ckpt_path")
+        path = last_checkpoint(self.trainer) if given == "last" else local_ckpt_path(given)
+        if path is not None:
+            where = f"--ckpt_path {given} ({path})" if given == "last" else f"--ckpt_path {path}"
+            check_model_matches(load_checkpoint(path), self.model, where)
+
+
+def local_ckpt_path(ckpt_path: Any) -> Path | None:
+    """The local file a `ckpt_path` names, or None for none, Lightning's keywords, remote URLs and directories
+    (sharded checkpoints): those are left to Lightning. A local path that does not exist is returned (and refused
+    by `load_checkpoint`)."""
+    if ckpt_path is None or ckpt_path == "":
+        return None
+    text = os.fspath(ckpt_path)
+    if text in CKPT_KEYWORDS or text.startswith("registry") or "://" in text:
+        return None
+    path = Path(text)
+    return None if path.is_dir() else path
+
+
+def last_checkpoint(trainer: L.Trainer) -> Path | None:
+    """The local file `ckpt_path="last"` resumes, found as Lightning finds it (the newest `last*.ckpt` of the
+    ModelCheckpoint callbacks' directories, or an OnExceptionCheckpoint file); None when there is none."""
+    candidates: set[str] = set()
+    try:
+        for cb in trainer.checkpoint_callbacks:
+            if isinstance(cb, ModelCheckpoint):
+                candidates |= cb._find_last_checkpoints(trainer)  # Lightning's own search (private; see except)
+    except Exception:  # noqa: BLE001 - not found by this Lightning version: leave "last" to Lightning alone
+        return None
+    candidates |= {str(cb.ckpt_path) for cb in trainer.callbacks if isinstance(cb, OnExceptionCheckpoint)}
+    files = [Path(c) for c in candidates if "://" not in c and Path(c).is_file()]
+    return max(files, key=lambda p: p.stat().st_mtime) if files else None
 
 
 def native_cpu_bf16() -> bool:

@@ -8,6 +8,13 @@ A split opened with the `bev` it will be read for is checked against the box its
 `config.scene` of the dataset's `stats.json`, one folder up): a dataset prepared at another BEV range is
 refused by name, rather than clipped or padded silently.
 
+Damaged shards are refused by name too: opening a local split compares every chunk file with its entry in the
+split's `index.json` (it must exist and, uncompressed, be `chunk_bytes` long; a stat per chunk, no data read), so
+a chunk truncated by a full disk or an interrupted copy fails at once (`ShardError`), not as litdata's "hung or
+crashed download" some steps into training; a read that still fails names its chunk. Either way the fix is to
+prepare the dataset again (`python -m topogpt.data.prepare ... --overwrite true`). A chunk of the right size
+whose contents are damaged is named by litdata when the split is iterated, and gets the same advice.
+
 Distributed: litdata gives every rank (torch.distributed or the WORLD_SIZE / GLOBAL_RANK environment)
 and every DataLoader worker its own chunks, so ranks read disjoint scenes. litdata forces
 `drop_last=True` under DDP to keep ranks in step; pass `drop_last=False` to read every scene
@@ -61,6 +68,50 @@ def check_scene_range(data_dir: str | Path, bev: BEVGrid, who: str) -> None:
         )
 
 
+class ShardError(RuntimeError):
+    """A prepared split whose shards are missing, truncated or unreadable; the message names the file."""
+
+
+def _reprepare(data_dir: str | Path) -> str:
+    return (
+        f"prepare the dataset again: python -m topogpt.data.prepare --config <its prepare config> "
+        f"--output_dir {data_dir} --overwrite true"
+    )
+
+
+def check_chunks(input_dir: str | Path) -> None:
+    """Refuse a local split whose chunk files are missing or not the size its `index.json` records.
+
+    Only sizes are compared (a stat per chunk): a compressed chunk only has to exist, and a remote split, or a
+    directory without index.json (litdata says so itself), is not checked.
+
+    Raises:
+        ShardError: naming the chunk (or index.json), its size and the expected one, and how to re-prepare.
+    """
+    split = Path(input_dir)
+    index = split / "index.json"
+    if "://" in str(input_dir) or not index.is_file():
+        return
+    try:
+        meta = json.loads(index.read_text())
+        chunks = list(meta["chunks"])
+        compressed = bool((meta.get("config") or {}).get("compression"))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ShardError(
+            f"{index}: not a readable litdata index ({type(e).__name__}: {e}); {_reprepare(split.parent)}"
+        ) from e
+    for chunk in chunks:
+        path = split / str(chunk.get("filename"))
+        if not path.is_file():
+            raise ShardError(f"{path}: chunk missing (listed in {index}); {_reprepare(split.parent)}")
+        want = chunk.get("chunk_bytes")
+        if not compressed and isinstance(want, int) and path.stat().st_size != want:
+            raise ShardError(
+                f"{path}: chunk is {path.stat().st_size} bytes but {index} says {want} (truncated or damaged); "
+                f"{_reprepare(split.parent)}"
+            )
+
+
 class LaneGraphDataset(StreamingDataset):
     """Scenes of one prepared split (a litdata directory written by `topogpt.data.prepare`).
 
@@ -88,15 +139,53 @@ class LaneGraphDataset(StreamingDataset):
     ) -> None:
         if bev is not None:
             check_scene_range(Path(input_dir).parent, bev, type(self).__name__)
+        check_chunks(input_dir)
         super().__init__(input_dir=str(input_dir), shuffle=shuffle, seed=seed, drop_last=drop_last, **kwargs)
         self.as_graph = as_graph
         self.graph_transform = transform
         self.validate = validate
 
+    def __iter__(self) -> Any:
+        # litdata opens (memory-maps) the first chunks here; a damaged one fails here, named by litdata
+        try:
+            return super().__iter__()
+        except Exception as e:
+            split = Path(self.input_dir.path or "")
+            if not split.is_dir():
+                raise
+            check_chunks(split)  # sizes first: names the truncated chunk
+            raise ShardError(
+                f"{split}: opening its chunks failed ({type(e).__name__}: {e}); if a chunk is damaged, "
+                f"{_reprepare(split.parent)}"
+            ) from e
+
     def __getitem__(self, index: Any) -> LaneGraph | dict[str, Any]:
-        rec = super().__getitem__(index)
+        try:
+            rec = super().__getitem__(index)
+        except IndexError:
+            raise
+        except Exception as e:
+            chunk = self._chunk_file(index)
+            if chunk is None:
+                raise
+            check_chunks(Path(chunk).parent)  # a chunk damaged since the split was opened: say how
+            raise ShardError(
+                f"{chunk}: reading a scene from this chunk failed ({type(e).__name__}: {str(e).split('. ')[0][:200]}); "
+                f"if the file is damaged, {_reprepare(Path(chunk).parent.parent)}"
+            ) from e
         out = record_to_graph(rec, validate=self.validate) if self.as_graph else rec
         return self.graph_transform(out) if self.graph_transform is not None else out
+
+    def _chunk_file(self, index: Any) -> str | None:
+        """The chunk file holding sample `index` (an int or litdata's ChunkedIndex), or None when not known."""
+        try:
+            if isinstance(index, int):
+                index = self.cache._get_chunk_index_from_index(index)[1]  # (index, chunk_index)
+            else:
+                index = index.chunk_index
+            return str(Path(self.input_dir.path) / self.subsampled_files[index])
+        except Exception:  # noqa: BLE001 - only for the message
+            return None
 
 
 def collate_graphs(batch: list[Any]) -> list[Any]:

@@ -1,8 +1,11 @@
+import json
+import shutil
+
 import numpy as np
 import pytest
 import torch
 
-from topogpt.data.dataset import LaneGraphDataset, collate_graphs
+from topogpt.data.dataset import LaneGraphDataset, ShardError, collate_graphs
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.prepare import PrepareConfig, prepare
 from topogpt.data.scenes import RetrievalConfig
@@ -80,3 +83,48 @@ def test_two_gloo_ranks_disjoint_and_complete(split_dir, tmp_path):
     a, b = set(seen[0]), set(seen[1])
     assert len(a) == len(seen[0]) and len(b) == len(seen[1])
     assert not (a & b) and len(a | b) == n
+
+
+def _copy_with_a_chunk(split_dir, tmp_path):
+    """A copy of the prepared dataset; (its split, the path and index.json size of its second chunk)."""
+    d, _ = split_dir
+    root = tmp_path / "ds"
+    shutil.copytree(d.parent, root)
+    split = root / d.name
+    entry = json.loads((split / "index.json").read_text())["chunks"][1]
+    return split, split / entry["filename"], entry["chunk_bytes"]
+
+
+def test_truncated_chunk_is_refused_at_open_naming_it(split_dir, tmp_path):
+    split, chunk, size = _copy_with_a_chunk(split_dir, tmp_path)
+    chunk.write_bytes(chunk.read_bytes()[: size // 2])
+    with pytest.raises(ShardError) as err:
+        LaneGraphDataset(split)
+    msg = str(err.value)
+    assert msg.startswith(f"{chunk}: chunk is {size // 2} bytes but {split / 'index.json'} says {size}")
+    assert (
+        f"python -m topogpt.data.prepare --config <its prepare config> --output_dir {split.parent} --overwrite true"
+        in msg
+    )
+
+
+def test_missing_chunk_is_refused_at_open_naming_it(split_dir, tmp_path):
+    split, chunk, _ = _copy_with_a_chunk(split_dir, tmp_path)
+    chunk.unlink()
+    with pytest.raises(ShardError, match=rf"{chunk}: chunk missing \(listed in {split / 'index.json'}\)"):
+        LaneGraphDataset(split)
+
+
+def test_chunk_damaged_after_open_names_it_on_read(split_dir, tmp_path):
+    split, chunk, size = _copy_with_a_chunk(split_dir, tmp_path)
+    ds = LaneGraphDataset(split)
+    chunk.write_bytes(chunk.read_bytes()[: size // 2])
+    with pytest.raises(ShardError, match=rf"{chunk}: chunk is {size // 2} bytes .*--overwrite true"):
+        [g.name for g in ds]
+
+
+def test_damaged_chunk_contents_name_the_chunk(split_dir, tmp_path):
+    split, chunk, size = _copy_with_a_chunk(split_dir, tmp_path)
+    chunk.write_bytes(b"\xff" * size)  # the right size, nothing readable in it
+    with pytest.raises(ShardError, match=rf"{split}: opening its chunks failed .*{chunk}.*--overwrite true"):
+        [g.name for g in LaneGraphDataset(split)]

@@ -24,10 +24,15 @@ where topology > 0.5. The table prints x100, like the paper's Table 1.
 
 Lanes keep their submitted points when all lanes of a frame have the same count (as the devkit);
 otherwise every lane of that frame is resampled to 11 points in 2-D arc length.
+
+Pickles are read with a restricted unpickler (`SafeUnpickler`): a devkit pickle holds dicts, lists, tuples,
+strings, numbers and numpy arrays / scalars, and any other global it names (a `__reduce__` that would call
+`os.system`, say) is refused with the file and the global named, before anything in the file runs.
 """
 
 from __future__ import annotations
 
+import _compat_pickle
 import argparse
 import ast
 import json
@@ -78,6 +83,60 @@ class Frame:
 
 
 # ------------------------------------------------------------------------------------ reading
+SAFE_PICKLE_GLOBALS = frozenset(
+    {
+        # containers and values (the pickle opcodes build list / dict / tuple / str / int / float themselves)
+        *(("builtins", n) for n in ("set", "frozenset", "bytearray", "bytes", "complex", "slice", "range")),
+        *(("builtins", n) for n in ("list", "dict", "tuple", "str", "int", "float", "bool")),
+        ("collections", "OrderedDict"),
+        ("collections", "defaultdict"),
+        ("_codecs", "encode"),  # bytes in protocol 0-2 pickles: _codecs.encode(text, "latin1")
+        # numpy arrays, dtypes and scalars (numpy 1.x: numpy.core, 2.x: numpy._core)
+        *((f"numpy.{core}.multiarray", n) for core in ("core", "_core") for n in ("_reconstruct", "scalar")),
+        *((f"numpy.{core}.numeric", "_frombuffer") for core in ("core", "_core")),  # protocol 5 arrays
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+    }
+)
+"""(module, name) of every global a devkit pickle (GT `data_dict_*.pkl`, submissions) may name."""
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """`pickle.Unpickler` that resolves only `SAFE_PICKLE_GLOBALS`; the file is named in the refusal."""
+
+    def __init__(self, file: Any, path: Path) -> None:
+        super().__init__(file)
+        self.path = path
+
+    def find_class(self, module: str, name: str) -> Any:  # noqa: D102
+        # Protocol 0-2 pickles name Python 2 modules (`__builtin__.set`); super() maps them as the check does.
+        py3 = _compat_pickle.NAME_MAPPING.get((module, name))
+        py3 = py3 or (_compat_pickle.IMPORT_MAPPING.get(module, module), name)
+        if py3 in SAFE_PICKLE_GLOBALS:
+            return super().find_class(module, name)
+        raise EvaluationInputError(
+            f"{self.path}: refused to unpickle global {'.'.join(py3)}: a devkit pickle holds only dicts, lists, "
+            "tuples, strings, numbers and numpy arrays (unpickling other objects can run code; write the file "
+            "with those types, or as JSON)"
+        )
+
+
+def load_pickle(path: str | Path) -> Any:
+    """The object of a pickle file, read with `SafeUnpickler` (dicts, lists, numbers, strings, numpy only).
+
+    Raises:
+        EvaluationInputError: naming the file and the refused global, or why the file is not a readable pickle.
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            return SafeUnpickler(f, path).load()
+    except EvaluationInputError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a malformed input
+        raise EvaluationInputError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from e
+
+
 def _load(path: Path) -> Any:
     if not path.exists():
         raise EvaluationInputError(f"{path}: no such file or directory")
@@ -86,11 +145,7 @@ def _load(path: Path) -> Any:
             return json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise EvaluationInputError(f"{path}: not valid JSON ({e})") from e
-    try:
-        with path.open("rb") as f:
-            return pickle.load(f)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a malformed input
-        raise EvaluationInputError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from e
+    return load_pickle(path)
 
 
 def _token(key: Any, where: str) -> Token:

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
+from topogpt.checkpoints import load_checkpoint
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
@@ -165,7 +166,7 @@ class PretrainModule(L.LightningModule):
     def load_from_checkpoint(cls, checkpoint_path, *args: Any, **kwargs: Any):  # noqa: D102
         # A local checkpoint from before the BEV grid is upgraded in memory first (`topogpt.lightning.legacy`).
         if isinstance(checkpoint_path, (str, os.PathLike)) and os.path.isfile(checkpoint_path):
-            peek = torch.load(checkpoint_path, map_location="cpu", weights_only=False, mmap=True)  # no weights read
+            peek = load_checkpoint(checkpoint_path)  # weights_only + mmap: no weights read, no code run; errors name it
             if isinstance(peek, dict) and is_legacy(peek):
                 buf = io.BytesIO()
                 torch.save(upgrade_checkpoint(peek, where=str(checkpoint_path)), buf)

@@ -1,0 +1,90 @@
+"""RSS of a training run over time, trainer and loader workers apart: does a long run hold its memory?
+
+    python benchmarks/memory_long_run.py --minutes 60 --out runs/memory -- \
+        fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml \
+            --config configs/experiment/carla_tiny_x4.yaml
+
+Runs `python cli.py <args>` as a child, samples the resident set size of the trainer process and of each of its
+child processes (the DataLoader workers; the W&B service and other programs apart) every `--every` seconds into `<out>/rss.csv`, draws `<out>/rss.png`, and
+prints the growth of each between minute `--from_minute` and the end. Stops the run after `--minutes`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--every", type=float, default=15.0)
+    ap.add_argument("--from_minute", type=float, default=10.0)
+    ap.add_argument("--out", default="runs/memory")
+    ap.add_argument("cli_args", nargs=argparse.REMAINDER)
+    a = ap.parse_args(argv)
+    args = a.cli_args[1:] if a.cli_args[:1] == ["--"] else a.cli_args
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, stdout=open(out / "log.txt", "w"),
+                            stderr=subprocess.STDOUT)  # fmt: skip
+    rows: list[dict] = []
+    t0 = time.time()
+    try:
+        while proc.poll() is None and time.time() - t0 < a.minutes * 60:
+            try:
+                p = psutil.Process(proc.pid)
+                kids = p.children(recursive=True)
+                trainer = p.memory_info().rss
+                rss = {"workers": 0, "other": 0}
+                for k in kids:  # loader workers are this Python; the W&B service and others are not
+                    kind = "workers" if "wandb" not in " ".join(k.cmdline()) and k.exe() == p.exe() else "other"
+                    rss[kind] += k.memory_info().rss
+            except psutil.Error:
+                break
+            rows.append({"minute": round((time.time() - t0) / 60, 3), "trainer_mb": trainer / 2**20,
+                         "workers_mb": rss["workers"] / 2**20, "other_mb": rss["other"] / 2**20})  # fmt: skip
+            with open(out / "rss.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+            time.sleep(a.every)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(60)
+    report(rows, a.from_minute, out)
+
+
+def report(rows: list[dict], from_minute: float, out: Path) -> None:
+    """Print each process group's RSS at `from_minute` and at the end, and draw the curves."""
+    if not rows:
+        print("no samples")
+        return
+    start = min(rows, key=lambda r: abs(r["minute"] - from_minute))
+    end = rows[-1]
+    for key in ("trainer_mb", "workers_mb", "other_mb"):
+        a, b = start[key], end[key]
+        g = 100 * (b - a) / a if a else float("nan")
+        print(f"{key:>11}: {a:8.0f} MB at minute {start['minute']:.1f} -> {b:8.0f} MB at minute {end['minute']:.1f}"
+              f"  ({g:+.1f} %)")  # fmt: skip
+    import numpy as np
+
+    from topogpt.tools.curves import plot_curves
+
+    m = np.array([r["minute"] for r in rows])
+    curves = {f"{k} RSS (MB) / minute": np.stack([m, [r[f"{k}_mb"] for r in rows]], 1) for k in ("trainer", "workers", "other")}
+    plot_curves(curves, out / "rss.png", cols=2)
+    print(f"curves: {out / 'rss.png'}")
+
+
+if __name__ == "__main__":
+    main()

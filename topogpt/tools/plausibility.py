@@ -158,11 +158,15 @@ def format_table(scores: Mapping[str, object]) -> str:
     return "\n".join(lines)
 
 
-def _bins(values: Sequence[np.ndarray], integer: bool, n: int = 30) -> np.ndarray:
-    both = np.concatenate([np.asarray(v, np.float64) for v in values])
+def _bins(real: np.ndarray, sampled: np.ndarray, integer: bool, n: int = 30) -> np.ndarray:
+    """Shared bin edges from the smallest value to the 99.5 % quantile of both, at most 1.5 x the real one's
+    (a far tail of either side lands in the last bin)."""
+    both = np.concatenate([np.asarray(real, np.float64), np.asarray(sampled, np.float64)])
     if len(both) == 0:
         return np.linspace(0.0, 1.0, n + 1)
     lo, hi = float(both.min()), float(np.quantile(both, 0.995))
+    if len(real):
+        hi = min(hi, max(1.5 * float(np.quantile(real, 0.995)), float(np.max(real)) if integer else 0.0))
     if integer:
         step = max(1, int(np.ceil((hi - lo + 1) / n)))
         return np.arange(np.floor(lo) - 0.5, np.ceil(hi) + step + 0.5, step)
@@ -175,7 +179,7 @@ def _panel(name: str, real: np.ndarray, sampled: np.ndarray, row: Mapping[str, f
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
     left, right, top, bottom = 44, 10, 40, 30
-    edges = _bins([real, sampled], integer)
+    edges = _bins(real, sampled, integer)
     dens = [np.histogram(np.clip(v, edges[0], edges[-1]), edges)[0] / max(1, len(v)) for v in (real, sampled)]
     ymax = max(float(max(d.max() for d in dens)), 1e-9) * 1.08
     pw, ph = w - left - right, h - top - bottom

@@ -55,8 +55,8 @@ lanes per scene, lane length, curvature, forks and merges per scene, each by the
 share of samples that decode into valid graphs), next to N real scenes through the tokenizer (what a perfect prior's
 N draws would score); plausibility.json, plausibility.png (real vs sampled histograms), unconditional.json / .png.
 
-Every checkpoint is read with `torch.load(weights_only=True)` (`read_checkpoint`): a file whose pickle would run
-code is refused with an error naming it.
+Every checkpoint is read with `torch.load(weights_only=True)` (`topogpt.checkpoints.load_checkpoint`): a file
+whose pickle would run code is refused with an error naming it.
 """
 
 from __future__ import annotations
@@ -64,8 +64,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import pickle
-import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -76,6 +74,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from topogpt.checkpoints import load_checkpoint
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.merge import merge_graph
@@ -86,43 +85,21 @@ from topogpt.tools import plausibility
 from topogpt.viz import draw_lane_graph
 
 
-def read_checkpoint(ckpt: str, mmap: bool = False) -> Any:
-    """The object saved in a checkpoint file, loaded so that it cannot run code: `torch.load(weights_only=True)`.
-
-    A pickle that names anything beyond tensors and plain data (a function, a class to call on load: what a
-    malicious file uses to run code) is refused with a ValueError naming the file and the global. Our checkpoints
-    need no allow-listed class (`torch.serialization.safe_globals`): Lightning's keys, the hyper-parameters as
-    dicts / lists / tuples / strings / numbers, the state and optimizer tensors. `mmap`: map the tensors instead of
-    reading them (zip-format checkpoints).
-    """
-    try:
-        return torch.load(ckpt, map_location="cpu", weights_only=True, mmap=mmap)
-    except pickle.UnpicklingError as e:
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
-        if found:
-            raise ValueError(
-                f"prior: {ckpt} refused: its pickle names {found.group(1)}, not tensors or plain data; loading it "
-                "could run code, so it is not loaded (torch.load weights_only=True)"
-            ) from None
-        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from None
-    except Exception as e:  # noqa: BLE001 - any other failure to read it: not a checkpoint file
-        raise ValueError(f"prior: {ckpt} is not a readable PyTorch checkpoint ({type(e).__name__})") from e
-
-
 def load_prior(ckpt: str, device: str = "cpu"):
     """A `PretrainModule` from a checkpoint, in eval mode; a file that is not one gets a clear error.
 
-    The file is read once, by `read_checkpoint` (refusing code), checked (`_check_prior_checkpoint`), upgraded in
-    memory when it predates the BEV grid (`topogpt.lightning.legacy`) and handed to Lightning as bytes with
-    `weights_only=True`: `PretrainModule.load_from_checkpoint` given the path would first peek at it with
-    `weights_only=False`.
+    The file is read once, by `topogpt.checkpoints.load_checkpoint` (weights_only=True: a pickle that would run
+    code is refused, naming the file and the global), checked (`_check_prior_checkpoint`), upgraded in
+    memory when it predates the BEV grid (`topogpt.lightning.legacy`) and handed to Lightning as those bytes with
+    `weights_only=True` given (Lightning's default None is a full unpickling under TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1):
+    what is built is what was checked, and the file is opened once.
     """
     from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
     from topogpt.lightning.pretrain import PretrainModule
 
     if not Path(ckpt).is_file():
         raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
-    raw = read_checkpoint(ckpt)
+    raw = load_checkpoint(ckpt, mmap=False)
     _check_prior_checkpoint(ckpt, raw)
     if is_legacy(raw):
         upgrade_checkpoint(raw, where=str(ckpt))
@@ -149,8 +126,7 @@ def _check_prior_checkpoint(ckpt: str, raw: Any) -> None:
 def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:
     """The (first) data_dir of the DataModule a checkpoint was trained with, else `default`."""
     # mmap: only the hyper-parameters are read, not the weights `load_prior` has already loaded
-    raw = read_checkpoint(ckpt, mmap=True)
-    hp = raw.get("datamodule_hyper_parameters") if isinstance(raw, dict) else None
+    hp = load_checkpoint(ckpt).get("datamodule_hyper_parameters")  # weights_only, refusing code
     d = (hp or {}).get("data_dir", default)
     return d if isinstance(d, str) else (list(d) or [default])[0]
 

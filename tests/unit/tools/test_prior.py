@@ -200,7 +200,9 @@ def test_wrong_checkpoints_are_named(tmp_path):
         prior.load_prior(str(tmp_path / "nope.ckpt"))
     junk = tmp_path / "junk.ckpt"
     junk.write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="junk.ckpt is not a readable PyTorch checkpoint"):
+    # topogpt.checkpoints.load_checkpoint calls a text file "refused to load" (weights_only fails on it as on a
+    # refused global); either way it is named and not loaded
+    with pytest.raises(ValueError, match="junk.ckpt: (not a readable PyTorch checkpoint|refused to load)"):
         prior.load_prior(str(junk))
     bare = tmp_path / "bare.ckpt"
     torch.save({"state_dict": {}}, bare)
@@ -235,11 +237,11 @@ def test_checkpoints_whose_pickle_runs_code_are_refused(ckpt, tmp_path):
     raw["hyper_parameters"]["payload"] = _RunsCode(f"open({str(marker)!r}, 'w').write('ran')")
     evil = tmp_path / "evil.ckpt"
     torch.save(raw, evil)
-    with pytest.raises(ValueError, match=r"evil\.ckpt refused: its pickle names .*exec.*could run code"):
+    with pytest.raises(ValueError, match=r"evil\.ckpt: refused to load: its pickle needs .*exec.*could run code"):
         prior.load_prior(str(evil))
-    with pytest.raises(ValueError, match=r"evil\.ckpt refused"):
+    with pytest.raises(ValueError, match=r"evil\.ckpt: refused to load"):
         prior.checkpoint_data_dir(str(evil))
-    with pytest.raises(ValueError, match=r"evil\.ckpt refused"):
+    with pytest.raises(ValueError, match=r"evil\.ckpt: refused to load"):
         prior.main(["reconstruct", "--ckpt", str(evil), "--limit", "1"])
     assert not marker.exists()
     torch.load(evil, weights_only=False)  # the payload is real: an unsafe load runs it

@@ -125,3 +125,36 @@ def test_predict_writes_graphs(carla_small, tmp_path):
     del cli
     out = pred.trainer.predict_loop.predictions
     assert len(out) == 1 and all(hasattr(g, "lanes") for g in out[0])
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_across_an_epoch_boundary_replays_the_run(carla_small, tmp_path):
+    """`python cli.py fit` killed with SIGKILL mid-epoch, resumed from `--ckpt_path last`, gives every loss of the
+    uninterrupted run and its epoch count, through the next epoch boundaries (one training split: exact)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    one = ["--data.init_args.train_split=train", "--trainer.callbacks.every_n_train_steps=1"]
+    straight = tmp_path / "straight"
+    cli = cli_main(_args(carla_small, straight, 1, one))
+    per_epoch = len(cli.trainer.train_dataloader)  # batches of one epoch
+    steps = 2 * per_epoch + 3
+    cli = cli_main(_args(carla_small, straight, steps, one))
+    full, epochs = _losses(straight), cli.trainer.current_epoch
+    kill_at = per_epoch - 2  # mid-epoch 0: the resumed run crosses two epoch boundaries
+    killed = tmp_path / "killed"
+    args = [*_args(carla_small, killed, steps, one), "--trainer.callbacks+=tests.integration.killer.KillAt",
+            f"--trainer.callbacks.step={kill_at}"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, env=env, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    saved = torch.load(killed / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == kill_at - 1
+    cli = cli_main(_args(carla_small, killed, steps, [*one, f"--ckpt_path={killed}/ckpt/last.ckpt"]))
+    resumed = _losses(killed)  # the resumed run's CSV: steps kill_at - 1 ... steps - 1
+    assert sorted(resumed) == list(range(kill_at - 1, steps))
+    for step, loss in resumed.items():
+        assert loss == pytest.approx(full[step], rel=1e-6, abs=1e-6), step
+    assert cli.trainer.global_step == steps and cli.trainer.current_epoch == epochs

@@ -23,6 +23,7 @@ from typing import Any
 
 import lightning as L
 import torch
+from litdata import StreamingDataLoader
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.bev import PAPER_BEV, BEVGrid
@@ -171,14 +172,12 @@ class LaneGraphDataModule(L.LightningDataModule):
                 self.val_set = torch.utils.data.Subset(self.val_set, range(n))
 
     def _loader(self, dataset: Any, collate: BatchCollator, train: bool) -> Any:
-        from litdata import StreamingDataLoader
-
         kw = {"batch_size": self.hparams.batch_size, "num_workers": self.hparams.num_workers, "collate_fn": collate}
         if self.hparams.num_workers > 0:
             kw["persistent_workers"] = train
         if isinstance(dataset, torch.utils.data.Subset):
             return torch.utils.data.DataLoader(dataset, shuffle=False, **kw)
-        return StreamingDataLoader(dataset, **kw)
+        return ResumingStreamingDataLoader(dataset, **kw)
 
     def train_dataloader(self) -> Any:
         return self._loader(self.train_set, self.train_collate, True)
@@ -192,6 +191,29 @@ class LaneGraphDataModule(L.LightningDataModule):
     def transfer_batch_to_device(self, batch: dict[str, Any], device: torch.device, dataloader_idx: int) -> Any:
         """Tensors move to the device; the LaneGraph list stays on the host."""
         return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+class ResumingStreamingDataLoader(StreamingDataLoader):
+    """litdata's loader, whose resumed epoch is followed by a full one.
+
+    litdata 0.2.76 keeps its `restore` flag (replay the checkpoint's position) until an epoch's generator runs to
+    its end; Lightning stops reading a loader with a length after its last batch without exhausting it, so the
+    epoch after a resumed one replayed the old position again: an empty (or one-batch) extra epoch, an epoch count
+    one ahead of the uninterrupted run and, after it, other batches. Here, once a restored epoch has yielded
+    batches, the next `iter` starts a new epoch. An `iter` that yielded nothing (Lightning's set-up) keeps it.
+    """
+
+    _restored_batches = 0
+
+    def __iter__(self) -> Any:
+        if self.restore and self._restored_batches:  # the resumed epoch ran: this one is the next epoch
+            self.restore = False
+        self._restored_batches = 0
+        restored = self.restore
+        for batch in super().__iter__():
+            if restored:
+                self._restored_batches += 1
+            yield batch
 
 
 class CarlaDataModule(LaneGraphDataModule):

@@ -44,12 +44,15 @@ def main(argv: list[str] | None = None) -> None:
                 p = psutil.Process(proc.pid)
                 kids = p.children(recursive=True)
                 trainer = p.memory_info().rss
-                rss = {"workers": 0, "other": 0}
-                for k in kids:  # loader workers are this Python; the W&B service and others are not
-                    kind = "workers" if "wandb" not in " ".join(k.cmdline()) and k.exe() == p.exe() else "other"
-                    rss[kind] += k.memory_info().rss
             except psutil.Error:
                 break
+            rss = {"workers": 0, "other": 0}
+            for k in kids:  # loader workers are this Python; the W&B service and others are not
+                try:
+                    kind = "workers" if "wandb" not in " ".join(k.cmdline()) and k.exe() == p.exe() else "other"
+                    rss[kind] += k.memory_info().rss
+                except psutil.Error:  # a worker that ended (validation loaders end every validation)
+                    continue
             rows.append({"minute": round((time.time() - t0) / 60, 3), "trainer_mb": trainer / 2**20,
                          "workers_mb": rss["workers"] / 2**20, "other_mb": rss["other"] / 2**20})  # fmt: skip
             with open(out / "rss.csv", "w", newline="") as f:
@@ -58,9 +61,12 @@ def main(argv: list[str] | None = None) -> None:
                 w.writerows(rows)
             time.sleep(a.every)
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # Lightning turns SIGTERM into a graceful stop, which may take a while
             proc.terminate()
-            proc.wait(60)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
     report(rows, a.from_minute, out)
 
 

@@ -145,7 +145,7 @@ def test_kill_9_then_resume_across_an_epoch_boundary_replays_the_run(carla_small
     full, epochs = _losses(straight), cli.trainer.current_epoch
     kill_at = per_epoch - 2  # mid-epoch 0: the resumed run crosses two epoch boundaries
     killed = tmp_path / "killed"
-    args = [*_args(carla_small, killed, steps, one), "--trainer.callbacks+=tests.integration.killer.KillAt",
+    args = [*_args(carla_small, killed, steps, one), "--trainer.callbacks+=tests.integration.callbacks.KillAt",
             f"--trainer.callbacks.step={kill_at}"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, env=env, capture_output=True)

@@ -1,7 +1,8 @@
 """LightningDataModules over the prepared scene shards: one per data source, shared by pre-training and fine-tuning.
 
 Every module yields batches of the docs/design.md contract: `tokens` (B, T) int64, `token_mask` (B, T)
-bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of LaneGraph). The
+bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of LaneGraph), `scene_id` (list
+of str). The
 samples are built in the loader workers by `SampleBuilder` (batched augmentation, condition
 degradation, raster, tokens) inside the `collate_fn`.
 

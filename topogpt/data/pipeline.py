@@ -111,4 +111,5 @@ class BatchCollator:
             "raster": torch.from_numpy(out["raster"]),
             "null_condition": torch.from_numpy(out["null_condition"]),
             "graph": out.get("graph", []),
+            "scene_id": [g.name for g in graphs],
         }

@@ -1,0 +1,61 @@
+"""The multi-node path on the CPU: `python cli.py fit` with 2 DDP ranks (gloo) trains, validates with metrics synced
+across the ranks, checkpoints and resumes; the ranks read disjoint scenes that together cover the split each epoch."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from topogpt.data.dataset import LaneGraphDataset
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _fit(data_dir, out, epochs, extra=()):
+    args = [
+        "fit", "--config", str(ROOT / "configs/pretrain/base.yaml"), "--config", str(ROOT / "configs/debug/tiny.yaml"),
+        f"--data.init_args.data_dir={data_dir}", "--data.init_args.prepare_config=null",
+        "--data.init_args.train_split=train", "--data.init_args.val_subset=null",
+        "--trainer.fast_dev_run=false", f"--trainer.max_epochs={epochs}", "--trainer.limit_val_batches=2",
+        "--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp",
+        f"--trainer.default_root_dir={out}", "--trainer.logger=false", "--trainer.enable_progress_bar=false",
+        "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint", f"--trainer.callbacks.dirpath={out}/ckpt",
+        "--trainer.callbacks.save_last=true",
+        "--trainer.callbacks+=tests.integration.callbacks.RecordRank", f"--trainer.callbacks.out={out}/record",
+        "--seed_everything=0", *extra,
+    ]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, env=env, capture_output=True,
+                          timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+    return [json.loads((Path(out) / "record" / f"rank{r}.json").read_text()) for r in (0, 1)]
+
+
+@pytest.mark.ddp
+@pytest.mark.slow
+def test_two_rank_ddp_fit_validates_synced_checkpoints_and_resumes(carla_small, tmp_path):
+    split = [g.name for g in LaneGraphDataset(carla_small / "train")]
+    ranks = _fit(carla_small, tmp_path, 2)
+    assert [r["world_size"] for r in ranks] == [2, 2]
+    for epoch in ("0", "1"):
+        a, b = (r["scenes"][epoch] for r in ranks)
+        assert len(set(a)) == len(a) and len(set(b)) == len(b)  # no scene twice on a rank in an epoch
+        assert not set(a) & set(b)  # disjoint ranks
+        assert set(a) | set(b) <= set(split)
+        assert len(set(a) | set(b)) >= len(split) - 2 * 4  # the whole split, but for the last partial batches
+    assert ranks[0]["scenes"]["0"] != ranks[0]["scenes"]["1"]  # reshuffled each epoch
+    # validation: every rank logs the same (synced) numbers, for the loss and for the decoded lane metrics
+    v0, v1 = (r["val"] for r in ranks)
+    assert len(v0) == len(v1) == 2 and {"val/loss", "val/M-P", "val/M-R"} <= set(v0[0])
+    for a, b in zip(v0, v1, strict=True):
+        assert a == pytest.approx(b, rel=1e-6)
+    steps = ranks[0]["step"]
+    saved = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == steps and saved["epoch"] == 1
+    resumed = _fit(carla_small, tmp_path, 3, [f"--ckpt_path={tmp_path}/ckpt/last.ckpt"])
+    assert [r["step"] for r in resumed] == [steps * 3 // 2] * 2
+    assert set(resumed[0]["scenes"]) == {"2"} and not set(resumed[0]["scenes"]["2"]) & set(resumed[1]["scenes"]["2"])

@@ -28,6 +28,9 @@ trainer:
       init_args:
         logging_interval: step
     - class_path: lightning.pytorch.callbacks.RichProgressBar
+    - class_path: topogpt.lightning.memory.ReleaseHostMemory  # long runs hold their memory (docs/results.md)
+      init_args:
+        every_n_steps: 100
 model:
   class_path: topogpt.lightning.pretrain.PretrainModule
 data:

@@ -6,7 +6,8 @@
 
 Runs `python cli.py <args>` as a child, samples the resident set size of the trainer process and of each of its
 child processes (the DataLoader workers; the W&B service and other programs apart) every `--every` seconds into `<out>/rss.csv`, draws `<out>/rss.png`, and
-prints the growth of each between minute `--from_minute` and the end. Stops the run after `--minutes`.
+prints the growth of each one's peak from the 5 minutes after `--from_minute` to the last 5 minutes. Stops the run
+after `--minutes`. `--report` reports an earlier run's CSV again.
 """
 
 from __future__ import annotations
@@ -29,8 +30,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--every", type=float, default=15.0)
     ap.add_argument("--from_minute", type=float, default=10.0)
     ap.add_argument("--out", default="runs/memory")
+    ap.add_argument("--report", action="store_true", help="only report an earlier run's <out>/rss.csv")
     ap.add_argument("cli_args", nargs=argparse.REMAINDER)
     a = ap.parse_args(argv)
+    if a.report:
+        with open(Path(a.out) / "rss.csv") as f:
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        report(rows, a.from_minute, Path(a.out))
+        return
     args = a.cli_args[1:] if a.cli_args[:1] == ["--"] else a.cli_args
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -70,18 +77,23 @@ def main(argv: list[str] | None = None) -> None:
     report(rows, a.from_minute, out)
 
 
-def report(rows: list[dict], from_minute: float, out: Path) -> None:
-    """Print each process group's RSS at `from_minute` and at the end, and draw the curves."""
+def report(rows: list[dict], from_minute: float, out: Path, window: float = 5.0) -> None:
+    """Print each process group's peak RSS over the `window` minutes from `from_minute` and over the last `window`
+    minutes (peaks: the resident set oscillates within a few steps, and the peak is what the host's limit meets)."""
     if not rows:
         print("no samples")
         return
-    start = min(rows, key=lambda r: abs(r["minute"] - from_minute))
-    end = rows[-1]
+    end = rows[-1]["minute"]
+    first = [r for r in rows if from_minute <= r["minute"] < from_minute + window]
+    last = [r for r in rows if r["minute"] > end - window]
+    if not first or first[0]["minute"] >= last[0]["minute"]:
+        print(f"run too short for minute {from_minute} against the last {window} minutes")
+        first = rows[: max(1, len(rows) // 2)]
     for key in ("trainer_mb", "workers_mb", "other_mb"):
-        a, b = start[key], end[key]
+        a, b = max(r[key] for r in first), max(r[key] for r in last)
         g = 100 * (b - a) / a if a else float("nan")
-        print(f"{key:>11}: {a:8.0f} MB at minute {start['minute']:.1f} -> {b:8.0f} MB at minute {end['minute']:.1f}"
-              f"  ({g:+.1f} %)")  # fmt: skip
+        print(f"{key:>11}: peak {a:7.0f} MB in minutes {first[0]['minute']:.1f}-{first[-1]['minute']:.1f} -> "
+              f"{b:7.0f} MB in minutes {last[0]['minute']:.1f}-{last[-1]['minute']:.1f}  ({g:+.1f} %)")  # fmt: skip
     import numpy as np
 
     from topogpt.tools.curves import plot_curves

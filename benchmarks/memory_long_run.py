@@ -4,10 +4,10 @@
         fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml \
             --config configs/experiment/carla_tiny_x4.yaml
 
-Runs `python cli.py <args>` as a child, samples the resident set size of the trainer process and of each of its
-child processes (the DataLoader workers; the W&B service and other programs apart) every `--every` seconds into `<out>/rss.csv`, draws `<out>/rss.png`, and
-prints the growth of each one's peak from the 5 minutes after `--from_minute` to the last 5 minutes. Stops the run
-after `--minutes`. `--report` reports an earlier run's CSV again.
+Runs `python cli.py <args>` as a child, samples the resident set size of the trainer process and of its child
+processes (the DataLoader workers; the W&B service and other programs apart) every `--every` seconds into
+`<out>/rss.csv`, draws `<out>/rss.png`, and prints the growth of each one's peak from the 5 minutes after
+`--from_minute` to the last 5 minutes. Stops the run after `--minutes`; `--report` reports an earlier run's CSV.
 """
 
 from __future__ import annotations
@@ -99,7 +99,8 @@ def report(rows: list[dict], from_minute: float, out: Path, window: float = 5.0)
     from topogpt.tools.curves import plot_curves
 
     m = np.array([r["minute"] for r in rows])
-    curves = {f"{k} RSS (MB) / minute": np.stack([m, [r[f"{k}_mb"] for r in rows]], 1) for k in ("trainer", "workers", "other")}
+    keys = ("trainer", "workers", "other")
+    curves = {f"{k} RSS (MB) / minute": np.stack([m, [r[f"{k}_mb"] for r in rows]], 1) for k in keys}
     plot_curves(curves, out / "rss.png", cols=2)
     print(f"curves: {out / 'rss.png'}")
 

@@ -37,7 +37,8 @@ def prepare_sources(root: Path) -> dict[str, Path]:
     write_gpkg(raw / "map.gpkg")
     write_log_db(raw / "2021.05.12.log.db")
     write_log_db(raw / "2021.06.01.log.db", n=40)
-    (raw / "training.tfrecord-00000-of-00001").write_bytes(tfrecord([fixture_scenario("scn-a"), fixture_scenario("scn-b")]))
+    scenarios = tfrecord([fixture_scenario("scn-a"), fixture_scenario("scn-b")])
+    (raw / "training.tfrecord-00000-of-00001").write_bytes(scenarios)
     inputs = {
         "av2": ["--paths", str([str(raw / "log_map_archive_*.json")])],
         "nuplan": ["--paths", str([str(raw / "map.gpkg")]), "--log_paths", str([str(raw / "*.log.db")])],

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from topogpt.data.merge import merge_lanes
 from topogpt.data.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.shards import atomic_pickle, load_pickle, assign_splits, scene_record, write_shards
+from topogpt.data.shards import assign_splits, atomic_pickle, load_pickle, scene_record, write_shards
 from topogpt.data.sources import read_map
 
 log = logging.getLogger(__name__)

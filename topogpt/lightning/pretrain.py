@@ -358,7 +358,7 @@ class PretrainModule(L.LightningModule):
 
     # ------------------------------------------------------------------ optimisation
     def _schedule_end(self) -> int:
-        """The optimizer steps of the run (`trainer.max_steps`, else max_epochs x batches per epoch): the cosine's end."""
+        """The run's optimizer steps (`trainer.max_steps`, else max_epochs x batches per epoch): the cosine's end."""
         try:
             steps = float(self.trainer.estimated_stepping_batches)
         except Exception as err:  # noqa: BLE001 - Lightning raises for data without a length

@@ -87,14 +87,19 @@ def plot_curves(
     if not curves:
         raise ValueError("curves: nothing to plot (none of the requested metrics is in the log)")
     panels = [_panel(k, v, panel) for k, v in curves.items()]
-    cols = min(cols, len(panels))
+    return write_panels(panels, out, min(cols, len(panels)), "curves")
+
+
+def write_panels(panels: list[np.ndarray], out: str | Path, cols: int, who: str) -> Path:
+    """Write equal-size RGB panels as one PNG, row-major with `cols` per row (blank panels fill the last row)."""
+    panels = list(panels)
     while len(panels) % cols:
         panels.append(np.full_like(panels[0], 255))
     grid = np.concatenate([np.concatenate(panels[i : i + cols], 1) for i in range(0, len(panels), cols)], 0)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), grid[..., ::-1]):
-        raise OSError(f"curves: could not write {out}")
+        raise OSError(f"{who}: could not write {out}")
     return out
 
 

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.stats import wasserstein_distance
 
 from topogpt.data.lane_graph import LaneGraph
+from topogpt.tools.curves import write_panels
 
 #: statistic -> (unit, integer-valued)
 STATISTICS: dict[str, tuple[str, bool]] = {
@@ -240,11 +241,4 @@ def plot_histograms(
     valid = 100 * float(scores["valid_share"])  # type: ignore[arg-type]
     cv2.putText(legend, f"valid graphs: {valid:.1f} %", (20, 124), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     panels.append(legend)
-    while len(panels) % cols:
-        panels.append(np.full_like(panels[0], 255))
-    grid = np.concatenate([np.concatenate(panels[i : i + cols], 1) for i in range(0, len(panels), cols)], 0)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), grid[..., ::-1]):
-        raise OSError(f"plausibility: could not write {out}")
-    return out
+    return write_panels(panels, out, cols, "plausibility")

@@ -67,7 +67,10 @@ def carla_half_small(tmp_path_factory):
             output_dir=str(out),
             splits={"validation": ["carla_Town02"], "highway": ["carla_Town06"]},
             scene=RetrievalConfig(
-                pose_spacing=20.0, min_pose_distance=15.0, x_range=tuple(box["x_range"]), y_range=tuple(box["y_range"]),
+                pose_spacing=20.0,
+                min_pose_distance=15.0,
+                x_range=tuple(box["x_range"]),
+                y_range=tuple(box["y_range"]),
                 max_lanes=60,
             ),
             num_workers=1,

@@ -5,7 +5,8 @@ and blocks of many sizes (batches padded to their longest sequence, KV caches of
 validation, bf16 copies of the weights under autocast) fragment the heap, so the resident set of a long run climbs
 although its live tensors do not: in the main job, `malloc_trim(0)` after a validation hands back about 0.5 GB of a
 1.45 GB trainer at once (docs/results.md, "Memory of long runs"). `ReleaseHostMemory` calls it every
-`every_n_steps` training steps and after every validation, and logs the trainer's resident set (`host/rss_mb`).
+`every_n_steps` training steps and after every validation, and logs the trainer's resident set (`host/rss_mb`); it
+also ends the validation loader's workers when a validation ends (Lightning keeps them alive until the next one).
 Off glibc (macOS, musl) it only logs.
 """
 
@@ -74,5 +75,22 @@ class ReleaseHostMemory(L.Callback):
             self._release(pl_module)
 
     def on_validation_end(self, trainer, pl_module) -> None:  # noqa: D102
+        end_validation_workers(trainer)
         if not trainer.sanity_checking:
             self._release(pl_module)
+
+
+def end_validation_workers(trainer: L.Trainer) -> bool:
+    """End the validation loader's worker processes now (True if there was an iterator to end).
+
+    Lightning keeps the iterator of the last validation, and with it the loader's workers (not persistent, each a fork
+    of the trainer), until the next validation replaces it: a second worker set held through all the training between
+    two validations. The loader itself stays, so the next validation starts its workers as it would anyway.
+    """
+    loop = getattr(getattr(getattr(trainer, "fit_loop", None), "epoch_loop", None), "val_loop", None)
+    fetcher = getattr(loop, "_data_fetcher", None)
+    if fetcher is None or trainer.state.fn != "fit":
+        return False
+    fetcher.teardown()
+    loop._data_fetcher = None
+    return True

@@ -39,3 +39,34 @@ def test_callback_releases_every_n_steps_and_after_validation(tmp_path, monkeypa
         assert len(rows) == 5 and all(float(r["host/rss_mb"]) > 10 for r in rows)
     with pytest.raises(ValueError, match="every_n_steps"):
         ReleaseHostMemory(every_n_steps=-1)
+
+
+class _WorkerVal(BoringModel):
+    """BoringModel validating through a loader with one worker process; records the trainer's children per step."""
+
+    kids: list[int]
+
+    def val_dataloader(self):
+        from lightning.pytorch.demos.boring_classes import RandomDataset
+        from torch.utils.data import DataLoader
+
+        return DataLoader(RandomDataset(32, 8), batch_size=2, num_workers=1)
+
+    def on_train_batch_start(self, batch, batch_idx):
+        import psutil
+
+        self.kids.append(len(psutil.Process().children(recursive=True)))
+
+
+def test_validation_workers_end_with_the_validation():
+    runs = {}
+    for name, callbacks in (("lightning", []), ("ours", [ReleaseHostMemory(every_n_steps=0)])):
+        model = _WorkerVal()
+        model.kids = []
+        trainer = L.Trainer(max_steps=9, limit_train_batches=9, limit_val_batches=2, val_check_interval=3,
+                            callbacks=callbacks, logger=False, enable_progress_bar=False, enable_checkpointing=False,
+                            accelerator="cpu")  # fmt: skip
+        trainer.fit(model)
+        runs[name] = model.kids
+    assert max(runs["lightning"][4:]) >= 1  # Lightning alone keeps the last validation's worker while training
+    assert max(runs["ours"]) == 0  # ended with each validation (the sanity check's too)

@@ -59,6 +59,9 @@ class _WorkerVal(BoringModel):
 
 
 def test_validation_workers_end_with_the_validation():
+    import psutil
+
+    before = len(psutil.Process().children(recursive=True))  # others' (a W&B service of an earlier test)
     runs = {}
     for name, callbacks in (("lightning", []), ("ours", [ReleaseHostMemory(every_n_steps=0)])):
         model = _WorkerVal()
@@ -68,5 +71,5 @@ def test_validation_workers_end_with_the_validation():
                             accelerator="cpu")  # fmt: skip
         trainer.fit(model)
         runs[name] = model.kids
-    assert max(runs["lightning"][4:]) >= 1  # Lightning alone keeps the last validation's worker while training
-    assert max(runs["ours"]) == 0  # ended with each validation (the sanity check's too)
+    assert max(runs["lightning"][4:]) >= before + 1  # Lightning alone keeps the last validation's worker
+    assert max(runs["ours"]) == before  # ended with each validation (the sanity check's too)

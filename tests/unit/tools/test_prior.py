@@ -9,6 +9,7 @@ import lightning as L
 import numpy as np
 import pytest
 
+from tests.unit.tools import random_prior_checkpoint
 from topogpt.data.bev import BEVGrid
 from topogpt.data.examples import example_graphs
 from topogpt.data.lane_graph import LaneGraph
@@ -22,12 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*does not have many workers.*")
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    module = PretrainModule("topogpt-debug", tokenizer=dict(max_lanes=12))
-    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
-    trainer.strategy.connect(module)
-    path = tmp_path_factory.mktemp("prior") / "random.ckpt"
-    trainer.save_checkpoint(path)
-    return path
+    return random_prior_checkpoint(tmp_path_factory.mktemp("prior") / "random.ckpt", max_lanes=12)
 
 
 def test_degrade_keeps_the_rounded_share():

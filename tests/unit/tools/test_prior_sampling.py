@@ -1,12 +1,11 @@
 """Sampling from the prior (seeded draws, every sample parses), the plausibility statistics and distances, and the
 prior's value against a reader with no prior (`prior.prior_value`)."""
 
-import lightning as L
 import numpy as np
 import pytest
 
+from tests.unit.tools import random_prior_checkpoint
 from topogpt.data.lane_graph import LaneGraph
-from topogpt.lightning import PretrainModule
 from topogpt.tools import plausibility, prior
 
 NO_EDGES = np.zeros((0, 2), np.int64)
@@ -15,11 +14,7 @@ NO_EDGES = np.zeros((0, 2), np.int64)
 @pytest.fixture(scope="module")
 def module(tmp_path_factory):
     """A random-init debug prior, loaded the way the CLI loads one."""
-    m = PretrainModule("topogpt-debug", tokenizer=dict(max_lanes=6))
-    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
-    trainer.strategy.connect(m)
-    path = tmp_path_factory.mktemp("prior_sampling") / "random.ckpt"
-    trainer.save_checkpoint(path)
+    path = random_prior_checkpoint(tmp_path_factory.mktemp("prior_sampling") / "random.ckpt", max_lanes=6)
     return prior.load_prior(str(path))
 
 

@@ -15,6 +15,17 @@ scenes of an uninterrupted run:
 Splits are by map / log name, never by scene: `splits` maps split names to map names (fnmatch
 patterns, or `share:F` for a stable share F of the names by hash, never empty while there are two names);
 other maps go to `default_split`. CARLA default: Town10HD is the validation split.
+
+Scene poses come from the source's logs where the map has them (nuPlan `log_paths`, AV2 scenarios, the
+Waymo SDC track) and are otherwise sampled along the lanes; each map's summary in stats.json says which
+(`pose_source`: "logs" or "sampled along lanes") and `pose_sources` counts the maps of each.
+
+Bad input files: map files are always read in worker processes (one when `num_workers` is 1), each
+watched by the main process. A reader's error, or a worker that dies (lanelet2 segfaults on some
+broken maps), ends prepare within seconds with a `PrepareError` naming the input file, the reader's
+message or the signal that ended the worker; the units already written stay, so a rerun after
+fixing or removing the file resumes. Items a reader can drop safely are skipped and counted instead
+(`skips` in stats.json).
 """
 
 from __future__ import annotations
@@ -24,9 +35,12 @@ import hashlib
 import json
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import shutil
+import signal
 import time
+import traceback
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -56,6 +70,8 @@ class PrepareConfig:
     #: nuPlan only: log databases (files or glob patterns) whose ego poses become the scene poses
     #: (one map per log, so splits go by log name); empty: poses sampled along the lanes.
     log_paths: list[str] = field(default_factory=list)
+    #: Lanelet2 / CARLA only: (lat, lon) of the map projection origin; None: the map's metadata.json, else (0, 0).
+    origin: list[float] | None = None
     #: Where the splits, the work units and stats.json go.
     output_dir: str = "data/carla"
     #: Split name -> map/log names (fnmatch patterns, or `share:F`: a stable share F of the names, by hash);
@@ -64,7 +80,8 @@ class PrepareConfig:
     default_split: str = "train"
     #: How scenes are cut.
     scene: RetrievalConfig = field(default_factory=RetrievalConfig)
-    #: Parallel worker processes (1: in-process).
+    #: Parallel worker processes. With 1, scene units run in-process, map files still in one worker
+    #: process (so that a reader crashing in native code ends in an error naming the file).
     num_workers: int = 2
     #: Poses per scene work unit (the resumable grain).
     poses_per_unit: int = 128
@@ -107,7 +124,16 @@ def file_key(path: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- stage 1
+def pose_source(gmap) -> str:
+    """Where the scene poses of a map come from: "logs" (the source's ego poses) or "sampled along lanes"."""
+    return "logs" if gmap.poses is not None and len(gmap.poses) else "sampled along lanes"
+
+
 def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
+    """Read one input file, merge its map(s) and choose their scene poses -> `maps/<key>.pkl`.
+
+    The summary of each map (stats.json's `maps`) has the reader's counts, the skips and `pose_source`.
+    """
     reader, path, out, scene_kw, read_kw = args
     if os.path.exists(out):
         return out
@@ -131,6 +157,7 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
                     "rings": int(merged.rings.sum()),
                     "length_m": round(float(raw.lengths().sum()), 1),
                     "poses": int(len(poses)),
+                    "pose_source": pose_source(merged),
                     "map_skips": dict(merged.skips),
                 },
             }
@@ -197,14 +224,133 @@ def _scene_unit(args: tuple[str, int, int, str, dict]) -> str:
     return out
 
 
-def _run(fn, tasks: list, workers: int, desc: str) -> list:
+class PrepareError(RuntimeError):
+    """A work unit of prepare failed: the message names the unit (its input file) and how it failed."""
+
+
+class WorkerTraceback(Exception):
+    """The traceback of an exception raised in a worker process (the `__cause__` of a PrepareError)."""
+
+    def __str__(self) -> str:
+        return "\n" + str(self.args[0])
+
+
+def _how_it_ended(code: int | None) -> str:
+    if code is None:
+        return "ended without an exit code"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name} (exit code {code})"
+    return f"exited with code {code}"
+
+
+def _worker_loop(fn, conn) -> None:
+    """A worker process: run `fn` on each (index, task) received, send (index, ok, result or message, traceback)."""
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        i, task = msg
+        try:
+            res = fn(task)
+        except Exception as e:  # sent back as text: any exception, picklable or not
+            conn.send((i, False, f"{type(e).__name__}: {e}", traceback.format_exc()))
+        else:
+            conn.send((i, True, res, None))
+
+
+def _run(fn, tasks: list, workers: int, desc: str, labels: list[str], *, in_process: bool = True) -> list:
+    """`fn` over `tasks`, results in task order, with a progress bar.
+
+    `labels[i]` says what task i works on (e.g. "map file X"); it is named in the PrepareError raised
+    when the task raises or its worker dies. With `workers` <= 1 and `in_process`, tasks run in this
+    process; otherwise in forked worker processes that get one task at a time, so the task a dead
+    worker held is known (a dead worker ends the run within seconds, never a hang).
+    """
     if not tasks:
         return []
-    if workers <= 1:
-        return [fn(t) for t in tqdm(tasks, desc=desc, unit="unit")]
+    if workers <= 1 and in_process:
+        out = []
+        for t, label in zip(tqdm(tasks, desc=desc, unit="unit"), labels, strict=True):
+            try:
+                out.append(fn(t))
+            except Exception as e:
+                raise PrepareError(f"prepare: {label} failed: {type(e).__name__}: {e}") from e
+        return out
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ctx.Pool(workers) as pool:
-        return list(tqdm(pool.imap(fn, tasks, chunksize=1), total=len(tasks), desc=desc, unit="unit"))
+    procs, conns = [], []
+    results: list[Any] = [None] * len(tasks)
+    busy: dict[int, int] = {}  # worker -> index of the task it holds
+    nxt = 0
+    bar = tqdm(total=len(tasks), desc=desc, unit="unit")
+    try:
+        for _ in range(max(1, min(workers, len(tasks)))):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker_loop, args=(fn, child), daemon=True)
+            p.start()
+            child.close()
+            procs.append(p)
+            conns.append(parent)
+
+        def died(w: int, label: str) -> PrepareError:
+            procs[w].join(5)
+            return PrepareError(
+                f"prepare: the worker process {label} {_how_it_ended(procs[w].exitcode)}; a reader crashing "
+                "in native code (e.g. lanelet2 on a map whose references are broken) ends like this: fix or "
+                "remove that file and rerun (finished units are kept)"
+            )
+
+        def feed(w: int) -> None:
+            nonlocal nxt
+            if nxt < len(tasks):
+                try:
+                    conns[w].send((nxt, tasks[nxt]))
+                except OSError:  # the worker ended between two tasks
+                    raise died(w, "(between two units)") from None
+                busy[w] = nxt
+                nxt += 1
+
+        for w in range(len(procs)):
+            feed(w)
+        while busy:
+            ready = set(mp.connection.wait([conns[w] for w in busy] + [procs[w].sentinel for w in busy]))
+            for w in list(busy):
+                i = busy[w]
+                if conns[w] in ready or conns[w].poll():
+                    try:
+                        _, ok, value, tb = conns[w].recv()
+                    except EOFError:
+                        raise died(w, labels[i]) from None
+                    if not ok:
+                        raise PrepareError(f"prepare: {labels[i]} failed: {value}") from WorkerTraceback(tb)
+                    results[i] = value
+                    del busy[w]
+                    bar.update(1)
+                    feed(w)
+                elif procs[w].sentinel in ready:
+                    raise died(w, labels[i])
+        for c in conns:
+            c.send(None)
+        for p in procs:
+            p.join(5)
+    finally:
+        bar.close()
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join(5)
+                if p.is_alive():
+                    p.kill()
+                    p.join()
+        for c in conns:
+            c.close()
+    return results
 
 
 # ---------------------------------------------------------------------------------------------- main
@@ -226,12 +372,19 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     fingerprint = {"source": cfg.source, "files": [p for _, p in files], "log_paths": cfg.log_paths,
                    "scene": scene_kw, "poses_per_unit": cfg.poses_per_unit,
                    "splits": cfg.splits, "default_split": cfg.default_split}  # fmt: skip
+    if cfg.origin is not None:  # only when set: work from before the field existed still matches
+        fingerprint["origin"] = [float(v) for v in cfg.origin]
     fp_file = work / "fingerprint.json"
     fp = json.loads(json.dumps(fingerprint))
     if fp_file.exists():
         old = json.loads(fp_file.read_text())
-        if old != fp:
-            changed = sorted(k for k in fp if old.get(k) != fp[k])
+        changed = sorted(k for k in fp.keys() | old.keys() if old.get(k) != fp.get(k))
+        # Another set of input files is fine while no split is written: units are per file, and stats and
+        # splits are made from the files of this run (so a bad file can be removed and the run resumed).
+        if changed == ["files"] and not list(out.glob("*/.complete")):
+            log.info("prepare: input files changed since the last run, units of the others are kept")
+            fp_file.write_text(json.dumps(fp, indent=1))
+        elif changed:
             raise ValueError(
                 f"prepare: {out} holds work from other settings (changed: {changed}); "
                 "use another output_dir or --overwrite true"
@@ -246,25 +399,39 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         if not logs:
             raise FileNotFoundError(f"prepare: no nuPlan log matches {cfg.log_paths}")
         read_kw["logs"] = logs
+    if cfg.origin is not None:
+        if cfg.source not in ("lanelet2", "carla"):
+            raise ValueError(f"prepare: origin is for sources 'lanelet2' and 'carla', not {cfg.source!r}")
+        if len(cfg.origin) != 2 or not all(np.isfinite(cfg.origin)):
+            raise ValueError(f"prepare: origin must be (lat, lon), got {cfg.origin!r}")
+        read_kw["origin"] = tuple(float(v) for v in cfg.origin)
     map_tasks = [
         (reader, path, str(work / "maps" / f"{file_key(path)}.pkl"), scene_kw, read_kw) for reader, path in files
     ]
-    map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps")
+    # Map files are read in worker processes even with num_workers 1: a reader that dies in native code
+    # then ends in an error naming the file instead of taking prepare down with it.
+    map_labels = [f"reading map file {path} ({reader})" for reader, path in files]
+    map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps", map_labels, in_process=False)
 
     # Scene units: `poses_per_unit` consecutive poses of one map file (a Waymo file holds many maps).
     scene_tasks, summaries = [], []
     map_entries = [(mf, load_pickle(mf)["entries"]) for mf in map_files]
+    source_of = {mf: path for mf, (_, path) in zip(map_files, files, strict=True)}
     assignment = assign_splits([e["map"].name for _, es in map_entries for e in es], cfg.splits, cfg.default_split)
     for mf, entries in map_entries:
         for entry in entries:
-            summaries.append({**entry["summary"], "split": assignment[entry["map"].name]})
+            summary = {"pose_source": pose_source(entry["map"]), **entry["summary"]}  # (units of older runs lack it)
+            summaries.append({**summary, "split": assignment[entry["map"].name]})
         n = sum(len(e["poses"]) for e in entries)
         for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
             unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}.pkl")
             scene_tasks.append((mf, start, min(start + cfg.poses_per_unit, n), unit, scene_kw))
     todo = [t for t in scene_tasks if not os.path.exists(t[3])]
     log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
-    _run(_scene_unit, todo, cfg.num_workers, "scenes")
+    scene_labels = [
+        f"cutting scenes {t[1]}-{t[2]} of map file {source_of[t[0]]} (unit {Path(t[3]).name})" for t in todo
+    ]
+    _run(_scene_unit, todo, cfg.num_workers, "scenes", scene_labels)
 
     # Stats from the units' summaries (done before or now), then shards per split.
     units_of_split: dict[str, list[str]] = {}
@@ -331,6 +498,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         "lanes_per_scene": hist(all_hist),
         "lanes_per_scene_summary": describe(all_hist),
         "skips": dict(sorted(skips.items())),
+        "pose_sources": dict(sorted(Counter(s["pose_source"] for s in summaries).items())),
         "maps": summaries,
         "scene_cpu_seconds": round(scene_seconds, 3),
         "scenes_per_second_per_core": round(n_scenes_total / scene_seconds, 1) if scene_seconds > 0 else None,

@@ -7,7 +7,8 @@
 Runs `python cli.py <args>` as a child, samples the resident set size of the trainer process and of its child
 processes (the DataLoader workers; the W&B service and other programs apart) every `--every` seconds into
 `<out>/rss.csv`, draws `<out>/rss.png`, and prints the growth of each one's peak from the 5 minutes after
-`--from_minute` to the last 5 minutes. Stops the run after `--minutes`; `--report` reports an earlier run's CSV.
+`--from_minute` to the last 5 minutes (or the 5 before `--to_minute`). Stops the run after `--minutes`; `--report`
+reports an earlier run's CSV.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--every", type=float, default=15.0)
     ap.add_argument("--from_minute", type=float, default=10.0)
+    ap.add_argument("--to_minute", type=float, default=None, help="compare with the 5 minutes before this minute")
     ap.add_argument("--out", default="runs/memory")
     ap.add_argument("--report", action="store_true", help="only report an earlier run's <out>/rss.csv")
     ap.add_argument("cli_args", nargs=argparse.REMAINDER)
@@ -36,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.report:
         with open(Path(a.out) / "rss.csv") as f:
             rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
-        report(rows, a.from_minute, Path(a.out))
+        report(rows, a.from_minute, Path(a.out), to_minute=a.to_minute)
         return
     args = a.cli_args[1:] if a.cli_args[:1] == ["--"] else a.cli_args
     out = Path(a.out)
@@ -77,15 +79,19 @@ def main(argv: list[str] | None = None) -> None:
     report(rows, a.from_minute, out)
 
 
-def report(rows: list[dict], from_minute: float, out: Path, window: float = 5.0) -> None:
-    """Print each process group's peak RSS over the `window` minutes from `from_minute` and over the last `window`
-    minutes (peaks: the resident set oscillates within a few steps, and the peak is what the host's limit meets)."""
+def report(
+    rows: list[dict], from_minute: float, out: Path, window: float = 5.0, to_minute: float | None = None
+) -> None:
+    """Print each process group's peak RSS over the `window` minutes from `from_minute` and over the `window` minutes
+    before `to_minute` (default: the last ones; peaks: the resident set oscillates within a few steps, and the peak is
+    what the host's limit meets)."""
     if not rows:
         print("no samples")
         return
-    end = rows[-1]["minute"]
+    end = rows[-1]["minute"] if to_minute is None else min(to_minute, rows[-1]["minute"])
+    rows_to = [r for r in rows if r["minute"] <= end]
     first = [r for r in rows if from_minute <= r["minute"] < from_minute + window]
-    last = [r for r in rows if r["minute"] > end - window]
+    last = [r for r in rows_to if r["minute"] > end - window]
     if not first or first[0]["minute"] >= last[0]["minute"]:
         print(f"run too short for minute {from_minute} against the last {window} minutes")
         first = rows[: max(1, len(rows) // 2)]

@@ -12,7 +12,8 @@ def read_map(source: str, path, **kwargs) -> list[GlobalMap]:
     """Read one file of a source ('lanelet2', 'av2', 'nuplan', 'waymo') into GlobalMaps.
 
     Lanelet2 / AV2 files hold one map; a nuPlan map with `logs` gives one map per log; a Waymo
-    TFRecord holds one map per scenario.
+    TFRecord holds one map per scenario. Keyword arguments go to the reader, e.g. for Lanelet2
+    `origin=(lat, lon)`, `participant='vehicle'`, `location='de'` (see `read_lanelet2`).
     """
     if source == "lanelet2":
         from topogpt.data.sources.lanelet2 import read_lanelet2

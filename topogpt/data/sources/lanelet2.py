@@ -459,12 +459,15 @@ def read_lanelet2(
     skip_reason = "not_passable_" + re.sub(r"\W", "_", participant)
     ids, centers, succ, lefts, rights, lmarks, rmarks, inter = [], [], [], [], [], [], [], []
     n_reversed = n_dup = 0
+    skipped_subtypes: dict[str, int] = {}
     for llid in lanelet_ids:
         ll = lmap.laneletLayer.get(llid)
         views = [v for v in (ll, ll.invert()) if rules.canPass(v)]
         if not views:
             skips[skip_reason] = skips.get(skip_reason, 0) + 1
-            log.info("%s: lanelet %d (subtype %r) skipped: %s", path, llid, _attr(ll, "subtype"), skip_reason)
+            sub = _attr(ll, "subtype") or "?"
+            skipped_subtypes[sub] = skipped_subtypes.get(sub, 0) + 1
+            log.debug("%s: lanelet %d (subtype %r) skipped: %s", path, llid, sub, skip_reason)
             continue
         attrs = ll.attributes
         is_inter = "is_intersection" in attrs and attrs["is_intersection"] in ("yes", "true", "1")
@@ -497,7 +500,13 @@ def read_lanelet2(
         skips["duplicate_routing_links"] = n_dup
         log.info("%s: %d routing-graph link(s) listed twice by lanelet2; kept once", path, n_dup)
     if skip_reason in skips:
-        log.warning("%s: %d lanelet(s) skipped (%s)", path, skips[skip_reason], skip_reason)
+        log.info(
+            "%s: %d lanelet(s) skipped, not for participant %r (%s)",
+            path,
+            skips[skip_reason],
+            participant,
+            ", ".join(f"{k} {v}" for k, v in sorted(skipped_subtypes.items())),
+        )
     if not ids:
         raise ValueError(f"{path}: no lanelet of the map may be used by participant {participant!r}")
     return GlobalMap.build(

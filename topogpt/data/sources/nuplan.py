@@ -18,6 +18,13 @@ independently). Connectors are flagged `is_intersection`.
 Ego poses: nuPlan log databases (`*.db`, table `ego_pose` with x, y, qw, qx, qy, qz, timestamp) given
 as `logs`; then one GlobalMap per log is returned (named by the log file's stem, so splits go by
 log), each with that log's poses.
+
+Bad input: a file that is not an SQLite database, a damaged one (unreadable pages, text that is not
+UTF-8), a missing layer or column, an id that is not an integer or a bad geometry blob raises
+ValueError naming the file, the layer and, where known, the row fid and column. Items that can be
+dropped safely are counted in `skips` (and logged): non-finite boundaries (dropped, the lane kept),
+connectors leaving a lane that does not exist, lane boundary / baseline path references to missing
+rows, repeated baseline paths of one lane (the first kept), non-finite ego poses (dropped).
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ def parse_gpkg_geometry(blob: bytes, where: str = "") -> shapely.Geometry | None
     """Decode one GeoPackage binary geometry (header + WKB); None for an empty geometry."""
     if blob is None:
         return None
+    if not isinstance(blob, bytes | bytearray | memoryview):
+        raise ValueError(f"{where}: not a GeoPackage geometry blob (a {type(blob).__name__} value)")
     blob = bytes(blob)
     if len(blob) < 8 or blob[:2] != b"GP":
         raise ValueError(f"{where}: not a GeoPackage geometry blob (magic {blob[:2]!r})")
@@ -63,37 +72,100 @@ def gpkg_header(srs_id: int = 0) -> bytes:
     return b"GP" + bytes([0, 0b1]) + struct.pack("<i", srs_id)
 
 
-def _tables(db: sqlite3.Connection) -> set[str]:
-    return {r[0] for r in db.execute("select name from sqlite_master where type in ('table', 'view')")}
+_DB_ERRORS = (sqlite3.Error, UnicodeDecodeError)
 
 
-def _geom_column(db: sqlite3.Connection, table: str) -> str:
+def _bad_text(db: sqlite3.Connection, table: str | None, max_cells: int = 2_000_000) -> str:
+    """' (row fid R, column C: what is wrong)' for the first unreadable cell of `table`; '' when none is found.
+
+    Only called once a query failed: reads the table cell by cell (text as bytes) to find the culprit.
+    """
+    if table is None:
+        return ""
+    factory = db.text_factory
     try:
-        row = db.execute("select column_name from gpkg_geometry_columns where table_name = ?", (table,)).fetchone()
-    except sqlite3.DatabaseError:
-        row = None
-    return row[0] if row else "geom"
+        db.text_factory = bytes
+        cols = [r[1].decode(errors="replace") for r in db.execute(f'pragma table_info("{table}")')]
+        rowids = [r[0] for r in db.execute(f'select rowid from "{table}" order by rowid')]
+        row_name = "row fid" if "fid" in cols else "row"
+        for rowid in rowids[: max_cells // max(len(cols), 1)]:
+            for col in cols:
+                try:
+                    q = f'select typeof("{col}"), "{col}" from "{table}" where rowid = ?'
+                    row = db.execute(q, (rowid,)).fetchone()
+                    if row is None:
+                        return f" ({row_name} {rowid}: listed but not found)"
+                    if row[0] == b"text" and isinstance(row[1], bytes):
+                        row[1].decode()
+                except UnicodeDecodeError:
+                    return f" ({row_name} {rowid}, column {col!r}: not UTF-8 text)"
+                except sqlite3.Error as e:
+                    return f" ({row_name} {rowid}, column {col!r}: {e})"
+    except Exception:  # a diagnosis only: never hide the error it explains
+        pass
+    finally:
+        db.text_factory = factory
+    return ""
 
 
-def _columns(db: sqlite3.Connection, table: str) -> set[str]:
-    return {r[1] for r in db.execute(f'pragma table_info("{table}")')}
+def _query(db: sqlite3.Connection, path, what: str, sql: str, params=(), table: str | None = None) -> list:
+    """All rows of `sql`; a damaged file raises ValueError naming the file, what was read and the bad row."""
+    try:
+        return db.execute(sql, params).fetchall()
+    except _DB_ERRORS as e:
+        raise ValueError(
+            f"{path}: {what}: unreadable ({type(e).__name__}: {e}){_bad_text(db, table)}; the file is damaged"
+        ) from e
+
+
+def _tables(db: sqlite3.Connection, path="") -> set[str]:
+    try:
+        rows = db.execute("select name from sqlite_master where type in ('table', 'view')").fetchall()
+    except _DB_ERRORS as e:
+        raise ValueError(
+            f"{path}: not an SQLite / GeoPackage file, or a damaged one: its table list cannot be read "
+            f"({type(e).__name__}: {e}){_bad_text(db, 'sqlite_master')}"
+        ) from e
+    return {r[0] for r in rows}
+
+
+def _geom_column(db: sqlite3.Connection, table: str, path="") -> str:
+    if "gpkg_geometry_columns" not in _tables(db, path):
+        return "geom"
+    q = "select column_name from gpkg_geometry_columns where table_name = ?"
+    rows = _query(db, path, "layer 'gpkg_geometry_columns'", q, (table,), "gpkg_geometry_columns")
+    return rows[0][0] if rows and rows[0][0] else "geom"
+
+
+def _columns(db: sqlite3.Connection, table: str, path="") -> set[str]:
+    return {r[1] for r in _query(db, path, f"columns of layer {table!r}", f'pragma table_info("{table}")')}
 
 
 def _need(db, path, table, cols, tables):
     if table not in tables:
         raise ValueError(f"{path}: missing layer {table!r} (not a nuPlan map GeoPackage?)")
-    missing = set(cols) - _columns(db, table)
+    missing = set(cols) - _columns(db, table, path)
     if missing:
         raise ValueError(f"{path}: layer {table!r} lacks column(s) {sorted(missing)}")
 
 
-def _int(v) -> int | None:
+def _int(v, where: str = "", column: str = "") -> int | None:
+    """An id cell (nuPlan stores them as text): None when empty, else an integer; anything else raises."""
     if v is None or v == "":
         return None
     try:
-        return int(float(v))
+        f = float(v)
+        if f.is_integer():
+            return int(f)
     except (TypeError, ValueError):
-        return None
+        pass
+    raise ValueError(f"{where}: column {column!r}: {v!r} is not an integer id")
+
+
+def _count(skips: dict[str, int], reason: str, n: int, where: str) -> None:
+    if n:
+        skips[reason] = skips.get(reason, 0) + n
+        log.warning("%s: %d %s (skipped, counted)", where, n, reason.replace("_", " "))
 
 
 def _xy(geom, where: str) -> np.ndarray:
@@ -108,21 +180,41 @@ def _xy(geom, where: str) -> np.ndarray:
     return shapely.get_coordinates(geom)[:, :2].astype(np.float64)
 
 
-def read_ego_poses(db_path: str | Path) -> np.ndarray:
-    """(P, 3) ego poses (x, y, yaw) of a nuPlan log database, in time order."""
-    db_path = Path(db_path)
+def _ego_poses(db_path: Path) -> tuple[np.ndarray, int]:
+    """(P, 3) finite ego poses of a log and the number of non-finite ones dropped."""
     if not db_path.exists():
         raise FileNotFoundError(f"nuPlan log not found: {db_path}")
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
-        if "ego_pose" not in _tables(db):
+    try:
+        db = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    except sqlite3.Error as e:
+        raise ValueError(f"{db_path}: cannot open the log database ({e})") from e
+    try:
+        if "ego_pose" not in _tables(db, db_path):
             raise ValueError(f"{db_path}: missing table 'ego_pose' (not a nuPlan log database?)")
-        rows = np.array(db.execute("select x, y, qw, qx, qy, qz from ego_pose order by timestamp").fetchall(), float)
+        _need(db, db_path, "ego_pose", ("x", "y", "qw", "qx", "qy", "qz", "timestamp"), {"ego_pose"})
+        q = "select x, y, qw, qx, qy, qz from ego_pose order by timestamp"
+        rows = _query(db, db_path, "layer 'ego_pose'", q, table="ego_pose")
+    finally:
+        db.close()
+    try:
+        rows = np.array([[np.nan if v is None else v for v in r] for r in rows], dtype=np.float64).reshape(-1, 6)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{db_path}: table 'ego_pose': x, y, qw, qx, qy, qz must be numbers ({e})") from e
     if rows.size == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), 0
     x, y, qw, qx, qy, qz = rows.T
     yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
     ok = np.isfinite(rows).all(axis=1)
-    return np.stack([x, y, yaw], axis=1)[ok]
+    return np.stack([x, y, yaw], axis=1)[ok], int((~ok).sum())
+
+
+def read_ego_poses(db_path: str | Path) -> np.ndarray:
+    """(P, 3) ego poses (x, y, yaw) of a nuPlan log database, in time order (non-finite ones dropped, logged)."""
+    db_path = Path(db_path)
+    poses, bad = _ego_poses(db_path)
+    if bad:
+        log.warning("%s: %d non-finite ego pose(s) dropped", db_path, bad)
+    return poses
 
 
 def read_nuplan(
@@ -131,8 +223,9 @@ def read_nuplan(
     """Read a nuPlan `map.gpkg` into a GlobalMap (or one per log in `logs`, each with its ego poses).
 
     Raises:
-        FileNotFoundError / ValueError: missing file, not an SQLite database, missing layer or column,
-            bad geometry (the message names the file, the layer and the row fid).
+        FileNotFoundError / ValueError: missing file, not an SQLite database, a damaged one, missing
+            layer or column, an id that is not an integer, bad geometry (the message names the file,
+            the layer and, where known, the row fid and column).
     """
     path = Path(path)
     if not path.exists():
@@ -141,55 +234,85 @@ def read_nuplan(
         name = path.parent.parent.name if path.stem == "map" and path.parent.parent.name else path.stem
     try:
         db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-        tables = _tables(db)
-    except sqlite3.DatabaseError as e:
+    except sqlite3.Error as e:
         raise ValueError(f"{path}: not an SQLite / GeoPackage file ({e})") from e
     skips: dict[str, int] = {}
     try:
+        tables = _tables(db, path)
         _need(db, path, "baseline_paths", ("fid", "lane_fid", "lane_connector_fid"), tables)
         _need(db, path, "lanes_polygons", ("fid",), tables)
         _need(db, path, "lane_connectors", ("fid", "exit_lane_fid", "entry_lane_fid"), tables)
-        gcol = _geom_column(db, "baseline_paths")
-        lane_cols = _columns(db, "lanes_polygons")
+        gcol = _geom_column(db, "baseline_paths", path)
+        _need(db, path, "baseline_paths", (gcol,), tables)
+        lane_cols = _columns(db, "lanes_polygons", path)
         lane_key = "lane_fid" if "lane_fid" in lane_cols else "fid"
         lb = "left_boundary_fid" if "left_boundary_fid" in lane_cols else "NULL"
         rb = "right_boundary_fid" if "right_boundary_fid" in lane_cols else "NULL"
-        lanes = db.execute(f"select fid, {lane_key}, {lb}, {rb} from lanes_polygons order by fid").fetchall()
-        conns = db.execute("select fid, exit_lane_fid, entry_lane_fid from lane_connectors order by fid").fetchall()
-        paths = db.execute(
-            f'select fid, lane_fid, lane_connector_fid, "{gcol}" from baseline_paths order by fid'
-        ).fetchall()
-        bounds: dict[int, tuple[np.ndarray, str]] = {}
+        q = f"select fid, {lane_key}, {lb}, {rb} from lanes_polygons order by fid"
+        lanes = _query(db, path, "layer 'lanes_polygons'", q, table="lanes_polygons")
+        q = "select fid, exit_lane_fid, entry_lane_fid from lane_connectors order by fid"
+        conns = _query(db, path, "layer 'lane_connectors'", q, table="lane_connectors")
+        q = f'select fid, lane_fid, lane_connector_fid, "{gcol}" from baseline_paths order by fid'
+        paths = _query(db, path, "layer 'baseline_paths'", q, table="baseline_paths")
+        brows = []
         if "boundaries" in tables:
-            bcol = _geom_column(db, "boundaries")
-            has_type = "boundary_type_fid" in _columns(db, "boundaries")
-            q = f'select fid, {"boundary_type_fid" if has_type else "NULL"}, "{bcol}" from boundaries'
-            for fid, btype, blob in db.execute(q):
-                g = parse_gpkg_geometry(blob, f"{path}: boundaries fid {fid}")
-                bounds[int(fid)] = (
-                    _xy(g, f"{path}: boundaries fid {fid}"),
-                    UNKNOWN_MARK if btype is None else str(btype),
-                )
+            bcol = _geom_column(db, "boundaries", path)
+            _need(db, path, "boundaries", ("fid", bcol), tables)
+            has_type = "boundary_type_fid" in _columns(db, "boundaries", path)
+            q = f'select fid, {"boundary_type_fid" if has_type else "NULL"}, "{bcol}" from boundaries order by fid'
+            brows = _query(db, path, "layer 'boundaries'", q, table="boundaries")
     finally:
         db.close()
 
+    bounds: dict[int, tuple[np.ndarray, str]] = {}
+    nonfinite_bounds = 0
+    for fid, btype, blob in brows:
+        where = f"{path}: boundaries fid {fid}"
+        xy = _xy(parse_gpkg_geometry(blob, where), where)
+        if not np.isfinite(xy).all():
+            nonfinite_bounds += 1
+            xy = np.zeros((0, 2))
+        bounds[_int(fid, where, "fid")] = (xy, UNKNOWN_MARK if btype is None else str(btype))
+    _count(skips, "nonfinite_boundaries", nonfinite_bounds, str(path))
+
     center: dict[int, np.ndarray] = {}
+    duplicate_paths = 0
     for fid, lane_fid, conn_fid, blob in paths:
         where = f"{path}: baseline_paths fid {fid}"
-        lf, cf = _int(lane_fid), _int(conn_fid)
+        lf, cf = _int(lane_fid, where, "lane_fid"), _int(conn_fid, where, "lane_connector_fid")
         if lf is None and cf is None:
             skips["baseline_paths_without_owner"] = skips.get("baseline_paths_without_owner", 0) + 1
             continue
         key = lf if lf is not None else CONNECTOR_ID_OFFSET + cf
-        center[key] = _xy(parse_gpkg_geometry(blob, where), where)
+        xy = _xy(parse_gpkg_geometry(blob, where), where)
+        if key in center:
+            duplicate_paths += 1
+            continue
+        center[key] = xy
+    _count(skips, "duplicate_baseline_paths", duplicate_paths, str(path))
 
     ids, centers, succ, lefts, rights, lmarks, rmarks, inter = [], [], [], [], [], [], [], []
+    lane_rows = []
+    for fid, lane_fid, lbf, rbf in lanes:
+        where = f"{path}: lanes_polygons fid {fid}"
+        lid = _int(lane_fid, where, "lane_fid")
+        lane_rows.append(
+            (
+                lid if lid is not None else _int(fid, where, "fid"),
+                _int(lbf, where, "left_boundary_fid"),
+                _int(rbf, where, "right_boundary_fid"),
+            )
+        )
+    lane_ids = {lid for lid, _, _ in lane_rows}
     out_of: dict[int, list[int]] = {}
+    from_missing = 0
     for fid, exit_fid, entry_fid in conns:
-        cid = CONNECTOR_ID_OFFSET + int(fid)
-        ex, en = _int(exit_fid), _int(entry_fid)
+        where = f"{path}: lane_connectors fid {fid}"
+        cid = CONNECTOR_ID_OFFSET + _int(fid, where, "fid")
+        ex, en = _int(exit_fid, where, "exit_lane_fid"), _int(entry_fid, where, "entry_lane_fid")
         if ex is not None:
             out_of.setdefault(ex, []).append(cid)
+            from_missing += ex not in lane_ids
         ids.append(cid)
         centers.append(center.get(cid, np.zeros((0, 2))))
         succ.append([] if en is None else [en])
@@ -198,28 +321,27 @@ def read_nuplan(
         lmarks.append(UNKNOWN_MARK)
         rmarks.append(UNKNOWN_MARK)
         inter.append(True)
-    lane_rows = []
-    for fid, lane_fid, lbf, rbf in lanes:
-        lid = _int(lane_fid)
-        lane_rows.append((lid if lid is not None else int(fid), _int(lbf), _int(rbf)))
-    no_center = 0
+    _count(skips, "connectors_from_missing_lanes", from_missing, str(path))
+    no_center = missing_bounds = 0
+    none = (np.zeros((0, 2)), UNKNOWN_MARK)
     for lid, lbf, rbf in lane_rows:
         if lid not in center:
             no_center += 1
         ids.append(lid)
         centers.append(center.get(lid, np.zeros((0, 2))))
         succ.append(out_of.get(lid, []))
-        lb_, lm = (
-            bounds.get(lbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if lbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
-        )
-        rb_, rm = (
-            bounds.get(rbf, (np.zeros((0, 2)), UNKNOWN_MARK)) if rbf is not None else (np.zeros((0, 2)), UNKNOWN_MARK)
-        )
+        if brows:
+            missing_bounds += sum(b is not None and b not in bounds for b in (lbf, rbf))
+        lb_, lm = bounds.get(lbf, none) if lbf is not None else none
+        rb_, rm = bounds.get(rbf, none) if rbf is not None else none
         lefts.append(lb_)
         rights.append(rb_)
         lmarks.append(lm)
         rmarks.append(rm)
         inter.append(False)
+    _count(skips, "missing_boundaries", missing_bounds, str(path))
+    known = lane_ids | {i for i in ids if i >= CONNECTOR_ID_OFFSET}
+    _count(skips, "baseline_paths_of_missing_lanes", sum(k not in known for k in center), str(path))
     if no_center:
         skips["lanes_without_baseline_path"] = no_center
     if not ids:
@@ -242,7 +364,9 @@ def read_nuplan(
         return base
     maps = []
     for lg in sorted(map(Path, logs)):
-        poses = read_ego_poses(lg)
+        poses, bad = _ego_poses(lg)
+        log_skips = dict(base.skips)
+        _count(log_skips, "nonfinite_ego_poses", bad, str(lg))
         maps.append(
             GlobalMap(
                 name=lg.stem,
@@ -257,7 +381,7 @@ def read_nuplan(
                 is_intersection=base.is_intersection,
                 poses=poses,
                 pose_logs=[lg.stem] * len(poses),
-                skips=dict(base.skips),
+                skips=log_skips,
             )
         )
     return maps

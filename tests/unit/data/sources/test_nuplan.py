@@ -184,3 +184,143 @@ def test_logs_give_poses_and_prepare(tmp_path):
         )
     )
     assert stats["scenes"] == 6  # 59 m of travel, one pose every 10 m
+
+
+# ------------------------------------------------------------------ damaged files: errors naming file, layer, row
+def _edit(path, *sql):
+    db = sqlite3.connect(path)
+    for q in sql:
+        db.execute(q)
+    db.commit()
+    db.close()
+    return path
+
+
+def test_corrupted_text_bytes_named(tmp_path):
+    """Bytes of a text cell overwritten in the file (not UTF-8 any more): the layer, row and column are named."""
+    p = write_gpkg(tmp_path / "map.gpkg")
+    _edit(p, "update lanes_polygons set left_boundary_fid = 'MARKER-MARKER' where fid = 52")
+    raw = p.read_bytes()
+    assert raw.count(b"MARKER-MARKER") == 1
+    p.write_bytes(raw.replace(b"MARKER-MARKER", b"\xff\xfe" * 6 + b"\xff"))
+    match = r"map.gpkg: layer 'lanes_polygons': unreadable .*row fid 52, column 'left_boundary_fid': not UTF-8 text"
+    with pytest.raises(ValueError, match=match):
+        read_nuplan(p)
+
+
+def test_corrupted_bytes_anywhere_end_in_a_named_error(tmp_path):
+    """32 random bytes over every part of the file: the read succeeds or raises ValueError naming the file."""
+    import random
+
+    good = write_gpkg(tmp_path / "good.gpkg").read_bytes()
+    p = tmp_path / "map.gpkg"
+    errors = 0
+    for seed in range(200):
+        rng = random.Random(seed)
+        b = bytearray(good)
+        start = rng.randrange(100, len(b) - 64)
+        b[start : start + 32] = bytes(rng.randrange(256) for _ in range(32))
+        p.write_bytes(bytes(b))
+        try:
+            read_nuplan(p)
+        except ValueError as e:
+            assert str(p) in str(e), str(e)
+            errors += 1
+    assert errors >= 10  # the damage was seen (most blocks land in free space or coordinates)
+
+
+def test_truncated_file(tmp_path):
+    p = write_gpkg(tmp_path / "map.gpkg")
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match=r"map.gpkg: .*(damaged|malformed)"):
+        read_nuplan(p)
+
+
+def test_missing_column(tmp_path):
+    p = _edit(write_gpkg(tmp_path / "map.gpkg"), "alter table lane_connectors drop column exit_lane_fid")
+    with pytest.raises(ValueError, match=r"map.gpkg: layer 'lane_connectors' lacks column\(s\) \['exit_lane_fid'\]"):
+        read_nuplan(p)
+
+
+@pytest.mark.parametrize(
+    ("sql", "match"),
+    [
+        (
+            "update lane_connectors set exit_lane_fid = 'abc' where fid = 100",
+            r"lane_connectors fid 100: column 'exit_lane_fid': 'abc'",
+        ),
+        ("update baseline_paths set lane_fid = '1.5' where fid = 2", r"baseline_paths fid 2: column 'lane_fid': '1.5'"),
+        (
+            "update lanes_polygons set left_boundary_fid = 'x' where fid = 53",
+            r"lanes_polygons fid 53: column 'left_boundary_fid'",
+        ),
+    ],
+    ids=["connector-exit", "path-lane", "lane-boundary"],
+)
+def test_id_that_is_not_an_integer(tmp_path, sql, match):
+    p = _edit(write_gpkg(tmp_path / "map.gpkg"), sql)
+    with pytest.raises(ValueError, match=r"map.gpkg: " + match + ".* is not an integer id"):
+        read_nuplan(p)
+
+
+def test_geometry_of_the_wrong_kind(tmp_path):
+    p = _edit(
+        write_gpkg(tmp_path / "map.gpkg"), "update baseline_paths set geom = 'LINESTRING (0 0, 1 1)' where fid = 3"
+    )
+    with pytest.raises(ValueError, match=r"baseline_paths fid 3: not a GeoPackage geometry blob \(a str value\)"):
+        read_nuplan(p)
+    poly = shapely.Polygon([(0, 0), (1, 0), (1, 1)])
+    db = sqlite3.connect(p)
+    db.execute("update baseline_paths set geom = ? where fid = 3", (gp(shapely.LineString([(0, 0), (1, 1)])),))
+    db.execute("update boundaries set geom = ? where fid = 20", (gp(poly),))
+    db.commit()
+    db.close()
+    with pytest.raises(ValueError, match=r"boundaries fid 20: expected a LineString, got Polygon"):
+        read_nuplan(p)
+
+
+def test_nan_coordinates_counted(tmp_path):
+    p = write_gpkg(tmp_path / "map.gpkg")
+    db = sqlite3.connect(p)
+    nan_line = gp(shapely.LineString([(600040.0, 10.0), (np.nan, 17.0), (600070.0, 25.0)]))
+    db.execute("update baseline_paths set geom = ? where fid = 3", (nan_line,))  # lane 3's centerline
+    db.execute("update boundaries set geom = ? where fid = 10", (nan_line,))  # lane 1's left boundary
+    db.commit()
+    db.close()
+    m = read_nuplan(p)
+    assert 3 not in m.ids.tolist() and m.skips["nonfinite_polylines"] == 1
+    assert m.skips["nonfinite_boundaries"] == 1
+    idx = {int(i): k for k, i in enumerate(m.ids)}
+    assert len(m.left[idx[1]]) == 0 and len(m.right[idx[1]]) == 2  # the lane stays, without its bad boundary
+
+
+def test_references_to_missing_rows_counted(tmp_path):
+    p = _edit(
+        write_gpkg(tmp_path / "map.gpkg"),
+        "insert into lane_connectors values (102, '77', '2', '5', NULL)",  # leaves lane 77: there is none
+        "insert into lane_connectors values (103, '2', '78', '5', NULL)",  # enters lane 78: there is none
+        "update lanes_polygons set left_boundary_fid = '999' where fid = 51",
+        "insert into baseline_paths values (9, '66', NULL, 0, NULL)",  # the path of lane 66: there is none
+        "insert into baseline_paths values (10, '1', NULL, 0, NULL)",  # a second path of lane 1
+    )
+    m = read_nuplan(p)
+    assert m.skips["connectors_from_missing_lanes"] == 1 and m.skips["dangling_successors"] == 1
+    assert m.skips["missing_boundaries"] == 1 and m.skips["baseline_paths_of_missing_lanes"] == 1
+    assert m.skips["duplicate_baseline_paths"] == 1
+    e = {(int(m.ids[u]), int(m.ids[v])) for u, v in m.edges}
+    c0, c1 = CONNECTOR_ID_OFFSET + 100, CONNECTOR_ID_OFFSET + 101
+    assert e == {(1, c0), (c0, 2), (1, c1), (c1, 3)}  # what can be kept is kept
+
+
+def test_damaged_log_database(tmp_path):
+    lg = _edit(write_log_db(tmp_path / "a.log.db"), "alter table ego_pose drop column qz")
+    with pytest.raises(ValueError, match=r"a.log.db: layer 'ego_pose' lacks column\(s\) \['qz'\]"):
+        read_ego_poses(lg)
+    lg = _edit(write_log_db(tmp_path / "b.log.db"), "update ego_pose set x = NULL where timestamp = 1000")
+    maps = read_nuplan(write_gpkg(tmp_path / "map.gpkg"), logs=[lg])
+    assert len(maps[0].poses) == 59 and maps[0].skips["nonfinite_ego_poses"] == 1
+    lg = tmp_path / "c.log.db"
+    lg.write_bytes(b"not a database" * 200)
+    with pytest.raises(ValueError, match="c.log.db: not an SQLite"):
+        read_ego_poses(lg)

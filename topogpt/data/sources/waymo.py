@@ -18,11 +18,19 @@ map.proto):
 Every scenario becomes one GlobalMap named by its scenario_id, with the SDC's valid states as ego
 poses (subsampled by scenes.py). Exit lanes are successors; entry lanes add the same edges from the
 other side. Bike lanes are dropped (counted).
+
+Bad input raises ValueError naming the file, the record and, inside a record, the element and field:
+an empty file (a Waymo shard always holds scenarios; an empty one is a failed download or copy), a
+gzip-compressed one, a truncated record, a length or data CRC mismatch (also what a file that is
+not a TFRecord gives), a record that is not a Scenario, a malformed protobuf field. Counted skips
+(`skips`, logged): bike lanes, non-finite or short lane polylines and links to missing lanes (by
+GlobalMap.build), non-finite SDC states, scenarios without SDC poses or without lanes.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -104,11 +112,21 @@ def masked_crc32c(data: bytes) -> int:
 
 
 def iter_tfrecord(path: str | Path, check_crc: bool = True) -> Iterator[bytes]:
-    """The records of a TFRecord file; a truncated file or a bad CRC raises naming the file and record."""
+    """The records of a TFRecord file.
+
+    An empty file, a gzip-compressed one, a truncated record or a bad CRC raises ValueError naming the
+    file and the record (a file that is not a TFRecord fails the first length CRC).
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"TFRecord not found: {path}")
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise ValueError(f"{path}: empty file (0 bytes), no records: a failed download or copy?")
+        if f.read(2) == b"\x1f\x8b":
+            raise ValueError(f"{path}: gzip-compressed; decompress it first (gunzip) or give the uncompressed file")
+        f.seek(0)
         i = 0
         while True:
             head = f.read(12)
@@ -119,7 +137,11 @@ def iter_tfrecord(path: str | Path, check_crc: bool = True) -> Iterator[bytes]:
             (length,) = struct.unpack("<Q", head[:8])
             (len_crc,) = struct.unpack("<I", head[8:])
             if check_crc and masked_crc32c(head[:8]) != len_crc:
-                raise ValueError(f"{path}: record {i}: bad length CRC (corrupt file?)")
+                what = "not a TFRecord file, or a damaged one" if i == 0 else "damaged file"
+                raise ValueError(f"{path}: record {i}: bad length CRC ({what})")
+            left = size - f.tell()
+            if length + 4 > left:  # never read (or allocate) past the end of the file
+                raise ValueError(f"{path}: record {i}: truncated ({length} bytes of data + CRC announced, {left} left)")
             data = f.read(length)
             tail = f.read(4)
             if len(data) < length or len(tail) < 4:
@@ -184,10 +206,6 @@ def _ints(values: list) -> list[int]:
     return [x - (1 << 64) if x >= 1 << 63 else x for x in out]
 
 
-def _double(v: bytes) -> float:
-    return struct.unpack("<d", v)[0]
-
-
 _POINT = np.dtype([("k1", "u1"), ("x", "<f8"), ("k2", "u1"), ("y", "<f8"), ("k3", "u1"), ("z", "<f8")])
 
 
@@ -195,47 +213,88 @@ def _points(values: list[bytes]) -> np.ndarray:
     """(N, 2) x, y of repeated MapPoint; vectorised when every point is the plain 27-byte x, y, z encoding."""
     if not values:
         return np.zeros((0, 2))
-    if all(len(v) == 27 for v in values):
+    if all(isinstance(v, bytes) and len(v) == 27 for v in values):
         arr = np.frombuffer(b"".join(values), dtype=_POINT)
         if (arr["k1"] == 0x09).all() and (arr["k2"] == 0x11).all() and (arr["k3"] == 0x19).all():
             return np.stack([arr["x"], arr["y"]], axis=1).astype(np.float64)
     pts = []
-    for v in values:
-        f = parse_message(v)
-        pts.append((_double(f[1][0]) if 1 in f else 0.0, _double(f[2][0]) if 2 in f else 0.0))
+    for k, v in enumerate(values):
+        f = _message(v, f"polyline[{k}]")
+        pts.append(
+            (
+                _double(f[1][0], f"polyline[{k}].x") if 1 in f else 0.0,
+                _double(f[2][0], f"polyline[{k}].y") if 2 in f else 0.0,
+            )
+        )
     return np.array(pts, dtype=np.float64).reshape(-1, 2)
 
 
-def _sdc_poses(tracks: list[bytes], sdc: int) -> np.ndarray:
+def _message(v, field: str) -> dict[int, list]:
+    """A sub-message field (length-delimited), decoded; another wire type raises naming the field."""
+    if not isinstance(v, bytes):
+        raise ValueError(f"{field}: a varint where a message belongs")
+    try:
+        return parse_message(v)
+    except ValueError as e:
+        raise ValueError(f"{field}: {e}") from e
+
+
+def _double(v, field: str) -> float:
+    if not isinstance(v, bytes) or len(v) != 8:
+        raise ValueError(f"{field}: not a double")
+    return struct.unpack("<d", v)[0]
+
+
+def _sdc_poses(tracks: list[bytes], sdc, skips: dict[str, int]) -> np.ndarray:
+    if not isinstance(sdc, int):
+        raise ValueError("sdc_track_index: not a varint")
     if not (0 <= sdc < len(tracks)):
         return np.zeros((0, 3))
-    states = parse_message(tracks[sdc]).get(3, [])
+    states = _message(tracks[sdc], f"tracks[{sdc}]").get(3, [])
     poses = []
-    for s in states:
-        f = parse_message(s)
+    for k, s in enumerate(states):
+        where = f"tracks[{sdc}].states[{k}]"
+        f = _message(s, where)
         if not (f.get(11, [0])[0]):
             continue
-        x = _double(f[2][0]) if 2 in f else np.nan
-        y = _double(f[3][0]) if 3 in f else np.nan
+        x = _double(f[2][0], f"{where}.center_x") if 2 in f else np.nan
+        y = _double(f[3][0], f"{where}.center_y") if 3 in f else np.nan
+        if 8 in f and not (isinstance(f[8][0], bytes) and len(f[8][0]) == 4):
+            raise ValueError(f"{where}.heading: not a float")
         h = struct.unpack("<f", f[8][0])[0] if 8 in f else 0.0
         poses.append((x, y, h))
     p = np.array(poses, dtype=np.float64).reshape(-1, 3)
-    return p[np.isfinite(p).all(axis=1)]
+    ok = np.isfinite(p).all(axis=1)
+    if not ok.all():
+        skips["nonfinite_sdc_states"] = skips.get("nonfinite_sdc_states", 0) + int((~ok).sum())
+    return p[ok]
 
 
 def decode_scenario(data: bytes, where: str = "") -> GlobalMap:
-    """One Scenario message -> GlobalMap (lanes, successors, SDC poses)."""
+    """One Scenario message -> GlobalMap (lanes, successors, SDC poses).
+
+    A malformed field raises ValueError naming `where`, the scenario and the element (map_features[k]
+    with its id, tracks[k].states[j]) and field.
+    """
+    sid, ctx = "", "Scenario"
     try:
         sc = parse_message(data)
+        if 5 not in sc and 8 not in sc:
+            raise ValueError("no scenario_id (field 5) and no map_features (field 8): not a Waymo Scenario")
+        ctx = "scenario_id"
+        if 5 in sc and not isinstance(sc[5][0], bytes):
+            raise ValueError("not a string")
         sid = sc[5][0].decode() if 5 in sc else ""
         skips: dict[str, int] = {}
         ids, centers, succ, pred = [], [], [], []
-        for mf in sc.get(8, []):
-            f = parse_message(mf)
+        for k, mf in enumerate(sc.get(8, [])):
+            ctx = f"map_features[{k}]"
+            f = _message(mf, ctx)
             if 3 not in f:
                 continue
             fid = _ints(f.get(1, [0]))[0]
-            lane = parse_message(f[3][0])
+            ctx = f"map_features[{k}] (id {fid}).lane"
+            lane = _message(f[3][0], ctx)
             if lane.get(2, [0])[0] == 3:
                 skips["bike_lanes"] = skips.get("bike_lanes", 0) + 1
                 continue
@@ -243,11 +302,16 @@ def decode_scenario(data: bytes, where: str = "") -> GlobalMap:
             centers.append(_points(lane.get(8, [])))
             succ.append(_ints(lane.get(10, [])))
             pred.append(_ints(lane.get(9, [])))
+        ctx = "tracks"
         sdc = sc.get(6, [-1])[0]
-        poses = _sdc_poses(sc.get(2, []), sdc)
-    except (ValueError, IndexError, struct.error, UnicodeDecodeError) as e:
-        raise ValueError(f"{where}: malformed Scenario protobuf ({e})") from e
+        poses = _sdc_poses(sc.get(2, []), sdc, skips)
+    except (ValueError, IndexError, TypeError, AttributeError, struct.error, UnicodeDecodeError) as e:
+        scenario = f" (scenario {sid})" if sid else ""
+        raise ValueError(f"{where}{scenario}: malformed Scenario protobuf at {ctx} ({e})") from e
     name = sid or where
+    if not ids:
+        skips["scenarios_without_lanes"] = 1
+        log.warning("%s: scenario %s has no lanes", where, sid)
     if len(poses) == 0:
         skips["scenarios_without_sdc_poses"] = 1
     return GlobalMap.build(

@@ -177,3 +177,92 @@ def test_prepare_waymo_splits_by_scenario(tmp_path):
         )
     )
     assert stats["splits"]["train"]["scenes"] == stats["splits"]["validation"]["scenes"] == 6  # 58 m of SDC travel
+
+
+# ------------------------------------------------------------------ malformed files: errors naming file and element
+def test_empty_file_is_an_error(tmp_path):
+    (tmp_path / "empty.tfrecord").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"empty.tfrecord: empty file \(0 bytes\)"):
+        list(read_waymo(tmp_path / "empty.tfrecord"))
+
+
+def test_not_a_tfrecord(tmp_path):
+    import gzip
+
+    (tmp_path / "text.tfrecord").write_bytes(b"scenario_id,x,y\n" * 20)
+    with pytest.raises(ValueError, match=r"text.tfrecord: record 0: bad length CRC \(not a TFRecord file"):
+        list(read_waymo(tmp_path / "text.tfrecord"))
+    (tmp_path / "z.tfrecord").write_bytes(gzip.compress(tfrecord([fixture_scenario()])))
+    with pytest.raises(ValueError, match="z.tfrecord: gzip-compressed"):
+        list(read_waymo(tmp_path / "z.tfrecord"))
+
+
+def test_length_past_the_end_is_not_read(tmp_path):
+    raw = bytearray(tfrecord([fixture_scenario()]))
+    raw[0:8] = struct.pack("<Q", 1 << 60)  # without the CRC check, a length that would exhaust memory
+    (tmp_path / "huge.tfrecord").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"huge.tfrecord: record 0: truncated \(1152921504606846976 bytes"):
+        list(iter_tfrecord(tmp_path / "huge.tfrecord", check_crc=False))
+    # a second record cut short names that record
+    two = tfrecord([fixture_scenario("a"), fixture_scenario("b")])
+    (tmp_path / "cut2.tfrecord").write_bytes(two[:-30])
+    with pytest.raises(ValueError, match="cut2.tfrecord: record 1: truncated"):
+        list(read_waymo(tmp_path / "cut2.tfrecord"))
+
+
+def test_record_that_is_not_a_scenario(tmp_path):
+    (tmp_path / "other.tfrecord").write_bytes(tfrecord([f_varint(1, 7) + f_bytes(2, b"features")]))
+    with pytest.raises(ValueError, match=r"other.tfrecord: record 0: .*not a Waymo Scenario"):
+        list(read_waymo(tmp_path / "other.tfrecord"))
+
+
+@pytest.mark.parametrize(
+    ("feature", "match"),
+    [
+        (f_varint(1, 5) + f_varint(3, 9), r"map_features\[0\] \(id 5\).lane \(.*varint where a message"),
+        (f_varint(1, 6) + f_bytes(3, f_bytes(8, f_varint(1, 3))), r"map_features\[0\] \(id 6\).lane \(polyline\[0\].x"),
+        (
+            f_varint(1, 8) + f_bytes(3, f_bytes(8, b"\x09\x00")),
+            r"map_features\[0\] \(id 8\).lane \(polyline\[0\]: trunc",
+        ),
+    ],
+    ids=["lane-varint", "point-x-varint", "point-truncated"],
+)
+def test_malformed_field_named(tmp_path, feature, match):
+    sc = scenario("scn-z", [feature], [track(1, [(1.0, 0.0, 0.0, True)])], sdc=0)
+    (tmp_path / "m.tfrecord").write_bytes(tfrecord([sc]))
+    with pytest.raises(
+        ValueError, match=r"m.tfrecord: record 0 \(scenario scn-z\): malformed Scenario protobuf at " + match
+    ):
+        list(read_waymo(tmp_path / "m.tfrecord"))
+
+
+def test_bad_sdc_state_named_and_nan_states_counted(tmp_path):
+    bad_state = f_bytes(3, f_varint(2, 4) + f_varint(11, 1))  # center_x as a varint
+    sc = scenario("scn-s", [lane_feature(1, [(0, 0), (30, 0)])], [f_varint(1, 1) + bad_state], sdc=0)
+    (tmp_path / "s.tfrecord").write_bytes(tfrecord([sc]))
+    with pytest.raises(
+        ValueError, match=r"scn-s\): malformed Scenario protobuf at tracks \(tracks\[0\].states\[0\].center_x"
+    ):
+        list(read_waymo(tmp_path / "s.tfrecord"))
+    states = [(1.0, 0.0, 0.0, True), (np.nan, 0.0, 0.0, True), (3.0, 0.0, 0.0, True)]
+    sc = scenario("scn-n", [lane_feature(1, [(0, 0), (30, 0)])], [track(1, states)], sdc=0)
+    (tmp_path / "n.tfrecord").write_bytes(tfrecord([sc]))
+    (m,) = read_waymo(tmp_path / "n.tfrecord")
+    assert len(m.poses) == 2 and m.skips["nonfinite_sdc_states"] == 1
+
+
+def test_scenario_without_lanes_or_sdc_counted(tmp_path):
+    sc = scenario("scn-e", [road_line_feature(90, [(0, 0), (10, 0)])], [track(1, [(1.0, 0.0, 0.0, True)])], sdc=5)
+    (tmp_path / "e.tfrecord").write_bytes(tfrecord([sc]))
+    (m,) = read_waymo(tmp_path / "e.tfrecord")
+    assert m.num_lanes == 0 and m.skips == {"scenarios_without_lanes": 1, "scenarios_without_sdc_poses": 1}
+
+
+def test_lane_links_to_missing_lanes_counted(tmp_path):
+    feats = [lane_feature(1, [(0, 0), (30, 0)], entry=[77], exit_=[2, 88]), lane_feature(2, [(30, 0), (60, 0)])]
+    sc = scenario("scn-l", feats, [track(1, [(1.0, 0.0, 0.0, True)])], sdc=0)
+    (tmp_path / "l.tfrecord").write_bytes(tfrecord([sc]))
+    (m,) = read_waymo(tmp_path / "l.tfrecord")
+    assert m.edges.tolist() == [[0, 1]]
+    assert m.skips["dangling_successors"] == 1 and m.skips["dangling_predecessors"] == 1

@@ -1,15 +1,16 @@
 """Two small prepared splits per pre-training source (AV2, nuPlan, Waymo), made by the shipped prepare configs.
 
-The inputs are the reader tests' fixtures in each source's real format (map archives, GeoPackage + log databases,
-Scenario TFRecords), two logs / scenarios per source, so the configs' `share:` validation hold-out puts one in
-`validation` and one in `train`: the layout `configs/data/mixture.yaml` reads.
+The inputs are the reader tests' fixtures in each source's real format (AV2 scenario directories: map archive +
+scenario parquet, so the scenes lie along the ego track; GeoPackage + log databases; Scenario TFRecords), two logs /
+scenarios per source, so the configs' `share:` validation hold-out puts one in `validation` and one in `train`: the
+layout `configs/data/mixture.yaml` reads.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from tests.unit.data.sources.test_av2 import fixture_segments, write_av2
+from tests.unit.data.sources.av2_fixtures import write_av2_scenario
 from tests.unit.data.sources.test_nuplan import write_gpkg, write_log_db
 from tests.unit.data.sources.test_waymo import fixture_scenario, tfrecord
 from topogpt.data.prepare import parse_config, prepare
@@ -17,30 +18,19 @@ from topogpt.data.prepare import parse_config, prepare
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _shift(segments: list[dict], dx: float) -> list[dict]:
-    """The AV2 fixture moved by dx metres (a second log of other coordinates)."""
-    out = []
-    for s in segments:
-        s = dict(s)
-        for side in ("left_lane_boundary", "right_lane_boundary"):
-            s[side] = [{**p, "x": p["x"] + dx} for p in s[side]]
-        out.append(s)
-    return out
-
-
 def prepare_sources(root: Path) -> dict[str, Path]:
     """Write the fixtures under `root/raw` and prepare `root/<source>` with `configs/prepare/<source>.yaml`."""
     raw = root / "raw"
     raw.mkdir(parents=True)
-    for i, log in enumerate(("0a1b2c3d", "9f8e7d6c")):
-        write_av2(raw / f"log_map_archive_{log}.json", _shift(fixture_segments(), 100.0 * i))
+    for i, log in enumerate(("0a1b2c3d", "9f8e7d6c")):  # AV2 motion-forecasting scenario directories
+        write_av2_scenario(raw / "av2", log, dx=100.0 * i)  # map archive + scenario parquet (ego poses)
     write_gpkg(raw / "map.gpkg")
     write_log_db(raw / "2021.05.12.log.db")
     write_log_db(raw / "2021.06.01.log.db", n=40)
     scenarios = tfrecord([fixture_scenario("scn-a"), fixture_scenario("scn-b")])
     (raw / "training.tfrecord-00000-of-00001").write_bytes(scenarios)
     inputs = {
-        "av2": ["--paths", str([str(raw / "log_map_archive_*.json")])],
+        "av2": ["--paths", str([str(raw / "av2" / "*" / "log_map_archive_*.json")])],
         "nuplan": ["--paths", str([str(raw / "map.gpkg")]), "--log_paths", str([str(raw / "*.log.db")])],
         "waymo": ["--paths", str([str(raw / "training.tfrecord-*")])],
     }
@@ -54,6 +44,8 @@ def prepare_sources(root: Path) -> dict[str, Path]:
         stats = prepare(cfg)
         for split in ("train", "validation"):
             assert stats["splits"][split]["scenes"] > 0, (source, stats["splits"])
+        if source == "av2":  # the scenarios' ego tracks, not poses sampled along the lanes
+            assert {m["pose_source"] for m in stats["maps"]} == {"logs"}, stats["maps"]
     return out
 
 

@@ -14,8 +14,8 @@ Reading a map takes four steps:
    (0, 0) with a warning. Nodes farther than `FAR_FROM_ORIGIN_M` from the origin give a warning with
    the projection's scale error and rotation measured at the map's centre; nodes the projector
    cannot map into the origin's UTM zone raise ValueError. Maps whose metadata.json says
-   `left_handed_coordinates: true` (the CARLA towns) are mirrored before lanelet2 reads them:
-   lat -> 2 lat0 - lat (y -> -y about the origin; exact for lat0 = 0, CARLA's), so that lanelet2
+   `left_handed_coordinates: true` (the CARLA towns) are mirrored, y -> -y in the projected frame,
+   before lanelet2 reads them (for CARLA's origin (0, 0) that is lat -> -lat), so that lanelet2
    reads a right-handed map natively.
 3. **lanelet2 builds the map and its RoutingGraph** for one traffic participant (`participant`,
    vehicle by default) under the traffic rules of `location` (Germany, lanelet2's only one).
@@ -315,23 +315,47 @@ def _distortion(projector, lat: float, lon: float) -> tuple[float, float]:
     return math.hypot(vx, vy) / true - 1.0, math.degrees(math.atan2(-vx, vy))
 
 
-_LAT_ATTR = re.compile(rb"(<node\b[^>]*?\slat\s*=\s*)([\"'])([^\"']*)\2")
+_NODE_TAG = re.compile(rb"<node\b[^>]*>")
+_LATLON_ATTR = re.compile(rb"(\s(?:lat|lon)\s*=\s*)([\"'])[^\"']*\2")
 
 
-def mirror_lat(data: bytes, lat0: float, n_nodes: int) -> bytes:
-    """The OSM bytes with every node's lat -> 2 lat0 - lat (y -> -y about the origin)."""
-    if lat0 == 0.0:
-        out = data
-        n = 0
+def mirror_map(data: bytes, osm: OsmFile, origin: tuple[float, float], projector) -> bytes:
+    """The OSM bytes of the map mirrored y -> -y in the projected frame of `origin`.
+
+    For an origin on the equator (CARLA's (0, 0)) that is lat -> -lat (transverse Mercator is
+    symmetric about the equator): a text substitution. Otherwise every node goes through the projector
+    and back.
+    """
+    if origin[0] == 0.0:
+        out, n = data, 0
         for q in (b'"', b"'"):
-            n += out.count(b" lat=" + q)
-            out = out.replace(b" lat=" + q, b" lat=" + q + b"-")
-            out = out.replace(b" lat=" + q + b"--", b" lat=" + q).replace(b" lat=" + q + b"-+", b" lat=" + q + b"-")
-        if n == n_nodes:
+            a = b" lat=" + q
+            n += out.count(a)
+            out = out.replace(a, a + b"-").replace(a + b"--", a).replace(a + b"-+", a + b"-")
+        if n == len(osm.node_ids):
             return out
-    out, n = _LAT_ATTR.subn(lambda m: m[1] + m[2] + repr(2 * lat0 - float(m[3])).encode() + m[2], data)
-    if n != n_nodes:
-        raise ValueError(f"mirroring a left-handed map: found {n} node lat attributes for {n_nodes} nodes")
+        new_lat, new_lon = -osm.lat, osm.lon
+    else:
+        from lanelet2.core import BasicPoint3d, GPSPoint
+
+        new_lat, new_lon = np.empty_like(osm.lat), np.empty_like(osm.lon)
+        for i, (la, lo) in enumerate(zip(osm.lat.tolist(), osm.lon.tolist(), strict=True)):
+            q = projector.forward(GPSPoint(la, lo, 0.0))
+            g = projector.reverse(BasicPoint3d(q.x, -q.y, q.z))
+            new_lat[i], new_lon[i] = g.lat, g.lon
+    values = iter(zip(new_lat.tolist(), new_lon.tolist(), strict=True))
+    count = [0]
+
+    def node(m: re.Match) -> bytes:
+        la, lo = next(values)
+        count[0] += 1
+        return _LATLON_ATTR.sub(
+            lambda a: a[1] + a[2] + repr(la if a[1].strip().startswith(b"lat") else lo).encode() + a[2], m[0]
+        )
+
+    out = _NODE_TAG.sub(node, data)
+    if count[0] != len(osm.node_ids):
+        raise ValueError(f"mirroring a left-handed map: found {count[0]} <node> tags for {len(osm.node_ids)} nodes")
     return out
 
 
@@ -421,7 +445,7 @@ def read_lanelet2(
     if left_handed:
         fd, tmp = tempfile.mkstemp(suffix=".osm", prefix=f"{path.stem}_mirrored_")
         with os.fdopen(fd, "wb") as f:
-            f.write(mirror_lat(data, origin[0], len(osm.node_ids)))
+            f.write(mirror_map(data, osm, origin, projector))
         load_path = tmp
     try:
         lmap, errors = lanelet2.io.loadRobust(load_path, projector)

@@ -377,3 +377,15 @@ def test_broken_references_never_reach_lanelet2(tmp_path):
     code = f"from topogpt.data.sources.lanelet2 import read_lanelet2\nread_lanelet2({str(path)!r})"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 1 and "ValueError" in res.stderr and "missing way 999999" in res.stderr
+
+
+@pytest.mark.parametrize("origin", [(0.0, 0.0), ORDINARY_ORIGIN])
+def test_left_handed_map_is_mirrored_before_lanelet2_reads_it(tmp_path, origin):
+    """A left-handed map (metadata.json `left_handed_coordinates`) reads as its right-handed twin, at any origin."""
+    meta = {"lanelet_map_origin": list(origin)}
+    kw = {"origin": origin, "share_ways": True, "metadata": meta}
+    right = read_lanelet2(write_lanelet2_osm(tmp_path / "r" / "m.osm", ordinary_map(), **kw))
+    left = read_lanelet2(write_lanelet2_osm(tmp_path / "l" / "m.osm", ordinary_map(), left_handed=True, **kw))
+    assert left.ids.tolist() == right.ids.tolist() and left.edges.tolist() == right.edges.tolist()
+    for a, b in zip(left.lanes + left.left + left.right, right.lanes + right.left + right.right, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5)  # the fixture writes lat/lon to 1e-11 deg (1 um)

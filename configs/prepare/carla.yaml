@@ -5,6 +5,9 @@
 # Town10HD is the validation split; the other six towns train, in two splits so that a run can weight them:
 # `train` (Town01, 02, 03, 07: towns with junctions) and `highway` (Town04, 06: mostly parallel lanes). CarlaDataModule mixes both (by size unless `weights` says otherwise).
 source: carla
+# Lanelet2 / CARLA only: (lat, lon) of the map projection origin; null: the map's metadata.json, else (0, 0)
+# (the CARLA towns' own convention). For another Lanelet2 map: --source lanelet2 --paths '[...]' --origin '[lat, lon]'.
+origin: null
 output_dir: data/carla
 splits:
   validation: [carla_Town10HD]

@@ -97,39 +97,39 @@ def parse_osm(path: Path, data: bytes) -> OsmFile:
     nlon: list[str | None] = []
     wids: list[str] = []
     refs: list[str] = []
-    offs: list[int] = [0]
+    offs: list[int] = []
     rels: dict[int, tuple[dict[str, str], list[tuple[str, int, str]]]] = {}
-    cur: dict = {"rel": None}
+    rel: list = [None]  # (tags, members) of the relation being read; None inside a node or way
 
+    # Children come right after their parent's start tag, so the last node / way / relation started
+    # owns a `tag`, `nd` or `member`: no end handler needed. Branches ordered by frequency.
     def start(name, attrs):
         if name == "node":
             nid.append(attrs.get("id"))
             nlat.append(attrs.get("lat"))
             nlon.append(attrs.get("lon"))
+            rel[0] = None
+        elif name == "tag":
+            if rel[0] is not None:
+                rel[0][0][attrs.get("k", "")] = attrs.get("v", "")
         elif name == "nd":
             refs.append(attrs.get("ref"))
         elif name == "way":
             wids.append(attrs.get("id"))
+            offs.append(len(refs))
+            rel[0] = None
         elif name == "relation":
             rid = _int(path, "relation", attrs.get("id"))
-            cur["rel"] = rid
-            rels[rid] = ({}, [])
-        elif name == "member" and cur["rel"] is not None:
-            r = cur["rel"]
-            ref = _int(path, f"relation {r}: member {attrs.get('role', '')!r}", attrs.get("ref"))
-            rels[r][1].append((attrs.get("type", ""), ref, attrs.get("role", "")))
-        elif name == "tag" and cur["rel"] is not None:
-            rels[cur["rel"]][0][attrs.get("k", "")] = attrs.get("v", "")
+            rel[0] = rels[rid] = ({}, [])
+            rel_ids.append(rid)
+        elif name == "member" and rel[0] is not None:
+            role = attrs.get("role", "")
+            ref = _int(path, f"relation {rel_ids[-1]}: member {role!r}", attrs.get("ref"))
+            rel[0][1].append((attrs.get("type", ""), ref, role))
 
-    def end(name):
-        if name == "way":
-            offs.append(len(refs))
-        elif name == "relation":
-            cur["rel"] = None
-
+    rel_ids: list[int] = []
     p = xml.parsers.expat.ParserCreate()
     p.StartElementHandler = start
-    p.EndElementHandler = end
     try:
         p.Parse(data, True)
     except xml.parsers.expat.ExpatError as e:
@@ -146,6 +146,7 @@ def parse_osm(path: Path, data: bytes) -> OsmFile:
     lat = _floats(path, node_ids, nlat, "lat", 90.0)
     lon = _floats(path, node_ids, nlon, "lon", 180.0)
     way_ids = ints(wids, "way")
+    offs.append(len(refs))
     try:
         way_refs = np.array(refs, dtype=np.int64)
     except (TypeError, ValueError):
@@ -330,8 +331,16 @@ def mirror_map(data: bytes, osm: OsmFile, origin: tuple[float, float], projector
         out, n = data, 0
         for q in (b'"', b"'"):
             a = b" lat=" + q
-            n += out.count(a)
-            out = out.replace(a, a + b"-").replace(a + b"--", a).replace(a + b"-+", a + b"-")
+            k = out.count(a)
+            if not k:
+                continue
+            n += k
+            neg, plus = a + b"-" in out, a + b"+" in out
+            out = out.replace(a, a + b"-")
+            if neg:
+                out = out.replace(a + b"--", a)
+            if plus:
+                out = out.replace(a + b"-+", a + b"-")
         if n == len(osm.node_ids):
             return out
         new_lat, new_lon = -osm.lat, osm.lon
@@ -557,7 +566,9 @@ def _runs_against(c: np.ndarray, left: np.ndarray, right: np.ndarray) -> bool:
     """True when centerline c runs from the bounds' end to their start."""
     if len(c) < 2 or len(left) < 1 or len(right) < 1:
         return False
-    s, e = (left[0] + right[0]) / 2, (left[-1] + right[-1]) / 2
-    fwd = np.linalg.norm(c[0] - s) + np.linalg.norm(c[-1] - e)
-    rev = np.linalg.norm(c[0] - e) + np.linalg.norm(c[-1] - s)
-    return bool(rev < fwd)
+    (c0x, c0y), (c1x, c1y) = c[0].tolist(), c[-1].tolist()
+    sx, sy = ((left[0] + right[0]) / 2).tolist()
+    ex, ey = ((left[-1] + right[-1]) / 2).tolist()
+    fwd = math.hypot(c0x - sx, c0y - sy) + math.hypot(c1x - ex, c1y - ey)
+    rev = math.hypot(c0x - ex, c0y - ey) + math.hypot(c1x - sx, c1y - sy)
+    return rev < fwd

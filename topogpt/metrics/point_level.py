@@ -27,7 +27,8 @@ class PointLevelMetrics(Metric):
     "sum", so DDP gives the same means as one process.
 
     Args:
-        preset: "openlanev2" (defaults) or "cgnet_reference" (CGNet's parameters and quirks), or a
+        preset: "openlanev2" (defaults), "cgnet_reference" (CGNet's evaluator code), "cgnet_nuscenes"
+            (the same after CGNet's nuScenes crop), or a
             `PointLevelConfig`.
         kwargs: any `PointLevelConfig` field (e.g. ``match_radius=1.0``) and torchmetrics Metric
             arguments.

@@ -214,3 +214,65 @@ def test_class_matches_functional_and_pickles():
     m.reset()
     with pytest.warns(UserWarning, match="before the ``update``"):
         assert np.isnan(float(m.compute()["G-IoU"]))
+
+
+def test_cgnet_presets_clamp_only_with_the_nuscenes_crop():
+    far = LaneGraph(np.stack([lane(10, 0, 40, 0)]))  # reaches past the 15 m patch edge
+    assert pred_point_graph(far, PRESETS["cgnet_reference"]).nodes[:, 0].max() == 40.0  # CGNet clamps nothing
+    assert pred_point_graph(far, PRESETS["cgnet_nuscenes"]).nodes[:, 0].max() == 15.0  # its pipeline's crop
+    assert pred_point_graph(far, CFG).nodes[:, 0].max() == 40.0  # inside the OpenLane-V2 box: untouched
+
+
+def test_cgnet_gt_repair_rule():
+    a = lane(0, 0, 10, 0)
+    # end(0) and start(1) differ in y only: CGNet repairs nothing and adds no edge, the default adds end -> start
+    c = lane(10, 3, 20, 0)  # starts at (10, 3): x equal, y differs
+    g_cg = gt_point_graph(LaneGraph(np.stack([a, c]), [(0, 1)]), PRESETS["cgnet_reference"])
+    g_def = gt_point_graph(LaneGraph(np.stack([a, c]), [(0, 1)]), CFG)
+    assert len(g_cg.edges) == 20 and len(g_def.edges) == 21
+    # both coordinates differ and the starts differ: CGNet reverses lane j whatever its end
+    d = lane(20, 5, 11, 1)  # reversed lane, its end not at (10, 0) either
+    g = gt_point_graph(LaneGraph(np.stack([a, d]), [(0, 1)]), PRESETS["cgnet_reference"])
+    assert np.allclose(g.nodes[11], [11, 1])  # lane 1 now runs (11, 1) -> (20, 5)
+    # a reversed successor (both coordinates differ at the joint) is flipped and the junction merges
+    e = lane(10, 0, 20, 5)[::-1]
+    g = gt_point_graph(LaneGraph(np.stack([a, e]), [(0, 1)]), PRESETS["cgnet_reference"])
+    assert g.num_nodes == 21 and len(g.edges) == 20 and [10, 11] in g.edges.tolist()
+
+
+def test_cgnet_graphs_keep_self_loops_and_order_edges():
+    # clamped into the patch, the last points of a lane coincide: CGNet keeps the self-loop it leaves
+    g = gt_point_graph(LaneGraph(np.stack([lane(5, 0, 25, 0)])), PRESETS["cgnet_nuscenes"])
+    loops = g.edges[g.edges[:, 0] == g.edges[:, 1]]
+    assert len(loops) == 1 and np.allclose(g.nodes[loops[0, 0]], [15, 0])
+    assert (np.diff(g.edges[:, 0] * g.num_nodes + g.edges[:, 1]) > 0).all()  # (source, target) order
+    assert split_detection_accuracy(g, g, PRESETS["cgnet_nuscenes"]) == 1.0  # the loop makes a "split"
+    g = gt_point_graph(LaneGraph(np.stack([lane(5, 0, 25, 0)])), resolve_config("cgnet_nuscenes", cgnet_graphs=False))
+    assert (g.edges[:, 0] != g.edges[:, 1]).all()
+
+
+def test_cgnet_decimetre_keys_in_float32():
+    # 0.7 in float32 is 0.699999988; times 10 rounds to 7.0 in float32, 6.99999988 in float64
+    g = pg(np.array([[0.7, 0.0], [2.0, 0.0]], np.float32).astype(np.float64), [[0, 1]])
+    assert interpolate_graph(g, PRESETS["cgnet_reference"]).pos[0, 0] == 7.0
+    assert interpolate_graph(g, CFG).pos[0, 0] == 6.0
+
+
+def test_cgnet_geo_without_predicted_nodes_is_zero():
+    empty = pg(np.zeros((0, 2)), [])
+    outside = pg([[20, 0], [25, 0]], [[0, 1]])  # outside CGNet's GEO window: no GT node either
+    assert np.isnan(geo_topo(outside, empty, resolve_config("cgnet_reference", geo_zero_without_pred=False))).all()
+    assert geo_topo(outside, empty, PRESETS["cgnet_reference"]) == (0.0, 0.0, 0.0)
+
+
+def test_cgnet_apls_charges_unsnapped_nodes_for_short_paths():
+    gt = pg([[0, 0], [3, 0], [6, 0], [9, 0]], [[0, 1], [1, 2], [2, 3]])
+    pred = pg([[0, 0], [6.0, 0]], [[0, 1]])  # GT node (9, 0) snaps nowhere
+    cfg = resolve_config("openlanev2", apls_unsnapped_all_pairs=True)
+    # GT pairs >= 5 m: (0,6), (0,9), (3,9) and reverses; (9, 0) and (9, 3) unsnapped: cost 1 each way;
+    # CGNet also charges the unsnapped start (9, 0) for its 3 m path to (6, 0)
+    from topogpt.metrics.functional.point_level import _path_score
+
+    c_default, c_cgnet = _path_score(gt, pred, CFG), _path_score(gt, pred, cfg)
+    assert c_default == pytest.approx(1 - 4 / 6)  # 6 pairs, 4 touching (9, 0) cost 1
+    assert c_cgnet == pytest.approx(1 - 5 / 7)  # plus (9,0) -> (6,0), 3 m, cost 1

@@ -32,6 +32,16 @@ def _frames():
 
 FRAMES = _frames()
 
+#: The frozen reference's parameter sets in today's fields: its "cgnet_reference" clamped every point
+#: into the patch and built the graphs our way (the CGNet presets now follow CGNet's code:
+#: test_point_level_cgnet.py).
+OLD_CGNET = {"clamp": True, "cgnet_graphs": False, "geo_zero_without_pred": False, "apls_unsnapped_all_pairs": False}
+
+
+def _configs(preset):
+    extra = OLD_CGNET if preset == "cgnet_reference" else {}
+    return fast.resolve_config(preset, **extra), ref.resolve_config(preset)
+
 
 CHUNK = 4
 
@@ -41,7 +51,7 @@ CHUNK = 4
 def test_fast_point_level_equals_reference_on_random_frames(preset, lo):
     assert len(FRAMES) == 32
     frames = FRAMES[lo : lo + CHUNK]
-    cfg, cfg_ref = fast.resolve_config(preset), ref.resolve_config(preset)
+    cfg, cfg_ref = _configs(preset)
     got = np.array([fast.point_level_frame(p, t, cfg) for p, t in frames])
     want = np.array([ref.point_level_frame(p, t, cfg_ref) for p, t in frames])
     assert np.isfinite(want[:, 2]).sum() >= CHUNK // 2  # frames with real GEO / TOPO values

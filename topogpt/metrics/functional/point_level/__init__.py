@@ -59,6 +59,7 @@ from topogpt.metrics.functional.point_level.matching import (
     _subgraph_match,
     greedy_one_to_one,
     interpolate_graph,
+    rtree_order,
 )
 from topogpt.metrics.functional.point_level.matching import _grid_pairs as _grid_pairs
 from topogpt.metrics.functional.point_level.matching import _neighbour_pairs as _neighbour_pairs
@@ -246,21 +247,69 @@ def _dfs_lockstep(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tu
     return sub, node
 
 
+def _cgnet_set_order(adj: tuple[list, list, list], keys: list, start: int, max_depth: float) -> list[int]:
+    """`propagate` with CGNet's Python set of node tuples: the sub-graph's nodes in `list(visited)` order.
+
+    CGNet's TOPO matcher breaks distance ties in the iteration order of this set, which depends on
+    the tuples' hashes and the order they were added (the DFS pops), so the same set is built here.
+    """
+    indptr, indices, steps = adj
+    visited: set = set()
+    stack = [(start, 0.0)]
+    while stack:
+        cur, depth = stack.pop()
+        visited.add(keys[cur])
+        if depth >= max_depth:
+            continue
+        for k in range(indptr[cur], indptr[cur + 1]):
+            if keys[indices[k]] not in visited:
+                stack.append((indices[k], depth + steps[k]))
+    index = {key: i for i, key in enumerate(keys)}
+    return [index[key] for key in visited]
+
+
+def _cgnet_subgraph_match(
+    pi_: _InterpGraph, gi_: _InterpGraph, starts_p: np.ndarray, starts_g: np.ndarray, depth: float, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """CGNet's `propagateByDistance` + `match` for every selected pair: (p, r) per pair.
+
+    Per pair: both sub-graphs in CGNet's set order; candidate pairs (GT sub node i, pred sub node n)
+    closer than `radius`, ordered by (squared distance, i, n in the rtree order of the pred sub-graph),
+    then the greedy one-to-one matching. One Python DFS per selected pair, as CGNet.
+    """
+    adj_p = (pi_.indptr.tolist(), pi_.indices.tolist(), pi_.steps.tolist())
+    adj_g = (gi_.indptr.tolist(), gi_.indices.tolist(), gi_.steps.tolist())
+    keys_p, keys_g = [tuple(r) for r in pi_.pos.tolist()], [tuple(r) for r in gi_.pos.tolist()]
+    p_out, r_out = np.zeros(len(starts_p)), np.zeros(len(starts_p))
+    for q, (a, b) in enumerate(zip(starts_p.tolist(), starts_g.tolist(), strict=True)):
+        n1 = np.asarray(_cgnet_set_order(adj_p, keys_p, a, depth), np.int64)
+        n2 = np.asarray(_cgnet_set_order(adj_g, keys_g, b, depth), np.int64)
+        pos1, pos2 = pi_.pos[n1], gi_.pos[n2]
+        r = (pos1[None, :, 0] - pos2[:, None, 0]) ** 2 + (pos1[None, :, 1] - pos2[:, None, 1]) ** 2
+        ii, nn = np.nonzero(r < radius * radius)
+        order = np.lexsort((rtree_order(pos1)[nn], ii, r[ii, nn]))
+        m = int(greedy_one_to_one(ii[order], nn[order], dense=True).sum())
+        p_out[q], r_out[q] = m / len(n1), m / len(n2)
+    return p_out, r_out
+
+
 def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[float, float, float]:
     """(G-F1, T-F1, JT-F1) of CGNet's GEO / TOPO / JTOPO.
 
-    NaN for all three without GT nodes (CGNet divides by zero there); (0, 0, 0) without predicted
-    nodes (CGNet's early return); JT-F1 NaN when no accepted pair sits on a GT split point.
+    (0, 0, 0) without predicted nodes (CGNet's early return), except NaN when there are no GT nodes
+    either (unless `cfg.geo_zero_without_pred`: 0 as CGNet); NaN for all three with predicted but
+    no GT nodes (CGNet raises ZeroDivisionError there); JT-F1 NaN when no accepted pair sits on a
+    GT split point.
     """
     gi_, pi_ = interpolate_graph(gt, cfg), interpolate_graph(pred, cfg)
     n_g, n_p = len(gi_.pos), len(pi_.pos)
     nan = float("nan")
     if n_p == 0:
-        return (0.0, 0.0, 0.0) if n_g else (nan, nan, nan)
+        return (0.0, 0.0, 0.0) if n_g or cfg.geo_zero_without_pred else (nan, nan, nan)
     if n_g == 0:
         return nan, nan, nan
     radius = cfg.match_radius * 10.0
-    pp, gg = _candidate_pairs(pi_.pos, gi_.pos, radius)
+    pp, gg = _candidate_pairs(pi_.pos, gi_.pos, radius, rtree_order(gi_.pos) if cfg.cgnet_graphs else None)
     acc = greedy_one_to_one(pp, gg, dense=True)
     mp, mg = pp[acc], gg[acc]  # accepted pairs in acceptance order
     matched = len(mp)
@@ -270,6 +319,18 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     junction_sel = np.flatnonzero(out_deg[mg] > 1)
     sel = np.union1d(topo_sel, junction_sel)
     depth = cfg.prop_dist * 10.0
+    is_topo = np.isin(sel, topo_sel)
+    is_junction = np.isin(sel, junction_sel)
+
+    def scaled_f1(mask: np.ndarray, empty: float) -> float:
+        if not mask.any():
+            return empty
+        return _f1(geo_p * float(p_sub[mask].mean()), geo_r * float(r_sub[mask].mean()))
+
+    topo_empty = nan if cfg.topo_nan_without_match else 0.0
+    if cfg.cgnet_graphs:
+        p_sub, r_sub = _cgnet_subgraph_match(pi_, gi_, mp[sel], mg[sel], depth, radius)
+        return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
     # one walk over the disjoint union of both graphs (GT nodes offset by n_p)
     both = _InterpGraph(
         np.zeros((0, 2)),
@@ -282,15 +343,6 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     pred_sub = (sub[is_p], node[is_p])
     gt_sub = (sub[~is_p] - len(sel), node[~is_p] - n_p)
     p_sub, r_sub = _subgraph_match(len(sel), pred_sub, gt_sub, (pp, gg))
-    is_topo = np.isin(sel, topo_sel)
-    is_junction = np.isin(sel, junction_sel)
-
-    def scaled_f1(mask: np.ndarray, empty: float) -> float:
-        if not mask.any():
-            return empty
-        return _f1(geo_p * float(p_sub[mask].mean()), geo_r * float(r_sub[mask].mean()))
-
-    topo_empty = nan if cfg.topo_nan_without_match else 0.0
     return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
 
 
@@ -318,7 +370,8 @@ def point_level_metrics(
     Args:
         preds: predicted LaneGraphs.
         targets: GT LaneGraphs, one per prediction.
-        preset: "openlanev2" (docs/metrics.md defaults) or "cgnet_reference" (CGNet's parameters and quirks).
+        preset: "openlanev2" (docs/metrics.md defaults), "cgnet_reference" (CGNet's evaluator code) or
+            "cgnet_nuscenes" (the same after CGNet's nuScenes crop).
         **params: any `PointLevelConfig` field, overriding the preset.
 
     Returns:

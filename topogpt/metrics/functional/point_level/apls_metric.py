@@ -140,12 +140,17 @@ def _path_score(
     e_s, l_s = src_und if src_und is not None else _undirected(src)
     n = src.num_nodes
     d_src = _shortest(n, e_s, l_s, np.arange(n))  # (N, N)
-    mask = (d_src >= cfg.apls_min_length) & (d_src < np.inf)
-    np.fill_diagonal(mask, False)
-    if not mask.any():
+    reach = d_src < np.inf
+    np.fill_diagonal(reach, False)
+    mask = reach & (d_src >= cfg.apls_min_length)
+    if not (mask.any() or (cfg.apls_unsnapped_all_pairs and reach.any())):
         return float("nan")
     e_d = dst_und[0] if dst_und is not None else _undirected(dst)[0]
     nodes2, edges2, len2, where = _snap(src.nodes, dst.nodes, e_d, cfg)
+    if cfg.apls_unsnapped_all_pairs:  # CGNet: an unsnapped start costs 1 for every reachable node
+        mask |= reach & (where < 0)[:, None]
+        if not mask.any():
+            return float("nan")
     snapped = np.unique(where[where >= 0])
     limit = 2.0 * float(d_src[mask].max())
     d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=limit)  # (S, N2)
@@ -157,7 +162,8 @@ def _path_score(
     ok = (ws >= 0) & (wt >= 0)
     l_pred = np.full(len(l_gt), np.inf)
     l_pred[ok] = d_dst.ravel()[row_of[ws[ok]] * len(nodes2) + wt[ok]]
-    cost = np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt)  # unreachable: inf -> 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost = np.where(ok, np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt), 1.0)  # unreachable: inf -> 1
     return 1.0 - float(cost.mean())
 
 

@@ -1,7 +1,9 @@
 """Parameters of the point-level metrics: `PointLevelConfig` (every threshold, window and reference
 quirk, any field settable by name), the named `PRESETS` ("openlanev2": our defaults on the paper's BEV
-box `topogpt.data.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator) and `resolve_config`, which
-picks a preset and replaces fields. Definitions: docs/metrics.md, "Point level".
+box `topogpt.data.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator code, which clamps no point;
+"cgnet_nuscenes": the same after the crop of CGNet's nuScenes data pipeline, lane points clamped into
+its 30 m x 60 m patch) and `resolve_config`, which picks a preset and replaces fields. Definitions:
+docs/metrics.md, "Point level".
 """
 
 from __future__ import annotations
@@ -16,8 +18,11 @@ class PointLevelConfig:
     """Parameters of the point-level metrics; presets in `PRESETS`, any field settable by name.
 
     Attributes:
-        bev_x: BEV box x range (metres); lane points are clipped (clamped) to it.
+        bev_x: BEV box x range (metres): the G-IoU raster (`iou_image` None), the default GEO window,
+            and the clamp.
         bev_y: BEV box y range.
+        clamp: clamp every lane point into the BEV box before scoring (CGNet's evaluator clamps
+            nothing; its nuScenes pipeline clamps GT points into the patch, preset "cgnet_nuscenes").
         iou_resolution: metres per pixel of the G-IoU raster.
         iou_width: line thickness, pixels (cv2.line, LINE_8).
         iou_image: (rows, cols) of the raster; None: the whole BEV box.
@@ -37,10 +42,21 @@ class PointLevelConfig:
             an edge into a lane with two predecessors (reference quirk); False: average each junction.
         topo_nan_without_match: CGNet gives TOPO NaN (dropped from the mean) for a frame with
             predicted nodes but no match (reference quirk); False: 0.
+        cgnet_graphs: build the point graphs as CGNet's `get_graph_gt` and decoder do: CGNet's GT
+            edge repair (flip a lane only when both coordinates of end(i) and start(j) differ, add no
+            edge), self-loops of merged equal points kept, edges in (source, target) node order as
+            networkx lists an adjacency matrix, and float32 where CGNet's tensors are float32
+            (sequential junction averages, GEO / TOPO decimetre keys int(10 x), SDA distances).
+        geo_zero_without_pred: CGNet's `topoMetric` returns 0 for G-F1, T-F1 and JT-F1 when no
+            predicted node lies in the window, with or without GT nodes; False: NaN without GT nodes.
+        apls_unsnapped_all_pairs: CGNet's APLS charges a GT (pred) node that did not snap into the
+            other graph 1 for every node reachable from it, however short the path (its `CASE 1`);
+            False: only paths of at least `apls_min_length`, like every other pair.
     """
 
     bev_x: tuple[float, float] = PAPER_BEV.x_range
     bev_y: tuple[float, float] = PAPER_BEV.y_range
+    clamp: bool = True
     iou_resolution: float = 1.0
     iou_width: int = 1
     iou_image: tuple[int, int] | None = None
@@ -58,6 +74,9 @@ class PointLevelConfig:
     apls_min_length: float = 5.0
     sequential_junctions: bool = False
     topo_nan_without_match: bool = False
+    cgnet_graphs: bool = False
+    geo_zero_without_pred: bool = False
+    apls_unsnapped_all_pairs: bool = False
 
     def __post_init__(self) -> None:
         for name in ("iou_resolution", "interp_dist", "match_radius", "prop_dist", "sda_threshold", "apls_snap"):
@@ -71,20 +90,31 @@ class PointLevelConfig:
                 raise ValueError(f"PointLevelConfig: {name} must be (lo, hi) with lo < hi, got {(lo, hi)}")
 
 
+#: CGNet's evaluator (`GraphEvaluator(radius=5, interp_dist=2.5, prop_dist=80, gmode='direct')` on
+#: the graphs of its `get_graph_gt` and decoder): no clamp, image 30 x 60 px without offset, GEO window
+#: x in [-15, 15), y in [-30, 30) m, its quirks. Checked per frame against CGNet's code:
+#: tests/unit/metrics/test_point_level_cgnet.py.
+_CGNET = PointLevelConfig(
+    bev_x=(-15.0, 15.0),
+    bev_y=(-30.0, 30.0),
+    clamp=False,
+    iou_image=(30, 60),
+    iou_shift=False,
+    geo_window_x=(-15.0, 15.0),
+    geo_window_y=(-30.0, 30.0),
+    sequential_junctions=True,
+    topo_nan_without_match=True,
+    cgnet_graphs=True,
+    geo_zero_without_pred=True,
+    apls_unsnapped_all_pairs=True,
+)
+
 PRESETS: dict[str, PointLevelConfig] = {
-    # docs/metrics.md defaults for the OpenLane-V2 BEV range.
+    # docs/metrics.md defaults for the OpenLane-V2 BEV range (lane points clamped into the box).
     "openlanev2": PointLevelConfig(),
-    # CGNet's evaluator: nuScenes 30 m x 60 m patch, image 30 x 60 px without offset, its quirks.
-    "cgnet_reference": PointLevelConfig(
-        bev_x=(-15.0, 15.0),
-        bev_y=(-30.0, 30.0),
-        iou_image=(30, 60),
-        iou_shift=False,
-        geo_window_x=(-15.0, 15.0),
-        geo_window_y=(-30.0, 30.0),
-        sequential_junctions=True,
-        topo_nan_without_match=True,
-    ),
+    "cgnet_reference": _CGNET,
+    # CGNet's evaluator after its nuScenes data pipeline: lane points clamped into the 30 m x 60 m patch.
+    "cgnet_nuscenes": replace(_CGNET, clamp=True),
 }
 
 

@@ -75,11 +75,13 @@ class PointGraph:
         return int(len(self.nodes))
 
 
-def _chain_and_merge(lanes: np.ndarray, extra_edges: np.ndarray) -> PointGraph:
+def _chain_and_merge(lanes: np.ndarray, extra_edges: np.ndarray, cgnet: bool = False) -> PointGraph:
     """Chain each lane's points, add `extra_edges` (flat point ids), merge exactly equal points.
 
-    Merged nodes keep the first occurrence's place; self-loops (equal consecutive points) are
-    dropped and duplicate edges kept once (first occurrence), so in / out adjacency is OR-ed.
+    Merged nodes keep the first occurrence's place; duplicate edges are kept once, so in / out
+    adjacency is OR-ed. Default: self-loops (equal consecutive points) are dropped and edges keep
+    their first-occurrence order. `cgnet` (CGNet's adjacency matrix made a networkx DiGraph):
+    self-loops are kept and edges are ordered by (source, target) node.
     """
     m, k, _ = lanes.shape
     flat = lanes.reshape(m * k, 2)
@@ -91,6 +93,10 @@ def _chain_and_merge(lanes: np.ndarray, extra_edges: np.ndarray) -> PointGraph:
     first, node_of = _first_occurrence(flat)  # flat point -> node, nodes in first-occurrence order
     nodes = flat[first]
     e = node_of[edges]
+    if cgnet:
+        n = len(nodes)
+        key = np.unique(e[:, 0] * n + e[:, 1])  # row-major, as networkx lists a matrix's edges
+        return PointGraph(nodes, np.stack([key // n, key % n], axis=1))
     e = e[e[:, 0] != e[:, 1]]
     if len(e):
         e = e[_first_occurrence(e)[0]]
@@ -98,23 +104,41 @@ def _chain_and_merge(lanes: np.ndarray, extra_edges: np.ndarray) -> PointGraph:
 
 
 def _clip(graph: LaneGraph, cfg: PointLevelConfig) -> np.ndarray:
+    """The lane points as float64 (their float32 values), clamped into the BEV box when `cfg.clamp`."""
     lanes = graph.lanes.astype(np.float64)
-    lanes[..., 0] = np.clip(lanes[..., 0], *cfg.bev_x)
-    lanes[..., 1] = np.clip(lanes[..., 1], *cfg.bev_y)
+    if cfg.clamp:
+        lanes[..., 0] = np.clip(lanes[..., 0], *cfg.bev_x)
+        lanes[..., 1] = np.clip(lanes[..., 1], *cfg.bev_y)
     return lanes
 
 
 def gt_point_graph(graph: LaneGraph, cfg: PointLevelConfig) -> PointGraph:
-    """GT graph: clipped lane points chained; lane edges with mismatching endpoints repaired.
+    """GT graph: lane points chained (clamped when `cfg.clamp`); lane edges with mismatching ends repaired.
 
-    A GT edge i -> j with end(i) != start(j) is repaired by reversing lane i when start(i) ==
-    start(j), else lane j when end(i) == end(j) (CGNet fixes annotation direction the same way);
-    if neither holds the edge becomes an explicit edge end(i) -> start(j).
+    Default: a GT edge i -> j with end(i) != start(j) is repaired by reversing lane i when
+    start(i) == start(j), else lane j when end(i) == end(j); if neither holds the edge becomes an
+    explicit edge end(i) -> start(j). `cfg.cgnet_graphs` (CGNet's `get_graph_gt`): edges visited in
+    (i, j) order; when end(i) and start(j) differ in both coordinates, lane i is reversed if
+    start(i) == start(j), else lane j; no edge is added, so an edge that still mismatches is lost.
     """
     lanes = _clip(graph, cfg)
     k = graph.num_points
+    e = graph.edges
+    if cfg.cgnet_graphs:
+        e = e[np.lexsort((e[:, 1], e[:, 0]))] if len(e) else e
+        bad = (lanes[e[:, 0], -1] != lanes[e[:, 1], 0]).all(axis=1)
+    else:
+        bad = (lanes[e[:, 0], -1] != lanes[e[:, 1], 0]).any(axis=1)
     extra = []
-    for i, j in graph.edges.tolist():  # loop over lane edges with a mismatch only
+    # A repair changes later checks: visit the edges in order from the first mismatch (usually none).
+    for i, j in e[np.argmax(bad) :].tolist() if bad.any() else ():
+        if cfg.cgnet_graphs:
+            if (lanes[i, -1] != lanes[j, 0]).all():
+                if (lanes[i, 0] == lanes[j, 0]).all():
+                    lanes[i] = lanes[i, ::-1].copy()
+                else:
+                    lanes[j] = lanes[j, ::-1].copy()
+            continue
         if (lanes[i, -1] == lanes[j, 0]).all():
             continue
         if (lanes[i, 0] == lanes[j, 0]).all():
@@ -123,7 +147,22 @@ def gt_point_graph(graph: LaneGraph, cfg: PointLevelConfig) -> PointGraph:
             lanes[j] = lanes[j, ::-1].copy()
         else:
             extra.append((i * k + k - 1, j * k))
-    return _chain_and_merge(lanes, np.asarray(extra, np.int64).reshape(-1, 2))
+    return _chain_and_merge(lanes, np.asarray(extra, np.int64).reshape(-1, 2), cfg.cgnet_graphs)
+
+
+def _sequential_junctions_float32(lanes: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """CGNet's decoder loop on float32 tensors (torch, as CGNet): the same sums in the same order."""
+    import torch
+
+    pts = torch.from_numpy(lanes.astype(np.float32))
+    e = edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+    starts = np.searchsorted(e[:, 0], np.arange(len(lanes) + 1))
+    for i in np.unique(e[:, 0]).tolist():
+        conn = torch.from_numpy(e[starts[i] : starts[i + 1], 1])
+        val = (pts[i][-1] + pts[conn][:, 0, :].sum(0)) / (len(conn) + 1)
+        pts[i][-1] = val
+        pts[conn, 0] = val
+    return pts.numpy().astype(np.float64)
 
 
 def pred_point_graph(graph: LaneGraph, cfg: PointLevelConfig) -> PointGraph:
@@ -132,12 +171,15 @@ def pred_point_graph(graph: LaneGraph, cfg: PointLevelConfig) -> PointGraph:
     Default: every junction (the connected set of end(i) / start(j) linked by edges) gets the mean
     of its endpoints. `cfg.sequential_junctions`: CGNet's loop, lane by lane in index order,
     v = (end(i) + sum_{j in S} start(j)) / (|S| + 1) written into end(i) and every start(j); a lane
-    with two predecessors then keeps only the later one's point, and the other edge is lost.
+    with two predecessors then keeps only the later one's point, and the other edge is lost. With
+    `cfg.cgnet_graphs` that loop runs in float32 with torch's sums, exactly as CGNet's decoder.
     """
     lanes = _clip(graph, cfg)
     m = graph.num_lanes
     e = graph.edges
-    if len(e) and cfg.sequential_junctions:
+    if len(e) and cfg.sequential_junctions and cfg.cgnet_graphs:
+        lanes = _sequential_junctions_float32(lanes, e)
+    elif len(e) and cfg.sequential_junctions:
         for i in range(m):
             succ = e[e[:, 0] == i, 1]
             if len(succ):
@@ -155,7 +197,7 @@ def pred_point_graph(graph: LaneGraph, cfg: PointLevelConfig) -> PointGraph:
         ends[linked] = mean[comp[linked]]
         ends = ends.reshape(m, 2, 2)
         lanes[:, 0], lanes[:, -1] = ends[:, 0], ends[:, 1]
-    return _chain_and_merge(lanes, np.zeros((0, 2), np.int64))
+    return _chain_and_merge(lanes, np.zeros((0, 2), np.int64), cfg.cgnet_graphs)
 
 
 # ------------------------------------------------------------------------------------------ G-IoU
@@ -209,6 +251,8 @@ def split_detection_accuracy(gt: PointGraph, pred: PointGraph, cfg: PointLevelCo
         return float("nan")
     if len(p) == 0:
         return 0.0
+    if cfg.cgnet_graphs:  # CGNet's positions are float32 arrays, and so are its distances
+        g, p = g.astype(np.float32), p.astype(np.float32)
     cost = np.linalg.norm(g[:, None, :] - p[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(cost)
     tp = int((cost[rows, cols] < cfg.sda_threshold).sum())

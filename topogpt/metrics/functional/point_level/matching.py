@@ -31,15 +31,22 @@ class _InterpGraph:
     steps: np.ndarray  # (A,) length of every neighbour step, decimetres
 
 
-def _neighbour_pairs(graph: PointGraph) -> np.ndarray:
+def _neighbour_pairs(graph: PointGraph, float32: bool = False) -> np.ndarray:
     """CGNet `nx_to_geo_topo_format` + the unordered dedupe of `interpolateGraph` as key pairs.
+
+    Args:
+        graph: the point graph.
+        float32: form x * 10 in float32, as CGNet does on its float32 positions.
 
     Returns:
         (L, 4) int64 rows (x1, y1, x2, y2) of decimetre keys, in CGNet's iteration order.
     """
     if len(graph.edges) == 0:
         return np.zeros((0, 4), np.int64)
-    keys = np.trunc(graph.nodes * 10.0).astype(np.int64)  # int(x * 10), toward zero
+    if float32:
+        keys = np.trunc(graph.nodes.astype(np.float32) * np.float32(10.0)).astype(np.int64)
+    else:
+        keys = np.trunc(graph.nodes * 10.0).astype(np.int64)  # int(x * 10), toward zero
     e = graph.edges[np.argsort(graph.edges[:, 0], kind="stable")]  # nx: grouped by source node
     pairs = np.concatenate([keys[e[:, 0]], keys[e[:, 1]]], axis=1)  # (E, 4)
     # dict keys k1 in first-appearance order, each key's neighbours in order, duplicates dropped
@@ -59,7 +66,7 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     step = cfg.interp_dist * 10.0
     wx = np.asarray(cfg.geo_window_x or cfg.bev_x, dtype=np.float64) * 10.0
     wy = np.asarray(cfg.geo_window_y or cfg.bev_y, dtype=np.float64) * 10.0
-    pairs = _neighbour_pairs(graph).astype(np.float64)
+    pairs = _neighbour_pairs(graph, cfg.cgnet_graphs).astype(np.float64)
     empty = _InterpGraph(np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(pairs) == 0:
         return empty
@@ -129,10 +136,41 @@ def _grid_pairs(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray
     return np.concatenate(ias), np.concatenate(ibs)
 
 
-def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def rtree_order(pos: np.ndarray) -> np.ndarray:
+    """Rank of every point in the order CGNet's `rtree` index returns it (`geotopo.topoMetric`).
+
+    CGNet inserts box (x - 1, y - 1, x + 1, y + 1) of every GT node, one by one, into an
+    `rtree.index.Index()` and lists each query's hits in the tree's traversal order, which is one
+    fixed order of all entries (a query only prunes subtrees): ascending ids up to a leaf's
+    capacity, shuffled by the node splits beyond. Ties of the squared distance at one predicted
+    node are broken in this order, so it decides which of two equally near GT nodes is matched.
+    Needs the `rtree` package (libspatialindex), as CGNet does.
+    """
+    try:
+        import rtree
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "point-level metrics: the CGNet presets (cgnet_graphs) break distance ties in the order of "
+            "CGNet's rtree index and need the 'rtree' package: pip install rtree"
+        ) from e
+
+    idx = rtree.index.Index()
+    for i, (x, y) in enumerate(pos.tolist()):
+        idx.insert(i, (x - 1, y - 1, x + 1, y + 1))
+    rank = np.empty(len(pos), np.int64)
+    if len(pos):
+        lo, hi = pos.min(axis=0) - 2.0, pos.max(axis=0) + 2.0
+        rank[np.array(list(idx.intersection((lo[0], lo[1], hi[0], hi[1]))), np.int64)] = np.arange(len(pos))
+    return rank
+
+
+def _candidate_pairs(
+    pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float, gt_rank: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
 
     Candidates from a uniform grid (`_grid_pairs`); KD-trees when the grid would be too large.
+    `gt_rank`: order GT nodes by this rank instead of their index (`rtree_order`).
     """
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
@@ -141,15 +179,15 @@ def _candidate_pairs(pred_pos: np.ndarray, gt_pos: np.ndarray, radius: float) ->
     if grid is None:  # a tiny radius over a large box
         coo = cKDTree(pred_pos).sparse_distance_matrix(cKDTree(gt_pos), radius * (1 + 1e-9), output_type="coo_matrix")
         grid = coo.row.astype(np.int64), coo.col.astype(np.int64)
-    return _sorted_pairs(pred_pos, gt_pos, grid[0], grid[1], radius)
+    return _sorted_pairs(pred_pos, gt_pos, grid[0], grid[1], radius, gt_rank)
 
 
-def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate pairs (a superset) -> those with d^2 < radius^2, sorted by (d^2, pred, gt)."""
+def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius, gt_rank=None) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate pairs (a superset) -> those with d^2 < radius^2, sorted by (d^2, pred, gt or gt_rank[gt])."""
     r = (gt_pos[gi, 0] - pred_pos[pi, 0]) ** 2 + (gt_pos[gi, 1] - pred_pos[pi, 1]) ** 2
     ok = r < radius * radius
     pi, gi, r = pi[ok], gi[ok], r[ok]
-    order = np.argsort(pi * len(gt_pos) + gi, kind="stable")
+    order = np.argsort(pi * len(gt_pos) + (gi if gt_rank is None else gt_rank[gi]), kind="stable")
     order = order[np.argsort(r[order], kind="stable")]  # = lexsort((gi, pi, r))
     return pi[order], gi[order]
 

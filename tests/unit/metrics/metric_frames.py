@@ -35,10 +35,10 @@ def _offset(xy, theta, d):
     return xy + d * normal
 
 
-def make_road(rng, k=11):
-    """One road: (lanes (M, k, 3), edges (E, 2))."""
+def make_road(rng, k=11, spread=0.6):
+    """One road: (lanes (M, k, 3), edges (E, 2)); it starts within `spread` times the BEV box."""
     length = rng.uniform(50, 110)
-    start = np.array([rng.uniform(*BEV_X), rng.uniform(*BEV_Y)]) * 0.6
+    start = np.array([rng.uniform(*BEV_X), rng.uniform(*BEV_Y)]) * spread
     heading = rng.uniform(-np.pi, np.pi)
     xy, theta = _curve(rng, start, heading, length, rng.normal(0, 0.01), rng.normal(0, 2e-4), n=200)
     grade = rng.uniform(-0.03, 0.03)
@@ -82,12 +82,12 @@ def make_road(rng, k=11):
     return out, np.array(edges, dtype=np.int64).reshape(-1, 2)
 
 
-def make_gt(rng, k=11, roads=None):
+def make_gt(rng, k=11, roads=None, spread=0.6):
     """A GT frame: lanes (G, k, 3), adjacency (G, G)."""
     roads = int(rng.integers(1, 3)) if roads is None else roads
     lanes, edges, off = [], [], 0
     for _ in range(roads):
-        road, e = make_road(rng, k)
+        road, e = make_road(rng, k, spread)
         lanes.append(road)
         edges.append(e + off)
         off += len(road)
@@ -188,5 +188,21 @@ def carla_pairs(scenes, seed, n, k=11, strength=1.0, min_lanes=2):
     for i in range(n):
         gl, gt = graph_to_frame(scenes[order[i % len(scenes)]], rng, k)
         pl, pt = perturb(rng, gl, gt, k, strength, add_pool=pool)
+        out.append((gl, gt, pl, pt))
+    return out
+
+
+def box_frames(seed, n, k=11):
+    """n (gt_lanes, gt_topo, pred_lanes, pred_topo) frames over the OpenLane-V2 box and beyond.
+
+    For the comparison with CGNet's evaluator (`cgnet_oracle.py`): roads start anywhere from near
+    the ego (inside CGNet's 30 m x 60 m window) to the whole box, and run 50-110 m, so lanes reach
+    the box edge (x +-50 m, y +-25 m) and beyond; forks, merges and the perturbations of `perturb`.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        gl, gt = make_gt(rng, k, spread=float(rng.choice([0.15, 0.4, 0.7, 1.0])))
+        pl, pt = perturb(rng, gl, gt, k, strength=float(rng.choice([0.3, 0.7, 1.0])))
         out.append((gl, gt, pl, pt))
     return out

@@ -1,11 +1,15 @@
 """Throughput of the metrics: lane level on 40 x 40-lane frames (ours vs the OpenLane-V2 devkit) and
 point level on lane graphs of about 500 nodes.
 
-    python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 10] [--reference-frames 10]
+    python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 20] [--repeats 5] [--reference-frames 10]
 
-Prints frames/s (best of a few runs); the devkit is timed on the same frames when it is importable
-(`pip install --no-deps -r requirements/devkit.txt`), the point level also against the previous
-exact implementation (`tests/unit/metrics/reference_point_level.py`, same results bit for bit).
+Lane level: ours and the devkit (when importable: `pip install --no-deps -r requirements/devkit.txt`)
+are timed on the same frames in the same run, interleaved (a devkit run, then ours, `--repeats`
+times), best time of each; the speed-up is the ratio of the two. Ours is the batched path of
+`LaneLevelMetrics` / `lane_level_metrics` (`lane_frame_records`); the frame-by-frame path
+(`lane_frame_record` per frame, as `topogpt.evaluate` calls it) is timed beside it. Point level:
+frames/s (best of a few runs), also against the previous exact implementation
+(`tests/unit/metrics/reference_point_level.py`, same results bit for bit).
 """
 
 from __future__ import annotations
@@ -18,12 +22,17 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this working tree's topogpt, whatever is installed
 sys.path.insert(0, str(ROOT / "tests" / "unit" / "metrics"))
 
 import devkit_oracle as devkit  # noqa: E402
 import metric_frames as frames  # noqa: E402
 
-from topogpt.metrics.functional.lane_level import lane_frame_record, lane_level_compute  # noqa: E402
+from topogpt.metrics.functional.lane_level import (  # noqa: E402
+    lane_frame_record,
+    lane_frame_records,
+    lane_level_compute,
+)
 
 
 def lane_frames(n: int, lanes: int = 40, seed: int = 0):
@@ -54,23 +63,43 @@ def best_of(fn, repeats: int = 3) -> float:
     return min(times)
 
 
-def bench_lane(n: int, n_devkit: int) -> None:
+def bench_lane(n: int, n_devkit: int, repeats: int = 5) -> None:
+    """Lane level: ours on n frames; ours and the devkit interleaved on the first n_devkit of them."""
     data = lane_frames(n)
 
-    def ours_run():
-        recs = [lane_frame_record(gl, gt, pl, pt, c) for gl, gt, pl, pt, c in data]
+    def ours_run(frames):
+        recs = lane_frame_records(*zip(*frames, strict=True))
         lane_level_compute(recs, scored=True)
 
-    ours = n / best_of(ours_run)
-    print(f"lane level, 40 x 40 lanes: ours   {ours:8.1f} frames/s ({n} frames)")
+    def per_frame_run(frames):
+        recs = [lane_frame_record(gl, gt, pl, pt, c) for gl, gt, pl, pt, c in frames]
+        lane_level_compute(recs, scored=True)
+
+    ours_run(data[:2])  # warm-up
+    ours = n / best_of(lambda: ours_run(data), repeats)
+    per_frame = n / best_of(lambda: per_frame_run(data), repeats)
+    print(
+        f"lane level, 40 x 40 lanes: ours {ours:8.1f} frames/s, frame by frame {per_frame:8.1f} frames/s ({n} frames)"
+    )
     ev, why = devkit.load_devkit()
     if ev is None:
         print(f"lane level: devkit not timed: {why}")
         return
     sub = data[:n_devkit]
     gts, preds = devkit.devkit_frames(*zip(*sub, strict=False))
-    dk = n_devkit / best_of(lambda: devkit.devkit_lane_metrics(ev, gts, preds))
-    print(f"lane level, 40 x 40 lanes: devkit {dk:8.1f} frames/s ({n_devkit} frames); speed-up {ours / dk:.1f}x")
+    t_dk, t_ours, t_pf = [], [], []
+    for _ in range(repeats):  # interleaved, so that both see the same load
+        t_dk.append(best_of(lambda: devkit.devkit_lane_metrics(ev, gts, preds), 1))
+        t_ours.append(best_of(lambda: ours_run(sub), 3))
+        t_pf.append(best_of(lambda: per_frame_run(sub), 3))
+    ratios = np.array(t_dk) / np.array(t_ours)
+    print(
+        f"lane level, the same {n_devkit} frames, {repeats} interleaved rounds, best of each: "
+        f"devkit {n_devkit / min(t_dk):6.1f} frames/s, ours {n_devkit / min(t_ours):8.1f} frames/s "
+        f"(frame by frame {n_devkit / min(t_pf):8.1f}); "
+        f"speed-up {min(t_dk) / min(t_ours):.1f}x (frame by frame {min(t_dk) / min(t_pf):.1f}x; "
+        f"per round {ratios.min():.1f}-{ratios.max():.1f}x)"
+    )
 
 
 def bench_point(n: int, n_reference: int = 10) -> None:
@@ -108,12 +137,13 @@ def bench_point(n: int, n_reference: int = 10) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=50)
-    ap.add_argument("--devkit-frames", type=int, default=10)
+    ap.add_argument("--devkit-frames", type=int, default=20, help="frames both lane levels are timed on")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds of the lane-level timing")
     ap.add_argument(
         "--reference-frames", type=int, default=10, help="frames for the previous point-level code (0: skip)"
     )
     args = ap.parse_args()
-    bench_lane(args.frames, args.devkit_frames)
+    bench_lane(args.frames, args.devkit_frames, args.repeats)
     bench_point(args.frames, args.reference_frames)
 
 

@@ -15,7 +15,7 @@ from topogpt.metrics.functional.lane_level import (
     THRESHOLDS,
     LaneFrameRecord,
     check_pairs,
-    graph_frame_record,
+    graph_frame_records,
     lane_level_compute,
     resolve_scored,
 )
@@ -64,8 +64,7 @@ class LaneLevelMetrics(Metric):
         scored = resolve_scored(preds, self.scored)
         if self.scored is None and len(preds):
             self.scored = scored
-        for p, t in zip(preds, targets, strict=False):
-            r = graph_frame_record(p, t, self.thresholds, scored)
+        for r in graph_frame_records(preds, targets, self.thresholds, scored):  # batched over the frames
             self.sizes.append(torch.tensor([r.num_gt, r.num_pred], dtype=torch.int64, device=self.device))
             for name, arr in (
                 ("conf", r.conf),

@@ -15,9 +15,13 @@ from topogpt.metrics.functional.lane_level import (
     FILL_CONFIDENCE,
     LaneFrameRecord,
     discrete_frechet,
+    greedy_match,
+    lane_distance_matrices,
     lane_distance_matrix,
     lane_frame_record,
+    lane_frame_records,
     topology_vertex_aps,
+    topology_vertex_aps_batch,
     vertex_average_precision,
 )
 
@@ -239,3 +243,121 @@ def test_skewed_frechet_equals_plain_recursion(k1, k2):
     a, b = rng.normal(size=(30, k1, 3)), rng.normal(size=(30, k2, 3))
     d = np.linalg.norm(a[:, :, None] - b[:, None], axis=-1)
     np.testing.assert_array_equal(discrete_frechet(d), frechet_distance(a, b, dist=d))
+
+
+# ------------------------------------------------------------------ the fast paths give the same numbers
+def _plain_distance_matrix(gt, pred, mask_threshold=3.0, fill=1024.0):
+    """The devkit's `pairwise` written plainly, pair by pair (reference for the pruned, batched code)."""
+    from scipy.spatial.distance import cdist
+
+    out = np.full((len(gt), len(pred)), fill)
+    for i, g in enumerate(gt):
+        relax = max(0.5, 1 - 5e-3 * np.sqrt((g**2).sum(-1)).min())
+        g_chamfer = g[:-1] if (g[0] == g[-1]).all() else g
+        for j, p in enumerate(pred):
+            d = cdist(p, g_chamfer)
+            if (d.min(-1).mean() + d.min(0).mean()) / 2 * relax < mask_threshold:
+                out[i, j] = discrete_frechet(cdist(p, g)[None])[0] * relax
+    return out
+
+
+def _mixed_frames():
+    """Random frames plus the awkward ones: empty GT, empty prediction, 13-point predictions, a closed GT lane."""
+    import metric_frames
+
+    pairs = metric_frames.make_pairs(seed=11, n=10)
+    t = np.linspace(0, 2 * np.pi, 11)
+    ring = np.stack([20 + 5 * np.cos(t), 5 * np.sin(t), np.zeros(11)], axis=1)
+    ring[-1] = ring[0]
+    lanes = np.stack([ring, straight(0, 20, 0.0), straight(0, 20, 3.5)])
+    pairs.append((lanes, np.eye(3, k=1), lanes[[1, 0, 2]] + 0.4, np.zeros((3, 3))))
+    pairs.append((lanes[:0], np.zeros((0, 0)), lanes, np.zeros((3, 3))))
+    pairs.append((lanes, np.eye(3, k=1), lanes[:0], np.zeros((0, 0))))
+    gl, gt, pl, pt = pairs[0]
+    pairs.append((gl, gt, metric_frames.resample_lanes_xy(pl, 13), pt))
+    rng = np.random.default_rng(0)
+    confs = [np.round(rng.random(len(pl)), 1) for _, _, pl, _ in pairs]  # ties across and within frames
+    return pairs, confs
+
+
+def test_pruned_distances_equal_the_plain_pairwise():
+    pairs, _ = _mixed_frames()
+    for mask in (1.0, 3.0, 10.0):
+        got = lane_distance_matrices([gl for gl, *_ in pairs], [pl for _, _, pl, _ in pairs], mask_threshold=mask)
+        for (gl, _, pl, _), d in zip(pairs, got, strict=True):
+            np.testing.assert_allclose(d, _plain_distance_matrix(gl, pl, mask), rtol=0, atol=1e-12)
+            assert np.array_equal(d, lane_distance_matrix(gl, pl, mask_threshold=mask))  # batch = one frame
+
+
+def test_bounding_box_pruning_keeps_pairs_just_below_the_mask():
+    gt = straight(0, 20, 0.0)[None]  # through the ego: f = 1, Chamfer = the offset, the box gap = the offset
+    assert lane_distance_matrix(gt, straight(0, 20, 3.0 - 1e-12)[None])[0, 0] == pytest.approx(3.0)
+    assert lane_distance_matrix(gt, straight(0, 20, 3.0)[None])[0, 0] == 1024.0
+
+
+@pytest.mark.parametrize("budget", [None, 40])
+def test_batched_records_equal_frame_by_frame(monkeypatch, budget):
+    import topogpt.metrics.functional.lane_level as lane_level
+
+    if budget:  # many small batches
+        monkeypatch.setattr(lane_level, "PAIR_BUDGET", budget)
+    pairs, confs = _mixed_frames()
+    for conf in (None, confs):
+        recs = lane_frame_records(*zip(*pairs, strict=True), conf)
+        assert len(recs) == len(pairs)
+        for i, ((gl, gt, pl, pt), rec) in enumerate(zip(pairs, recs, strict=True)):
+            one = lane_frame_record(gl, gt, pl, pt, None if conf is None else conf[i])
+            np.testing.assert_array_equal(rec.match, one.match)
+            np.testing.assert_array_equal(rec.conf, one.conf)
+            np.testing.assert_array_equal(rec.gt_topology, one.gt_topology)
+            np.testing.assert_array_equal(rec.pred_topology, one.pred_topology)
+            dist = _plain_distance_matrix(gl, pl)
+            np.testing.assert_array_equal(rec.match, greedy_match(dist, one.conf, (1.0, 2.0, 3.0)))
+        assert sum((r.match >= 0).sum() for r in recs) > 50  # the frames do match
+
+
+def _sorted_vertex_ap(gt_rows, conf_rows):
+    """The devkit's per-vertex AP by a stable sort of each row (reference for the sort-free code)."""
+    gt, pred = gt_rows != 0, conf_rows > 0.5
+    order = np.argsort(-conf_rows, axis=1, kind="stable")
+    pred_s = np.take_along_axis(pred, order, axis=1)
+    rel = np.take_along_axis(gt, order, axis=1) & pred_s
+    precision = np.cumsum(rel, axis=1) / np.maximum(np.cumsum(pred_s, axis=1), 1)
+    n_gt, n_pred = gt.sum(axis=1), pred.sum(axis=1)
+    ap = (precision * rel).sum(axis=1) / np.maximum(n_gt, 1)
+    return np.where((n_gt == 0) & (n_pred == 0), 1.0, np.where((n_gt == 0) | (n_pred == 0), 0.0, ap))
+
+
+def test_vertex_ap_equals_the_sorted_ranking_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for n in (1, 5, 9, 40):
+        gt = (rng.random((300, n)) < 0.3).astype(float)
+        levels = np.array([0.0, 0.3, 0.5, FILL_CONFIDENCE, 0.7, 1.0, np.nan])
+        conf = np.where(rng.random((300, n)) < 0.5, levels[rng.integers(0, 7, (300, n))], rng.random((300, n)))
+        np.testing.assert_array_equal(vertex_average_precision(gt, conf), _sorted_vertex_ap(gt, conf))
+
+
+@pytest.mark.parametrize("budget", [None, 30])
+def test_batched_topology_equals_frame_by_frame(monkeypatch, budget):
+    import topogpt.metrics.functional.lane_level as lane_level
+
+    if budget:  # one frame per batch
+        monkeypatch.setattr(lane_level, "ENTRY_BUDGET", budget)
+    pairs, confs = _mixed_frames()
+    recs = lane_frame_records(*zip(*pairs, strict=True), confs)
+    keeps = [r.conf >= 0.5 for r in recs]
+    for ks in (None, keeps):
+        batch = topology_vertex_aps_batch(recs, ks)
+        for i, r in enumerate(recs):
+            one = topology_vertex_aps(r, None if ks is None else ks[i])
+            assert len(one) == 3 * 2 * r.num_gt
+            np.testing.assert_array_equal(batch[i], one)
+            gt = np.concatenate([r.gt_topology, r.gt_topology.T])
+            ok = r.match >= 0 if ks is None else (r.match >= 0) & ks[i]
+            for t in range(3):  # the filled matrix built plainly, then the sorted ranking
+                c = (1.0 - r.gt_topology) * FILL_CONFIDENCE
+                for p in np.flatnonzero(ok[t]):
+                    for q in np.flatnonzero(ok[t]):
+                        c[r.match[t, p], r.match[t, q]] = r.pred_topology[p, q]
+                want = _sorted_vertex_ap(gt, np.concatenate([c, c.T]))
+                np.testing.assert_array_equal(one[t * 2 * r.num_gt : (t + 1) * 2 * r.num_gt], want)

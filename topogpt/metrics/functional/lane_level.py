@@ -8,9 +8,16 @@ The work splits in two, so that a stateful metric can keep compact per-frame rec
 them across ranks:
 
 - `lane_frame_record` (update): distances, greedy matching at every threshold; returns a
-  `LaneFrameRecord` of small arrays (matches, confidences, both topologies).
+  `LaneFrameRecord` of small arrays (matches, confidences, both topologies). `lane_frame_records`
+  does many frames at once (the path of `LaneLevelMetrics` and `lane_level_metrics`).
 - `lane_level_compute` (compute): pools records over frames: P@t / R@t, M-P / M-R, M-T (TOP_ll),
   and in scored mode the PR curve over confidence cut-offs, the best-F1 operating point and DET_l.
+
+Speed without changing a value: frames are batched (a few array operations per batch, not per
+frame); point distances are computed only for lane pairs whose bounding boxes leave the Chamfer
+mask possible (the numbers are those of the devkit's `cdist`); the per-vertex APs of TOP_ll need
+no sort (only hits contribute, ranked by counting). Every sum is taken in the order of the earlier
+per-frame code, so the results are the same bits (tests/unit/metrics/test_lane_level.py).
 
 Everything is float64 numpy. The devkit keeps tp/fp and per-vertex APs in float32; its values agree
 with ours to float32 resolution, and exactly once its float32 is promoted to float64 (see the test).
@@ -22,11 +29,10 @@ Shape letters: G GT lanes, P predicted lanes, K points per lane, T thresholds, R
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.distance import cdist
 
 from topogpt.data.lane_graph import LaneGraph
 
@@ -116,6 +122,10 @@ def adjacency_matrix(graph: LaneGraph) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- distances
+#: Most lane pairs scored in one batch of frames (bounds the (Q, Kg, Kp) point-distance arrays).
+PAIR_BUDGET = 32768
+
+
 def lane_distance_matrix(
     gt: np.ndarray, pred: np.ndarray, mask_threshold: float = THRESHOLDS[-1], fill: float = FILL_DISTANCE
 ) -> np.ndarray:
@@ -134,31 +144,171 @@ def lane_distance_matrix(
     Returns:
         (G, P) float64 distances.
     """
-    gt = np.asarray(gt, dtype=np.float64)
-    pred = np.asarray(pred, dtype=np.float64)
-    g, p = len(gt), len(pred)
-    out = np.full((g, p), fill, dtype=np.float64)
-    if g == 0 or p == 0:
-        return out
-    relax = np.maximum(0.5, 1.0 - 5e-3 * np.sqrt((gt**2).sum(-1)).min(axis=1))  # (G,)
-    kg, kp = gt.shape[1], pred.shape[1]
-    # One cdist over all points: the very numbers the devkit's per-pair cdist calls produce.
-    d = cdist(gt.reshape(g * kg, -1), pred.reshape(p * kp, -1)).reshape(g, kg, p, kp)  # (G, Kg, P, Kp)
-    closed = (gt[:, 0] == gt[:, -1]).all(axis=-1)  # (G,)
-    n_valid = kg - closed.astype(np.int64)  # (G,)
-    # Minima over the short point axes as elementwise minima of slices (much faster than reduce).
-    to_gt = _min_over(d, axis=1)  # (G, P, Kp): each pred point to its nearest GT point
-    if closed.any():
-        to_gt[closed] = _min_over(d[closed, :-1], axis=1)
-    to_pred = _min_over(d, axis=3)  # (G, Kg, P): each GT point to its nearest pred point
-    to_pred[closed, -1] = 0.0
-    chamfer = (to_gt.mean(axis=2) + to_pred.sum(axis=1) / n_valid[:, None]) / 2  # (G, P)
-    gi, pi = np.nonzero(chamfer * relax[:, None] < mask_threshold)
-    if len(gi):
-        # Frechet of (pred, gt) as the devkit's similaritymeasures call; the value is symmetric anyway.
-        pair_d = d[gi, :, pi, :].transpose(0, 2, 1)  # (Q, Kp, Kg)
-        out[gi, pi] = discrete_frechet(pair_d) * relax[gi]
+    return lane_distance_matrices([gt], [pred], mask_threshold, fill)[0]
+
+
+def lane_distance_matrices(
+    gts: Sequence[np.ndarray],
+    preds: Sequence[np.ndarray],
+    mask_threshold: float = THRESHOLDS[-1],
+    fill: float = FILL_DISTANCE,
+) -> list[np.ndarray]:
+    """`lane_distance_matrix` of many frames at once (batched: a few array operations per batch of frames).
+
+    Args:
+        gts: per frame, (G_f, Kg, C) GT lanes.
+        preds: per frame, (P_f, Kp, C) predicted lanes.
+        mask_threshold: relaxed Chamfer distance below which a pair gets a Frechet value.
+        fill: distance of the other pairs.
+
+    Returns:
+        Per frame, (G_f, P_f) float64 distances.
+    """
+    gts, preds = _frames_lanes(gts, preds)
+    out = [np.full((len(g), len(p)), fill, dtype=np.float64) for g, p in zip(gts, preds, strict=True)]
+    for pairs in _pair_batches(gts, preds, mask_threshold, fill):
+        for f, block in zip(pairs.frames, pairs.blocks(), strict=True):
+            out[f] = block.T.copy()
     return out
+
+
+def _frames_lanes(gts: Sequence[np.ndarray], preds: Sequence[np.ndarray]) -> tuple[list, list]:
+    """float64 lane arrays of every frame, checked: (N, K, C), GT and prediction with the same C."""
+    if len(gts) != len(preds):
+        raise ValueError(f"lane level: got {len(gts)} GT frames and {len(preds)} predicted frames")
+    gts = [np.asarray(g, dtype=np.float64) for g in gts]
+    preds = [np.asarray(p, dtype=np.float64) for p in preds]
+    for f, (g, p) in enumerate(zip(gts, preds, strict=True)):
+        for name, a in (("GT", g), ("predicted", p)):
+            if len(a) and a.ndim != 3:
+                raise ValueError(f"lane level: frame {f}: {name} lanes must be (N, K, C), got shape {a.shape}")
+        if len(g) and len(p) and g.shape[-1] != p.shape[-1]:
+            raise ValueError(
+                f"lane level: frame {f}: GT points have {g.shape[-1]} coordinates, predicted {p.shape[-1]}"
+            )
+    return gts, preds
+
+
+@dataclass
+class _PairBatch:
+    """The lane pairs of a batch of frames and their distances.
+
+    Frame f's pairs are its (P_f, G_f) matrix, row-major (prediction-major), at `start[i]` of `dist`.
+    """
+
+    frames: list[int]  # indices of the frames in the caller's lists
+    num_gt: np.ndarray  # (F,)
+    num_pred: np.ndarray  # (F,)
+    start: np.ndarray  # (F,)
+    dist: np.ndarray  # (N,)
+
+    def blocks(self) -> list[np.ndarray]:
+        """Per frame, its (P_f, G_f) block of `dist` (views)."""
+        return [
+            self.dist[s : s + p * g].reshape(p, g)
+            for s, g, p in zip(self.start.tolist(), self.num_gt.tolist(), self.num_pred.tolist(), strict=True)
+        ]
+
+
+def _pair_batches(gts: list, preds: list, mask_threshold: float, fill: float) -> Iterator[_PairBatch]:
+    """Distances of every frame with GT and predicted lanes, in batches of frames with the same point shapes."""
+    groups: dict[tuple, list[int]] = {}
+    for f, (g, p) in enumerate(zip(gts, preds, strict=True)):
+        if len(g) and len(p):
+            groups.setdefault((g.shape[1:], p.shape[1:]), []).append(f)
+    for frames in groups.values():
+        batch: list[int] = []
+        size = 0
+        for f in frames:
+            n = len(gts[f]) * len(preds[f])
+            if batch and size + n > PAIR_BUDGET:
+                yield _batch_distances(batch, gts, preds, mask_threshold, fill)
+                batch, size = [], 0
+            batch.append(f)
+            size += n
+        if batch:
+            yield _batch_distances(batch, gts, preds, mask_threshold, fill)
+
+
+def _offsets(counts: np.ndarray) -> np.ndarray:
+    """Start of each run of `counts` in a concatenation."""
+    return np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+
+
+def _batch_distances(frames: list[int], gts: list, preds: list, mask_threshold: float, fill: float) -> _PairBatch:
+    """Devkit `pairwise` distances of a batch of frames (docs/metrics.md lane level 1-3).
+
+    Point distances are computed only for the pairs that the distance between their bounding boxes
+    (a lower bound of the Chamfer distance) leaves possible; those get exactly the numbers of the
+    devkit's per-pair `cdist` calls, so no value depends on the pruning or on the batch.
+    """
+    gt = np.concatenate([gts[f] for f in frames])  # (nG, Kg, C)
+    pred = np.concatenate([preds[f] for f in frames])  # (nP, Kp, C)
+    num_gt = np.array([len(gts[f]) for f in frames], dtype=np.int64)
+    num_pred = np.array([len(preds[f]) for f in frames], dtype=np.int64)
+    start = _offsets(num_gt * num_pred)
+    n = int((num_gt * num_pred).sum())
+    fid = np.repeat(np.arange(len(frames)), num_gt * num_pred)  # (N,) frame of each pair
+    local = np.arange(n) - start[fid]
+    pi = _offsets(num_pred)[fid] + local // num_gt[fid]  # (N,) global lane indices of each pair
+    gi = _offsets(num_gt)[fid] + local % num_gt[fid]
+    dist = np.full(n, fill, dtype=np.float64)
+    relax = np.maximum(0.5, 1.0 - 5e-3 * np.sqrt((gt**2).sum(-1)).min(axis=1))  # (nG,)
+    cand = _chamfer_candidates(gt, pred, gi, pi, relax, mask_threshold)  # (Q,) pairs the mask may keep
+    if len(cand):
+        gi, pi = gi[cand], pi[cand]
+        kg = gt.shape[1]
+        d = _pair_point_distances(gt, pred, gi, pi)  # (Q, Kg, Kp)
+        closed = (gt[gi, 0] == gt[gi, -1]).all(axis=-1)  # (Q,)
+        # Minima over the short point axes as elementwise minima of slices (much faster than reduce).
+        to_gt = _min_over(d, axis=1)  # (Q, Kp): each pred point to its nearest GT point
+        if closed.any():
+            to_gt[closed] = _min_over(d[closed, :-1], axis=1)
+        to_pred = _min_over(d, axis=2)  # (Q, Kg): each GT point to its nearest pred point
+        to_pred[closed, -1] = 0.0
+        gt_sum = to_pred[:, 0].copy()  # summed in point order, as every earlier version
+        for k in range(1, kg):
+            gt_sum += to_pred[:, k]
+        chamfer = (to_gt.mean(axis=1) + gt_sum / (kg - closed.astype(np.int64))) / 2  # (Q,)
+        sel = np.flatnonzero(chamfer * relax[gi] < mask_threshold)
+        if len(sel):
+            # Frechet of (pred, gt) as the devkit's similaritymeasures call; the value is symmetric anyway.
+            dist[cand[sel]] = discrete_frechet(d[sel].transpose(0, 2, 1)) * relax[gi[sel]]
+    return _PairBatch(frames, num_gt, num_pred, start, dist)
+
+
+def _chamfer_candidates(
+    gt: np.ndarray, pred: np.ndarray, gi: np.ndarray, pi: np.ndarray, relax: np.ndarray, mask_threshold: float
+) -> np.ndarray:
+    """Positions of the pairs (gt[gi], pred[pi]) whose relaxed Chamfer distance may be below `mask_threshold`.
+
+    Every point-to-point distance of a pair is at least the distance between the two lanes'
+    axis-aligned bounding boxes, so the Chamfer distance (a mean of such distances) is too. A pair
+    is dropped only when that bound, relaxed, clears the threshold by a relative 1e-9 (far above
+    rounding); a NaN bound keeps the pair.
+    """
+    lo_g, hi_g = gt.min(axis=1), gt.max(axis=1)  # (nG, C)
+    lo_p, hi_p = pred.min(axis=1), pred.max(axis=1)  # (nP, C)
+    gap2 = np.zeros(len(gi))
+    for c in range(gt.shape[-1]):
+        gap = np.maximum(lo_g[gi, c] - hi_p[pi, c], lo_p[pi, c] - hi_g[gi, c])
+        np.maximum(gap, 0.0, out=gap)
+        gap2 += gap * gap
+    bound = np.sqrt(gap2) * relax[gi]
+    return np.flatnonzero(~(bound >= mask_threshold * (1.0 + 1e-9)))
+
+
+def _pair_point_distances(gt: np.ndarray, pred: np.ndarray, gi: np.ndarray, pi: np.ndarray) -> np.ndarray:
+    """(Q, Kg, Kp) Euclidean distances between the points of lanes gt[gi] and pred[pi].
+
+    Squares summed coordinate by coordinate, then the square root: bit for bit what scipy's `cdist` gives.
+    """
+    acc = np.zeros((len(gi), gt.shape[1], pred.shape[1]))
+    for c in range(gt.shape[-1]):
+        diff = gt[gi, :, c][:, :, None] - pred[pi, :, c][:, None, :]
+        np.multiply(diff, diff, out=diff)
+        acc += diff
+    return np.sqrt(acc, out=acc)
 
 
 def _min_over(a: np.ndarray, axis: int) -> np.ndarray:
@@ -222,17 +372,42 @@ def greedy_match(dist: np.ndarray, conf: np.ndarray, thresholds: Sequence[float]
         (T, P) int64 matched GT index or -1.
     """
     g, p = dist.shape
-    match = np.full((len(thresholds), p), -1, dtype=np.int64)
     if g == 0 or p == 0:
-        return match
-    order = np.argsort(-np.asarray(conf, dtype=np.float64), kind="stable")  # (P,)
-    dmin = dist.min(axis=0)[order]
-    didx = dist.argmin(axis=0)[order]  # first index on ties, as numpy argmin
+        return np.full((len(thresholds), p), -1, dtype=np.int64)
+    flat = np.ascontiguousarray(np.asarray(dist, dtype=np.float64).T).ravel()
+    pairs = _PairBatch([0], np.array([g]), np.array([p]), np.zeros(1, np.int64), flat)
+    return _greedy_batch(pairs, np.asarray(conf, dtype=np.float64).reshape(p), thresholds)
+
+
+def _greedy_batch(pairs: _PairBatch, conf: np.ndarray, thresholds: Sequence[float]) -> np.ndarray:
+    """`greedy_match` of every frame of a batch at once.
+
+    Args:
+        pairs: the batch (every frame has GT and predicted lanes).
+        conf: (nP,) confidences of the batch's predictions, frame after frame.
+        thresholds: T distance thresholds.
+
+    Returns:
+        (T, nP) int64 matched GT index (within its frame) or -1.
+    """
+    n_pred = int(pairs.num_pred.sum())
+    row_gt = np.repeat(pairs.num_gt, pairs.num_pred)  # (nP,) G of each prediction's frame
+    local = np.arange(n_pred) - np.repeat(_offsets(pairs.num_pred), pairs.num_pred)  # index within its frame
+    row_start = np.repeat(pairs.start, pairs.num_pred) + local * row_gt  # (nP,) its row of distances
+    dmin = np.minimum.reduceat(pairs.dist, row_start)  # (nP,) each prediction's nearest GT distance
+    n = len(pairs.dist)
+    at_min = np.where(pairs.dist == np.repeat(dmin, row_gt), np.arange(n), n)
+    didx = np.minimum.reduceat(at_min, row_start) - row_start  # first index on ties, as numpy argmin
+    frame = np.repeat(np.arange(len(pairs.frames)), pairs.num_pred)
+    order = np.lexsort((-conf, frame))  # visit order: frame by frame, descending confidence, stable
+    gid = (np.repeat(_offsets(pairs.num_gt), pairs.num_pred) + didx)[order]  # GT lanes numbered over the batch
+    dmin = dmin[order]
+    match = np.full((len(thresholds), n_pred), -1, dtype=np.int64)
     for ti, t in enumerate(thresholds):
         ok = np.flatnonzero(dmin < t)  # positions in visit order
-        _, first = np.unique(didx[ok], return_index=True)
-        won = ok[first]
-        match[ti, order[won]] = didx[won]
+        _, first = np.unique(gid[ok], return_index=True)
+        won = order[ok[first]]
+        match[ti, won] = didx[won]
     return match
 
 
@@ -245,7 +420,7 @@ def lane_frame_record(
     thresholds: Sequence[float] = THRESHOLDS,
     mask_threshold: float | None = None,
 ) -> LaneFrameRecord:
-    """Distances and matchings of one frame (the `update` half).
+    """Distances and matchings of one frame (the `update` half); `lane_frame_records` does many at once.
 
     Args:
         gt_points: (G, K, 3) GT lanes (11 points in OpenLane-V2).
@@ -256,33 +431,90 @@ def lane_frame_record(
         thresholds: matching thresholds, metres.
         mask_threshold: Chamfer mask threshold; default max(thresholds) as the devkit.
     """
-    gt_points = np.asarray(gt_points, dtype=np.float64)
-    pred_points = np.asarray(pred_points, dtype=np.float64)
-    g, p = len(gt_points), len(pred_points)
-    gt_topology = np.asarray(gt_topology, dtype=np.float64).reshape(g, g)
-    pred_topology = np.asarray(pred_topology, dtype=np.float64).reshape(p, p)
-    conf = np.ones(p) if pred_conf is None else np.asarray(pred_conf, dtype=np.float64).reshape(p)
+    return lane_frame_records(
+        [gt_points], [gt_topology], [pred_points], [pred_topology], [pred_conf], thresholds, mask_threshold
+    )[0]
+
+
+def lane_frame_records(
+    gt_points: Sequence[np.ndarray],
+    gt_topology: Sequence[np.ndarray],
+    pred_points: Sequence[np.ndarray],
+    pred_topology: Sequence[np.ndarray],
+    pred_conf: Sequence[np.ndarray | None] | None = None,
+    thresholds: Sequence[float] = THRESHOLDS,
+    mask_threshold: float | None = None,
+) -> list[LaneFrameRecord]:
+    """`lane_frame_record` of many frames, batched (the same records, a fraction of the time per frame).
+
+    Args:
+        gt_points, gt_topology, pred_points, pred_topology: per frame, as `lane_frame_record`.
+        pred_conf: per frame (P,) confidences or None (score-free); None: every frame score-free.
+        thresholds: matching thresholds, metres.
+        mask_threshold: Chamfer mask threshold; default max(thresholds) as the devkit.
+    """
+    gts, preds = _frames_lanes(gt_points, pred_points)
+    n = len(gts)
+    if not (len(gt_topology) == len(pred_topology) == n) or (pred_conf is not None and len(pred_conf) != n):
+        raise ValueError(f"lane_frame_records: {n} frames of lanes but topologies / confidences for other counts")
+    confs = [None] * n if pred_conf is None else list(pred_conf)
+    confs = [
+        np.ones(len(p)) if c is None else np.asarray(c, dtype=np.float64).reshape(len(p))
+        for p, c in zip(preds, confs, strict=True)
+    ]
     mask_t = max(thresholds) if mask_threshold is None else mask_threshold
-    dist = lane_distance_matrix(gt_points, pred_points, mask_threshold=mask_t)
-    return LaneFrameRecord(conf, greedy_match(dist, conf, thresholds), gt_topology, pred_topology)
+    matches = [np.full((len(thresholds), len(p)), -1, dtype=np.int64) for p in preds]
+    for pairs in _pair_batches(gts, preds, mask_t, FILL_DISTANCE):
+        m = _greedy_batch(pairs, np.concatenate([confs[f] for f in pairs.frames]), thresholds)
+        for f, part in zip(pairs.frames, np.split(m, np.cumsum(pairs.num_pred)[:-1], axis=1), strict=True):
+            matches[f] = part
+    return [
+        LaneFrameRecord(
+            confs[f],
+            matches[f],
+            np.asarray(gt_topology[f], dtype=np.float64).reshape(len(gts[f]), len(gts[f])),
+            np.asarray(pred_topology[f], dtype=np.float64).reshape(len(preds[f]), len(preds[f])),
+        )
+        for f in range(n)
+    ]
 
 
 def graph_frame_record(
     pred: LaneGraph, target: LaneGraph, thresholds: Sequence[float] = THRESHOLDS, scored: bool = False
 ) -> LaneFrameRecord:
     """`lane_frame_record` for a (prediction, target) pair of LaneGraphs."""
-    conf = pred.scores if scored else None
-    return lane_frame_record(
-        lane_points_3d(target), adjacency_matrix(target), lane_points_3d(pred), adjacency_matrix(pred), conf, thresholds
+    return graph_frame_records([pred], [target], thresholds, scored)[0]
+
+
+def graph_frame_records(
+    preds: Sequence[LaneGraph],
+    targets: Sequence[LaneGraph],
+    thresholds: Sequence[float] = THRESHOLDS,
+    scored: bool = False,
+) -> list[LaneFrameRecord]:
+    """`lane_frame_records` for (prediction, target) pairs of LaneGraphs."""
+    return lane_frame_records(
+        [lane_points_3d(t) for t in targets],
+        [adjacency_matrix(t) for t in targets],
+        [lane_points_3d(p) for p in preds],
+        [adjacency_matrix(p) for p in preds],
+        [p.scores if scored else None for p in preds],
+        thresholds,
     )
 
 
 # ------------------------------------------------------------------------------------- topology
+#: Most matrix entries (frames x thresholds x 2G x G) scored in one batch of TOP_ll.
+ENTRY_BUDGET = 1 << 21
+
+
 def vertex_average_precision(gt_rows: np.ndarray, conf_rows: np.ndarray) -> np.ndarray:
     """Devkit `_average_precision_per_vertex` for many vertices at once.
 
     Predicted neighbours are the entries above 0.5, ranked by confidence (ties: ascending index);
     AP = sum_k Precision@k * rel_k / |N_gt|; 1 when both neighbour sets are empty, 0 when one is.
+    No sort: only the hits (GT neighbours that are predicted) contribute, and each hit's rank is the
+    number of predicted entries ranked before it; the terms are summed in rank order, as the devkit.
 
     Args:
         gt_rows: (R, N) GT neighbour indicators (nonzero = neighbour).
@@ -292,13 +524,19 @@ def vertex_average_precision(gt_rows: np.ndarray, conf_rows: np.ndarray) -> np.n
         (R,) float64 APs.
     """
     gt = np.asarray(gt_rows) != 0
-    pred = conf_rows > RELATION_THRESHOLD
-    order = np.argsort(-conf_rows, axis=1, kind="stable")  # predicted entries form the prefix
-    pred_s = np.take_along_axis(pred, order, axis=1)
-    rel = np.take_along_axis(gt, order, axis=1) & pred_s
-    precision = np.cumsum(rel, axis=1) / np.maximum(np.cumsum(pred_s, axis=1), 1)
-    n_gt, n_pred = gt.sum(axis=1), pred.sum(axis=1)
-    ap = (precision * rel).sum(axis=1) / np.maximum(n_gt, 1)
+    conf = np.asarray(conf_rows)
+    pred = conf > RELATION_THRESHOLD
+    hit = gt & pred
+    ri, ji = np.nonzero(hit)  # (H,) the hits
+    x = conf[ri, ji][:, None]
+    row = conf[ri]  # (H, N)
+    before = (row > x) | ((row == x) & (np.arange(conf.shape[1]) < ji[:, None]))  # ranked before the hit
+    rank = np.count_nonzero(before, axis=1) + 1  # its position among the predicted entries, 1-based
+    hits = np.count_nonzero(before & hit[ri], axis=1) + 1  # hits up to it
+    terms = np.zeros(conf.shape)  # Precision@k * rel_k in rank order (zeros elsewhere)
+    terms[ri, rank - 1] = hits / rank
+    n_gt, n_pred = np.count_nonzero(gt, axis=1), np.count_nonzero(pred, axis=1)
+    ap = terms.sum(axis=1) / np.maximum(n_gt, 1)
     return np.where((n_gt == 0) & (n_pred == 0), 1.0, np.where((n_gt == 0) | (n_pred == 0), 0.0, ap))
 
 
@@ -315,22 +553,56 @@ def topology_vertex_aps(record: LaneFrameRecord, keep: np.ndarray | None = None)
     Returns:
         (T * 2 * G,) float64; empty when the frame has no GT lanes (the devkit skips it).
     """
-    g = record.num_gt
-    if g == 0:
-        return np.zeros(0)
-    a = record.gt_topology
-    match = record.match  # (T, P)
-    ok = match >= 0 if keep is None else (match >= 0) & keep[None, :]
-    n_t = len(match)
-    c = np.broadcast_to((1.0 - a) * FILL_CONFIDENCE, (n_t, g, g)).copy()  # (T, G, G)
-    for t in range(n_t):  # every ordered pair of lanes matched at threshold t (a loop over 3 thresholds)
-        (pi,) = np.nonzero(ok[t])
-        if len(pi):
-            gi = match[t, pi]
-            c[t][np.ix_(gi, gi)] = record.pred_topology[np.ix_(pi, pi)]
-    gt_rows = np.concatenate([np.broadcast_to(a, (n_t, g, g)), np.broadcast_to(a.T, (n_t, g, g))], axis=1)
-    conf_rows = np.concatenate([c, c.transpose(0, 2, 1)], axis=1)  # (T, 2G, G): rows, then columns
-    return vertex_average_precision(gt_rows.reshape(-1, g), conf_rows.reshape(-1, g))
+    return topology_vertex_aps_batch([record], None if keep is None else [keep])[0]
+
+
+def topology_vertex_aps_batch(
+    records: Sequence[LaneFrameRecord], keeps: Sequence[np.ndarray] | None = None
+) -> list[np.ndarray]:
+    """`topology_vertex_aps` of many frames, batched over the frames with the same G and T."""
+    out = [np.zeros(0)] * len(records)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, r in enumerate(records):
+        if r.num_gt:
+            groups.setdefault((r.num_gt, len(r.match)), []).append(i)
+    for (g, n_t), idx in groups.items():
+        step = max(1, ENTRY_BUDGET // (n_t * 2 * g * g))
+        for lo in range(0, len(idx), step):
+            chunk = idx[lo : lo + step]
+            aps = _topology_aps_same_size(
+                [records[i] for i in chunk], None if keeps is None else [keeps[i] for i in chunk]
+            )
+            for i, a in zip(chunk, aps, strict=True):
+                out[i] = a
+    return out
+
+
+def _topology_aps_same_size(records: list[LaneFrameRecord], keeps: list[np.ndarray] | None) -> np.ndarray:
+    """(F, T * 2G) per-vertex APs of frames with the same G and T (rows are the frames)."""
+    n, g, n_t = len(records), records[0].num_gt, len(records[0].match)
+    a = np.stack([r.gt_topology for r in records])  # (F, G, G)
+    c = np.broadcast_to(((1.0 - a) * FILL_CONFIDENCE)[:, None], (n, n_t, g, g)).copy()  # (F, T, G, G)
+    num_pred = np.array([r.num_pred for r in records], dtype=np.int64)
+    match = np.concatenate([r.match for r in records], axis=1)  # (T, nP)
+    ok = match >= 0
+    if keeps is not None:
+        ok &= np.concatenate(keeps)[None, :]
+    # matched[f, t, a]: the prediction (numbered over the batch) matched to GT lane a at t, or -1
+    matched = np.full((n, n_t, g), -1, dtype=np.int64)
+    frame = np.repeat(np.arange(n), num_pred)
+    ti, pj = np.nonzero(ok)
+    matched[frame[pj], ti, match[ti, pj]] = pj
+    # every ordered pair of GT lanes matched at t gets the predicted confidence of its two predictions
+    fa, ta, ga, gb = np.nonzero((matched >= 0)[..., :, None] & (matched >= 0)[..., None, :])
+    if len(fa):
+        local = np.arange(len(frame)) - np.repeat(_offsets(num_pred), num_pred)  # index within its frame
+        row = np.repeat(_offsets(num_pred * num_pred), num_pred) + local * num_pred[frame]  # its topology row
+        flat = np.concatenate([r.pred_topology.ravel() for r in records])
+        c[fa, ta, ga, gb] = flat[row[matched[fa, ta, ga]] + local[matched[fa, ta, gb]]]
+    gt = a != 0
+    gt_rows = np.broadcast_to(np.concatenate([gt, gt.transpose(0, 2, 1)], axis=1)[:, None], (n, n_t, 2 * g, g))
+    conf_rows = np.concatenate([c, c.transpose(0, 1, 3, 2)], axis=2)  # (F, T, 2G, G): rows, then columns
+    return vertex_average_precision(gt_rows.reshape(-1, g), conf_rows.reshape(-1, g)).reshape(n, -1)
 
 
 # --------------------------------------------------------------------------------------- compute
@@ -339,12 +611,9 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     return np.divide(num, den, out=np.zeros(np.broadcast(num, den).shape), where=den > 0)
 
 
-def _mean_topology(records: Sequence[LaneFrameRecord], keeps: Sequence[np.ndarray] | None = None) -> float:
-    aps = [
-        topology_vertex_aps(r, None if keeps is None else k)
-        for r, k in zip(records, keeps or [None] * len(records), strict=False)
-    ]
-    flat = np.concatenate(aps) if aps else np.zeros(0)
+def _mean_aps(aps: Sequence[np.ndarray]) -> float:
+    """Plain mean of every per-vertex AP of every frame, in frame order (0 if none)."""
+    flat = np.concatenate(aps) if len(aps) else np.zeros(0)
     return float(flat.mean()) if len(flat) else 0.0
 
 
@@ -411,9 +680,19 @@ def lane_level_compute(
             out.update(F1=0.0, cutoff=float("nan"))
         out["PR-curve"] = np.stack([cutoffs, p_curve, r_curve], axis=1)
         out["DET_l"] = float(np.mean([_interpolated_ap(tp[ti, order], num_gt) for ti in range(n_t)]))
-        out["TOP_ll"] = _mean_topology(records)  # the devkit's: every prediction, no cut-off
+    aps = topology_vertex_aps_batch(records)  # every prediction, no cut-off
+    if keeps is not None:
+        out["TOP_ll"] = _mean_aps(aps)  # the devkit's
+        cut = [i for i, keep in enumerate(keeps) if not keep.all()]  # only these frames change at the cut-off
+        aps = list(aps)
+        for i, a in zip(
+            cut, topology_vertex_aps_batch([records[i] for i in cut], [keeps[i] for i in cut]), strict=True
+        ):
+            aps[i] = a
+    elif scored:
+        out["TOP_ll"] = _mean_aps(aps)
     out["M-P"], out["M-R"] = float(p_t.mean()), float(r_t.mean())
-    out["M-T"] = _mean_topology(records, keeps)
+    out["M-T"] = _mean_aps(aps)
     for ti, t in enumerate(thresholds):
         out[f"P@{t}"], out[f"R@{t}"] = float(p_t[ti]), float(r_t[ti])
     return out
@@ -459,5 +738,5 @@ def lane_level_metrics(
     """
     check_pairs(preds, targets, "lane_level_metrics")
     use_scores = resolve_scored(preds, scored)
-    records = [graph_frame_record(p, t, thresholds, use_scores) for p, t in zip(preds, targets, strict=False)]
+    records = graph_frame_records(preds, targets, thresholds, use_scores)
     return lane_level_compute(records, thresholds, use_scores)

@@ -10,12 +10,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.unit.data.sources.av2_fixtures import write_av2_scenario
+import numpy as np
+
+from tests.unit.data.sources.av2_fixtures import default_tracks, write_av2_scenario
 from tests.unit.data.sources.test_nuplan import write_gpkg, write_log_db
 from tests.unit.data.sources.test_waymo import fixture_scenario, tfrecord
 from topogpt.data.prepare import parse_config, prepare
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the AV's path in the AV2 scenarios: along lane 10, then into lane 12's turn (see av2_fixtures.EGO_WAYPOINTS)
+AV2_EGO = np.array([[1.0, 0.0], [10.0, 0.0], [16.0, 4.5], [20.0, 7.7]])
 
 
 def prepare_sources(root: Path) -> dict[str, Path]:
@@ -23,7 +27,10 @@ def prepare_sources(root: Path) -> dict[str, Path]:
     raw = root / "raw"
     raw.mkdir(parents=True)
     for i, log in enumerate(("0a1b2c3d", "9f8e7d6c")):  # AV2 motion-forecasting scenario directories
-        write_av2_scenario(raw / "av2", log, dx=100.0 * i)  # map archive + scenario parquet (ego poses)
+        # map archive + scenario parquet; the AV drives 21.6 m: 11 scenes at 2 m, as many as the map-only poses gave,
+        # so the mixture's epoch length (and where its quarter-epoch validations fall) stays as it was
+        tracks = default_tracks(100.0 * i, ego_waypoints=AV2_EGO)
+        write_av2_scenario(raw / "av2", log, dx=100.0 * i, tracks=tracks)
     write_gpkg(raw / "map.gpkg")
     write_log_db(raw / "2021.05.12.log.db")
     write_log_db(raw / "2021.06.01.log.db", n=40)

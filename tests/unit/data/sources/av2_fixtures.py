@@ -88,12 +88,13 @@ def drive(waypoints: np.ndarray, n: int = NUM_TIMESTEPS, power: float = 1.6) -> 
     return np.concatenate([xy, np.arctan2(d[:, 1], d[:, 0])[:, None]], axis=1)
 
 
-def default_tracks(dx: float = 0.0, dy: float = 0.0) -> dict[str, dict]:
-    """track id -> {states (T, 3), object_type, category, timesteps}: the AV, a focal car, a pedestrian."""
+def default_tracks(dx: float = 0.0, dy: float = 0.0, ego_waypoints: np.ndarray = EGO_WAYPOINTS) -> dict[str, dict]:
+    """track id -> {states (T, 3), object_type, category, timesteps}: the AV (driving `ego_waypoints`), a focal car,
+    a pedestrian; all moved by (dx, dy)."""
     off = np.array([dx, dy, 0.0])
     car = drive(np.array([[12.0, 0.0], [29.0, 0.0]]), 80) + off
     return {
-        "AV": {"states": drive(EGO_WAYPOINTS) + off, "object_type": "vehicle", "category": 1},
+        "AV": {"states": drive(np.asarray(ego_waypoints, float)) + off, "object_type": "vehicle", "category": 1},
         "77": {"states": car, "object_type": "vehicle", "category": 3, "timesteps": np.arange(20, 100)},
         "ped-3": {
             "states": np.tile([5.0 + dx, 6.5 + dy, 1.2], (NUM_TIMESTEPS, 1)),

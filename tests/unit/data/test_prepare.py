@@ -175,3 +175,75 @@ def test_changed_settings_refused(reference):
     cfg = small_cfg(out, splits={"validation": ["carla_Town02"], "extra": ["carla_Town01"]})
     with pytest.raises(ValueError, match=r"other settings \(changed: \['splits'\]\)"):
         prepare(cfg)
+
+
+def test_pose_source_per_map_and_counted(reference):
+    _, stats = reference
+    assert {m["map"]: m["pose_source"] for m in stats["maps"]} == {
+        "carla_Town01": "sampled along lanes",
+        "carla_Town02": "sampled along lanes",
+    }
+    assert stats["pose_sources"] == {"sampled along lanes": 2}
+
+
+# ------------------------------------------------------------------ origin (Lanelet2 / CARLA projection origin)
+def _chain_osm(tmp_path, origin):
+    from tests.unit.data.sources.map_fixtures import chain_map, write_lanelet2_osm
+
+    # nodes written in lat/lon around `origin`, no metadata.json: only the config can say where the map is
+    return write_lanelet2_osm(tmp_path / "maps" / "chain.osm", chain_map(), origin=origin, metadata=False)
+
+
+def _l2_cfg(tmp_path, osm, **kw) -> PrepareConfig:
+    base = dict(
+        source="lanelet2",
+        paths=[str(osm)],
+        output_dir=str(tmp_path / "out"),
+        splits={},
+        scene=RetrievalConfig(pose_spacing=10.0, min_pose_distance=10.0),
+        num_workers=1,
+    )
+    return PrepareConfig(**{**base, **kw})
+
+
+def test_origin_is_passed_to_the_reader(tmp_path, monkeypatch):
+    import topogpt.data.prepare as prep
+
+    real = prep.read_map
+    calls = tmp_path / "calls.jsonl"
+
+    def recording(source, path, **kw):  # runs in the map worker process: record into a file
+        with open(calls, "a") as f:
+            f.write(json.dumps({"source": source, **kw}) + "\n")
+        return real(source, path, **kw)
+
+    monkeypatch.setattr(prep, "read_map", recording)
+    osm = _chain_osm(tmp_path, (49.0, 8.4))
+    stats = prepare(_l2_cfg(tmp_path, osm, origin=[49.0, 8.4]))
+    assert [json.loads(x) for x in calls.read_text().splitlines()] == [{"source": "lanelet2", "origin": [49.0, 8.4]}]
+    maps = list((tmp_path / "out" / ".work" / "maps").glob("*.pkl"))
+    from topogpt.data.shards import load_pickle
+
+    (entry,) = load_pickle(maps[0])["entries"]
+    flat, _ = entry["map"].flat()  # the map's own metres (x 0..30, y within 6 m), as written around that origin
+    assert np.abs(flat).max() < 31 and stats["scenes"] > 0
+    # without an origin the reader gets no keyword (its default: metadata.json, else (0, 0))
+    calls.unlink()
+    at_zero = _chain_osm(tmp_path / "zero", (0.0, 0.0))
+    prepare(_l2_cfg(tmp_path, at_zero, output_dir=str(tmp_path / "out2")))
+    assert json.loads(calls.read_text()) == {"source": "lanelet2"}
+
+
+def test_origin_only_for_lanelet2_and_carla(tmp_path):
+    with pytest.raises(ValueError, match="origin is for sources 'lanelet2' and 'carla', not 'av2'"):
+        prepare(PrepareConfig(source="av2", paths=[str(ROOT / "README.md")], output_dir=str(tmp_path), origin=[1, 2]))
+    osm = _chain_osm(tmp_path, (0.0, 0.0))
+    with pytest.raises(ValueError, match=r"origin must be \(lat, lon\)"):
+        prepare(_l2_cfg(tmp_path, osm, origin=[49.0]))
+
+
+def test_origin_in_the_settings_of_a_run(tmp_path):
+    osm = _chain_osm(tmp_path, (49.0, 8.4))
+    prepare(_l2_cfg(tmp_path, osm, origin=[49.0, 8.4]))
+    with pytest.raises(ValueError, match=r"other settings \(changed: \['origin'\]\)"):
+        prepare(_l2_cfg(tmp_path, osm, origin=[49.0, 8.5]))

@@ -184,6 +184,7 @@ def test_logs_give_poses_and_prepare(tmp_path):
         )
     )
     assert stats["scenes"] == 6  # 59 m of travel, one pose every 10 m
+    assert stats["maps"][0]["pose_source"] == "logs" and stats["pose_sources"] == {"logs": 1}
 
 
 # ------------------------------------------------------------------ damaged files: errors naming file, layer, row

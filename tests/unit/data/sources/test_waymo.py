@@ -177,6 +177,7 @@ def test_prepare_waymo_splits_by_scenario(tmp_path):
         )
     )
     assert stats["splits"]["train"]["scenes"] == stats["splits"]["validation"]["scenes"] == 6  # 58 m of SDC travel
+    assert stats["pose_sources"] == {"logs": 2}  # the SDC tracks
 
 
 # ------------------------------------------------------------------ malformed files: errors naming file and element

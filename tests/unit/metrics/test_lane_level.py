@@ -297,10 +297,10 @@ def test_bounding_box_pruning_keeps_pairs_just_below_the_mask():
 
 @pytest.mark.parametrize("budget", [None, 40])
 def test_batched_records_equal_frame_by_frame(monkeypatch, budget):
-    import topogpt.metrics.functional.lane_level as lane_level
+    import topogpt.metrics.functional.lane_distances as lane_distances
 
     if budget:  # many small batches
-        monkeypatch.setattr(lane_level, "PAIR_BUDGET", budget)
+        monkeypatch.setattr(lane_distances, "PAIR_BUDGET", budget)
     pairs, confs = _mixed_frames()
     for conf in (None, confs):
         recs = lane_frame_records(*zip(*pairs, strict=True), conf)

@@ -132,7 +132,8 @@ def pose_source(gmap) -> str:
 def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
     """Read one input file, merge its map(s) and choose their scene poses -> `maps/<key>.pkl`.
 
-    The summary of each map (stats.json's `maps`) has the reader's counts, the skips and `pose_source`.
+    The summary of each map (stats.json's `maps`) has the reader's counts and the skips (`prepare` adds
+    `pose_source` and the split).
     """
     reader, path, out, scene_kw, read_kw = args
     if os.path.exists(out):
@@ -157,7 +158,6 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
                     "rings": int(merged.rings.sum()),
                     "length_m": round(float(raw.lengths().sum()), 1),
                     "poses": int(len(poses)),
-                    "pose_source": pose_source(merged),
                     "map_skips": dict(merged.skips),
                 },
             }
@@ -420,7 +420,7 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
     assignment = assign_splits([e["map"].name for _, es in map_entries for e in es], cfg.splits, cfg.default_split)
     for mf, entries in map_entries:
         for entry in entries:
-            summary = {"pose_source": pose_source(entry["map"]), **entry["summary"]}  # (units of older runs lack it)
+            summary = {"pose_source": pose_source(entry["map"]), **entry["summary"]}
             summaries.append({**summary, "split": assignment[entry["map"].name]})
         n = sum(len(e["poses"]) for e in entries)
         for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from topogpt.data.geometry import resample_polylines
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap
+from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap, _count
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,7 @@ def _read_segment(path: Path, key: str, seg: Any, lane_types, skips: dict[str, i
     where = f"{path}: lane_segments[{sid}]"
     lane_type = _opt(seg, "lane_type", str, "VEHICLE", where)
     if lane_types is not None and lane_type not in lane_types:
-        skips["other_lane_types"] = skips.get("other_lane_types", 0) + 1
+        _count(skips, "other_lane_types")
         return None
     out = {
         "id": sid,
@@ -177,7 +177,7 @@ def _read_segment(path: Path, key: str, seg: Any, lane_types, skips: dict[str, i
     for f in ("left_neighbor_id", "right_neighbor_id"):
         v = seg.get(f)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int | str) or not _INT_STR.fullmatch(str(v))):
-            skips["bad_neighbor_ids"] = skips.get("bad_neighbor_ids", 0) + 1
+            _count(skips, "bad_neighbor_ids")
             log.warning("%s.%s: not a lane id (%s %r); ignored (neighbours are not used)", where, f, _kind(v), v)
     left, right = out["left"], out["right"]
     if len(left) < 2 or len(right) < 2:

@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap
+from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap, _count
 
 log = logging.getLogger(__name__)
 
@@ -497,7 +497,7 @@ def read_lanelet2(
         ll = lmap.laneletLayer.get(llid)
         views = [v for v in (ll, ll.invert()) if rules.canPass(v)]
         if not views:
-            skips[skip_reason] = skips.get(skip_reason, 0) + 1
+            _count(skips, skip_reason)
             sub = _attr(ll, "subtype") or "?"
             skipped_subtypes[sub] = skipped_subtypes.get(sub, 0) + 1
             log.debug("%s: lanelet %d (subtype %r) skipped: %s", path, llid, sub, skip_reason)

@@ -38,6 +38,7 @@ import numpy as np
 import shapely
 
 from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap
+from topogpt.data.sources.base import _count as _add_skip
 
 log = logging.getLogger(__name__)
 
@@ -163,8 +164,9 @@ def _int(v, where: str = "", column: str = "") -> int | None:
 
 
 def _count(skips: dict[str, int], reason: str, n: int, where: str) -> None:
+    """base's count of a skip, logged."""
+    _add_skip(skips, reason, n)
     if n:
-        skips[reason] = skips.get(reason, 0) + n
         log.warning("%s: %d %s (skipped, counted)", where, n, reason.replace("_", " "))
 
 

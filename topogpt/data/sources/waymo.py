@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topogpt.data.sources.base import GlobalMap
+from topogpt.data.sources.base import GlobalMap, _count
 
 log = logging.getLogger(__name__)
 
@@ -266,7 +266,7 @@ def _sdc_poses(tracks: list[bytes], sdc, skips: dict[str, int]) -> np.ndarray:
     p = np.array(poses, dtype=np.float64).reshape(-1, 3)
     ok = np.isfinite(p).all(axis=1)
     if not ok.all():
-        skips["nonfinite_sdc_states"] = skips.get("nonfinite_sdc_states", 0) + int((~ok).sum())
+        _count(skips, "nonfinite_sdc_states", int((~ok).sum()))
     return p[ok]
 
 

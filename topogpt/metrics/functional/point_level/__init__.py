@@ -247,11 +247,12 @@ def _dfs_lockstep(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tu
     return sub, node
 
 
-def _cgnet_set_order(adj: tuple[list, list, list], keys: list, start: int, max_depth: float) -> list[int]:
+def _cgnet_set_order(adj: tuple[list, list, list], keys: list, index: dict, start: int, max_depth: float) -> list[int]:
     """`propagate` with CGNet's Python set of node tuples: the sub-graph's nodes in `list(visited)` order.
 
     CGNet's TOPO matcher breaks distance ties in the iteration order of this set, which depends on
     the tuples' hashes and the order they were added (the DFS pops), so the same set is built here.
+    `keys`: node tuples by node index; `index`: node tuple -> node index (the graph's, built once).
     """
     indptr, indices, steps = adj
     visited: set = set()
@@ -264,7 +265,6 @@ def _cgnet_set_order(adj: tuple[list, list, list], keys: list, start: int, max_d
         for k in range(indptr[cur], indptr[cur + 1]):
             if keys[indices[k]] not in visited:
                 stack.append((indices[k], depth + steps[k]))
-    index = {key: i for i, key in enumerate(keys)}
     return [index[key] for key in visited]
 
 
@@ -280,10 +280,11 @@ def _cgnet_subgraph_match(
     adj_p = (pi_.indptr.tolist(), pi_.indices.tolist(), pi_.steps.tolist())
     adj_g = (gi_.indptr.tolist(), gi_.indices.tolist(), gi_.steps.tolist())
     keys_p, keys_g = [tuple(r) for r in pi_.pos.tolist()], [tuple(r) for r in gi_.pos.tolist()]
+    index_p, index_g = {k: i for i, k in enumerate(keys_p)}, {k: i for i, k in enumerate(keys_g)}
     p_out, r_out = np.zeros(len(starts_p)), np.zeros(len(starts_p))
     for q, (a, b) in enumerate(zip(starts_p.tolist(), starts_g.tolist(), strict=True)):
-        n1 = np.asarray(_cgnet_set_order(adj_p, keys_p, a, depth), np.int64)
-        n2 = np.asarray(_cgnet_set_order(adj_g, keys_g, b, depth), np.int64)
+        n1 = np.asarray(_cgnet_set_order(adj_p, keys_p, index_p, a, depth), np.int64)
+        n2 = np.asarray(_cgnet_set_order(adj_g, keys_g, index_g, b, depth), np.int64)
         pos1, pos2 = pi_.pos[n1], gi_.pos[n2]
         r = (pos1[None, :, 0] - pos2[:, None, 0]) ** 2 + (pos1[None, :, 1] - pos2[:, None, 1]) ** 2
         ii, nn = np.nonzero(r < radius * radius)

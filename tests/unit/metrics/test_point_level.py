@@ -276,3 +276,31 @@ def test_cgnet_apls_charges_unsnapped_nodes_for_short_paths():
     c_default, c_cgnet = _path_score(gt, pred, CFG), _path_score(gt, pred, cfg)
     assert c_default == pytest.approx(1 - 4 / 6)  # 6 pairs, 4 touching (9, 0) cost 1
     assert c_cgnet == pytest.approx(1 - 5 / 7)  # plus (9,0) -> (6,0), 3 m, cost 1
+
+
+def test_cgnet_apls_renames_a_node_after_the_last_point_landing_on_it():
+    from topogpt.metrics.functional.point_level import _snap
+
+    # a GT lane running 0.4 m past the end of the predicted one: its last three points all project
+    # onto the predicted end (10, 0), which CGNet renames after each in turn; only (10.4, 0) keeps it
+    points = np.array([[0, 0], [5, 0.1], [10, 0], [10.2, 0], [10.4, 0]], np.float64)
+    nodes, edges = np.array([[0, 0], [10, 0]], np.float64), np.array([[0, 1]])
+    where_default = _snap(points, nodes, edges, CFG)[3]
+    nodes2, edges2, _, where = _snap(points, nodes, edges, resolve_config("openlanev2", apls_renaming=True))
+    assert where_default.tolist() == [0, 2, 1, 1, 1]
+    assert where.tolist() == [0, 2, -1, -1, 1]
+    np.testing.assert_array_equal(nodes2[2], [5, 0])  # the inside point splits the edge
+    assert sorted(map(tuple, np.sort(edges2, axis=1).tolist())) == [(0, 2), (1, 2)]
+
+
+def test_cgnet_apls_short_edge_renames_its_first_node():
+    from topogpt.metrics.functional.point_level import _snap
+
+    # a dead-end edge 0.045 m long in x and in y: a point beyond its far end lands on the far end (1),
+    # but CGNet's coincidence test (0.05 m in x and in y) checks the edge's first node first and
+    # renames that one (0); by default, the far end is the only node within 0.05 m of the projection
+    nodes = np.array([[0, 0], [0.045, 0.045], [-10, 0]], np.float64)
+    edges = np.array([[0, 1], [0, 2]])
+    beyond = np.array([[0.245, 0.245]])
+    assert _snap(beyond, nodes, edges, resolve_config("openlanev2", apls_renaming=True))[3].tolist() == [0]
+    assert _snap(beyond, nodes, edges, CFG)[3].tolist() == [1]

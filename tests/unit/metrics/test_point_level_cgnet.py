@@ -5,8 +5,8 @@ reproduce it), which ran CGNet's own `GraphEvaluator(radius=5, interp_dist=2.5, 
 gmode='direct')` on the graphs of CGNet's own GT builder and decoder, on frames of
 `metric_frames.box_frames`: roads over the OpenLane-V2 box (x +-50 m, y +-25 m) and beyond, with forks,
 merges and perturbed predictions. Frames flagged `crop` were scored after CGNet's nuScenes crop
-(preset `cgnet_nuscenes`), the others without (`cgnet_reference`). Tolerance: 1e-6 (APLS 0.01, whose
-snapping CGNet does point by point with shapely and networkx renames).
+(preset `cgnet_nuscenes`), the others without (`cgnet_reference`). Tolerance: 1e-6 for every metric,
+except APLS on cropped frames (see `test_cropped_apls_is_close_to_cgnet`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from topogpt.data.lane_graph import LaneGraph
 from topogpt.metrics.functional import point_level as pl
 
 FIXTURE = Path(__file__).resolve().parents[2] / "fixtures" / "cgnet" / "frames.npz"
-TOL = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-2])  # POINT_METRICS order; APLS 0.01
+TOL = 1e-6
 
 
 def load_fixture(path: Path = FIXTURE) -> tuple[list[tuple[LaneGraph, LaneGraph, bool]], np.ndarray, np.ndarray]:
@@ -65,22 +65,35 @@ def test_fixture_covers_the_box_forks_and_merges(compared):
     assert np.isfinite(want[:, 4]).sum() >= 50  # JT-F1 defined: GT split points in the window
 
 
-# APLS still differs from CGNet's on 35 of the 280 frames (worst 0.253 with the crop, 0.06 without, 2026-12-17):
-# strict, so this fails as a reminder once APLS agrees.
-_APLS_OPEN = pytest.mark.xfail(strict=True, reason="APLS differs from CGNet's on some frames (issue 17, open)")
-
-
-@pytest.mark.parametrize(
-    "metric",
-    [pytest.param(m, id=n, marks=[_APLS_OPEN] if n == "APLS" else []) for m, n in enumerate(pl.POINT_METRICS)],
-)
+@pytest.mark.parametrize("metric", range(len(pl.POINT_METRICS)), ids=pl.POINT_METRICS)
 def test_presets_equal_cgnet_per_frame(compared, metric):
-    _, got, want, _ = compared
-    g, w = got[:, metric], want[:, metric]
+    frames, got, want, _ = compared
+    crop = np.array([c for _, _, c in frames])
+    rows = ~crop if pl.POINT_METRICS[metric] == "APLS" else np.ones(len(frames), bool)
+    g, w = got[rows, metric], want[rows, metric]
     np.testing.assert_array_equal(np.isnan(g), np.isnan(w))  # NaN where CGNet has NaN
     ok = ~np.isnan(w)
-    bad = np.flatnonzero(ok)[np.abs(g[ok] - w[ok]) > TOL[metric]]
+    bad = np.flatnonzero(ok)[np.abs(g[ok] - w[ok]) > TOL]
     assert len(bad) == 0, f"{pl.POINT_METRICS[metric]}: frames {bad[:10].tolist()} differ: {g[bad[:5]]} vs {w[bad[:5]]}"
+
+
+# With the nuScenes crop, lanes clamped onto the patch border overlap, and a point on the border is
+# at distance 0 from several edges: CGNet's insertion takes the first of them in networkx's edge
+# order (changed by every split and rename), which `cgnet_nuscenes` does not replay. Measured
+# 2026-12-17: 38 of the 40 cropped frames differ, 24 by more than 0.01, median 0.013, worst 0.143.
+# Strict: this fails as a reminder once they agree.
+@pytest.mark.xfail(strict=True, reason="cgnet_nuscenes APLS: ties on overlapping border edges (docs/metrics.md)")
+def test_cropped_apls_equals_cgnet(compared):
+    frames, got, want, _ = compared
+    crop = np.array([c for _, _, c in frames])
+    np.testing.assert_allclose(got[crop, 5], want[crop, 5], atol=TOL, rtol=0)
+
+
+def test_cropped_apls_is_close_to_cgnet(compared):
+    frames, got, want, _ = compared
+    crop = np.array([c for _, _, c in frames])
+    diff = np.abs(got[crop, 5] - want[crop, 5])
+    assert np.median(diff) < 0.03 and diff.max() < 0.2, np.sort(diff)[-5:]
 
 
 def test_frames_where_cgnet_raises_are_nan(compared):

@@ -35,7 +35,13 @@ FRAMES = _frames()
 #: The frozen reference's parameter sets in today's fields: its "cgnet_reference" clamped every point
 #: into the patch and built the graphs our way (the CGNet presets now follow CGNet's code:
 #: test_point_level_cgnet.py).
-OLD_CGNET = {"clamp": True, "cgnet_graphs": False, "geo_zero_without_pred": False, "apls_unsnapped_all_pairs": False}
+OLD_CGNET = {
+    "clamp": True,
+    "cgnet_graphs": False,
+    "geo_zero_without_pred": False,
+    "apls_unsnapped_all_pairs": False,
+    "apls_renaming": False,
+}
 
 
 def _configs(preset):

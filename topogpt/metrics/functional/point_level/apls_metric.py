@@ -85,24 +85,28 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     best[q], t_b[q], proj_b[q], d_b[q] = ce[first], t[first], proj[first], dist[first]
     ok = d_b <= cfg.apls_snap
     ea, eb = edges[best, 0], edges[best, 1]
-    near_a = np.linalg.norm(proj_b - nodes[ea], axis=1) <= cfg.apls_reuse
-    near_b = np.linalg.norm(proj_b - nodes[eb], axis=1) <= cfg.apls_reuse
-    where[ok & near_a] = ea[ok & near_a]
-    where[ok & ~near_a & near_b] = eb[ok & ~near_a & near_b]
-    # A node of the graph within `apls_reuse` wins over any edge: with clipped lanes, border
-    # segments overlap, and splitting another lane's edge under an existing node would cut paths.
-    d_node, nearest = cKDTree(nodes).query(points)
-    on_node = ok & (d_node <= cfg.apls_reuse)
-    where[on_node] = nearest[on_node]
-    split = np.flatnonzero(ok & ~near_a & ~near_b & ~on_node)
+    if cfg.apls_renaming:
+        split, split_node = _renaming_snap(where, ok, t_b, best, nodes, ea, eb)
+    else:
+        near_a = np.linalg.norm(proj_b - nodes[ea], axis=1) <= cfg.apls_reuse
+        near_b = np.linalg.norm(proj_b - nodes[eb], axis=1) <= cfg.apls_reuse
+        where[ok & near_a] = ea[ok & near_a]
+        where[ok & ~near_a & near_b] = eb[ok & ~near_a & near_b]
+        # A node of the graph within `apls_reuse` wins over any edge: with clipped lanes, border
+        # segments overlap, and splitting another lane's edge under an existing node would cut paths.
+        d_node, nearest = cKDTree(nodes).query(points)
+        on_node = ok & (d_node <= cfg.apls_reuse)
+        where[on_node] = nearest[on_node]
+        split = np.flatnonzero(ok & ~near_a & ~near_b & ~on_node)
+        split_node = n + np.arange(len(split))
+        where[split] = split_node
     new_nodes = proj_b[split]
-    where[split] = n + np.arange(len(split))
     nodes2 = np.concatenate([nodes, new_nodes])
     keep_edge = np.ones(len(edges), bool)
     keep_edge[best[split]] = False
     # each split edge becomes a chain a - new points (sorted by t) - b
     order = np.lexsort((t_b[split], best[split]))
-    s_edge, s_node = best[split][order], where[split][order]
+    s_edge, s_node = best[split][order], split_node[order]
     first = np.ones(len(order), bool)
     first[1:] = s_edge[1:] != s_edge[:-1]
     last = np.ones(len(order), bool)
@@ -112,6 +116,48 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
     edges2 = np.concatenate([edges[keep_edge], *chain])
     length2 = np.linalg.norm(nodes2[edges2[:, 0]] - nodes2[edges2[:, 1]], axis=1)
     return nodes2, edges2, length2, where
+
+
+def _renaming_snap(
+    where: np.ndarray,
+    ok: np.ndarray,
+    t: np.ndarray,
+    best: np.ndarray,
+    nodes: np.ndarray,
+    ea: np.ndarray,
+    eb: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """CGNet's point-by-point insertion with renaming, on the nearest edges found (`where` filled in).
+
+    A projection clipped to an edge's end (t = 0 or 1) lands on that node; points projecting onto
+    the same place inside an edge share one new node. Every node a point lands on is renamed after
+    it, so only the last of them (in point order) keeps it; the others stay -1 (unsnapped).
+
+    Returns:
+        (one point of each new node (P,), the new nodes' ids n, n + 1, ...).
+    """
+    at_a = ok & (t <= 0.0)
+    at_b = ok & (t >= 1.0) & ~at_a
+    inside = np.flatnonzero(ok & ~at_a & ~at_b)
+    # A point at an edge's end renames the edge's first node (networkx's u: the lower id) whenever
+    # the point lies within 0.05 m of it in x and y: on an edge that short and not yet split by an
+    # earlier point, landing at its far end renames its near end.
+    first_split = np.full(int(best.max(initial=0)) + 1, len(where))
+    np.minimum.at(first_split, best[inside], inside)
+    short = np.all(np.abs(nodes[eb] - nodes[ea]) <= 0.05, axis=1) & (first_split[best] > np.arange(len(where)))
+    where[at_a], where[at_b] = ea[at_a], np.where(short, ea, eb)[at_b]
+    order = inside[np.lexsort((t[inside], best[inside]))]
+    new = np.ones(len(order), bool)
+    new[1:] = (best[order][1:] != best[order][:-1]) | (t[order][1:] != t[order][:-1])
+    n = len(nodes)
+    where[order] = n + np.cumsum(new) - 1
+    split = order[new]
+    landed = np.flatnonzero(where >= 0)
+    by_node = landed[np.lexsort((landed, where[landed]))]  # per node: points in order, the last keeps it
+    renamed = np.zeros(len(by_node), bool)
+    renamed[:-1] = where[by_node][1:] == where[by_node][:-1]
+    where[by_node[renamed]] = -1
+    return split, n + np.arange(len(split))
 
 
 def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:

@@ -52,6 +52,12 @@ class PointLevelConfig:
         apls_unsnapped_all_pairs: CGNet's APLS charges a GT (pred) node that did not snap into the
             other graph 1 for every node reachable from it, however short the path (its `CASE 1`);
             False: only paths of at least `apls_min_length`, like every other pair.
+        apls_renaming: CGNet's APLS inserts the points one by one (`insert_point_into_G` with
+            `allow_renaming=True`): a projection strictly inside an edge splits it, one exactly at an
+            edge's end (or at an earlier point's projection) renames that node, so of the points
+            landing on one node only the last keeps it and the others count as unsnapped; no
+            `apls_reuse` and no nearest-node rule. False: every point within `apls_reuse` of a node
+            takes that node.
     """
 
     bev_x: tuple[float, float] = PAPER_BEV.x_range
@@ -77,6 +83,7 @@ class PointLevelConfig:
     cgnet_graphs: bool = False
     geo_zero_without_pred: bool = False
     apls_unsnapped_all_pairs: bool = False
+    apls_renaming: bool = False
 
     def __post_init__(self) -> None:
         for name in ("iou_resolution", "interp_dist", "match_radius", "prop_dist", "sda_threshold", "apls_snap"):
@@ -107,6 +114,7 @@ _CGNET = PointLevelConfig(
     cgnet_graphs=True,
     geo_zero_without_pred=True,
     apls_unsnapped_all_pairs=True,
+    apls_renaming=True,
 )
 
 PRESETS: dict[str, PointLevelConfig] = {

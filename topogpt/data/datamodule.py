@@ -2,9 +2,10 @@
 
 Every module yields batches of the docs/design.md contract: `tokens` (B, T) int64, `token_mask` (B, T)
 bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of LaneGraph), `scene_id` (list
-of str). The
-samples are built in the loader workers by `SampleBuilder` (batched augmentation, condition
-degradation, raster, tokens) inside the `collate_fn`.
+of str); with `sensors` also `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego`
+(B, S, 4, 4) float32 (cameras rendered from the scenes, `topogpt.data.sensors`). The samples are built in
+the loader workers by `SampleBuilder` (batched augmentation, condition degradation, raster, tokens, cameras)
+inside the `collate_fn`.
 
     dm = CarlaDataModule(batch_size=32)          # prepares data/carla from the CARLA towns if absent
     dm = LaneGraphDataModule(data_dir=["data/av2", "data/nuplan"], weights=[0.3, 0.7])   # a mixture
@@ -31,6 +32,7 @@ from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.mixture import MixtureDataset
 from topogpt.data.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.sensors import CameraRenderer, SensorConfig
 from topogpt.data.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
@@ -63,6 +65,8 @@ class LaneGraphDataModule(L.LightningDataModule):
             prepared `train_split` yet, with its scene box and lane cap set to this module's `bev` and tokenizer
             `max_lanes` (None: never prepare, fail with the path instead).
         seed: seed of shuffling and augmentation.
+        sensors: render a camera rig for every scene (`SensorConfig`: preset, scale, jitter, rendering);
+            None: map data only (pre-training). The rendered images move with the augmentation.
     """
 
     def __init__(
@@ -82,6 +86,7 @@ class LaneGraphDataModule(L.LightningDataModule):
         val_subset: int | None = None,
         prepare_config: str | None = None,
         seed: int = 0,
+        sensors: SensorConfig | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 < data_fraction <= 1.0:
@@ -100,9 +105,13 @@ class LaneGraphDataModule(L.LightningDataModule):
         self.bev = BEVGrid.coerce(bev)
         self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
         max_length = self.tokenizer.max_length if pad_to_max_length else None
-        train = SampleBuilder(self.tokenizer, augment, degradation, max_length=max_length, keep_graphs=False)
+        self.sensors = None if sensors is None else CameraRenderer(sensors, self.bev)
+        train = SampleBuilder(
+            self.tokenizer, augment, degradation, max_length=max_length, keep_graphs=False, sensors=self.sensors
+        )
         self.train_collate = BatchCollator(train, seed)
-        self.eval_collate = BatchCollator(SampleBuilder(self.tokenizer, max_length=max_length), seed)
+        evaluate = SampleBuilder(self.tokenizer, max_length=max_length, sensors=self.sensors)
+        self.eval_collate = BatchCollator(evaluate, seed)
         self.train_set: Any = None
         self.val_set: Any = None
 

@@ -8,7 +8,10 @@ raster and the crop after augmentation share one box: the tokenizer's `BEVGrid`.
 
 Output keys follow the batch contract of docs/design.md: `tokens` (B, T) int64, `token_mask` (B, T)
 bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of the augmented
-target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch.
+target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch. With `sensors` (a
+`CameraRenderer`): `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego` (B, S, 4, 4)
+float32, rendered before the augmentation and moved with it (`topogpt.data.sensors`); the renderer draws
+from its own child generator, so the rest of the batch is the same with and without cameras.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import torch
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.raster import Rasterizer
+from topogpt.data.sensors import CameraRenderer, move_rigs
 from topogpt.data.tokenizer import LaneTokenizer
 
 
@@ -39,6 +43,7 @@ class SampleBuilder:
         degradation: condition degradation, None for none (validation, ablation "without C.D.").
         max_length: pad tokens to this length (default: the longest sequence of the batch).
         keep_graphs: also return the augmented target graphs (metrics need them).
+        sensors: render cameras for every scene (None: no camera data).
     """
 
     tokenizer: LaneTokenizer = field(default_factory=LaneTokenizer)
@@ -46,6 +51,7 @@ class SampleBuilder:
     degradation: ConditionDegradation | None = None
     max_length: int | None = None
     keep_graphs: bool = True
+    sensors: CameraRenderer | None = None
 
     @property
     def rasterizer(self) -> Rasterizer:
@@ -56,10 +62,12 @@ class SampleBuilder:
         """B scenes -> batch dict of numpy arrays (see the module docstring)."""
         n = len(graphs)
         k = self.tokenizer.k
-        union = LaneGraph.union([g if g.num_points == k else g.resample(k) for g in graphs])
+        scenes = [g if g.num_points == k else g.resample(k) for g in graphs]
+        union = LaneGraph.union(scenes)
         if self.augment is not None:
             bev = self.tokenizer.bev
-            union = self.augment.union(union, n, rng).crop(bev.x_range, bev.y_range)  # back into the box
+            params = self.augment.sample(rng, n)  # drawn as GlobalAugment.union draws them
+            union = self.augment.apply_union(union, *params).crop(bev.x_range, bev.y_range)  # back into the box
         if self.degradation is not None:
             cond, null = self.degradation.union(union, n, rng)
         else:
@@ -79,6 +87,13 @@ class SampleBuilder:
         }
         if self.keep_graphs:
             out["graph"] = union.split(n, names=[g.name for g in graphs])
+        if self.sensors is not None:
+            cams = self.sensors(scenes, rng.spawn(1)[0])
+            if self.augment is not None:
+                cams = move_rigs(cams, *params)
+            out["images"] = np.ascontiguousarray(cams["images"].transpose(0, 1, 4, 2, 3))  # (B, S, 3, H, W)
+            out["intrinsics"] = cams["intrinsics"].astype(np.float32)
+            out["cam_to_ego"] = cams["cam_to_ego"].astype(np.float32)
         return out
 
 
@@ -112,4 +127,5 @@ class BatchCollator:
             "null_condition": torch.from_numpy(out["null_condition"]),
             "graph": out.get("graph", []),
             "scene_id": [g.name for g in graphs],
+            **{key: torch.from_numpy(out[key]) for key in ("images", "intrinsics", "cam_to_ego") if key in out},
         }

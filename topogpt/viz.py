@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.cameras import CameraRig
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.raster import occupancy
 
@@ -69,6 +70,72 @@ def raster_to_rgb(raster: np.ndarray) -> np.ndarray:
     value = occupancy(raster).astype(np.uint8) * 255
     hsv = np.stack([hue, np.full_like(hue, 255), value], axis=-1)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[::-1]
+
+
+def draw_projected_lanes(
+    image: np.ndarray, rig: CameraRig, cam: int, graph: LaneGraph, color: tuple[int, int, int] = (0, 255, 0)
+) -> np.ndarray:
+    """GT lanes (on the road plane, or at their `z`) projected into camera `cam`'s (H, W, 3) image, in place.
+    Segments with an end behind the camera are left out."""
+    if not graph.num_lanes:
+        return image
+    m, k = graph.lanes.shape[:2]
+    z = graph.z if graph.z is not None else np.full((m, k), rig.ground_z)
+    pts = np.concatenate([graph.lanes.astype(np.float64), np.asarray(z, np.float64)[..., None]], axis=-1)
+    px, depth, _ = rig.project(pts.reshape(-1, 3))
+    uv, front = px[cam].reshape(m, k, 2), (depth[cam] > rig.near).reshape(m, k)
+    ok = front[:, :-1] & front[:, 1:]
+    seg = np.stack([uv[:, :-1][ok], uv[:, 1:][ok]], axis=1)  # (P, 2, 2)
+    if len(seg):
+        cv2.polylines(image, list(np.round(seg * 16).astype(np.int32)), False, color, 1, cv2.LINE_AA, 4)
+    return image
+
+
+def camera_mosaic(
+    images: np.ndarray,
+    rig: CameraRig,
+    graph: LaneGraph | None = None,
+    raster: np.ndarray | None = None,
+    bev: BEVGrid = PAPER_BEV,
+) -> np.ndarray:
+    """A frame's cameras on a 3 x 3 grid by where they look (front row, sides, rear row; left on the left) with
+    the GT lanes projected (green) and the BEV raster plus lanes in the middle: (3 H, 3 W, 3) uint8 RGB.
+
+    Args:
+        images: (S, 3, H, W) or (S, H, W, 3) uint8 views, each at the top left of its canvas (`rig.hw`).
+        rig: the frame's cameras.
+        graph: GT lanes in the ego frame (None: none drawn).
+        raster: (2, Y, X) direction raster of the scene for the middle cell (None: lanes on black).
+        bev: the box of the raster.
+    """
+    imgs = np.asarray(images)
+    if imgs.shape[1] == 3 and imgs.shape[-1] != 3:
+        imgs = imgs.transpose(0, 2, 3, 1)
+    s, h, w = imgs.shape[:3]
+    fwd = rig.cam_to_ego[:, :3, 2]
+    yaw = np.degrees(np.arctan2(fwd[:, 1], fwd[:, 0]))
+    row = np.where(np.abs(yaw) < 60, 0, np.where(np.abs(yaw) < 125, 1, 2))
+    left = np.where(yaw > 0, 0, 2)  # left of the picture = left of the car
+    front_col = np.where(np.abs(yaw) <= 15, 1, left)
+    rear_col = np.where(np.abs(np.abs(yaw) - 180) < 15, 1, left)
+    col = np.where(row == 0, front_col, np.where(row == 1, left, rear_col))
+    out = np.zeros((3 * h, 3 * w, 3), np.uint8)
+    for i in range(s):
+        view = np.ascontiguousarray(imgs[i])
+        hh, ww = (int(x) for x in rig.hw[i])
+        if graph is not None:
+            draw_projected_lanes(view[:hh, :ww], rig, i, graph)
+        cv2.putText(view, rig.names[i], (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.32, (255, 255, 0), 1, cv2.LINE_AA)
+        r, c = int(row[i]), int(col[i])
+        out[r * h : (r + 1) * h, c * w : (c + 1) * w] = view
+    mid = raster_to_rgb(raster) if raster is not None else np.zeros((*bev.raster_size, 3), np.uint8)
+    if graph is not None:
+        mid = draw_lane_graph(graph, bev, (0, 255, 0), canvas=mid.copy())
+    scale = min(h / mid.shape[0], w / mid.shape[1])
+    mid = cv2.resize(mid, (int(mid.shape[1] * scale), int(mid.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    oy, ox = h + (h - mid.shape[0]) // 2, w + (w - mid.shape[1]) // 2
+    out[oy : oy + mid.shape[0], ox : ox + mid.shape[1]] = mid
+    return out
 
 
 def show(image: np.ndarray) -> np.ndarray:

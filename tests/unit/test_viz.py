@@ -39,3 +39,36 @@ def test_draw_lane_graph_puts_starts_and_lanes_where_the_box_says():
     assert on[..., 1].any() and (on[..., 0] >= img[..., 0] * 0).all()
     small = draw_lane_graph(g, PAPER_BEV, size=(40, 64))
     assert small.shape == (40, 64, 3)
+
+
+def test_camera_mosaic_places_views_by_where_they_look_and_projects_lanes():
+    from topogpt.data.cameras import camera_rig
+    from topogpt.data.lane_graph import LaneGraph
+    from topogpt.viz import camera_mosaic
+
+    rig = camera_rig("openlanev2_A", 1 / 8)
+    h, w = rig.padded_hw(32)
+    images = np.zeros((7, 3, h, w), np.uint8)
+    for i in range(7):
+        images[i, 0] = 10 * (i + 1)  # a red level per camera, to find it in the mosaic
+    x = np.linspace(5, 45, 20)
+    lane = LaneGraph(np.stack([x, np.zeros(20)], 1)[None].astype(np.float32))
+    pic = camera_mosaic(images, rig, lane)
+    assert pic.shape == (3 * h, 3 * w, 3)
+    cell = lambda r, c: pic[r * h + 20 : r * h + 40, c * w + 100 : c * w + 120, 0]  # noqa: E731
+    expect = {
+        (0, 1): "ring_front_center",
+        (0, 0): "ring_front_left",
+        (0, 2): "ring_front_right",
+        (1, 0): "ring_side_left",
+        (1, 2): "ring_side_right",
+        (2, 0): "ring_rear_left",
+        (2, 2): "ring_rear_right",
+    }
+    for (r, c), name in expect.items():
+        assert (cell(r, c) == 10 * (rig.names.index(name) + 1)).all(), name
+    front = pic[:h, w : 2 * w]
+    green = (front[..., 1] > 200) & (front[..., 0] < 100)
+    assert green.sum() > 50  # the lane ahead, projected into the front view
+    rear = pic[2 * h :, :w]
+    assert not ((rear[..., 1] > 200) & (rear[..., 0] < 100)).any()  # and not into the rear

@@ -113,7 +113,7 @@ class RenderConfig:
     brightness: float = 0.25
     exposure: float = 0.1
     white_balance: float = 0.06
-    noise: float = 12.0
+    noise: float = 8.0
 
     @property
     def texture_shape(self) -> tuple[int, int]:
@@ -164,17 +164,16 @@ def _half_plane_polygon(line: np.ndarray, h: int, w: int) -> np.ndarray | None:
 # ------------------------------------------------------------------------------------ the texture
 @lru_cache(maxsize=4)
 def _noise_tile(shape: tuple[int, int], seed: int = 12345) -> np.ndarray:
-    """A fixed (2 rows, 2 cols, 3) uint8 noise tile around 128 (grain plus blotches, spread about 32
-    grey levels), twice `shape`; every frame crops `shape` out of it at a random offset."""
+    """A fixed (2 rows, 2 cols) uint8 noise tile around 128 (grain plus blotches, spread about 32 grey
+    levels, at most 80), twice `shape`; every frame crops `shape` out of it at a random offset."""
     rng = np.random.default_rng(seed)
     big = (2 * shape[0], 2 * shape[1])
     fine = rng.normal(0.0, 1.0, big).astype(np.float32)
     small = rng.normal(0.0, 1.0, (big[0] // 16 + 1, big[1] // 16 + 1)).astype(np.float32)
     coarse = cv2.resize(small, big[::-1], interpolation=cv2.INTER_CUBIC)
-    grey = np.clip(128 + 32 * (0.5 * fine + 0.8 * coarse), 0, 255).astype(np.uint8)
-    tile = np.repeat(grey[..., None], 3, axis=2)
-    tile.setflags(write=False)
-    return tile
+    grey = np.clip(128 + 32 * np.clip(0.5 * fine + 0.8 * coarse, -2.5, 2.5), 0, 255).astype(np.uint8)
+    grey.setflags(write=False)
+    return grey
 
 
 def lane_polygons(lanes: np.ndarray, half_width: float) -> np.ndarray:
@@ -205,9 +204,10 @@ class Marks:
     arc: np.ndarray
     junction: np.ndarray
 
-    def runs(self, dash: tuple[float, float]) -> tuple[list[np.ndarray], np.ndarray]:
+    def runs(self, dash: tuple[float, float], points: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
         """Polylines to paint, each of one class: solid runs whole, dashed ones cut into dashes
-        (`dash` = (on, off) metres by arc length). Returns (runs, their classes)."""
+        (`dash` = (on, off) metres by arc length). Returns (runs, their classes); the runs are slices of
+        `points` (default: the samples; e.g. their texel coordinates, converted once)."""
         if len(self.points) < 2:
             return [], np.zeros(0, np.int64)
         valid = self.part[1:] == self.part[:-1]  # segment i joins samples i and i + 1
@@ -221,7 +221,8 @@ class Marks:
         stop = drawn.copy()
         stop[:-1] &= ~(drawn[1:] & ~start[1:])
         last = np.flatnonzero(stop)
-        return [self.points[a : b + 2] for a, b in zip(first, last, strict=True)], c[first]
+        pts = self.points if points is None else points
+        return [pts[a : b + 2] for a, b in zip(first, last, strict=True)], c[first]
 
 
 def resample_flat(points: np.ndarray, counts: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -386,6 +387,14 @@ def _fixed(xy: np.ndarray, cfg: RenderConfig) -> np.ndarray:
     return np.round(to_texels(xy, cfg) * _ONE).astype(np.int32)
 
 
+#: Grey levels of the ground texture's classes. The texture is one channel: a frame's palette maps each level
+#: band to its colour (`Palette.lut`) and noise moves a texel within its band (brightness, at most 20 levels).
+#: The warp's interpolation at a class edge runs between two bands: off-road darkens towards the road and
+#: asphalt brightens towards paint, so a road edge gets a faint dark rim (a kerb's shadow), never a bright one.
+OFFROAD, ASPHALT, WHITE, YELLOW = 48, 120, 205, 245
+_KNOTS = (28.0, 68.0, 100.0, 140.0, 180.0, 215.0, 240.0, 255.0)
+
+
 @dataclass
 class Palette:
     """The colours of one frame (RGB, 0..255)."""
@@ -406,36 +415,56 @@ class Palette:
             sky=skies[rng.integers(len(skies))] * np.float32(rng.uniform(0.85, 1.1)),
         )
 
+    def table(self) -> np.ndarray:
+        """(256, 3) float RGB of every texture grey level (see `lut`)."""
+        white = np.array([1.0, 1.0, 0.97]) * self.paint
+        yellow = np.array([0.95, 0.78, 0.25]) * self.paint
+        asphalt = np.full(3, self.asphalt)
+        knots = np.array(_KNOTS)
+        colours = np.stack(
+            [self.offroad * 1.2, self.offroad * 0.8, asphalt * 0.8, asphalt * 1.2, white * 0.9, white, yellow, yellow]
+        )
+        grey = np.arange(256.0)
+        return np.stack([np.interp(grey, knots, colours[:, c]) for c in range(3)], axis=1)
+
+    def lut(self, gain: np.ndarray | float = 1.0, table: np.ndarray | None = None) -> np.ndarray:
+        """(256, 1, 3) uint8 table for cv2.LUT: texture grey level -> RGB, times `gain` (per channel or one
+        number); `table`: this palette's `table()`, if computed already."""
+        base = self.table() if table is None else table
+        return np.clip(base * gain, 0, 255).astype(np.uint8)[:, None, :]
+
 
 def draw_texture(
     scene: RoadScene, cfg: RenderConfig, rng: np.random.Generator, palette: Palette | None = None
 ) -> np.ndarray:
-    """The (rows, cols, 3) uint8 RGB ground texture of a scene: rows along y, columns along x."""
-    palette = palette or Palette.draw(rng)
+    """The (rows, cols) uint8 grey-level ground texture of a scene (rows along y, columns along x): the class
+    levels OFFROAD / ASPHALT (with noise) / WHITE / YELLOW; `texture_rgb` colours it."""
     shape = cfg.texture_shape
     r0, c0 = (int(x) for x in rng.integers(0, shape, 2))
     noise = _noise_tile(shape)[r0 : r0 + shape[0], c0 : c0 + shape[1]]
-    tex = np.empty((*shape, 3), np.uint8)
-    cv2.rectangle(tex, (0, 0), (shape[1], shape[0]), tuple(float(x) for x in palette.offroad), -1)
+    tex = np.full(shape, OFFROAD, np.uint8)
     lanes = np.asarray(scene.lanes, np.float64)
-    asphalt = (palette.asphalt,) * 3
     for poly in _fixed(lane_polygons(lanes, cfg.lane_width / 2 + 0.2), cfg) if len(lanes) else []:
-        cv2.fillPoly(tex, [poly], asphalt, cv2.LINE_8, _SHIFT)  # one call per lane: a union
+        cv2.fillPoly(tex, [poly], ASPHALT, cv2.LINE_8, _SHIFT)  # one call per lane: a union
+    a = cfg.noise / 32.0  # the tile's spread is 32 grey levels around 128, at most 2.5 of them
+    tex = cv2.addWeighted(tex, 1.0, noise, a, -128.0 * a)
     marks = infer_marks(scene, cfg)
-    runs, classes = marks.runs(cfg.dash)
+    runs, classes = marks.runs(cfg.dash, _fixed(marks.points, cfg))
     mw = max(2, int(round(cfg.mark_width / cfg.res)))
-    white = (palette.paint, palette.paint, palette.paint * 0.97)
-    yellow = (palette.paint * 0.95, palette.paint * 0.78, palette.paint * 0.25)
-    for klass, colour in ((SOLID, white), (DASHED, white), (CENTRE, yellow)):
-        sel = [_fixed(r, cfg) for r, c in zip(runs, classes, strict=True) if c == klass]
+    for klass, level in ((SOLID, WHITE), (DASHED, WHITE), (CENTRE, YELLOW)):
+        sel = [r for r, c in zip(runs, classes, strict=True) if c == klass]
         if sel:
-            cv2.polylines(tex, sel, False, colour, mw, cv2.LINE_AA, _SHIFT)
+            cv2.polylines(tex, sel, False, level, mw, cv2.LINE_AA, _SHIFT)
     stops = stop_lines(scene, marks.junction, cfg)
     if len(stops):
         sw = max(1, int(round(cfg.stop_line_width / cfg.res)))
-        cv2.polylines(tex, list(_fixed(stops, cfg)), False, white, sw, cv2.LINE_AA, _SHIFT)
-    a = cfg.noise / 32.0  # the tile's spread is 32 grey levels around 128
-    return cv2.addWeighted(tex, 1.0, noise, a, -128.0 * a)
+        cv2.polylines(tex, list(_fixed(stops, cfg)), False, WHITE, sw, cv2.LINE_AA, _SHIFT)
+    return tex
+
+
+def texture_rgb(texture: np.ndarray, palette: Palette) -> np.ndarray:
+    """A grey-level texture (`draw_texture`) in a palette's colours: (rows, cols, 3) uint8 RGB."""
+    return cv2.LUT(cv2.cvtColor(texture, cv2.COLOR_GRAY2RGB), palette.lut())
 
 
 # ------------------------------------------------------------------------------------- vehicles
@@ -511,12 +540,14 @@ def vehicle_views(vehicles: np.ndarray, colours: np.ndarray, rig: CameraRig) -> 
     )
 
 
-def _draw_vehicles(img: np.ndarray, views: VehicleViews, cam: int) -> None:
+def _draw_vehicles(img: np.ndarray, views: VehicleViews, cam: int, gain: np.ndarray | float = 1.0) -> None:
     """Paint the boxes into camera `cam`'s image, far to near (the nearer hide the farther and the road)."""
+    if not views.drawn[cam].any():
+        return
+    shade = np.clip(views.shade * gain, 0, 255).tolist()  # (V, 6, 3) Python floats for cv2
     for v in views.order[cam]:  # a handful of vehicles, <= 3 faces each
         for f in np.flatnonzero(views.drawn[cam, v]):
-            colour = tuple(float(x) for x in views.shade[v, f])
-            cv2.fillConvexPoly(img, views.pixels[cam, v, _FACES[f]], colour, cv2.LINE_AA, _SHIFT)
+            cv2.fillConvexPoly(img, views.pixels[cam, v, _FACES[f]], shade[v][f], cv2.LINE_AA, _SHIFT)
 
 
 # ------------------------------------------------------------------------------------------ frames
@@ -544,18 +575,18 @@ def render_frame(
         1 + rng.uniform(-cfg.exposure, cfg.exposure, rig.num_cameras)
     )
     balance = 1 + rng.uniform(-cfg.white_balance, cfg.white_balance, 3)
-    far = tuple(float(x) for x in palette.offroad)
+    table = palette.table()
     for i in range(rig.num_cameras):  # one warp per camera
         h, w = (int(x) for x in rig.hw[i])
-        view = cv2.warpPerspective(
-            tex, homs[i], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=far
+        grey = cv2.warpPerspective(
+            tex, homs[i], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=OFFROAD
         )
+        view = out[i, :h, :w]  # drawn straight into the padded canvas
+        scale = gain[i] * balance  # this camera's photometric change, folded into every colour
+        cv2.LUT(cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB), palette.lut(scale, table), dst=view)
         sky = _half_plane_polygon(lines[i], h, w)
         if sky is not None:
-            cv2.fillPoly(
-                view, [np.round(sky * _ONE).astype(np.int32)], tuple(float(x) for x in palette.sky), cv2.LINE_AA, _SHIFT
-            )
-        _draw_vehicles(view, views, i)
-        lut = np.clip(np.arange(256.0)[:, None] * (gain[i] * balance)[None], 0, 255).astype(np.uint8)
-        cv2.LUT(view, lut[:, None, :], dst=out[i, :h, :w])  # straight into the padded canvas
+            colour = tuple(float(x) for x in np.clip(palette.sky * scale, 0, 255))
+            cv2.fillPoly(view, [np.round(sky * _ONE).astype(np.int32)], colour, cv2.LINE_AA, _SHIFT)
+        _draw_vehicles(view, views, i, scale)
     return out

@@ -61,7 +61,7 @@ def test_a_marking_lands_on_its_projected_pixel(rig):
     checked = 0
     for p in pts:
         # in the texture, the paint is centred on the patch (sub-texel)
-        tex_paint = (draw_texture(spot_scene(p[None]), PLAIN, np.random.default_rng(3)) - bare_tex).mean(axis=2)
+        tex_paint = draw_texture(spot_scene(p[None]), PLAIN, np.random.default_rng(3)) - bare_tex
         rows, cols = np.nonzero(tex_paint > 0)
         wt = tex_paint[rows, cols]
         centre = np.array([(cols * wt).sum(), (rows * wt).sum()]) / wt.sum()
@@ -247,7 +247,7 @@ def test_rendering_is_deterministic_by_seed():
     assert (a != c).any()
     empty = RoadScene(np.zeros((0, 20, 2)), np.zeros((0, 2), np.int64))
     assert render_frame(empty, B, cfg, seed=1).shape == (6, 128, 224, 3)
-    assert draw_texture(empty, cfg, np.random.default_rng(0)).shape == (*cfg.texture_shape, 3)
+    assert draw_texture(empty, cfg, np.random.default_rng(0)).shape == cfg.texture_shape
 
 
 @pytest.fixture(scope="module")

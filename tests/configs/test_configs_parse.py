@@ -45,6 +45,7 @@ def test_every_config_is_covered_by_a_test():
         *CONFIGS.glob("experiment/*.yaml"),
     }
     covered |= set(CONFIGS.glob("prepare/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
+    covered |= set(CONFIGS.glob("export/*.yaml"))  # export configs: tests/unit/data/test_export.py
     assert set(CONFIGS.rglob("*.yaml")) == covered
 
 

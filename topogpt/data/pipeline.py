@@ -58,8 +58,12 @@ class SampleBuilder:
         """The raster of the tokenizer's box."""
         return Rasterizer(self.tokenizer.bev)
 
-    def __call__(self, graphs: Sequence[LaneGraph], rng: np.random.Generator) -> dict[str, Any]:
-        """B scenes -> batch dict of numpy arrays (see the module docstring)."""
+    def __call__(
+        self, graphs: Sequence[LaneGraph], rng: np.random.Generator, cameras: dict[str, np.ndarray] | None = None
+    ) -> dict[str, Any]:
+        """B scenes -> batch dict of numpy arrays (see the module docstring). `cameras`: the scenes' real
+        camera data (`images` (B, S, 3, H, W) uint8, `intrinsics`, `cam_to_ego`, `hw` (B, S, 2)), moved with
+        the augmentation like rendered ones."""
         n = len(graphs)
         k = self.tokenizer.k
         scenes = [g if g.num_points == k else g.resample(k) for g in graphs]
@@ -87,7 +91,12 @@ class SampleBuilder:
         }
         if self.keep_graphs:
             out["graph"] = union.split(n, names=[g.name for g in graphs])
-        if self.sensors is not None:
+        if cameras is not None:
+            cams = move_rigs(cameras, *params, channels_first=True) if self.augment is not None else cameras
+            out["images"] = np.ascontiguousarray(cams["images"])
+            out["intrinsics"] = np.asarray(cams["intrinsics"], np.float32)
+            out["cam_to_ego"] = np.asarray(cams["cam_to_ego"], np.float32)
+        elif self.sensors is not None:
             cams = self.sensors(scenes, rng.spawn(1)[0])
             if self.augment is not None:
                 cams = move_rigs(cams, *params)
@@ -117,8 +126,14 @@ class BatchCollator:
         sizes = zlib.crc32(np.array([g.num_lanes for g in graphs], np.int64).tobytes())
         return np.random.default_rng([self.seed, key, sizes])
 
-    def __call__(self, graphs: list[LaneGraph]) -> dict[str, Any]:
-        out = self.builder(graphs, self.generator(graphs))
+    def __call__(self, items: list[Any]) -> dict[str, Any]:
+        if items and isinstance(items[0], dict):  # camera frames: {graph, images, intrinsics, cam_to_ego, hw}
+            graphs = [it["graph"] for it in items]
+            cams = {k: _stack_padded([it[k] for it in items]) for k in ("images", "intrinsics", "cam_to_ego", "hw")}
+            out = self.builder(graphs, self.generator(graphs), cameras=cams)
+        else:
+            graphs = items
+            out = self.builder(graphs, self.generator(graphs))
         self.skips.update(out["skips"])
         return {
             "tokens": torch.from_numpy(out["tokens"]),
@@ -129,3 +144,14 @@ class BatchCollator:
             "scene_id": [g.name for g in graphs],
             **{key: torch.from_numpy(out[key]) for key in ("images", "intrinsics", "cam_to_ego") if key in out},
         }
+
+
+def _stack_padded(arrays: list[np.ndarray]) -> np.ndarray:
+    """Stack arrays of one rank, zero-padding every axis to the largest size (images of different sizes)."""
+    shape = np.max([a.shape for a in arrays], axis=0)
+    if all(a.shape == tuple(shape) for a in arrays):
+        return np.stack(arrays)
+    out = np.zeros((len(arrays), *shape), arrays[0].dtype)
+    for i, a in enumerate(arrays):
+        out[(i, *(slice(0, n) for n in a.shape))] = a
+    return out

@@ -24,8 +24,11 @@ import numpy as np
 
 from topogpt.data.bev import BEVGrid
 from topogpt.data.cameras import RIGS, CameraRig, camera_rig
+from topogpt.data.cameras import SUBSET_A_FRONT_ROWS as FRONT_ROWS
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.render import RenderConfig, RoadScene, render_frame
+
+FRONT_NATIVE_H = 2048  # subset A's front camera rows at full resolution
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,8 @@ class SensorConfig:
         scale: image scale of the preset (1/8: 1550 x 2048 -> 194 x 256 on subset A).
         jitter: per-frame calibration jitter (CameraRig.jittered defaults) on training and validation.
         pad_to: every view is padded (bottom / right) to a common size, a multiple of this.
+        crop_front: cut subset A's portrait front camera to TopoNet's rows 356:1906 (of 2048), as the
+            OpenLane-V2 image pipeline does, so rendered and real batches have one shape.
         render: rendering options (`topogpt.data.render.RenderConfig`); its box is set to the DataModule's.
     """
 
@@ -44,6 +49,7 @@ class SensorConfig:
     scale: float = 0.125
     jitter: bool = True
     pad_to: int = 32
+    crop_front: bool = True
     render: RenderConfig = field(default_factory=RenderConfig)
 
     def __post_init__(self) -> None:
@@ -63,7 +69,11 @@ class CameraRenderer:
 
     def __init__(self, cfg: SensorConfig, bev: BEVGrid) -> None:
         self.cfg = cfg
-        self.rig = camera_rig(cfg.rig, cfg.scale)
+        rig = camera_rig(cfg.rig, cfg.scale)
+        if cfg.crop_front and rig.hw[0, 0] > rig.hw[0, 1]:  # subset A's portrait front camera
+            f = rig.hw[0, 0] / FRONT_NATIVE_H
+            rig = rig.cropped(0, *(int(round(r * f)) for r in FRONT_ROWS))
+        self.rig = rig
         self.render_cfg = replace(cfg.render, x_range=tuple(bev.x_range), y_range=tuple(bev.y_range))
 
     @property
@@ -89,10 +99,15 @@ class CameraRenderer:
 
 
 def move_rigs(
-    sensors: dict[str, np.ndarray], mirror: np.ndarray, theta: np.ndarray, shift: np.ndarray
+    sensors: dict[str, np.ndarray],
+    mirror: np.ndarray,
+    theta: np.ndarray,
+    shift: np.ndarray,
+    channels_first: bool = False,
 ) -> dict[str, Any]:
     """Apply per-scene global augmentations (mirror (B,), theta (B,) radians, shift (B, 2) metres, as
-    `GlobalAugment.sample` draws them) to the rigs and images of `CameraRenderer` output (module docstring)."""
+    `GlobalAugment.sample` draws them) to the rigs and images of `CameraRenderer` output (module docstring);
+    images (B, S, H, W, 3), or (B, S, 3, H, W) with `channels_first`."""
     images, k, c2e, hw = (sensors[key] for key in ("images", "intrinsics", "cam_to_ego", "hw"))
     b = len(mirror)
     c, s = np.cos(theta), np.sin(theta)
@@ -113,7 +128,10 @@ def move_rigs(
         for i in np.flatnonzero(mirror):  # flip each view inside its own width (padding stays right)
             for j in range(images.shape[1]):
                 hh, ww = (int(x) for x in hw[i, j])
-                images[i, j, :hh, :ww] = images[i, j, :hh, :ww][:, ::-1]
+                if channels_first:
+                    images[i, j, :, :hh, :ww] = images[i, j, :, :hh, :ww][..., ::-1]
+                else:
+                    images[i, j, :hh, :ww] = images[i, j, :hh, :ww][:, ::-1]
     return {"images": images, "intrinsics": k, "cam_to_ego": c2e, "hw": hw}
 
 

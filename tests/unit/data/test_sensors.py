@@ -57,7 +57,7 @@ def test_augmented_lanes_land_on_the_rendered_road(mirror):
     aug = GlobalAugment(p_mirror=1.0 if mirror else 0.0, max_rotation=np.deg2rad(15), max_translation=(4.0, 2.0))
     builder = SampleBuilder(tok, aug, None, sensors=sensors)
     out = builder(scenes(), np.random.default_rng(1))
-    assert out["images"].shape == (2, 7, 3, 256, 256) and out["images"].dtype == np.uint8
+    assert out["images"].shape == (2, 7, 3, 224, 256) and out["images"].dtype == np.uint8  # front cropped
     assert out["intrinsics"].shape == (2, 7, 3, 3) and out["cam_to_ego"].shape == (2, 7, 4, 4)
     moved = {
         "intrinsics": out["intrinsics"].astype(np.float64),
@@ -90,6 +90,7 @@ def test_mirror_keeps_the_rig_proper_and_flips_views():
     moved = move_rigs(cams, np.array([True]), np.zeros(1), np.zeros((1, 2)))
     rig = rig_of(moved, 0, sensors.rig.names, sensors.rig.ground_z)  # validates: proper rotations
     np.testing.assert_array_equal(moved["images"][0, 1, :194, :256], cams["images"][0, 1, :194, ::-1][:, -256:])
+    assert sensors.rig.hw[0].tolist() == [194, 194]  # TopoNet's crop of the portrait front camera
     # a point and its mirror image land on mirrored pixels
     p = np.array([[12.0, 4.0, rig.ground_z]])
     before, _, _ = sensors.rig.project(p)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing as mp
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -483,9 +484,12 @@ class OpenLaneV2DataModule(L.LightningDataModule):
 
     def _loader(self, ds: OpenLaneV2Dataset, collate: BatchCollator, shuffle: bool) -> torch.utils.data.DataLoader:
         h = self.hparams
+        # fork where the platform has it (the index was read before, and is shared, not copied): a library
+        # that switched the global start method to spawn would make every worker re-import and re-pickle
+        fork = h.num_workers > 0 and "fork" in mp.get_all_start_methods()
         return torch.utils.data.DataLoader(
             ds, batch_size=h.batch_size, shuffle=shuffle, num_workers=h.num_workers, collate_fn=collate,
-            persistent_workers=h.num_workers > 0, drop_last=shuffle,
+            persistent_workers=h.num_workers > 0, drop_last=shuffle, multiprocessing_context="fork" if fork else None,
         )  # fmt: skip
 
     def train_dataloader(self) -> torch.utils.data.DataLoader:

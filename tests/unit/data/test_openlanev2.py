@@ -195,3 +195,23 @@ def test_a_missing_image_is_named(olv2):
         assert str(img) in str(e.value)
     finally:
         moved.rename(img)
+
+
+@pytest.mark.parametrize("olv2", ["A"], indirect=True)
+def test_two_ranks_with_two_workers_read_disjoint_frames(olv2):
+    # what Lightning does under DDP: a DistributedSampler per rank, then the rank's loader workers
+    from torch.utils.data import DataLoader, DistributedSampler
+
+    subset, root = olv2
+    dm = OpenLaneV2DataModule(root=str(root), subset=subset, image_scale=1.0, batch_size=1, num_workers=2)
+    dm.setup("fit")
+    seen = []
+    for rank in range(2):
+        sampler = DistributedSampler(dm.train_set, num_replicas=2, rank=rank, shuffle=True, seed=0, drop_last=True)
+        context = dm.train_dataloader().multiprocessing_context  # the module's loader settings, another sampler
+        loader = DataLoader(dm.train_set, batch_size=1, sampler=sampler, num_workers=2, collate_fn=dm.train_collate,
+                            multiprocessing_context=context)  # fmt: skip
+        seen.append([sid for batch in loader for sid in batch["scene_id"]])
+    assert len(seen[0]) == len(seen[1]) == len(dm.train_set) // 2
+    assert not set(seen[0]) & set(seen[1])
+    assert set(seen[0]) | set(seen[1]) == {"/".join(k) for k in dm.train_set.index.keys}

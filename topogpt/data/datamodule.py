@@ -32,7 +32,7 @@ from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.mixture import MixtureDataset
 from topogpt.data.pipeline import BatchCollator, SampleBuilder
-from topogpt.data.sensors import CameraRenderer, SensorConfig
+from topogpt.data.sensors import CameraRenderer, SensorConfig, graph_and_bounds
 from topogpt.data.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
@@ -158,9 +158,17 @@ class LaneGraphDataModule(L.LightningDataModule):
                     raise FileNotFoundError(
                         f"{type(self).__name__}: split {split!r} not found: {path} has no index.json"
                     )
+                # with cameras, the records' lane boundaries travel with the graphs to the renderer
+                read = {"as_graph": False, "transform": graph_and_bounds} if self.sensors is not None else {}
                 sets.append(
                     LaneGraphDataset(
-                        path, bev=self.bev, shuffle=shuffle, seed=self.hparams.seed, subsample=fraction, drop_last=train
+                        path,
+                        bev=self.bev,
+                        shuffle=shuffle,
+                        seed=self.hparams.seed,
+                        subsample=fraction,
+                        drop_last=train,
+                        **read,
                     )
                 )
         if len(sets) == 1:

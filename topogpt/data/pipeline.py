@@ -59,11 +59,15 @@ class SampleBuilder:
         return Rasterizer(self.tokenizer.bev)
 
     def __call__(
-        self, graphs: Sequence[LaneGraph], rng: np.random.Generator, cameras: dict[str, np.ndarray] | None = None
+        self,
+        graphs: Sequence[LaneGraph],
+        rng: np.random.Generator,
+        cameras: dict[str, np.ndarray] | None = None,
+        bounds: list | None = None,
     ) -> dict[str, Any]:
         """B scenes -> batch dict of numpy arrays (see the module docstring). `cameras`: the scenes' real
         camera data (`images` (B, S, 3, H, W) uint8, `intrinsics`, `cam_to_ego`, `hw` (B, S, 2)), moved with
-        the augmentation like rendered ones."""
+        the augmentation like rendered ones. `bounds`: the scenes' lane boundaries, for the renderer."""
         n = len(graphs)
         k = self.tokenizer.k
         scenes = [g if g.num_points == k else g.resample(k) for g in graphs]
@@ -97,7 +101,7 @@ class SampleBuilder:
             out["intrinsics"] = np.asarray(cams["intrinsics"], np.float32)
             out["cam_to_ego"] = np.asarray(cams["cam_to_ego"], np.float32)
         elif self.sensors is not None:
-            cams = self.sensors(scenes, rng.spawn(1)[0])
+            cams = self.sensors(scenes, rng.spawn(1)[0], bounds)
             if self.augment is not None:
                 cams = move_rigs(cams, *params)
             out["images"] = np.ascontiguousarray(cams["images"].transpose(0, 1, 4, 2, 3))  # (B, S, 3, H, W)
@@ -131,6 +135,9 @@ class BatchCollator:
             graphs = [it["graph"] for it in items]
             cams = {k: _stack_padded([it[k] for it in items]) for k in ("images", "intrinsics", "cam_to_ego", "hw")}
             out = self.builder(graphs, self.generator(graphs), cameras=cams)
+        elif items and isinstance(items[0], tuple):  # (graph, boundaries) of a DataModule with rendered cameras
+            graphs = [it[0] for it in items]
+            out = self.builder(graphs, self.generator(graphs), bounds=[it[1] for it in items])
         else:
             graphs = items
             out = self.builder(graphs, self.generator(graphs))

@@ -27,6 +27,7 @@ from topogpt.data.cameras import RIGS, CameraRig, camera_rig
 from topogpt.data.cameras import SUBSET_A_FRONT_ROWS as FRONT_ROWS
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.render import RenderConfig, RoadScene, render_frame
+from topogpt.data.shards import record_boundaries, record_to_graph
 
 FRONT_NATIVE_H = 2048  # subset A's front camera rows at full resolution
 
@@ -81,9 +82,12 @@ class CameraRenderer:
         """(H, W) of every padded view."""
         return self.rig.padded_hw(self.cfg.pad_to)
 
-    def __call__(self, graphs: list[LaneGraph], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def __call__(
+        self, graphs: list[LaneGraph], rng: np.random.Generator, bounds: list[list | None] | None = None
+    ) -> dict[str, np.ndarray]:
         """B scenes -> `images` (B, S, H, W, 3) uint8 RGB, `intrinsics` (B, S, 3, 3), `cam_to_ego` (B, S, 4, 4),
-        `hw` (B, S, 2) each view's size inside its padded canvas."""
+        `hw` (B, S, 2) each view's size inside its padded canvas. `bounds`: per scene its lane boundaries
+        (`record_bounds`), None where a scene has none (the centerlines are offset instead)."""
         b, s = len(graphs), self.rig.num_cameras
         h, w = self.image_hw
         images = np.zeros((b, s, h, w, 3), np.uint8)
@@ -92,7 +96,7 @@ class CameraRenderer:
         seeds = rng.integers(0, 2**63 - 1, (b, 2))
         for i, g in enumerate(graphs):  # one rendered rig per scene
             rig = self.rig.jittered(int(seeds[i, 0])) if self.cfg.jitter else self.rig
-            scene = RoadScene(g.lanes, g.edges)
+            scene = RoadScene(g.lanes, g.edges, bounds=None if bounds is None else bounds[i])
             images[i] = render_frame(scene, rig, self.render_cfg, int(seeds[i, 1]), self.cfg.pad_to)
             k[i], c2e[i] = rig.intrinsics, rig.cam_to_ego
         return {"images": images, "intrinsics": k, "cam_to_ego": c2e, "hw": np.broadcast_to(self.rig.hw, (b, s, 2))}
@@ -140,3 +144,22 @@ def rig_of(sensors: dict[str, np.ndarray], i: int, names: tuple[str, ...], groun
     return CameraRig(
         names, np.asarray(sensors["hw"][i]), sensors["intrinsics"][i], sensors["cam_to_ego"][i], ground_z=ground_z
     )
+
+
+def record_bounds(rec: dict[str, Any]) -> list[tuple[np.ndarray, str, int, str]] | None:
+    """A shard record's lane boundaries as `RoadScene.bounds` (points, side, lane index, mark type); None when
+    the record has none (prepared without `scene.with_boundaries`)."""
+    if "left_points" not in rec:
+        return None
+    index = {int(i): n for n, i in reversed(list(enumerate(np.asarray(rec["ids"]).tolist())))}  # first lane per id
+    return [
+        (np.asarray(pts, np.float64), side, index.get(lane_id, -1), mark)
+        for side in ("left", "right")
+        for lane_id, mark, pts in record_boundaries(rec, side)
+        if len(pts) >= 2
+    ]
+
+
+def graph_and_bounds(rec: dict[str, Any]) -> tuple[LaneGraph, list | None]:
+    """A shard record -> (its LaneGraph, its boundaries): what a DataModule with cameras reads."""
+    return record_to_graph(rec), record_bounds(rec)

@@ -116,3 +116,50 @@ def test_datamodule_yields_camera_batches(carla_small):
     with pytest.raises(ValueError, match="unknown rig"):
         SensorConfig(rig="openlanev2_C")
     assert camera_rig("openlanev2_B", 0.1).padded_hw(32) == (96, 160)
+
+
+@pytest.fixture(scope="module")
+def carla_bounds(tmp_path_factory):
+    """Town02 prepared with its lane boundaries (`scene.with_boundaries`), as its own validation split."""
+    from topogpt.data.prepare import PrepareConfig, prepare
+    from topogpt.data.scenes import RetrievalConfig
+
+    out = tmp_path_factory.mktemp("carla_bounds")
+    prepare(
+        PrepareConfig(
+            source="carla",
+            towns=["Town02"],
+            output_dir=str(out),
+            splits={"validation": ["carla_Town02"]},
+            default_split="train",
+            scene=RetrievalConfig(pose_spacing=40.0, min_pose_distance=30.0, with_boundaries=True),
+            num_workers=1,
+            poses_per_unit=16,
+            chunk_size=16,
+        )
+    )
+    return out
+
+
+def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds):
+    from litdata import StreamingDataset
+
+    from topogpt.data.render import infer_marks
+    from topogpt.data.sensors import graph_and_bounds, record_bounds
+
+    rec = StreamingDataset(str(carla_bounds / "validation"))[0]
+    g, bounds = graph_and_bounds(rec)
+    assert bounds and {b[1] for b in bounds} == {"left", "right"}
+    lanes = {b[2] for b in bounds}
+    assert lanes <= set(range(g.num_lanes)) and len(lanes) >= g.num_lanes // 2  # parts belong to scene lanes
+    from topogpt.data.render import RoadScene
+
+    marks = infer_marks(RoadScene(g.lanes, g.edges, bounds=bounds), RenderConfig())
+    assert len(marks.points) and (marks.cls > 0).any()
+    # a record without boundaries falls back to offset centerlines
+    assert record_bounds({k: v for k, v in rec.items() if not k.startswith(("left_", "right_"))}) is None
+    dm = LaneGraphDataModule(data_dir=str(carla_bounds), train_split="validation", num_workers=0, batch_size=2,
+                             sensors=SensorConfig(rig="openlanev2_B", scale=0.1))  # fmt: skip
+    dm.setup("fit")
+    b = next(iter(dm.train_dataloader()))
+    assert b["images"].shape == (2, 6, 3, 96, 160) and len(b["scene_id"]) == 2

@@ -20,7 +20,7 @@ exactly, as a resize by that factor does). Real data reads K and the extrinsics 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -194,19 +194,6 @@ class CameraRig:
         return points, valid
 
     # ------------------------------------------------------------------------------- image changes
-    def _replace(self, **changes) -> CameraRig:
-        kw = {
-            "names": self.names,
-            "hw": self.hw,
-            "intrinsics": self.intrinsics,
-            "cam_to_ego": self.cam_to_ego,
-            "ground_z": self.ground_z,
-            "near": self.near,
-            "name": self.name,
-        }
-        kw.update(changes)
-        return CameraRig(**kw)
-
     def scaled(self, scale: float) -> CameraRig:
         """Every image resized by one factor: K's first two rows times `scale`, sizes rounded."""
         if not scale > 0:
@@ -214,7 +201,7 @@ class CameraRig:
         k = self.intrinsics.copy()
         k[:, :2] *= scale
         hw = np.maximum(1, np.round(self.hw * scale)).astype(np.int64)
-        return self._replace(intrinsics=k, hw=hw)
+        return replace(self, intrinsics=k, hw=hw)
 
     def cropped(
         self, camera: int | str, top: int = 0, bottom: int | None = None, left: int = 0, right: int | None = None
@@ -232,7 +219,7 @@ class CameraRig:
         k[i, 0, 2] -= left
         k[i, 1, 2] -= top
         hw[i] = (bottom - top, right - left)
-        return self._replace(intrinsics=k, hw=hw)
+        return replace(self, intrinsics=k, hw=hw)
 
     def padded_hw(self, multiple: int = 32) -> tuple[int, int]:
         """The common (H, W) every image is padded to (bottom and right, K unchanged): the largest
@@ -266,7 +253,7 @@ class CameraRig:
         k = self.intrinsics.copy()
         k[:, 0, 0] *= dfocal
         k[:, 1, 1] *= dfocal
-        return self._replace(intrinsics=k, cam_to_ego=c2e)
+        return replace(self, intrinsics=k, cam_to_ego=c2e)
 
     def select(self, names: Sequence[str]) -> CameraRig:
         """The rig with only `names`, in that order."""
@@ -274,8 +261,8 @@ class CameraRig:
         if missing:
             raise ValueError(f"CameraRig {self.name!r}: no camera(s) {missing}; it has {list(self.names)}")
         idx = np.array([self.names.index(n) for n in names])
-        return self._replace(
-            names=tuple(names), hw=self.hw[idx], intrinsics=self.intrinsics[idx], cam_to_ego=self.cam_to_ego[idx]
+        return replace(
+            self, names=tuple(names), hw=self.hw[idx], intrinsics=self.intrinsics[idx], cam_to_ego=self.cam_to_ego[idx]
         )
 
     # -------------------------------------------------------------------------- OpenLane-V2 format
@@ -381,6 +368,13 @@ GROUND_Z = {"openlanev2_A": -0.33, "openlanev2_B": 0.0}
 NATIVE_HW: dict[str, tuple[int, int]] = {row[0]: (row[2], row[1]) for row in _SUBSET_A + _SUBSET_B}
 #: The front camera's rows TopoNet keeps in subset A (portrait 2048 x 1550 -> 1550 x 1550).
 SUBSET_A_FRONT_ROWS = (356, 1906)
+
+
+def front_crop_rows(height: int) -> tuple[int, int]:
+    """TopoNet's subset-A front-camera rows [top, bottom) for an image of `height` rows (the native 2048 scaled)."""
+    f = height / NATIVE_HW["ring_front_center"][0]
+    top, bottom = SUBSET_A_FRONT_ROWS
+    return int(round(top * f)), int(round(bottom * f))
 
 
 def _preset(rows: tuple, ground_z: float, name: str) -> CameraRig:

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.cameras import SUBSET_A_FRONT_ROWS
+from topogpt.data.cameras import front_crop_rows
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import BatchCollator, SampleBuilder
 from topogpt.data.tokenizer import LaneTokenizer
@@ -62,8 +62,6 @@ MAP_CHANGE_LOGS = {
     "B": ("a6daedc3063b421cb3a05019e545f925", "02f1e5e2fc544798aad223f5ae5e8440",
           "55638ae3a8b34572aef756ee7fbce0df", "20ec831deb0f44e397497198cbe5a97c"),
 }  # fmt: skip
-#: Subset A's front camera rows kept by TopoNet, of its native 2048.
-FRONT_ROWS, FRONT_NATIVE_H = SUBSET_A_FRONT_ROWS, 2048
 
 
 class OpenLaneV2Error(ValueError):
@@ -80,6 +78,13 @@ def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise OpenLaneV2Error(f"{where}: not finite (NaN or inf)")
     return arr
+
+
+def _ranges(offsets: np.ndarray, items: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows offsets[i]:offsets[i + 1] of every item i, concatenated, and each item's count."""
+    counts = offsets[items + 1] - offsets[items]
+    rows = np.repeat(offsets[items], counts) + np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return rows.astype(np.int64), counts
 
 
 @dataclass
@@ -228,22 +233,16 @@ class OpenLaneV2Index:
     def select(self, keep: np.ndarray) -> OpenLaneV2Index:
         """The frames where `keep` (F,) is true."""
         idx = np.flatnonzero(keep)
-        lanes = [np.arange(self.frame_lanes[i], self.frame_lanes[i + 1]) for i in idx]
-        lane_idx = np.concatenate(lanes) if lanes else np.zeros(0, np.int64)
-        counts = self.lane_start[lane_idx + 1] - self.lane_start[lane_idx]
-        point_idx = (np.repeat(self.lane_start[lane_idx], counts) + np.arange(counts.sum())
-                     - np.repeat(np.cumsum(counts) - counts, counts))  # fmt: skip
-        e_counts = self.frame_edges[idx + 1] - self.frame_edges[idx]
-        e_idx = (np.repeat(self.frame_edges[idx], e_counts) + np.arange(e_counts.sum())
-                 - np.repeat(np.cumsum(e_counts) - e_counts, e_counts))  # fmt: skip
-        l_counts = self.frame_lanes[idx + 1] - self.frame_lanes[idx]
+        lane_idx, l_counts = _ranges(self.frame_lanes, idx)
+        point_idx, counts = _ranges(self.lane_start, lane_idx)
+        e_idx, e_counts = _ranges(self.frame_edges, idx)
         return OpenLaneV2Index(
             root=self.root, cameras=self.cameras, keys=self.keys[idx], source_id=self.source_id[idx],
             images=self.images[idx], intrinsics=self.intrinsics[idx], cam_to_ego=self.cam_to_ego[idx],
-            pose=self.pose[idx], points=self.points[point_idx.astype(np.int64)],
+            pose=self.pose[idx], points=self.points[point_idx],
             lane_start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             frame_lanes=np.concatenate([[0], np.cumsum(l_counts)]).astype(np.int64),
-            edges=self.edges[e_idx.astype(np.int64)], frame_edges=np.concatenate([[0], np.cumsum(e_counts)]),
+            edges=self.edges[e_idx], frame_edges=np.concatenate([[0], np.cumsum(e_counts)]).astype(np.int64),
             annotated=self.annotated[idx],
         )  # fmt: skip
 
@@ -273,14 +272,14 @@ class ImagePipeline:
 
     Args:
         scale: one resize factor for every view (TopoNet 0.5; 0.25 recommended on one GPU; 1/8 on a CPU).
-        crop_front: subset A's front-camera rows kept, of its native 2048 (scaled to the stored image's
-            height); None: no crop (subset B).
+        crop_front: cut subset A's portrait front camera to TopoNet's rows (`cameras.front_crop_rows`,
+            scaled to the stored image's height); False: no crop (subset B).
         pad_to: pad every view at the bottom / right to a common multiple of this.
         photometric: TopoNet's photometric distortion per view (training only).
     """
 
     scale: float = 0.5
-    crop_front: tuple[int, int] | None = FRONT_ROWS
+    crop_front: bool = True
     pad_to: int = 32
     photometric: bool = False
 
@@ -291,9 +290,8 @@ class ImagePipeline:
         k = k.copy()
         out = []
         for i, img in enumerate(images):  # views differ in size (subset A's portrait front camera)
-            if i == 0 and self.crop_front is not None and img.shape[0] > img.shape[1]:
-                f = img.shape[0] / FRONT_NATIVE_H
-                top, bottom = (int(round(r * f)) for r in self.crop_front)
+            if i == 0 and self.crop_front and img.shape[0] > img.shape[1]:
+                top, bottom = front_crop_rows(img.shape[0])
                 img = img[top:bottom]
                 k[i, 1, 2] -= top
             if self.scale != 1.0:
@@ -454,7 +452,7 @@ class OpenLaneV2DataModule(L.LightningDataModule):
         self.save_hyperparameters()
         self.bev = BEVGrid.coerce(bev)
         self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
-        crop = FRONT_ROWS if subset == "A" else None
+        crop = subset == "A"
         self.train_pipeline = ImagePipeline(image_scale, crop, photometric=photometric)
         self.eval_pipeline = ImagePipeline(image_scale, crop)
         train = SampleBuilder(self.tokenizer, augment, degradation, keep_graphs=False)

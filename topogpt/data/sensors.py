@@ -23,13 +23,10 @@ from typing import Any
 import numpy as np
 
 from topogpt.data.bev import BEVGrid
-from topogpt.data.cameras import RIGS, CameraRig, camera_rig
-from topogpt.data.cameras import SUBSET_A_FRONT_ROWS as FRONT_ROWS
+from topogpt.data.cameras import RIGS, CameraRig, camera_rig, front_crop_rows
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.render import RenderConfig, RoadScene, render_frame
 from topogpt.data.shards import record_boundaries, record_to_graph
-
-FRONT_NATIVE_H = 2048  # subset A's front camera rows at full resolution
 
 
 @dataclass(frozen=True)
@@ -72,8 +69,7 @@ class CameraRenderer:
         self.cfg = cfg
         rig = camera_rig(cfg.rig, cfg.scale)
         if cfg.crop_front and rig.hw[0, 0] > rig.hw[0, 1]:  # subset A's portrait front camera
-            f = rig.hw[0, 0] / FRONT_NATIVE_H
-            rig = rig.cropped(0, *(int(round(r * f)) for r in FRONT_ROWS))
+            rig = rig.cropped(0, *front_crop_rows(int(rig.hw[0, 0])))
         self.rig = rig
         self.render_cfg = replace(cfg.render, x_range=tuple(bev.x_range), y_range=tuple(bev.y_range))
 

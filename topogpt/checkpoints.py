@@ -140,6 +140,14 @@ def _diff(name: str, have: Any, want: Any, out: list[str]) -> None:
         out.append(f"{name}: checkpoint {have!r}, command line {want!r}")
 
 
+def field_mismatches(name: str, have: Any, want: Any) -> list[str]:
+    """'name.field: checkpoint X, command line Y' for each field of two (nested) values that differs; fields only one
+    side has and `IGNORED_FIELDS` are left out."""
+    out: list[str] = []
+    _diff(name, _plain(have), _plain(want), out)
+    return out
+
+
 def hparam_mismatches(ckpt_hparams: Mapping[str, Any], model_hparams: Mapping[str, Any]) -> list[str]:
     """'field: checkpoint X, command line Y' for each architecture field that differs (`MODEL_HPARAMS`).
 

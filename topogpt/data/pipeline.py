@@ -10,8 +10,9 @@ Output keys follow the batch contract of docs/design.md: `tokens` (B, T) int64, 
 bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of the augmented
 target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch. With `sensors` (a
 `CameraRenderer`): `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego` (B, S, 4, 4)
-float32, rendered before the augmentation and moved with it (`topogpt.data.sensors`); the renderer draws
-from its own child generator, so the rest of the batch is the same with and without cameras.
+float32, `image_hw` (B, S, 2) int64 (each view's size inside its padded canvas), rendered before the augmentation
+and moved with it (`topogpt.data.sensors`); the renderer draws from its own child generator, so the rest of the
+batch is the same with and without cameras.
 """
 
 from __future__ import annotations
@@ -100,6 +101,7 @@ class SampleBuilder:
             out["images"] = np.ascontiguousarray(cams["images"])
             out["intrinsics"] = np.asarray(cams["intrinsics"], np.float32)
             out["cam_to_ego"] = np.asarray(cams["cam_to_ego"], np.float32)
+            out["image_hw"] = np.asarray(cams["hw"], np.int64)
         elif self.sensors is not None:
             cams = self.sensors(scenes, rng.spawn(1)[0], bounds)
             if self.augment is not None:
@@ -107,6 +109,7 @@ class SampleBuilder:
             out["images"] = np.ascontiguousarray(cams["images"].transpose(0, 1, 4, 2, 3))  # (B, S, 3, H, W)
             out["intrinsics"] = cams["intrinsics"].astype(np.float32)
             out["cam_to_ego"] = cams["cam_to_ego"].astype(np.float32)
+            out["image_hw"] = np.asarray(cams["hw"], np.int64)
         return out
 
 
@@ -149,7 +152,11 @@ class BatchCollator:
             "null_condition": torch.from_numpy(out["null_condition"]),
             "graph": out.get("graph", []),
             "scene_id": [g.name for g in graphs],
-            **{key: torch.from_numpy(out[key]) for key in ("images", "intrinsics", "cam_to_ego") if key in out},
+            **{
+                key: torch.from_numpy(out[key])
+                for key in ("images", "intrinsics", "cam_to_ego", "image_hw")
+                if key in out
+            },
         }
 
 

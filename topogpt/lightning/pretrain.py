@@ -30,8 +30,6 @@ import os
 from dataclasses import asdict
 from typing import Any
 
-import cv2
-import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
@@ -42,26 +40,16 @@ from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
+from topogpt.lightning.base import LaneModule
 from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
 from topogpt.lightning.schedule import WarmupCosineLR
 from topogpt.losses import EndpointLoss, token_loss
 from topogpt.metrics import LaneLevelMetrics
 from topogpt.models import SceneEncoder, build_alst
 from topogpt.models.point_heads import PointHeadsConfig
-from topogpt.viz import render_comparison
-
-LANE_SCORES = ("M-P", "M-R", "M-T", "P@1.0", "R@1.0")
 
 
-def param_groups(named: list[tuple[str, int]]) -> list[list[str]]:
-    """(name, ndim) of the trainable parameters, in order -> [decayed names, not decayed names]: weight decay
-    applies to matrices only, never to the token embeddings (`wte*`) or the null tokens."""
-    decay = [n for n, nd in named if nd >= 2 and "wte" not in n and "null_tokens" not in n]
-    keep = set(decay)
-    return [decay, [n for n, _ in named if n not in keep]]
-
-
-class PretrainModule(L.LightningModule):
+class PretrainModule(LaneModule):
     """Scene encoder + ALST trained by teacher-forced next-token prediction.
 
     Args:
@@ -250,7 +238,7 @@ class PretrainModule(L.LightningModule):
         acc = (logits.argmax(-1) == batch["tokens"][:, 1:][valid]).sum().float() / valid.sum().clamp(min=1)
         self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
         self.log("val/token_acc", acc, prog_bar=True, batch_size=b, sync_dist=True)
-        if self._eval_epoch() and dataloader_idx == 0 and "graph" in batch:
+        if self.eval_epoch() and dataloader_idx == 0 and "graph" in batch:
             null = batch.get("null_condition")
             null = torch.zeros(b, dtype=torch.bool) if null is None else null.detach().bool().cpu()
             for r, g, nc in zip(batch["raster"], batch["graph"], null, strict=True):
@@ -259,18 +247,11 @@ class PretrainModule(L.LightningModule):
                 self._eval.append((r.detach(), g, nc))
         return loss
 
-    def _eval_epoch(self) -> bool:
-        n = self.hparams.eval_every_n_epochs
-        trainer = self._trainer
-        if n <= 0 or (trainer is not None and trainer.sanity_checking):
-            return False
-        return (self.current_epoch + 1) % n == 0
-
     def on_validation_epoch_start(self) -> None:
         self._eval = []
 
     def on_validation_epoch_end(self) -> None:
-        if not self._eval_epoch() or self.hparams.num_eval_samples <= 0:
+        if not self.eval_epoch() or self.hparams.num_eval_samples <= 0:
             return
         if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
             return  # nothing decoded (no `graph` in the batches); under DDP the ranks still meet in `compute`
@@ -282,37 +263,7 @@ class PretrainModule(L.LightningModule):
             null = torch.stack([n for _, _, n in self._eval]).to(self.device)
             preds = self.generate_graphs(torch.stack(rasters), null)
         self._eval = []
-        self.val_lanes.update(preds, gts)
-        scores = {k: float(v) for k, v in self.val_lanes.compute().items() if v.ndim == 0}
-        self.val_lanes.reset()
-        p, r = scores["M-P"], scores["M-R"]
-        scores["lane_f1"] = 2 * p * r / (p + r) if p + r > 0 else 0.0
-        for key in (*LANE_SCORES, "lane_f1"):
-            self.log(f"val/{key}", scores[key], sync_dist=True)
-        per_scene = sum(g.num_lanes for g in preds) / max(1, len(preds))
-        self.log("val/gen_lanes_per_scene", float(per_scene), sync_dist=True)
-        n = min(self.hparams.num_log_images, len(preds))
-        image = None
-        if n:
-            image = np.concatenate(
-                [render_comparison(rasters[i].float().cpu().numpy(), gts[i], preds[i], self.bev) for i in range(n)]
-            )
-            self._log_image("val/samples", image)
-        self.last_eval = {"scores": scores, "preds": preds, "gts": gts, "image": image}
-
-    def _log_image(self, key: str, image: np.ndarray) -> None:
-        """To W&B / TensorBoard when attached, and always as a PNG under the trainer's log dir."""
-        step = self.global_step
-        for logger in self.loggers:
-            if hasattr(logger, "log_image"):  # WandbLogger (and others with the same API)
-                logger.log_image(key=key, images=[image], step=step)
-            elif hasattr(getattr(logger, "experiment", None), "add_image"):  # TensorBoard
-                logger.experiment.add_image(key, image, step, dataformats="HWC")
-        log_dir = self._trainer.log_dir if self._trainer is not None else None
-        if log_dir and self._trainer.is_global_zero:
-            out = os.path.join(log_dir, "samples")
-            os.makedirs(out, exist_ok=True)
-            cv2.imwrite(os.path.join(out, f"epoch_{self.current_epoch:04d}.png"), image[..., ::-1])
+        self.score_decoded(preds, gts, [r.float().cpu().numpy() for r in rasters])
 
     # ------------------------------------------------------------------ generation
     @torch.no_grad()
@@ -355,33 +306,3 @@ class PretrainModule(L.LightningModule):
         return self.generate_graphs(
             batch["raster"], batch.get("null_condition"), self.hparams.predict_temperature, self.hparams.predict_top_k
         )
-
-    # ------------------------------------------------------------------ optimisation
-    def _schedule_end(self) -> int:
-        """The run's optimizer steps (`trainer.max_steps`, else max_epochs x batches per epoch): the cosine's end."""
-        try:
-            steps = float(self.trainer.estimated_stepping_batches)
-        except Exception as err:  # noqa: BLE001 - Lightning raises for data without a length
-            steps, why = -1.0, f" ({err})"
-        else:
-            why = ""
-        if not math.isfinite(steps) or steps <= 0:
-            raise ValueError(
-                f"WarmupCosineLR: the run's length is unknown{why} (estimated_stepping_batches={steps:g}): set "
-                "trainer.max_steps, or trainer.max_epochs with training data of a known length, or the scheduler's "
-                "max_steps"
-            )
-        return int(steps)
-
-    def configure_optimizers(self):
-        params = dict(self.named_parameters())
-        names = param_groups([(n, p.ndim) for n, p in params.items() if p.requires_grad])
-        groups = [
-            {"params": [params[n] for n in names[0]]},
-            {"params": [params[n] for n in names[1]], "weight_decay": 0.0},
-        ]
-        optimizer = self.optimizer_fn(groups)
-        scheduler = self.scheduler_fn(optimizer)
-        if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
-            scheduler.set_max_steps_from_trainer(self._schedule_end())
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

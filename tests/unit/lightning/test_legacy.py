@@ -18,7 +18,7 @@ from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.pipeline import SampleBuilder
 from topogpt.generate import generate
 from topogpt.lightning import PretrainModule, legacy
-from topogpt.lightning.pretrain import param_groups
+from topogpt.lightning.base import param_groups
 from topogpt.models import ALSTWithPointHeads
 
 FIXTURES = Path(__file__).resolve().parents[2] / "fixtures" / "legacy"

@@ -1,0 +1,23 @@
+# The CPU main job's data with cameras: the scenes of configs/data/carla_half.yaml (same box, raster and tokenizer,
+# so a checkpoint pre-trained on it fine-tunes here) with subset A's seven cameras rendered for every scene at 1/16
+# of Argoverse 2's resolution, and no condition degradation (fine-tuning's flow target is the clean GT raster).
+# configs/finetune/carla_tiny.yaml uses it.
+class_path: topogpt.data.datamodule.CarlaDataModule
+init_args:
+  data_dir: data/carla_half
+  bev:
+    x_range: [-26.0, 26.0]
+    y_range: [-16.0, 16.0]
+    raster_size: [80, 128]
+  tokenizer:
+    max_lanes: 60
+    point_order: ends_first
+  weights: [0.8, 0.2]
+  batch_size: 4
+  num_workers: 1
+  degradation: null
+  sensors:
+    rig: openlanev2_A
+    scale: 0.0625
+    jitter: true
+    pad_to: 16  # 97 x 128 views on 112 x 128 canvases

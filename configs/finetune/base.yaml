@@ -1,0 +1,37 @@
+# Common settings of every fine-tuning run (stage 2: cameras -> BEV -> flow adapter -> the pre-trained ALST with
+# LoRA). Combine with a variant (later files win) and name the pre-training checkpoint:
+#   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/carla_tiny.yaml \
+#     --model.init_args.pretrained <pre-training run>/checkpoints/last.ckpt
+# Loggers as in configs/pretrain/base.yaml (W&B, offline without credentials, plus CSV); checkpoints keep the best
+# val/loss (the lane cross-entropy given the adapted BEV tokens) and the last.
+seed_everything: 0
+trainer:
+  log_every_n_steps: 10
+  logger:
+    - class_path: topogpt.lightning.loggers.WandbLogger
+      init_args:
+        project: topogpt
+        save_dir: runs
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs
+        name: csv
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_last: true
+        save_top_k: 1
+        filename: "{epoch}-{step}"
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: lightning.pytorch.callbacks.RichProgressBar
+    - class_path: topogpt.lightning.memory.ReleaseHostMemory
+      init_args:
+        every_n_steps: 100
+model:
+  class_path: topogpt.lightning.finetune.FinetuneModule
+  init_args:
+    scheme: lora

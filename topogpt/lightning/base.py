@@ -1,0 +1,123 @@
+"""What the pre-training and the fine-tuning modules share: scoring decoded graphs, logging images, optimisation.
+
+`LaneModule` is a LightningModule base with
+- `score_decoded(preds, gts, rasters)`: the paper's lane-level metrics (`LaneLevelMetrics`, OpenLane-V2 semantics,
+  synced across DDP ranks) and, where the module has them, the point-level metrics (`PointLevelMetrics`) of greedy
+  decodes against their GT graphs, logged as `val/<metric>` with `val/lane_f1` (harmonic mean of M-P and M-R) and
+  `val/gen_lanes_per_scene`, plus a GT-vs-generated picture (`log_image`);
+- `eval_epoch()`: whether this validation epoch decodes (every `eval_every_n_epochs`, never in the sanity check);
+- `configure_optimizers()`: the `optimizer` / `scheduler` callables over the trainable parameters, weight decay on
+  matrices only (`param_groups`), the `WarmupCosineLR` ending at the run's last optimizer step.
+
+Subclasses set `self.bev`, `self.val_lanes`, optionally `self.val_points`, `self.optimizer_fn`, `self.scheduler_fn`
+and have `eval_every_n_epochs` and `num_log_images` among their hyper-parameters.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import cv2
+import lightning as L
+import numpy as np
+
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.lightning.schedule import WarmupCosineLR
+from topogpt.viz import render_comparison
+
+LANE_SCORES = ("M-P", "M-R", "M-T", "P@1.0", "R@1.0")
+
+
+def param_groups(named: list[tuple[str, int]]) -> list[list[str]]:
+    """(name, ndim) of the trainable parameters, in order -> [decayed names, not decayed names]: weight decay
+    applies to matrices only, never to the token embeddings (`wte*`) or the null tokens."""
+    decay = [n for n, nd in named if nd >= 2 and "wte" not in n and "null_tokens" not in n]
+    keep = set(decay)
+    return [decay, [n for n, _ in named if n not in keep]]
+
+
+class LaneModule(L.LightningModule):
+    """Shared validation scoring, image logging and optimisation (module docstring)."""
+
+    def eval_epoch(self) -> bool:
+        """Whether this validation epoch greedy-decodes its fixed subset."""
+        n = self.hparams.eval_every_n_epochs
+        trainer = self._trainer
+        if n <= 0 or (trainer is not None and trainer.sanity_checking):
+            return False
+        return (self.current_epoch + 1) % n == 0
+
+    def score_decoded(self, preds: list[LaneGraph], gts: list[LaneGraph], rasters: list[Any]) -> dict[str, float]:
+        """Score this rank's decodes (every rank must call it: the metrics sync), log the scores and a picture."""
+        self.val_lanes.update(preds, gts)
+        scores = {k: float(v) for k, v in self.val_lanes.compute().items() if v.ndim == 0}
+        self.val_lanes.reset()
+        p, r = scores["M-P"], scores["M-R"]
+        scores["lane_f1"] = 2 * p * r / (p + r) if p + r > 0 else 0.0
+        names = [*LANE_SCORES, "lane_f1"]
+        val_points = getattr(self, "val_points", None)  # a Metric module where the subclass has one
+        if val_points is not None:
+            val_points.update(preds, gts)
+            points = {k: float(v) for k, v in val_points.compute().items()}
+            val_points.reset()
+            scores.update(points)
+            names += [k for k, v in points.items() if math.isfinite(v)]
+        for key in names:
+            self.log(f"val/{key}", scores[key], sync_dist=True)
+        per_scene = sum(g.num_lanes for g in preds) / max(1, len(preds))
+        self.log("val/gen_lanes_per_scene", float(per_scene), sync_dist=True)
+        n = min(self.hparams.num_log_images, len(preds))
+        image = None
+        if n:
+            image = np.concatenate(
+                [render_comparison(np.asarray(rasters[i], np.float32), gts[i], preds[i], self.bev) for i in range(n)]
+            )
+            self.log_image("val/samples", image)
+        self.last_eval = {"scores": scores, "preds": preds, "gts": gts, "image": image}
+        return scores
+
+    def log_image(self, key: str, image: np.ndarray) -> None:
+        """To W&B / TensorBoard when attached, and always as a PNG under the trainer's log dir."""
+        step = self.global_step
+        for logger in self.loggers:
+            if hasattr(logger, "log_image"):  # WandbLogger (and others with the same API)
+                logger.log_image(key=key, images=[image], step=step)
+            elif hasattr(getattr(logger, "experiment", None), "add_image"):  # TensorBoard
+                logger.experiment.add_image(key, image, step, dataformats="HWC")
+        log_dir = self._trainer.log_dir if self._trainer is not None else None
+        if log_dir and self._trainer.is_global_zero:
+            out = os.path.join(log_dir, "samples")
+            os.makedirs(out, exist_ok=True)
+            cv2.imwrite(os.path.join(out, f"epoch_{self.current_epoch:04d}.png"), image[..., ::-1])
+
+    # ------------------------------------------------------------------ optimisation
+    def _schedule_end(self) -> int:
+        """The run's optimizer steps (`trainer.max_steps`, else max_epochs x batches per epoch): the cosine's end."""
+        try:
+            steps = float(self.trainer.estimated_stepping_batches)
+        except Exception as err:  # noqa: BLE001 - Lightning raises for data without a length
+            steps, why = -1.0, f" ({err})"
+        else:
+            why = ""
+        if not math.isfinite(steps) or steps <= 0:
+            raise ValueError(
+                f"WarmupCosineLR: the run's length is unknown{why} (estimated_stepping_batches={steps:g}): set "
+                "trainer.max_steps, or trainer.max_epochs with training data of a known length, or the scheduler's "
+                "max_steps"
+            )
+        return int(steps)
+
+    def configure_optimizers(self):
+        params = dict(self.named_parameters())
+        names = param_groups([(n, p.ndim) for n, p in params.items() if p.requires_grad])
+        groups = [
+            {"params": [params[n] for n in names[0]]},
+            {"params": [params[n] for n in names[1]], "weight_decay": 0.0},
+        ]
+        optimizer = self.optimizer_fn(groups)
+        scheduler = self.scheduler_fn(optimizer)
+        if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
+            scheduler.set_max_steps_from_trainer(self._schedule_end())
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -1,0 +1,457 @@
+"""Fine-tuning (TopoGPT stage 2): multi-view cameras -> BEV tokens -> flow adapter -> the pre-trained ALST.
+
+`FinetuneModule` is built from a `PretrainModule` checkpoint (`pretrained`): it copies the scene encoder (frozen:
+it turns the GT raster into the flow target, the scene tokens ALST was pre-trained on) and ALST, after checking
+that the run's BEV grid, tokenizer and any model fields it sets agree with the checkpoint's (a mismatch fails with
+the field named). Per batch (the docs/design.md contract with cameras: `images`, `intrinsics`, `cam_to_ego`,
+`image_hw`, plus `raster` and `tokens`):
+
+    x0    = BEVEncoder(images, K, cam_to_ego)        # ResNet + FPN fusion, Simple-BEV lift, pooled to the token grid
+    x1    = SceneEncoder(raster)                      # frozen, no gradient: the target
+    X_bev = x0 + Euler steps of the DiT velocity      # adapter.steps unrolled with gradients (0: X_bev = x0)
+    L = flow_weight * L_flow(x0, x1) + align_weight * MSE(X_bev, x1) + lane_weight * CE(ALST(X_bev), tokens)
+
+L_flow is the velocity MSE on z_t = (1 - t) x0 + t x1 (`FlowAdapter.flow_loss`); L_lane is back-propagated through
+the unrolled steps into the adapter, the BEV encoder and the backbone. The paper's ablations are settings:
+"without flow" = `adapter.steps: 0` (BEV tokens straight into ALST; L_flow then has nothing to train and is
+skipped), "L_align only" = `lane_weight: 0`, "L_lane only" = `flow_weight: 0, align_weight: 0`, N_flow =
+`adapter.steps`. The data's condition degradation must be off: the target is the clean GT raster (a batch with a
+null condition is refused).
+
+Schemes (the paper's Table 4) say what of ALST trains; the BEV encoder, the adapter and the height head always do:
+- `scratch`: ALST randomly initialised and trained in full; there is no pre-trained scene encoder, so no flow
+  target: L_flow and L_align are not computed whatever their weights, L_lane alone trains (the paper's "From
+  Scratch"); a checkpoint, when given, only supplies the architecture;
+- `freeze`: the pre-trained ALST frozen; `lora`: frozen, with LoRA adapters (`topogpt.models.lora`) that train;
+- `full`: the pre-trained ALST trained in full.
+
+Inference (validation decodes, `predict_step`): the deterministic Euler steps, greedy decoding under the lane grammar
+(`topogpt.generate`), topology from endpoints within the tokenizer's 0.5 m, lanes lifted to 3-D by `height`:
+a constant z (`mode: constant`, `value`: the road height in the ego frame, -0.33 m on subset A, 0 on B), or a
+1x1-conv height map on the BEV features (`mode: head`) trained by L1 against the GT lanes' z at their BEV cells
+(frames without z are left out of that loss). Validation logs `val/loss` (the lane cross-entropy, comparable across
+schemes), `val/align`, `val/cosine` (per-token cosine of X_bev and x1) and, every `eval_every_n_epochs`, the
+lane-level and point-level metrics of the decoded fixed subset. `predict_step` returns LaneGraphs (scores = lane
+confidence, z filled); `topogpt.lightning.submission.SubmissionWriter` writes them as an OpenLane-V2 submission.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+
+from topogpt.checkpoints import CheckpointError, field_mismatches, load_checkpoint
+from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
+from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.generate import LaneConstraints, generate
+from topogpt.lightning.base import LaneModule
+from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
+from topogpt.lightning.schedule import WarmupCosineLR
+from topogpt.losses import token_loss
+from topogpt.metrics import LaneLevelMetrics, PointLevelMetrics
+from topogpt.models import SceneEncoder, build_alst
+from topogpt.models.bev_encoder import BEVEncoder, HeightHead
+from topogpt.models.flow_adapter import FlowAdapter, FlowAdapterConfig, token_cosine
+from topogpt.models.lora import LoraSettings, add_lora
+from topogpt.models.point_heads import PointHeadsConfig
+
+log = logging.getLogger(__name__)
+
+SCHEMES = ("scratch", "freeze", "lora", "full")
+CAMERA_FIELDS = ("images", "intrinsics", "cam_to_ego")
+
+
+@dataclass(frozen=True)
+class BEVEncoderSettings:
+    """`topogpt.models.bev_encoder.BEVEncoder` settings (the token grid and width follow the pre-trained model).
+
+    Args:
+        depth: ResNet depth (50: the paper's; 18 for CPU runs).
+        weights: None (random init), a torchvision weights name ("IMAGENET1K_V1"; downloaded once where there is
+            internet) or a local state-dict file.
+        channels: C of the fused image features and of the BEV map.
+        cells: (Y, X) BEV cells of the lift; None = half the raster's resolution.
+        z_range: metres of the voxel grid's height in the ego frame.
+        z_bins: voxel layers (folded into channels).
+        checkpoint: activation checkpointing in the backbone and the lift (memory at the paper's sizes).
+    """
+
+    depth: int = 50
+    weights: str | None = None
+    channels: int = 128
+    cells: tuple[int, int] | None = None
+    z_range: tuple[float, float] = (-3.0, 2.0)
+    z_bins: int = 8
+    checkpoint: bool = False
+
+
+@dataclass(frozen=True)
+class AdapterSettings:
+    """`topogpt.models.flow_adapter.FlowAdapterConfig` without its width (the pre-trained model's D)."""
+
+    depth: int = 2
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    steps: int = 6
+    time_sampling: str = "logit_normal"
+    checkpoint: bool = False
+
+
+@dataclass(frozen=True)
+class HeightSettings:
+    """How predicted lanes get z (module docstring).
+
+    Args:
+        mode: "constant" (z = value) or "head" (a height map on the BEV features, trained on the GT lanes' z).
+        value: metres, the constant (and the head's output offset: it predicts z - value).
+        weight: of the head's L1 loss.
+    """
+
+    mode: Literal["constant", "head"] = "constant"
+    value: float = 0.0
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("constant", "head"):
+            raise ValueError(f"HeightSettings: mode must be 'constant' or 'head', got {self.mode!r}")
+
+
+def _settings(cls: type, value: Any) -> Any:
+    return value if isinstance(value, cls) else cls(**(value or {}))
+
+
+class FinetuneModule(LaneModule):
+    """BEV encoder + flow adapter + the pre-trained ALST (module docstring).
+
+    Args:
+        pretrained: a PretrainModule checkpoint (required but for `scheme: scratch`, which may instead name its
+            architecture with `preset` / `config` / `point_heads`).
+        scheme: scratch | freeze | lora | full (module docstring).
+        preset, config, point_heads: the model without a checkpoint; with one, any field given must agree with it.
+        bev, tokenizer: linked from the DataModule; must agree with the checkpoint's.
+        bev_encoder, adapter, lora, height: the parts' settings.
+        flow_weight, align_weight, lane_weight: loss weights (the paper's Table 5 switches).
+        optimizer, scheduler: LightningCLI callables over the trainable parameters.
+        eval_every_n_epochs, num_eval_samples, eval_batch_size, num_log_images: validation decoding.
+        point_metrics: also score the point-level metrics (`PointLevelMetrics`, OpenLane-V2 preset).
+        decode_order_tol, decode_distinct_radius: decoding constraints (as `PretrainModule`).
+    """
+
+    def __init__(
+        self,
+        pretrained: str | None = None,
+        scheme: Literal["scratch", "freeze", "lora", "full"] = "lora",
+        preset: str | None = None,
+        config: ModelOverrides | None = None,
+        point_heads: PointHeadsConfig | None = None,
+        bev: BEVGrid = PAPER_BEV,
+        tokenizer: dict[str, Any] | None = None,
+        bev_encoder: BEVEncoderSettings = BEVEncoderSettings(),  # noqa: B008 - frozen dataclasses
+        adapter: AdapterSettings = AdapterSettings(),  # noqa: B008
+        lora: LoraSettings = LoraSettings(),  # noqa: B008
+        height: HeightSettings = HeightSettings(),  # noqa: B008
+        flow_weight: float = 1.0,
+        align_weight: float = 1.0,
+        lane_weight: float = 1.0,
+        optimizer: OptimizerCallable = torch.optim.AdamW,
+        scheduler: LRSchedulerCallable = WarmupCosineLR,
+        eval_every_n_epochs: int = 1,
+        num_eval_samples: int = 16,
+        eval_batch_size: int = 16,
+        num_log_images: int = 4,
+        point_metrics: bool = True,
+        decode_order_tol: float | None = None,
+        decode_distinct_radius: int | None = None,
+    ) -> None:
+        super().__init__()
+        if scheme not in SCHEMES:
+            raise ValueError(f"FinetuneModule: scheme must be one of {SCHEMES}, got {scheme!r}")
+        for name, w in (("flow_weight", flow_weight), ("align_weight", align_weight), ("lane_weight", lane_weight)):
+            if not (w >= 0 and np.isfinite(w)):
+                raise ValueError(f"FinetuneModule: {name} must be a finite number >= 0, got {w}")
+        self.save_hyperparameters(ignore=["optimizer", "scheduler"])
+        self.bev = BEVGrid.coerce(bev)
+        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+        self.settings = {
+            "bev_encoder": _settings(BEVEncoderSettings, bev_encoder),
+            "adapter": _settings(AdapterSettings, adapter),
+            "lora": _settings(LoraSettings, lora),
+            "height": _settings(HeightSettings, height),
+        }
+        state = None
+        if pretrained:
+            state, cfg, heads = self._from_checkpoint(str(pretrained), preset, config, point_heads)
+        elif scheme != "scratch":
+            raise ValueError(
+                f"FinetuneModule: scheme {scheme!r} needs a pre-trained model: set --model.init_args.pretrained "
+                "<PretrainModule checkpoint> (only scheme 'scratch' trains without one)"
+            )
+        else:
+            cfg = self._config(preset or "topogpt-tiny", overrides_dict(config))
+            heads = point_heads if point_heads is None or isinstance(point_heads, PointHeadsConfig) else None
+            heads = PointHeadsConfig(**point_heads) if isinstance(point_heads, dict) else heads
+        self.model_config, self.point_heads_config = cfg, heads
+        self.hparams.update(
+            config={k: v for k, v in cfg.to_dict().items() if k not in DATA_FIELDS},
+            point_heads=None if heads is None else asdict(heads),
+            bev=asdict(self.bev),
+            tokenizer=self.tokenizer.options(),
+            **{k: asdict(v) for k, v in self.settings.items()},
+        )
+        self.encoder = SceneEncoder(cfg)
+        self.alst = build_alst(cfg, heads, self.bev)
+        if state is not None:
+            self.encoder.load_state_dict(_prefixed(state, "encoder."))
+            if scheme != "scratch":
+                self.alst.load_state_dict(_prefixed(state, "alst."))
+        self.encoder.requires_grad_(False)
+        if scheme == "freeze":
+            self.alst.requires_grad_(False)
+        elif scheme == "lora":
+            add_lora(self.alst, self.settings["lora"])
+        self.has_target = scheme != "scratch"
+        if not self.has_target and (flow_weight > 0 or align_weight > 0):
+            log.info("FinetuneModule: scheme 'scratch' has no pre-trained flow target: L_flow and L_align are off")
+        b = self.settings["bev_encoder"]
+        self.bev_encoder = BEVEncoder(self.bev, cfg.scene_grid, cfg.n_embd, **asdict(b))
+        self.adapter = FlowAdapter(
+            FlowAdapterConfig(width=cfg.n_embd, **asdict(self.settings["adapter"])), cfg.scene_grid
+        )
+        h = self.settings["height"]
+        self.height_head = HeightHead(self.bev, b.channels, h.value) if h.mode == "head" else None
+        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
+        self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
+        self.val_lanes = LaneLevelMetrics(scored=False)
+        self.val_points = PointLevelMetrics() if point_metrics else None
+        self._eval: list[dict[str, Any]] = []
+        self.last_eval: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ handoff
+    def _config(self, preset: str, given: dict[str, Any]) -> ModelConfig:
+        data = {"vocab_size": self.tokenizer.vocab_size, "block_size": self.tokenizer.max_length}
+        data["raster_size"] = self.bev.raster_size
+        for k in DATA_FIELDS:
+            given.pop(k, None)
+        return ModelConfig.from_name(preset, **{**given, **data})
+
+    def _from_checkpoint(
+        self, path: str, preset: str | None, config: Any, point_heads: Any
+    ) -> tuple[dict[str, torch.Tensor], ModelConfig, PointHeadsConfig | None]:
+        """Read a PretrainModule checkpoint and check it against this run (module docstring)."""
+        where = f"--model.init_args.pretrained {path}"
+        ckpt = load_checkpoint(path, mmap=False)
+        if is_legacy(ckpt):
+            upgrade_checkpoint(ckpt, where=where)
+        hp, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
+        missing = [k for k in ("config", "bev", "tokenizer") if not isinstance(hp, dict) or k not in hp]
+        if missing or not isinstance(state, dict) or not any(k.startswith("alst.") for k in state):
+            raise CheckpointError(
+                f"{where}: not a PretrainModule checkpoint (hyper-parameters lack {missing or 'nothing'}; "
+                f"weights {'have no alst.*' if isinstance(state, dict) else 'missing'})"
+            )
+        diffs = field_mismatches("bev", hp["bev"], asdict(self.bev))
+        diffs += field_mismatches("tokenizer", hp["tokenizer"], self.tokenizer.options())
+        given = overrides_dict(config)
+        diffs += field_mismatches("config", {k: hp["config"][k] for k in given if k in hp["config"]}, given)
+        if preset is not None and hp.get("preset") not in (None, preset):
+            diffs.append(f"preset: checkpoint {hp.get('preset')!r}, command line {preset!r}")
+        ph = hp.get("point_heads")
+        if point_heads is not None:
+            diffs += field_mismatches("point_heads", ph or {}, _plain_heads(point_heads))
+            if ph is None:
+                diffs.append("point_heads: checkpoint None (the paper's ALST), command line set")
+        if diffs:
+            raise CheckpointError(
+                f"{where}: the pre-trained model does not fit this run:\n  " + "\n  ".join(diffs) + "\nFine-tune "
+                "with the pre-training run's data settings (bev, tokenizer) and leave the model fields unset."
+            )
+        cfg = self._config(str(hp.get("preset") or "topogpt-tiny"), dict(hp["config"]))
+        return state, cfg, None if ph is None else PointHeadsConfig(**ph)
+
+    def train(self, mode: bool = True) -> FinetuneModule:
+        """The frozen scene encoder stays in eval mode."""
+        super().train(mode)
+        self.encoder.eval()
+        return self
+
+    # ------------------------------------------------------------------ core
+    def _check_batch(self, batch: dict[str, Any]) -> None:
+        lacking = [k for k in CAMERA_FIELDS if k not in batch]
+        if lacking:
+            raise ValueError(
+                f"FinetuneModule: batch lacks camera field(s) {lacking} (has {sorted(batch)}): fine-tuning needs "
+                "camera batches; give the DataModule a rig (CarlaDataModule --data.init_args.sensors ..., "
+                "configs/finetune/carla_tiny.yaml) or use OpenLaneV2DataModule"
+            )
+        for key in ("tokens", "raster"):
+            if key not in batch:
+                raise ValueError(f"FinetuneModule: batch lacks field {key!r} (has {sorted(batch)})")
+        null = batch.get("null_condition")
+        if self.has_target and null is not None and bool(null.any()):
+            raise ValueError(
+                "FinetuneModule: batch field 'null_condition' is set: the flow target is the clean GT raster; turn "
+                "the DataModule's condition degradation off (--data.init_args.degradation null)"
+            )
+
+    def bev_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Camera fields -> (x0 (B, N, D) BEV tokens, (B, C, Y, X) BEV feature map)."""
+        out = self.bev_encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"], batch.get("image_hw"))
+        return out["tokens"], out["bev"]
+
+    def losses(self, batch: dict[str, Any], train: bool = False) -> dict[str, torch.Tensor]:
+        """The weighted "loss" and its parts ("lane", "flow", "align", "cosine", "height"), "logits" / "valid"."""
+        self._check_batch(batch)
+        h = self.hparams
+        x0, bev = self.bev_tokens(batch)
+        x_bev = self.adapter(x0)  # (B, N, D): the unrolled Euler steps
+        out: dict[str, torch.Tensor] = {}
+        loss = x_bev.new_zeros(())
+        if self.has_target:
+            with torch.no_grad():
+                x1, _ = self.encoder(batch["raster"])  # (B, 2, Y, X) -> (B, N, D), the frozen target
+            x1 = x1.to(x_bev.dtype)
+            out["align"] = F.mse_loss(x_bev.float(), x1.float())
+            out["cosine"] = token_cosine(x_bev.detach(), x1)
+            loss = loss + h.align_weight * out["align"]
+            if h.flow_weight > 0 and self.adapter.config.steps > 0 and (train or not self.training):
+                out["flow"] = self.adapter.flow_loss(x0, x1)
+                loss = loss + h.flow_weight * out["flow"]
+        tokens = batch["tokens"]
+        if h.lane_weight > 0 or not train:
+            target = tokens[:, 1:]
+            valid = target != self.tokenizer.pad_id
+            if "token_mask" in batch:
+                valid &= batch["token_mask"][:, 1:].bool()
+            logits = self.alst(x_bev, tokens[:, :-1], self.model_config.scene_grid, select=valid)  # (S, V)
+            out["lane"] = token_loss(logits, target[valid], self.bev)
+            out["logits"], out["valid"] = logits, valid
+            if h.lane_weight > 0:
+                loss = loss + h.lane_weight * out["lane"]
+        if self.height_head is not None:
+            z = self.height_loss(bev, batch.get("graph"))
+            if z is not None:
+                out["height"] = z
+                loss = loss + self.settings["height"].weight * z
+        out["loss"] = loss
+        return out
+
+    def height_loss(self, bev: torch.Tensor, graphs: list[LaneGraph] | None) -> torch.Tensor | None:
+        """L1 of the height map against the GT lanes' z at their points (None when no frame has z)."""
+        if not graphs:
+            return None
+        pts = [
+            np.concatenate([g.lanes.reshape(-1, 2), g.z.reshape(-1, 1)], 1) if g.z is not None else None for g in graphs
+        ]
+        n = max((len(p) for p in pts if p is not None), default=0)
+        if n == 0:
+            return None
+        arr = np.zeros((len(pts), n, 3), np.float32)
+        mask = np.zeros((len(pts), n), bool)
+        for i, p in enumerate(pts):
+            if p is not None:
+                arr[i, : len(p)], mask[i, : len(p)] = p, True
+        arr_t, mask_t = torch.from_numpy(arr).to(bev.device), torch.from_numpy(mask).to(bev.device)
+        z = self.height_head(bev, arr_t[..., :2])  # (B, P)
+        return (z - arr_t[..., 2]).abs()[mask_t].mean()
+
+    # ------------------------------------------------------------------ steps
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        out = self.losses(batch, train=True)
+        b = batch["tokens"].shape[0]
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=b)
+        for key in ("lane", "flow", "align", "cosine", "height"):
+            if key in out:
+                self.log(f"train/{key}", out[key], batch_size=b, prog_bar=key == "lane")
+        return out["loss"]
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> torch.Tensor:
+        out = self.losses(batch)
+        b = batch["tokens"].shape[0]
+        logits, valid = out["logits"], out["valid"]
+        acc = (logits.argmax(-1) == batch["tokens"][:, 1:][valid]).sum().float() / valid.sum().clamp(min=1)
+        self.log("val/loss", out["lane"], prog_bar=True, batch_size=b, sync_dist=True)
+        self.log("val/token_acc", acc, batch_size=b, sync_dist=True)
+        for key in ("align", "cosine", "flow", "height"):
+            if key in out:
+                self.log(f"val/{key}", out[key], batch_size=b, sync_dist=True)
+        if self.eval_epoch() and dataloader_idx == 0 and "graph" in batch:
+            for i, g in enumerate(batch["graph"]):
+                if len(self._eval) >= self.hparams.num_eval_samples:
+                    break
+                self._eval.append({k: _row(batch, k, i) for k in (*CAMERA_FIELDS, "image_hw", "raster") if k in batch})
+                self._eval[-1]["graph"] = g
+        return out["loss"]
+
+    def on_validation_epoch_start(self) -> None:
+        self._eval = []
+
+    def on_validation_epoch_end(self) -> None:
+        if not self.eval_epoch() or self.hparams.num_eval_samples <= 0:
+            return
+        if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
+            return
+        preds: list[LaneGraph] = []
+        if self._eval:
+            stacked = {k: torch.stack([e[k] for e in self._eval]) for k in self._eval[0] if k != "graph"}
+            preds = self.predict_graphs(stacked, [e["graph"].name for e in self._eval])
+        gts = [e["graph"] for e in self._eval]
+        rasters = [e["raster"].float().cpu().numpy() for e in self._eval]
+        self._eval = []
+        self.score_decoded(preds, gts, rasters)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_graphs(self, batch: dict[str, Any], names: list[str] | None = None) -> list[LaneGraph]:
+        """Camera fields of B frames -> B LaneGraphs (scores = lane confidence, z per `height`), in chunks."""
+        b = batch["images"].shape[0]
+        bs = max(1, self.hparams.eval_batch_size)
+        was_training = self.training
+        self.eval()
+        out: list[LaneGraph] = []
+        try:
+            for s in range(0, b, bs):
+                chunk = {k: v[s : s + bs].to(self.device) for k, v in batch.items() if torch.is_tensor(v)}
+                x0, bev = self.bev_tokens(chunk)
+                prefix = self.adapter(x0)
+                res = generate(
+                    self.alst, prefix, self.model_config.scene_grid, self.tokenizer, constraints=self.decode_constraints
+                )
+                for j, g in enumerate(res.graphs):
+                    out.append(self._lift(g, bev[j : j + 1], None if names is None else names[s + j]))
+        finally:
+            self.train(was_training)
+        return out
+
+    def _lift(self, g: LaneGraph, bev: torch.Tensor, name: str | None) -> LaneGraph:
+        """A decoded graph with z (constant or from the height map) and its frame's name."""
+        if self.height_head is None or g.num_lanes == 0:
+            z = np.full(g.lanes.shape[:2], self.settings["height"].value, np.float32)
+        else:
+            xy = torch.from_numpy(g.lanes.reshape(1, -1, 2)).to(bev.device)
+            z = self.height_head(bev, xy)[0].float().cpu().numpy().reshape(g.lanes.shape[:2])
+        return g.replace(z=z, name=name if name is not None else g.name)
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> list[LaneGraph]:
+        """Predicted LaneGraphs of the batch's frames, named after them (`scene_id`)."""
+        self._check_batch({**batch, "null_condition": None})
+        return self.predict_graphs(batch, batch.get("scene_id"))
+
+
+def _prefixed(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+
+
+def _plain_heads(value: Any) -> dict[str, Any]:
+    return asdict(value) if isinstance(value, PointHeadsConfig) else dict(value)
+
+
+def _row(batch: dict[str, Any], key: str, i: int) -> torch.Tensor:
+    return batch[key][i].detach().cpu()

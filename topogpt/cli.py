@@ -1,8 +1,8 @@
 """LightningCLI entry point: `python cli.py fit --config configs/pretrain/carla_tiny.yaml`.
 
 Models and DataModules are chosen by class path (subclass modes), so one command line pre-trains on
-any source (`--data CarlaDataModule`, `--data AV2DataModule`, ...). The data side owns the
-BEV grid (box, raster size, point bins) and the tokenizer options; both are linked to the model, which
+any source (`--data CarlaDataModule`, `--data AV2DataModule`, `--data OpenLaneV2DataModule`, ...). The data side
+owns the BEV grid (box, raster size, point bins) and the tokenizer options; both are linked to the model, which
 derives its vocabulary, sequence length and raster size from them, so the two cannot disagree.
 `cli_main(args)` runs the same CLI from tests and notebooks
 (a list of strings or a dict).
@@ -35,8 +35,9 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
+import topogpt.data.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
+import topogpt.data.openlanev2  # noqa: F401 - and OpenLaneV2DataModule
 from topogpt.checkpoints import check_model_matches, load_checkpoint
-from topogpt.data.datamodule import LaneGraphDataModule
 
 CKPT_KEYWORDS = ("last", "hpc", "best")
 """`ckpt_path` values Lightning resolves itself (and `registry` / `registry:<name>`, the model registry's)."""
@@ -148,7 +149,7 @@ def cli_main(args: list[str] | dict[str, Any] | None = None, run: bool = True) -
     """
     return TopoGPTCLI(
         L.LightningModule,
-        LaneGraphDataModule,
+        L.LightningDataModule,
         subclass_mode_model=True,
         subclass_mode_data=True,
         args=args,

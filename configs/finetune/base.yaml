@@ -35,3 +35,5 @@ model:
   class_path: topogpt.lightning.finetune.FinetuneModule
   init_args:
     scheme: lora
+data:
+  class_path: topogpt.data.datamodule.CarlaDataModule

@@ -24,12 +24,9 @@ class ParseOnlyCLI(TopoGPTCLI):
 def _parse(*files: Path, extra: list[str] | None = None):
     import lightning as L
 
-    from topogpt.data.datamodule import LaneGraphDataModule
-
     args = [a for f in files for a in ("--config", str(f))] + (extra or [])
-    cli = ParseOnlyCLI(
-        L.LightningModule, LaneGraphDataModule, subclass_mode_model=True, subclass_mode_data=True, args=args, run=False
-    )
+    kw = {"subclass_mode_model": True, "subclass_mode_data": True, "args": args, "run": False}
+    cli = ParseOnlyCLI(L.LightningModule, L.LightningDataModule, **kw)
     return cli.config
 
 
@@ -38,11 +35,14 @@ def test_every_config_is_covered_by_a_test():
         BASE,
         *RUNS,
         CONFIGS / "debug" / "tiny.yaml",
+        CONFIGS / "debug" / "finetune_tiny.yaml",  # tests/integration/test_finetune_cli.py
         *CONFIGS.glob("trainer/*.yaml"),
         *CONFIGS.glob("sweeps/*.yaml"),
         *CONFIGS.glob("model/*.yaml"),  # parsed through the runs that include them (test below)
         *CONFIGS.glob("data/*.yaml"),
         *CONFIGS.glob("experiment/*.yaml"),
+        *CONFIGS.glob("finetune/*.yaml"),  # test_finetune_runs_parse and the tests below
+        *CONFIGS.glob("finetune/losses/*.yaml"),  # through configs/sweeps/finetune_losses.yaml
     }
     covered |= set(CONFIGS.glob("prepare/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
     covered |= set(CONFIGS.glob("export/*.yaml"))  # export configs: tests/unit/data/test_export.py
@@ -131,3 +131,43 @@ def test_main_job_prepares_its_scenes_at_its_own_box(monkeypatch, tmp_path):
     scene = prepare.parse_config(argv).scene
     assert (scene.x_range, scene.y_range, scene.max_lanes) == ((-26.0, 26.0), (-16.0, 16.0), 60)
     assert prepare.parse_config(argv).output_dir == str(tmp_path / "carla_half")
+
+
+FT_BASE = CONFIGS / "finetune" / "base.yaml"
+FT_TINY = CONFIGS / "finetune" / "carla_tiny.yaml"
+
+
+@pytest.mark.parametrize(
+    "run", sorted(p for p in (CONFIGS / "finetune").glob("*.yaml") if p.name != "base.yaml"), ids=lambda p: p.stem
+)
+def test_finetune_runs_parse(run):
+    files = (FT_BASE, FT_TINY, run) if run.stem.startswith("predict") else (FT_BASE, run)
+    cfg = _parse(*files, extra=["--model.init_args.pretrained=runs/pretrain_main.ckpt"])
+    assert cfg.model.class_path == "topogpt.lightning.finetune.FinetuneModule"
+    assert cfg.model.init_args.bev == cfg.data.init_args.bev  # linked from the data
+    assert cfg.model.init_args.tokenizer == cfg.data.init_args.tokenizer
+
+
+def test_the_finetuning_data_has_the_pretraining_box_and_tokenizer():
+    """The CPU fine-tuning job (and its predict config) read scenes of the pre-training main job's box."""
+    pre = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml").data.init_args
+    ft = _parse(FT_BASE, FT_TINY).data.init_args
+    pred = _parse(FT_BASE, FT_TINY, CONFIGS / "finetune" / "predict_carla_A.yaml").data.init_args
+    for other in (ft, pred):
+        assert other.bev == pre.bev and other.tokenizer == pre.tokenizer
+    assert ft.data_dir == pre.data_dir and ft.degradation is None and ft.sensors.rig == "openlanev2_A"
+
+
+def test_loss_fragments_set_only_their_switches():
+    full = _parse(FT_BASE, FT_TINY).model.init_args
+    for name, want in {
+        "full": {},
+        "no_flow": {"adapter.steps": 0},
+        "align_only": {"lane_weight": 0.0},
+        "lane_only": {"flow_weight": 0.0, "align_weight": 0.0},
+    }.items():
+        cfg = _parse(FT_BASE, FT_TINY, CONFIGS / "finetune" / "losses" / f"{name}.yaml").model.init_args
+        for key in ("flow_weight", "align_weight", "lane_weight"):
+            assert cfg[key] == want.get(key, 1.0), (name, key)
+        assert cfg.adapter.steps == want.get("adapter.steps", full.adapter.steps)
+        assert cfg.adapter.depth == full.adapter.depth and cfg.bev_encoder == full.bev_encoder  # the rest kept

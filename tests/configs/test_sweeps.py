@@ -116,7 +116,8 @@ def test_every_sweep_converts_to_a_valid_wandb_sweep(path):
     assert yaml.safe_load(yaml.safe_dump(wb, sort_keys=False)) == wb  # what `--wandb OUT` writes reads back
     assert wb["program"] == "cli.py" and (ROOT / wb["program"]).is_file() and wb["project"] == "topogpt"
     assert {"method", "metric", "parameters", "command"} <= set(wb) and "configs" not in wb
-    assert wb["metric"] == {"name": "val/loss", "goal": "minimize"}  # the key PretrainModule logs
+    # keys both modules log: the validation cross-entropy, and the lane-level recall of the decoded subset
+    assert wb["metric"] in ({"name": "val/loss", "goal": "minimize"}, {"name": "val/M-R", "goal": "maximize"})
     configs = [a for c in spec["configs"] for a in ("--config", c)]
     assert wb["command"] == ["${env}", "${interpreter}", "${program}", "fit", *configs, "${args}"]
 

@@ -89,11 +89,9 @@ class CheckOnlyCLI(cli.TopoGPTCLI):
 def _fit(args, cls=cli.TopoGPTCLI):
     import lightning as L
 
-    from topogpt.data.datamodule import LaneGraphDataModule
-
     cls(
         L.LightningModule,
-        LaneGraphDataModule,
+        L.LightningDataModule,
         subclass_mode_model=True,
         subclass_mode_data=True,
         args=["fit", *args],

@@ -404,6 +404,10 @@ def concat(a: OpenLaneV2Index, b: OpenLaneV2Index) -> OpenLaneV2Index:
 
 
 # ------------------------------------------------------------------------------------- datamodule
+EVAL_STAGES = ("validate", "test", "predict")
+"""Lightning stages that read the validation split only (official splits)."""
+
+
 class OpenLaneV2DataModule(L.LightningDataModule):
     """OpenLane-V2 camera frames in the batch contract (module docstring), for the PretrainModule (its GT
     maps) and the FinetuneModule alike.
@@ -455,7 +459,7 @@ class OpenLaneV2DataModule(L.LightningDataModule):
         crop = subset == "A"
         self.train_pipeline = ImagePipeline(image_scale, crop, photometric=photometric)
         self.eval_pipeline = ImagePipeline(image_scale, crop)
-        train = SampleBuilder(self.tokenizer, augment, degradation, keep_graphs=False)
+        train = SampleBuilder(self.tokenizer, augment, degradation)  # graphs kept: the height head trains on their z
         self.train_collate = BatchCollator(train, seed)
         self.eval_collate = BatchCollator(SampleBuilder(self.tokenizer), seed)
         self.train_set: OpenLaneV2Dataset | None = None
@@ -463,10 +467,14 @@ class OpenLaneV2DataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
-        if self.train_set is not None:
+        if self.val_set is not None and (self.train_set is not None or stage in EVAL_STAGES):
+            return
+        val = OpenLaneV2Index.read(h.root, h.subset, h.val_split)
+        if h.split_mode == "official" and stage in EVAL_STAGES:  # a root may hold the validation frames only
+            self.val_set = OpenLaneV2Dataset(val, self.eval_pipeline, h.seed)
+            log.info("OpenLane-V2 %s: %d validation frames", h.subset, len(val))
             return
         train = OpenLaneV2Index.read(h.root, h.subset, h.train_split)
-        val = OpenLaneV2Index.read(h.root, h.subset, h.val_split)
         if h.split_mode == "official":
             train = train.select(official_train(train, h.subset) & train.annotated)
         else:

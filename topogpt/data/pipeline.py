@@ -101,7 +101,7 @@ class SampleBuilder:
             out["images"] = np.ascontiguousarray(cams["images"])
             out["intrinsics"] = np.asarray(cams["intrinsics"], np.float32)
             out["cam_to_ego"] = np.asarray(cams["cam_to_ego"], np.float32)
-            out["image_hw"] = np.asarray(cams["hw"], np.int64)
+            out["image_hw"] = np.array(cams["hw"], np.int64)
         elif self.sensors is not None:
             cams = self.sensors(scenes, rng.spawn(1)[0], bounds)
             if self.augment is not None:
@@ -109,7 +109,7 @@ class SampleBuilder:
             out["images"] = np.ascontiguousarray(cams["images"].transpose(0, 1, 4, 2, 3))  # (B, S, 3, H, W)
             out["intrinsics"] = cams["intrinsics"].astype(np.float32)
             out["cam_to_ego"] = cams["cam_to_ego"].astype(np.float32)
-            out["image_hw"] = np.asarray(cams["hw"], np.int64)
+            out["image_hw"] = np.array(cams["hw"], np.int64)
         return out
 
 

@@ -49,6 +49,25 @@ class LaneModule(L.LightningModule):
             return False
         return (self.current_epoch + 1) % n == 0
 
+    # ------------------------------------------------------------------ validation decoding
+    def on_validation_epoch_start(self) -> None:
+        self._eval = []
+
+    def on_validation_epoch_end(self) -> None:
+        """Decode the samples `validation_step` collected in `self._eval` (`decode_collected`) and score them."""
+        if not self.eval_epoch() or self.hparams.num_eval_samples <= 0:
+            return
+        if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
+            return  # nothing decoded (no `graph` in the batches); under DDP the ranks still meet in `compute`
+        # every rank decodes its own subset; the metric pools them (a collective: every rank gets here)
+        preds, gts, rasters = self.decode_collected(self._eval) if self._eval else ([], [], [])
+        self._eval = []
+        self.score_decoded(preds, gts, rasters)
+
+    def decode_collected(self, samples: list[Any]) -> tuple[list[LaneGraph], list[LaneGraph], list[np.ndarray]]:
+        """The collected validation samples -> (decoded graphs, GT graphs, (2, Y, X) GT rasters)."""
+        raise NotImplementedError
+
     def score_decoded(self, preds: list[LaneGraph], gts: list[LaneGraph], rasters: list[Any]) -> dict[str, float]:
         """Score this rank's decodes (every rank must call it: the metrics sync), log the scores and a picture."""
         self.val_lanes.update(preds, gts)

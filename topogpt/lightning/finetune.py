@@ -390,22 +390,11 @@ class FinetuneModule(LaneModule):
                 self._eval[-1]["graph"] = g
         return out["loss"]
 
-    def on_validation_epoch_start(self) -> None:
-        self._eval = []
-
-    def on_validation_epoch_end(self) -> None:
-        if not self.eval_epoch() or self.hparams.num_eval_samples <= 0:
-            return
-        if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
-            return
-        preds: list[LaneGraph] = []
-        if self._eval:
-            stacked = {k: torch.stack([e[k] for e in self._eval]) for k in self._eval[0] if k != "graph"}
-            preds = self.predict_graphs(stacked, [e["graph"].name for e in self._eval])
-        gts = [e["graph"] for e in self._eval]
-        rasters = [e["raster"].float().cpu().numpy() for e in self._eval]
-        self._eval = []
-        self.score_decoded(preds, gts, rasters)
+    def decode_collected(self, samples: list[dict]) -> tuple[list[LaneGraph], list[LaneGraph], list[np.ndarray]]:
+        """Camera samples -> greedy decodes from their cameras, GT graphs, GT rasters."""
+        stacked = {k: torch.stack([e[k] for e in samples]) for k in samples[0] if k != "graph"}
+        preds = self.predict_graphs(stacked, [e["graph"].name for e in samples])
+        return preds, [e["graph"] for e in samples], [e["raster"].float().cpu().numpy() for e in samples]
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -247,23 +247,12 @@ class PretrainModule(LaneModule):
                 self._eval.append((r.detach(), g, nc))
         return loss
 
-    def on_validation_epoch_start(self) -> None:
-        self._eval = []
-
-    def on_validation_epoch_end(self) -> None:
-        if not self.eval_epoch() or self.hparams.num_eval_samples <= 0:
-            return
-        if not self._eval and (self._trainer is None or self.trainer.world_size == 1):
-            return  # nothing decoded (no `graph` in the batches); under DDP the ranks still meet in `compute`
-        # every rank decodes its own subset; the metric pools them (a collective: every rank gets here)
-        rasters = [r for r, _, _ in self._eval]
-        gts = [g for _, g, _ in self._eval]
-        preds: list[LaneGraph] = []
-        if rasters:
-            null = torch.stack([n for _, _, n in self._eval]).to(self.device)
-            preds = self.generate_graphs(torch.stack(rasters), null)
-        self._eval = []
-        self.score_decoded(preds, gts, [r.float().cpu().numpy() for r in rasters])
+    def decode_collected(self, samples: list) -> tuple[list[LaneGraph], list[LaneGraph], list[np.ndarray]]:
+        """(raster, graph, null condition) samples -> greedy decodes of their conditions, GTs, rasters."""
+        rasters = torch.stack([r for r, _, _ in samples])
+        null = torch.stack([n for _, _, n in samples]).to(self.device)
+        preds = self.generate_graphs(rasters, null)
+        return preds, [g for _, g, _ in samples], [r.float().cpu().numpy() for r in rasters]
 
     # ------------------------------------------------------------------ generation
     @torch.no_grad()

@@ -33,6 +33,7 @@ from torch.utils.checkpoint import checkpoint as activation_checkpoint
 from torchvision.models import WeightsEnum, get_model_weights, get_weight
 
 from topogpt.data.bev import BEVGrid
+from topogpt.models.scene_encoder import _groups
 
 #: (layer2, layer3) output channels per supported ResNet depth.
 RESNET_CHANNELS: dict[int, tuple[int, int]] = {18: (128, 256), 34: (128, 256), 50: (512, 1024)}
@@ -479,14 +480,6 @@ class BEVEncoder(nn.Module):
         t = t.flatten(2).transpose(1, 2)  # (B, C, rows, cols) -> (B, N, C)
         tokens = self.norm(self.proj(t))  # (B, N, C) -> (B, N, D)
         return {"tokens": tokens, "bev": bev, "count": count}
-
-
-def _groups(c: int) -> int:
-    """GroupNorm groups: up to 8, dividing c."""
-    for g in (8, 4, 2):
-        if c % g == 0:
-            return g
-    return 1
 
 
 class HeightHead(nn.Module):

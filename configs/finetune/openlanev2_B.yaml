@@ -1,0 +1,49 @@
+# The paper's fine-tuning on OpenLane-V2 subset B (six nuScenes cameras), for GPUs: ResNet-50 from ImageNet,
+# the BEV lift at the paper's box, N_flow = 6, LoRA on ALST, 24 epochs, 8 GPUs x batch 8 (configs/trainer/gpu.yaml).
+# Name a checkpoint of the paper's pre-training (configs/pretrain/paper.yaml with S / M / L: the same box and
+# tokenizer as this data):
+#   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/openlanev2_B.yaml \
+#     --config configs/trainer/gpu.yaml --model.init_args.pretrained <paper pre-training>/checkpoints/last.ckpt
+model:
+  init_args:
+    scheme: lora
+    bev_encoder:
+      depth: 50
+      weights: IMAGENET1K_V1  # torchvision's; or a local state-dict file where there is no internet
+      channels: 128
+      z_range: [-3.0, 2.0]
+      z_bins: 8
+      checkpoint: true
+    adapter:
+      depth: 4
+      heads: 8
+      steps: 6
+    lora:
+      rank: 16
+      alpha: 32.0
+    height:
+      mode: constant  # subset B: z = 0 (the ego frame on the road; OpenLane-V2 B lanes lie on it)
+      value: 0.0
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 0.0002
+        weight_decay: 0.01
+    scheduler:
+      class_path: topogpt.lightning.schedule.WarmupCosineLR
+      init_args:
+        warmup_steps: 500
+    num_eval_samples: 256
+    eval_batch_size: 32
+data:
+  class_path: topogpt.data.openlanev2.OpenLaneV2DataModule
+  init_args:
+    root: data/OpenLane-V2
+    subset: B
+    image_scale: 0.5  # TopoNet's
+    batch_size: 8
+    num_workers: 8
+trainer:
+  max_epochs: 24
+  precision: bf16-mixed
+  check_val_every_n_epoch: 2

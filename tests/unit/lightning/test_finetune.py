@@ -1,0 +1,191 @@
+"""FinetuneModule: the handoff from a PretrainModule checkpoint (weights copied, fields checked), what each scheme
+trains, the flow adapter's identity path, deterministic inference with z, and clear errors on wrong batches."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+
+import numpy as np
+import pytest
+import torch
+
+from topogpt.checkpoints import CheckpointError
+from topogpt.data.bev import PAPER_BEV
+from topogpt.data.datamodule import LaneGraphDataModule
+from topogpt.data.render import RenderConfig
+from topogpt.data.sensors import SensorConfig
+from topogpt.lightning import PretrainModule
+from topogpt.lightning.finetune import FinetuneModule
+
+BEV = replace(PAPER_BEV, raster_size=(32, 64), n_bins_x=32, n_bins_y=32)  # carla_small's box, a small raster
+TOKENIZER = {"max_lanes": 30}
+SMALL = dict(
+    bev_encoder={"depth": 18, "channels": 16, "z_range": (-1.5, 1.0), "z_bins": 2},
+    adapter={"depth": 1, "heads": 2, "steps": 2},
+    lora={"rank": 2, "alpha": 4.0},
+    num_eval_samples=2,
+    eval_batch_size=2,
+    num_log_images=1,
+)
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    """A PretrainModule checkpoint as Lightning writes it (state_dict + hyper_parameters)."""
+    torch.manual_seed(0)
+    m = PretrainModule(preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER)
+    path = tmp_path_factory.mktemp("pretrained") / "last.ckpt"
+    torch.save({"state_dict": m.state_dict(), "hyper_parameters": dict(m.hparams)}, path)
+    return path, m.state_dict()
+
+
+@pytest.fixture(scope="module")
+def batch(carla_small):
+    """One validation batch of carla_small at the test box with subset B's cameras at 1/32 (no degradation)."""
+    dm = LaneGraphDataModule(
+        data_dir=str(carla_small), train_split="train", batch_size=2, num_workers=0, bev=BEV, tokenizer=TOKENIZER,
+        degradation=None, sensors=SensorConfig(rig="openlanev2_B", scale=1 / 32, render=RenderConfig(vehicles=(0, 0))),
+    )  # fmt: skip
+    dm.setup("fit")
+    return next(iter(dm.val_dataloader()))
+
+
+def make(pretrained, **kw) -> FinetuneModule:
+    torch.manual_seed(1)
+    return FinetuneModule(pretrained=str(pretrained[0]), bev=BEV, tokenizer=TOKENIZER, **{**SMALL, **kw})
+
+
+def train_steps(m: FinetuneModule, batch, n: int = 2) -> None:
+    opt = m.configure_optimizers()["optimizer"]
+    m.train()
+    for _ in range(n):
+        opt.zero_grad()
+        m.losses(batch, train=True)["loss"].backward()
+        opt.step()
+
+
+def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_the_copied_weights_equal_the_checkpoints_at_step_0(pretrained):
+    _, state = pretrained
+    m = make(pretrained, scheme="full")
+    for prefix, part in (("encoder.", m.encoder), ("alst.", m.alst)):
+        mine = part.state_dict()
+        theirs = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+        assert sorted(mine) == sorted(theirs)
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    lora = make(pretrained, scheme="lora")  # LoRA's B starts at zero: the adapted ALST is the pre-trained one
+    tokens = torch.randint(0, 40, (2, 11))
+    prefix = torch.randn(2, m.model_config.n_scene_tokens, m.model_config.n_embd)
+    grid = m.model_config.scene_grid
+    assert torch.allclose(lora.alst(prefix, tokens, grid), m.alst(prefix, tokens, grid), atol=1e-6)
+
+
+def test_lora_trains_only_the_adapters_the_bev_encoder_and_the_flow_adapter(pretrained, batch):
+    m = make(pretrained, scheme="lora")
+    with torch.no_grad():  # a non-zero velocity field, so the unrolled steps carry gradients to every DiT layer
+        for p in m.adapter.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    before = {name: snapshot(getattr(m, name)) for name in ("encoder", "alst", "bev_encoder", "adapter")}
+    train_steps(m, batch)
+    assert all(torch.equal(v, before["encoder"][k]) for k, v in m.encoder.state_dict().items())
+    changed = {k for k, v in m.alst.state_dict().items() if not torch.equal(v, before["alst"][k])}
+    assert changed and all("lora_" in k for k in changed)
+    assert any("lora_B" in k for k in changed)
+    for name in ("bev_encoder", "adapter"):
+        part = getattr(m, name)
+        moved = [k for k, v in part.state_dict().items() if not torch.equal(v, before[name][k])]
+        assert len(moved) > len(before[name]) // 2, name
+
+
+@pytest.mark.parametrize("scheme", ["freeze", "full", "scratch"])
+def test_what_each_scheme_trains(pretrained, batch, scheme):
+    _, state = pretrained
+    m = make(pretrained, scheme=scheme)
+    alst0 = snapshot(m.alst)
+    if scheme == "scratch":  # not the pre-trained weights, and no flow target
+        assert not torch.equal(alst0["wte.weight"], state["alst.wte.weight"])
+        assert not m.has_target
+        assert "align" not in m.losses(batch, train=True)
+    train_steps(m, batch)
+    same = all(torch.equal(v, alst0[k]) for k, v in m.alst.state_dict().items())
+    assert same == (scheme == "freeze")
+
+
+def test_a_mismatched_box_tokenizer_or_model_field_is_named(pretrained):
+    path = str(pretrained[0])
+    other = replace(BEV, x_range=(-30.0, 30.0))
+    with pytest.raises(CheckpointError, match=r"bev\.x_range: checkpoint \[.+\], command line \[-30\.0, 30\.0\]"):
+        FinetuneModule(pretrained=path, bev=other, tokenizer=TOKENIZER, **SMALL)
+    with pytest.raises(CheckpointError, match=r"tokenizer\.max_lanes: checkpoint 30, command line 20"):
+        FinetuneModule(pretrained=path, bev=BEV, tokenizer={"max_lanes": 20}, **SMALL)
+    with pytest.raises(CheckpointError, match=r"config\.n_embd: checkpoint 32, command line 64"):
+        FinetuneModule(pretrained=path, bev=BEV, tokenizer=TOKENIZER, config={"n_embd": 64}, **SMALL)
+
+
+def test_a_checkpoint_that_is_not_a_pretrain_module_is_refused(tmp_path):
+    path = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}, "hyper_parameters": {"lr": 1.0}}, path)
+    with pytest.raises(CheckpointError, match="not a PretrainModule checkpoint"):
+        FinetuneModule(pretrained=str(path), bev=BEV, tokenizer=TOKENIZER, **SMALL)
+    with pytest.raises(CheckpointError, match="no such checkpoint file"):
+        FinetuneModule(pretrained=str(tmp_path / "missing.ckpt"), bev=BEV, tokenizer=TOKENIZER, **SMALL)
+    with pytest.raises(ValueError, match="needs a pre-trained model"):
+        FinetuneModule(bev=BEV, tokenizer=TOKENIZER, **SMALL)
+    FinetuneModule(scheme="scratch", preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, **SMALL)  # no checkpoint
+
+
+def test_batches_without_cameras_or_with_null_conditions_are_refused(pretrained, batch):
+    m = make(pretrained)
+    with pytest.raises(ValueError, match=r"lacks camera field\(s\) \['images'.*sensors"):
+        m.losses({k: v for k, v in batch.items() if k not in ("images", "intrinsics", "cam_to_ego")})
+    null = {**batch, "null_condition": torch.ones(2, dtype=torch.bool)}
+    with pytest.raises(ValueError, match="degradation"):
+        m.losses(null)
+
+
+def test_zero_flow_steps_feed_the_bev_tokens_straight_to_alst(pretrained, batch):
+    m = make(pretrained, adapter={"depth": 1, "heads": 2, "steps": 0})
+    with torch.no_grad():
+        for p in m.adapter.parameters():
+            p.add_(torch.randn_like(p))
+        x0, _ = m.bev_tokens(batch)
+        assert torch.equal(m.adapter(x0), x0)
+    out = m.losses(batch, train=True)
+    assert "flow" not in out and torch.isfinite(out["loss"])
+
+
+def test_inference_is_deterministic_and_lifts_lanes_to_3d(pretrained, batch):
+    m = make(pretrained, height={"mode": "constant", "value": -0.33})
+    a = m.predict_step(batch, 0)
+    b = m.predict_step(batch, 0)
+    assert [g.name for g in a] == batch["scene_id"]
+    for ga, gb in zip(a, b, strict=True):
+        assert np.array_equal(ga.lanes, gb.lanes) and np.array_equal(ga.edges, gb.edges)
+        assert np.array_equal(ga.scores, gb.scores)
+        assert ga.z is not None and np.all(ga.z == np.float32(-0.33))
+
+
+def test_the_height_head_learns_from_gt_z(pretrained, batch):
+    m = make(pretrained, height={"mode": "head", "value": 0.0})
+    graphs = [g.replace(z=np.full(g.lanes.shape[:2], 0.5, np.float32)) for g in batch["graph"]]
+    b = {**batch, "graph": graphs}
+    first = float(m.losses(b, train=True)["height"])
+    assert first == pytest.approx(0.5)  # zero-initialised head: z = value everywhere
+    opt = torch.optim.Adam(m.height_head.parameters(), lr=0.05)
+    for _ in range(20):
+        opt.zero_grad()
+        m.losses(b, train=True)["height"].backward()
+        opt.step()
+    assert float(m.losses(b, train=True)["height"]) < first / 2
+    g = m.predict_step(b, 0)[0]
+    assert g.z is not None and g.z.shape == g.lanes.shape[:2]
+
+
+def test_hparams_hold_the_resolved_model_for_resume(pretrained):
+    m = make(pretrained)
+    h = m.hparams
+    assert h.config["n_embd"] == 32 and h.bev == asdict(BEV) and h.tokenizer["max_lanes"] == 30
+    assert h.adapter["steps"] == 2 and h.lora["rank"] == 2 and h.bev_encoder["depth"] == 18

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The whole path on the CPU, from maps to a scored submission: pre-train the prior on the CARLA towns (the main job),
 # fine-tune it on rendered cameras with LoRA (configs/finetune/carla_tiny.yaml), export the held-out Town10HD in
-# the OpenLane-V2 layout, predict it, and score the submission with python -m topogpt.evaluate. About an hour on
-# 2 CPU cores (docs/results.md). Skip the pre-training with PRETRAINED=<checkpoint>; every step is safe to rerun.
+# the OpenLane-V2 layout, predict it, and score the submission with python -m topogpt.evaluate. About 66 minutes on
+# 2 CPU cores: 28 + 28 for the two fits, 2 for the export, 7 for predict (docs/results.md). Skip the pre-training
+# with PRETRAINED=<checkpoint>; every step is safe to rerun.
 #   bash scripts/setup.sh && bash scripts/whole_path.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."

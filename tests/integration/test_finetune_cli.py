@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from topogpt.cli import cli_main
+from topogpt.data.bev import PAPER_BEV
 from topogpt.data.export import ExportConfig, export
 from topogpt.data.render import RenderConfig
 
@@ -81,6 +82,22 @@ def test_a_finetuning_run_resumes(carla_small, pretrained, finetuned):
         FT, carla_small, out, 4, [f"--model.init_args.pretrained={pretrained}", f"--ckpt_path={out}/ckpt/last.ckpt"]
     )
     assert cli.trainer.global_step == 4
+
+
+def test_the_shipped_cpu_finetuning_job_fits(carla_small, pretrained, tmp_path):
+    """configs/finetune/carla_tiny.yaml as a user launches it (its model, rig, losses and schedule), on carla_small's
+    box and the debug checkpoint's tokenizer, cut to two steps."""
+    box = [f"--data.init_args.bev.{k}={list(v)}" for k, v in (("x_range", PAPER_BEV.x_range),
+           ("y_range", PAPER_BEV.y_range), ("raster_size", PAPER_BEV.raster_size))]  # fmt: skip
+    shipped = [str(ROOT / "configs/finetune/base.yaml"), str(ROOT / "configs/finetune/carla_tiny.yaml")]
+    cli = _fit(shipped, carla_small, tmp_path, 2, [
+        f"--model.init_args.pretrained={pretrained}", *box, "--data.init_args.tokenizer.point_order=paper",
+        "--data.init_args.num_workers=0", "--model.init_args.num_eval_samples=2",
+        "--trainer.logger=lightning.pytorch.loggers.CSVLogger", f"--trainer.logger.save_dir={tmp_path}",
+    ])  # fmt: skip
+    assert cli.trainer.global_step == 2
+    assert cli.model.hparams.scheme == "lora" and cli.model.bev_encoder.backbone is not None
+    assert (tmp_path / "ckpt" / "last.ckpt").is_file()
 
 
 def test_a_mismatched_tokenizer_fails_naming_the_field(carla_small, pretrained, tmp_path):

@@ -29,6 +29,8 @@ def _sweep_bases() -> list[tuple[str, ...]]:
     bases = []
     for f in sorted((CFG / "sweeps").glob("*.yaml")):
         cfgs = tuple(c for c in yaml.safe_load(f.read_text())["configs"] if c != GPU)
+        if cfgs[0].startswith("configs/finetune/"):
+            continue  # fine-tuning sweeps: tests/integration/test_finetune_cli.py fits the shipped CPU job
         if cfgs not in bases:
             bases.append(cfgs)
     return bases

@@ -283,7 +283,8 @@ class FinetuneModule(LaneModule):
         return self
 
     # ------------------------------------------------------------------ core
-    def _check_batch(self, batch: dict[str, Any]) -> None:
+    def _check_batch(self, batch: dict[str, Any], target: bool = True) -> None:
+        """Camera fields present; with `target` (training, validation) also `tokens`, `raster`, no null condition."""
         lacking = [k for k in CAMERA_FIELDS if k not in batch]
         if lacking:
             raise ValueError(
@@ -291,6 +292,8 @@ class FinetuneModule(LaneModule):
                 "camera batches; give the DataModule a rig (CarlaDataModule --data.init_args.sensors ..., "
                 "configs/finetune/carla_tiny.yaml) or use OpenLaneV2DataModule"
             )
+        if not target:
+            return
         for key in ("tokens", "raster"):
             if key not in batch:
                 raise ValueError(f"FinetuneModule: batch lacks field {key!r} (has {sorted(batch)})")
@@ -321,7 +324,7 @@ class FinetuneModule(LaneModule):
             out["align"] = F.mse_loss(x_bev.float(), x1.float())
             out["cosine"] = token_cosine(x_bev.detach(), x1)
             loss = loss + h.align_weight * out["align"]
-            if h.flow_weight > 0 and self.adapter.config.steps > 0 and (train or not self.training):
+            if h.flow_weight > 0 and self.adapter.config.steps > 0:
                 out["flow"] = self.adapter.flow_loss(x0, x1)
                 loss = loss + h.flow_weight * out["flow"]
         tokens = batch["tokens"]
@@ -430,7 +433,7 @@ class FinetuneModule(LaneModule):
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> list[LaneGraph]:
         """Predicted LaneGraphs of the batch's frames, named after them (`scene_id`)."""
-        self._check_batch({**batch, "null_condition": None})
+        self._check_batch(batch, target=False)
         return self.predict_graphs(batch, batch.get("scene_id"))
 
 

@@ -14,6 +14,7 @@ from topogpt.metrics.functional import point_level_metrics
 from topogpt.metrics.functional.point_level import (
     PRESETS,
     PointGraph,
+    _InterpGraph,
     apls,
     geo_topo,
     graph_iou,
@@ -22,6 +23,7 @@ from topogpt.metrics.functional.point_level import (
     interpolate_graph,
     pred_point_graph,
     propagate,
+    propagate_all,
     render_graph,
     resolve_config,
     split_detection_accuracy,
@@ -129,21 +131,27 @@ def test_topo_dfs_order_matters():
     assert sorted(propagate(a_first, 0, 8.0)) == [0, 1, 2, 3, 4]
     # with [b, a], a pops first at depth 7 -> c at 9 is not expanded; a is visited, so b cannot reopen it
     assert sorted(propagate(b_first, 0, 8.0)) == [0, 1, 2, 3]
+    # the compiled DFS, from every start at once, visits the same sets
+    for lists in (a_first, b_first):
+        graph = _InterpGraph(np.zeros((5, 2)), *(np.asarray(x) for x in lists))
+        ptr, nodes = propagate_all(graph, np.arange(5), 8.0)
+        for s in range(5):
+            assert sorted(nodes[ptr[s] : ptr[s + 1]].tolist()) == sorted(propagate(lists, s, 8.0))
 
 
 def test_greedy_one_to_one_equals_sequential_greedy():
     rng = np.random.default_rng(1)
-    for rounds in (64, 1):
+    for scale in (1, 10**9):  # small ids, and ids far apart (renumbered)
         for _ in range(50):
             q = int(rng.integers(0, 60))
-            a, b = rng.integers(0, 8, q), rng.integers(0, 8, q)
+            a, b = rng.integers(0, 8, q) * scale, rng.integers(0, 8, q) * scale
             used_a, used_b, want = set(), set(), np.zeros(q, bool)
             for k in range(q):
                 if a[k] not in used_a and b[k] not in used_b:
                     want[k] = True
                     used_a.add(a[k])
                     used_b.add(b[k])
-            np.testing.assert_array_equal(greedy_one_to_one(a, b, max_rounds=rounds), want)
+            np.testing.assert_array_equal(greedy_one_to_one(a, b), want)
 
 
 def test_apls_known_path_lengths():

@@ -74,35 +74,41 @@ def test_fast_undirected_mode_equals_reference():
 
 
 @pytest.mark.parametrize("directed", [True, False])
-def test_propagate_all_equals_dfs_per_start(directed, monkeypatch):
+def test_compiled_dfs_equals_sequential_dfs(directed):
     cfg = fast.resolve_config(directed=directed)
-    fallbacks = []
-    exact = fast._dfs_lockstep
-    monkeypatch.setattr(fast, "_dfs_lockstep", lambda adj, s, d: fallbacks.extend(s.tolist()) or exact(adj, s, d))
-    total = 0
-    for p, _ in FRAMES[:32:4]:
-        ig = fast.interpolate_graph(fast.pred_point_graph(p, cfg), cfg)
-        starts = np.arange(0, len(ig.pos), 7)
-        sub, node = fast.propagate_all(ig, starts, 80.0, chunk=len(ig.pos) * 16)  # several chunks
-        lists = (ig.indptr.tolist(), ig.indices.tolist(), ig.steps.tolist())
-        for i, s in enumerate(starts.tolist()):
-            assert sorted(node[sub == i].tolist()) == sorted(ref.propagate(lists, s, 80.0)), (i, s)
-        total += len(starts)
-    # both paths ran: the vectorised walk for most starts, the lock-step DFS for some
-    assert 0 < len(fallbacks) < total
-
-
-@pytest.mark.parametrize("directed", [True, False])
-def test_lockstep_dfs_equals_sequential_dfs(directed):
-    cfg = fast.resolve_config(directed=directed)
-    for p, t in FRAMES[:32:6]:
+    revisits = 0
+    for p, t in FRAMES[:32:4]:
         for g in (fast.pred_point_graph(p, cfg), fast.gt_point_graph(t, cfg)):
             ig = fast.interpolate_graph(g, cfg)
-            starts = np.arange(1, len(ig.pos), 11)
-            sub, node = fast._dfs_lockstep(ig, starts, 80.0)
+            starts = np.arange(1, len(ig.pos), 7)
+            ptr, node = fast.propagate_all(ig, starts, 80.0)
             lists = (ig.indptr.tolist(), ig.indices.tolist(), ig.steps.tolist())
             for i, s in enumerate(starts.tolist()):
-                assert sorted(node[sub == i].tolist()) == sorted(ref.propagate(lists, s, 80.0)), (i, s)
+                want = ref.propagate(lists, s, 80.0)
+                assert sorted(node[ptr[i] : ptr[i + 1]].tolist()) == sorted(want), (i, s)
+            revisits += int((np.bincount(ig.indices, minlength=len(ig.pos)) > 1).sum())
+    assert revisits > 0  # merges: nodes reached from two sides, where the DFS order decides
+
+
+def test_compiled_dijkstra_equals_scipy():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(3)
+    for p, t in FRAMES[:32:5]:
+        for g in (
+            fast.pred_point_graph(p, fast.PRESETS["openlanev2"]),
+            fast.gt_point_graph(t, fast.PRESETS["openlanev2"]),
+        ):
+            e, length = fast._undirected(g)
+            length = np.where(rng.random(len(length)) < 0.05, 0.0, length)  # zero-length edges too
+            n = g.num_nodes
+            w = np.maximum(length, np.finfo(np.float64).tiny)
+            m = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+            src = rng.choice(n, size=min(n, 40), replace=False)
+            for limit in (np.inf, 12.5):
+                want = dijkstra(m, directed=False, indices=src, limit=limit)
+                np.testing.assert_array_equal(fast._shortest(n, e, length, src, limit), want)
 
 
 def test_first_occurrence_equals_np_unique():

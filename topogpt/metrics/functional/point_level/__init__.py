@@ -5,10 +5,10 @@ Definitions: docs/metrics.md, "Point level"; reference: CGNet's evaluator (XiaoM
 pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)); distances use cKDTree and
 broadcasting, shortest paths scipy.sparse.csgraph, the greedy one-to-one matcher runs as rounds of
 "locally dominant" pairs (the same result as the sequential greedy for a strict order of the pairs).
-TOPO's depth-first sub-graphs (whose visiting order defines the metric) grow for all start nodes
-at once: a vectorised tree walk where no two paths meet, else a lock-step DFS (`propagate_all`);
-`propagate` is the sequential definition. tests/unit/metrics/reference_point_level.py keeps the
-earlier per-start implementation, and the tests check that both give the same bits.
+The loops that cannot be vectorised (TOPO's depth-first sub-graphs, whose visiting order defines
+the metric; Dijkstra; the greedy matchings) are compiled with numba (`kernels`), each the sequential
+definition; `propagate` is that definition in Python. tests/unit/metrics/reference_point_level.py
+keeps the earlier per-start implementation, and the tests check that both give the same bits.
 
 Orders that CGNet leaves to hashing or rtree (and which can change a result on ties) are fixed:
 nodes in first-occurrence order (lane by lane, point by point), edges grouped by source node in that
@@ -18,10 +18,10 @@ Units: metres, except inside GEO / TOPO, which work on CGNet's decimetre keys in
 
 Layout: `config` (PointLevelConfig, PRESETS, resolve_config), `graphs` (point graphs from lanes,
 G-IoU, SDA), `matching` (interpolation, candidate pairs, greedy matching, sub-graph matching),
-`apls_metric` (APLS); imports run one way, config <- graphs <- matching <- apls_metric <- this
-package. TOPO's sub-graph propagation and `geo_topo` stay here, in the package namespace, where
-`propagate_all` looks `_dfs_lockstep` up (tests patch it as an attribute of this package). Every name
-of the former single module `point_level.py` is still an attribute of this package.
+`apls_metric` (APLS), `kernels` (the compiled loops); imports run one way, config <- graphs <-
+matching <- apls_metric <- this package, and kernels below all of them. TOPO's sub-graph
+propagation and `geo_topo` stay here. Every name of the former single module `point_level.py` is
+still an attribute of this package.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ from topogpt.metrics.functional.point_level.graphs import _clip as _clip
 from topogpt.metrics.functional.point_level.graphs import _first_occurrence as _first_occurrence
 from topogpt.metrics.functional.point_level.graphs import _junctions as _junctions
 from topogpt.metrics.functional.point_level.graphs import _row_key as _row_key
+from topogpt.metrics.functional.point_level.kernels import dfs_subgraphs
 from topogpt.metrics.functional.point_level.matching import _DENSE_TABLE as _DENSE_TABLE
 from topogpt.metrics.functional.point_level.matching import (
     _candidate_pairs,
@@ -114,137 +115,13 @@ def propagate(adj: tuple[list[int], list[int], list[float]], start: int, max_dep
     return list(visited)
 
 
-def propagate_all(
-    adj: _InterpGraph, starts: np.ndarray, max_depth: float, chunk: int = 1 << 24
-) -> tuple[np.ndarray, np.ndarray]:
-    """`propagate` from every start at once: (sub-graph id, node) pairs, each sub-graph's set once.
-
-    A vectorised walk expands all starts together, one edge per round, never stepping back to the
-    node it came from (the DFS has already visited it), into a self-loop or into the start. Where
-    the walk reaches no node of a start twice, the reached nodes form a tree around the start;
-    the DFS then pushes every node exactly once, from its tree parent, with the same summed depth
-    (the same additions in the same order), so it visits exactly the walk's nodes. Starts whose walk
-    reaches a node twice (merges, cycles within `max_depth`) run the exact DFS instead, all of them
-    together (`_dfs_lockstep`).
-
-    Args:
-        adj: the neighbour lists (CSR, list order).
-        starts: (S,) node ids.
-        max_depth: sub-graph depth (same units as `adj.steps`).
-        chunk: at most this many (start, node) cells of the duplicate table at a time.
+def propagate_all(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """`propagate` from every start (compiled: `kernels.dfs_subgraphs`), each sub-graph's set once.
 
     Returns:
-        (sub (Q,), node (Q,)) int64, grouped by sub-graph id 0..S-1.
+        (ptr (S + 1,), nodes): start i's sub-graph is nodes[ptr[i]:ptr[i + 1]].
     """
-    indptr, indices, steps = adj.indptr, adj.indices, adj.steps
-    n = len(indptr) - 1
-    starts = np.asarray(starts, np.int64)
-    s_all = len(starts)
-    if s_all == 0:
-        z = np.zeros(0, np.int64)
-        return z, z
-    per = max(1, chunk // max(n, 1))
-    subs, nodes = [], []
-    slow: list[int] = []
-    for lo in range(0, s_all, per):
-        st = starts[lo : lo + per]
-        s = len(st)
-        seen = np.zeros(s * n, bool)
-        bad = np.zeros(s, bool)
-        w = np.arange(s, dtype=np.int64)
-        v, par, d = st.copy(), np.full(s, -1, np.int64), np.zeros(s)
-        seen[w * n + v] = True
-        out_w, out_v = [w], [v]
-        while len(w):
-            go = (d < max_depth) & ~bad[w]
-            w, v, par, d = w[go], v[go], par[go], d[go]
-            cnt = indptr[v + 1] - indptr[v]
-            total = int(cnt.sum())
-            if total == 0:
-                break
-            rep = np.repeat(np.arange(len(v)), cnt)
-            k = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt - indptr[v], cnt)
-            nv = indices[k]
-            nw = w[rep]
-            keep = (nv != par[rep]) & (nv != v[rep]) & (nv != st[nw])
-            rep, k, nv, nw = rep[keep], k[keep], nv[keep], nw[keep]
-            key = nw * n + nv
-            dup = seen[key]
-            srt = np.sort(key)
-            twice = srt[1:][srt[1:] == srt[:-1]]
-            bad[nw[dup]] = True
-            bad[twice // n] = True
-            seen[key] = True
-            par, v, w, d = v[rep], nv, nw, d[rep] + steps[k]
-            out_w.append(w)
-            out_v.append(v)
-        ow, ov = np.concatenate(out_w), np.concatenate(out_v)
-        good = ~bad[ow]
-        subs.append(ow[good] + lo)
-        nodes.append(ov[good])
-        slow.extend((np.flatnonzero(bad) + lo).tolist())
-    if slow:
-        slow_ids = np.asarray(slow, np.int64)
-        per = max(1, chunk // max(n, 1))
-        for lo in range(0, len(slow_ids), per):
-            ids = slow_ids[lo : lo + per]
-            sub, node = _dfs_lockstep(adj, starts[ids], max_depth)
-            subs.append(ids[sub])
-            nodes.append(node)
-    sub, node = np.concatenate(subs), np.concatenate(nodes)
-    order = np.argsort(sub, kind="stable")
-    return sub[order], node[order]
-
-
-def _dfs_lockstep(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """`propagate` (the exact DFS) for many starts at once, one pop per start and round.
-
-    Every start keeps its own LIFO stack (a row of a 2-D array) and visited set (a row of a flat
-    table); a round pops the top of every non-empty stack, marks it visited and, below
-    `max_depth`, pushes its unvisited neighbours in list order, so each start sees exactly the
-    sequence of pops of the sequential DFS.
-
-    Returns:
-        (sub (Q,), node (Q,)) int64, every start's visited set, grouped by start index.
-    """
-    indptr, indices, steps = adj.indptr, adj.indices, adj.steps
-    n = len(indptr) - 1
-    s = len(starts)
-    cap = 64
-    stack_v = np.zeros((s, cap), np.int64)
-    stack_d = np.zeros((s, cap))
-    stack_v[:, 0] = starts
-    top = np.ones(s, np.int64)
-    visited = np.zeros(s * n, bool)
-    active = np.arange(s)
-    while len(active):
-        top[active] -= 1
-        t = top[active]
-        cur, dep = stack_v[active, t], stack_d[active, t]
-        visited[active * n + cur] = True
-        go = dep < max_depth
-        a2, cur, dep = active[go], cur[go], dep[go]
-        cnt = indptr[cur + 1] - indptr[cur]
-        if cnt.sum():
-            first = np.cumsum(cnt) - cnt
-            rep = np.repeat(np.arange(len(a2)), cnt)
-            k = np.arange(len(rep)) - np.repeat(first - indptr[cur], cnt)
-            nv, owner = indices[k], a2[rep]
-            push = ~visited[owner * n + nv]
-            rep, k, nv, owner = rep[push], k[push], nv[push], owner[push]
-            counts = np.bincount(rep, minlength=len(a2))
-            pos = top[owner] + np.arange(len(rep)) - (np.cumsum(counts) - counts)[rep]
-            if len(pos) and pos.max() >= cap:
-                grow = max(cap, int(pos.max()) + 1 - cap)
-                stack_v = np.pad(stack_v, ((0, 0), (0, grow)))
-                stack_d = np.pad(stack_d, ((0, 0), (0, grow)))
-                cap += grow
-            stack_v[owner, pos] = nv
-            stack_d[owner, pos] = dep[rep] + steps[k]
-            top[a2] += counts
-        active = active[top[active] > 0]
-    sub, node = np.divmod(np.flatnonzero(visited), n)
-    return sub, node
+    return dfs_subgraphs(adj.indptr, adj.indices, adj.steps, np.asarray(starts, np.int64), float(max_depth))
 
 
 def _cgnet_set_order(adj: tuple[list, list, list], keys: list, index: dict, start: int, max_depth: float) -> list[int]:
@@ -332,18 +209,9 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     if cfg.cgnet_graphs:
         p_sub, r_sub = _cgnet_subgraph_match(pi_, gi_, mp[sel], mg[sel], depth, radius)
         return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
-    # one walk over the disjoint union of both graphs (GT nodes offset by n_p)
-    both = _InterpGraph(
-        np.zeros((0, 2)),
-        np.concatenate([pi_.indptr, gi_.indptr[1:] + pi_.indptr[-1]]),
-        np.concatenate([pi_.indices, gi_.indices + n_p]),
-        np.concatenate([pi_.steps, gi_.steps]),
-    )
-    sub, node = propagate_all(both, np.concatenate([mp[sel], mg[sel] + n_p]), depth)
-    is_p = sub < len(sel)
-    pred_sub = (sub[is_p], node[is_p])
-    gt_sub = (sub[~is_p] - len(sel), node[~is_p] - n_p)
-    p_sub, r_sub = _subgraph_match(len(sel), pred_sub, gt_sub, (pp, gg))
+    sub_p = propagate_all(pi_, mp[sel], depth)
+    sub_g = propagate_all(gi_, mg[sel], depth)
+    p_sub, r_sub = _subgraph_match(sub_p, sub_g, (pp, gg), n_p, n_g)
     return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
 
 

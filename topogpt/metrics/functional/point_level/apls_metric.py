@@ -1,19 +1,17 @@
 """APLS (average path length similarity): unique undirected edges with lengths (`_undirected`),
 snapping one graph's nodes into the other (`_snap`: reuse a nearby node, else split the nearest edge
-within `apls_snap`), shortest paths with scipy's Dijkstra (`_shortest`), the one-way path score
+within `apls_snap`), shortest paths by Dijkstra (`_shortest`, compiled: `kernels`), the one-way path score
 C = 1 - mean |L - L'| / L (`_path_score`) and `apls`, the harmonic mean of both directions.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph
-from topogpt.metrics.functional.point_level.matching import _grid_pairs
+from topogpt.metrics.functional.point_level.kernels import nearest_edges, path_costs, path_mask_stats, shortest_paths
 
 
 def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
@@ -44,45 +42,7 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
             np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0),
         )
         return nodes, e, length, where
-    a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, 2)
-    ab = b - a
-    den = (ab**2).sum(1)
-    # Candidate (point, edge) pairs from KD-trees: every edge is cut into pieces of at most h; a
-    # point within `apls_snap` of an edge lies within h / 2 + `apls_snap` of one piece's midpoint.
-    # Exact distances for the candidates only (a superset of the edges within `apls_snap`).
-    length = np.sqrt(den)
-    h = 2.0 * cfg.apls_snap
-    pieces = np.maximum(1, np.ceil(length / h)).astype(np.int64)
-    piece_edge = np.repeat(np.arange(len(edges)), pieces)
-    j = np.arange(len(piece_edge)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-    frac = (j + 0.5) / pieces[piece_edge]
-    mids = a[piece_edge] + frac[:, None] * ab[piece_edge]
-    half = (length / pieces)[piece_edge] / 2
-    radius = float(half.max()) + cfg.apls_snap + 1e-9
-    grid = _grid_pairs(points, mids, radius)
-    if grid is None:
-        near = cKDTree(points).sparse_distance_matrix(cKDTree(mids), radius, output_type="ndarray")
-        cq, cm = near["i"].astype(np.int64), near["j"].astype(np.int64)
-    else:
-        cq, cm = grid
-        d = mids[cm] - points[cq]
-        close = d[:, 0] ** 2 + d[:, 1] ** 2 <= radius * radius
-        cq, cm = cq[close], cm[close]
-    ce = piece_edge[cm]  # (point, edge) candidates; repeats (several pieces) change no choice below
-    if len(cq) == 0:
-        return nodes, edges, length, where
-    ap = points[cq] - a[ce]
-    t = np.clip(np.divide((ap * ab[ce]).sum(-1), den[ce], out=np.zeros(len(cq)), where=den[ce] > 0), 0.0, 1.0)
-    proj = a[ce] + t[:, None] * ab[ce]
-    dist = np.linalg.norm(points[cq] - proj, axis=1)
-    order = np.lexsort((ce, dist, cq))  # per point: nearest edge first (lowest edge index on ties)
-    first = order[np.flatnonzero(np.append(True, cq[order][1:] != cq[order][:-1]))]
-    q = cq[first]
-    best = np.zeros(len(points), np.int64)
-    t_b = np.zeros(len(points))
-    proj_b = np.zeros((len(points), 2))
-    d_b = np.full(len(points), np.inf)
-    best[q], t_b[q], proj_b[q], d_b[q] = ce[first], t[first], proj[first], dist[first]
+    best, t_b, proj_b, d_b = nearest_edges(points, nodes, edges, cfg.apls_snap)
     ok = d_b <= cfg.apls_snap
     ea, eb = edges[best, 0], edges[best, 1]
     if cfg.apls_renaming:
@@ -164,10 +124,14 @@ def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray
     """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
     if len(sources) == 0:
         return np.zeros((0, n))
-    # zero-length edges would vanish from a sparse matrix: keep them as the smallest positive weight
+    # zero-length edges count as the smallest positive length (as when they lived in a sparse matrix)
     w = np.maximum(length, np.finfo(np.float64).tiny)
-    m = coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
-    return dijkstra(m, directed=False, indices=sources, limit=limit)
+    src = np.concatenate([edges[:, 0], edges[:, 1]])
+    order = np.argsort(src, kind="stable")
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    dst = np.concatenate([edges[:, 1], edges[:, 0]])[order]
+    return shortest_paths(indptr, dst.astype(np.int64), np.concatenate([w, w])[order], sources.astype(np.int64), limit)
 
 
 def _path_score(
@@ -186,30 +150,21 @@ def _path_score(
     e_s, l_s = src_und if src_und is not None else _undirected(src)
     n = src.num_nodes
     d_src = _shortest(n, e_s, l_s, np.arange(n))  # (N, N)
-    reach = d_src < np.inf
-    np.fill_diagonal(reach, False)
-    mask = reach & (d_src >= cfg.apls_min_length)
-    if not (mask.any() or (cfg.apls_unsnapped_all_pairs and reach.any())):
+    unsnapped_all = cfg.apls_unsnapped_all_pairs
+    reach, count, longest = path_mask_stats(d_src, cfg.apls_min_length, np.zeros(n, np.int64), False)
+    if not (count or (unsnapped_all and reach)):
         return float("nan")
     e_d = dst_und[0] if dst_und is not None else _undirected(dst)[0]
     nodes2, edges2, len2, where = _snap(src.nodes, dst.nodes, e_d, cfg)
-    if cfg.apls_unsnapped_all_pairs:  # CGNet: an unsnapped start costs 1 for every reachable node
-        mask |= reach & (where < 0)[:, None]
-        if not mask.any():
+    if unsnapped_all:  # CGNet: an unsnapped start costs 1 for every reachable node
+        _, count, longest = path_mask_stats(d_src, cfg.apls_min_length, where, True)
+        if not count:
             return float("nan")
     snapped = np.unique(where[where >= 0])
-    limit = 2.0 * float(d_src[mask].max())
-    d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=limit)  # (S, N2)
+    d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=2.0 * longest)  # (S, N2)
     row_of = np.full(len(nodes2), -1, np.int64)
     row_of[snapped] = np.arange(len(snapped))
-    l_gt = d_src[mask]  # pairs (s, t) in row-major order
-    ws = np.broadcast_to(where[:, None], (n, n))[mask]
-    wt = np.broadcast_to(where[None, :], (n, n))[mask]
-    ok = (ws >= 0) & (wt >= 0)
-    l_pred = np.full(len(l_gt), np.inf)
-    l_pred[ok] = d_dst.ravel()[row_of[ws[ok]] * len(nodes2) + wt[ok]]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cost = np.where(ok, np.minimum(1.0, np.abs(l_gt - l_pred) / l_gt), 1.0)  # unreachable: inf -> 1
+    cost = path_costs(d_src, cfg.apls_min_length, where, unsnapped_all, row_of, d_dst, count)
     return 1.0 - float(cost.mean())
 
 

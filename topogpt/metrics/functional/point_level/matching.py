@@ -1,8 +1,8 @@
 """GEO / TOPO building blocks: CGNet's interpolated neighbour-list graph in decimetres
 (`_InterpGraph`, `interpolate_graph`), candidate (pred, GT) node pairs within the match radius in
 priority order (`_candidate_pairs`, from a uniform grid or KD-trees), the greedy one-to-one matcher
-run as rounds of locally dominant pairs (`greedy_one_to_one`) and the greedy matching of all
-(pred sub-graph, GT sub-graph) couples at once (`_subgraph_match`). The sub-graph propagation and
+(`greedy_one_to_one`) and the greedy matching of every (pred sub-graph, GT sub-graph) couple
+(`_subgraph_match`), both compiled (`kernels`). The sub-graph propagation and
 `geo_topo` itself live in the package `__init__`.
 """
 
@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occurrence
+from topogpt.metrics.functional.point_level.kernels import greedy_match, subgraph_match_counts
 
 #: Largest (sub-graph x node) lookup table built as a dense array (else sorted search).
 _DENSE_TABLE = 1 << 25
@@ -192,96 +193,50 @@ def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius, gt_rank=None) -> tuple[np.nd
     return pi[order], gi[order]
 
 
-def greedy_one_to_one(a: np.ndarray, b: np.ndarray, max_rounds: int = 64, dense: bool = False) -> np.ndarray:
-    """Sequential greedy matching of pairs given in priority order, without a loop over the pairs.
+def greedy_one_to_one(a: np.ndarray, b: np.ndarray, dense: bool = False) -> np.ndarray:
+    """Sequential greedy matching of pairs given in priority order (compiled: `kernels.greedy_match`).
 
-    A pair is accepted iff neither of its nodes was taken by an earlier accepted pair. Each round
-    accepts every pair that comes first at both its nodes among the pairs still possible ("locally
-    dominant"), which the sequential greedy accepts too; after `max_rounds` the rest runs
-    sequentially (adversarial chains only).
+    A pair is accepted iff neither of its nodes was taken by an earlier accepted pair.
 
     Args:
         a: (Q,) node ids on one side (any non-negative ints).
         b: (Q,) node ids on the other side.
-        max_rounds: parallel rounds before the sequential tail.
         dense: the ids are already small (< a few times Q): skip renumbering them.
 
     Returns:
         (Q,) bool, accepted pairs.
     """
-    q = len(a)
-    accepted = np.zeros(q, bool)
-    if q == 0:
-        return accepted
+    if len(a) == 0:
+        return np.zeros(0, bool)
     if not dense:
         _, a = np.unique(a, return_inverse=True)
         _, b = np.unique(b, return_inverse=True)
-    used_a, used_b = np.zeros(a.max() + 1, bool), np.zeros(b.max() + 1, bool)
-    alive = np.arange(q)
-    for _ in range(max_rounds):
-        if len(alive) == 0:
-            return accepted
-        fa = np.full(len(used_a), q)
-        fb = np.full(len(used_b), q)
-        fa[a[alive[::-1]]] = alive[::-1]  # first (lowest) alive pair of every node
-        fb[b[alive[::-1]]] = alive[::-1]
-        win = alive[(fa[a[alive]] == alive) & (fb[b[alive]] == alive)]
-        accepted[win] = True
-        used_a[a[win]] = True
-        used_b[b[win]] = True
-        alive = alive[~(used_a[a[alive]] | used_b[b[alive]])]
-    for k in alive.tolist():
-        if not used_a[a[k]] and not used_b[b[k]]:
-            accepted[k] = used_a[a[k]] = used_b[b[k]] = True
-    return accepted
+    a, b = np.asarray(a, np.int64).ravel(), np.asarray(b, np.int64).ravel()
+    return greedy_match(a, b, int(a.max()) + 1, int(b.max()) + 1)
 
 
 def _subgraph_match(
-    n_s: int,
-    pred_sub: tuple[np.ndarray, np.ndarray],
-    gt_sub: tuple[np.ndarray, np.ndarray],
+    sub_p: tuple[np.ndarray, np.ndarray],
+    sub_g: tuple[np.ndarray, np.ndarray],
     pairs: tuple[np.ndarray, np.ndarray],
+    n_pred: int,
+    n_gt: int,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy matching of every (pred sub-graph, GT sub-graph) couple at once; returns (p, r) per couple.
+    """Greedy matching of every (pred sub-graph, GT sub-graph) couple; returns (p, r) per couple.
 
     Args:
-        n_s: number of couples.
-        pred_sub: (sub id, pred node) of every predicted sub-graph's nodes (each set once).
-        gt_sub: (sub id, GT node) likewise.
+        sub_p: (ptr (S + 1,), pred nodes) of the predicted sub-graphs (each set once).
+        sub_g: (ptr (S + 1,), GT nodes) likewise.
         pairs: the frame's candidate (pred, GT) pairs in priority order.
+        n_pred: predicted nodes in the frame.
+        n_gt: GT nodes in the frame.
     """
     pp, gg = pairs
-    sub_p, node_p = pred_sub
-    sub_g, node_g = gt_sub
-    size_p = np.bincount(sub_p, minlength=n_s)
-    size_g = np.bincount(sub_g, minlength=n_s)
-    matched = np.zeros(n_s, np.int64)
-    if len(pp) and n_s:
-        n_pred = int(max(pp.max(), node_p.max(initial=0))) + 1
-        n_gt = int(max(gg.max(), node_g.max(initial=0))) + 1
-        # CSR of the global candidate pairs by pred node (pairs keep their global rank)
-        by_pred = np.argsort(pp, kind="stable")
-        ptr = np.concatenate([[0], np.cumsum(np.bincount(pp, minlength=n_pred))])
-        cnt = ptr[node_p + 1] - ptr[node_p]
-        owner = np.repeat(np.arange(len(node_p)), cnt)  # (sub, pred node) entry of every candidate
-        offs = np.arange(len(owner)) - np.repeat(np.cumsum(cnt) - cnt - ptr[node_p], cnt)
-        pair = by_pred[offs]  # global pair index
-        s_of = sub_p[owner]
-        # (sub, GT node) entry of every candidate's GT node, -1 when it is not in the GT sub-graph
-        gt_key = sub_g * n_gt + node_g
-        key = s_of * n_gt + gg[pair]
-        if n_s * n_gt <= _DENSE_TABLE:
-            table = np.zeros(n_s * n_gt, np.int32)
-            table[gt_key] = np.arange(1, len(gt_key) + 1)
-            entry_g = table[key] - 1
-        else:
-            srt = np.argsort(gt_key, kind="stable")
-            hit = np.minimum(np.searchsorted(gt_key[srt], key), max(len(gt_key) - 1, 0))
-            entry_g = np.where(gt_key[srt][hit] == key, srt[hit], -1) if len(gt_key) else np.full(len(key), -1)
-        ok = entry_g >= 0
-        s_of, pair, owner, entry_g = s_of[ok], pair[ok], owner[ok], entry_g[ok]
-        # s_of is non-decreasing (sub-graphs come grouped): priority = (sub, global pair rank)
-        order = np.argsort(s_of * len(pp) + pair)
-        acc = greedy_one_to_one(owner[order], entry_g[order], dense=True)
-        matched = np.bincount(s_of[order][acc], minlength=n_s)
+    (ptr_p, nodes_p), (ptr_g, nodes_g) = sub_p, sub_g
+    size_p, size_g = np.diff(ptr_p), np.diff(ptr_g)
+    pp, gg = np.asarray(pp, np.int64), np.asarray(gg, np.int64)
+    by_pred = np.argsort(pp, kind="stable")  # the pairs of every pred node, in priority order
+    pair_ptr = np.zeros(n_pred + 1, np.int64)
+    np.cumsum(np.bincount(pp, minlength=n_pred), out=pair_ptr[1:])
+    matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pair_ptr, by_pred, pp, gg, n_gt)
     return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)

@@ -1,0 +1,333 @@
+"""Compiled (numba) loops of the point-level metrics, each the sequential definition it replaces.
+
+- `shortest_paths`: single-source shortest paths from every source on an undirected CSR graph
+  (label correcting, Dijkstra where that would take long). Every distance is the smallest
+  left-to-right sum of edge lengths along a path: the same float the scipy / networkx Dijkstra
+  computes, whatever order nodes are reached in.
+- `path_mask_stats` / `path_costs`: APLS's node pairs (row-major, as `np.nonzero` lists them) and
+  their costs, without (N, N) masks.
+- `dfs_subgraphs`: CGNet's `propagateByDistance` (LIFO stack, neighbours pushed in list order,
+  visited when popped, depth summed along the DFS path) from many starts.
+- `greedy_match`: the sequential greedy one-to-one matching of pairs given in priority order.
+- `subgraph_match_counts`: that matching for every (pred sub-graph, GT sub-graph) couple, over the
+  frame's candidate pairs restricted to the couple, in their global priority order.
+
+Compiled on first use and cached beside this file (`cache=True`); no Python loop over points or
+pairs remains in the hot path.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def shortest_paths(indptr, indices, weights, sources, limit):  # pragma: no cover - compiled
+    """(S, n) shortest path lengths from `sources` (inf where unreachable or longer than `limit`).
+
+    Label correcting with a FIFO queue: on the tree-like lane graphs every node is reached once, in
+    linear time. Its result is the Dijkstra result to the bit: both end at the least fixed point of
+    d[v] = min(d[u] + w), which float addition, being monotone, makes the smallest left-to-right
+    sum along any path. A source whose queue work passes 8 n (many cycles) is redone by Dijkstra.
+    """
+    n = len(indptr) - 1
+    out = np.full((len(sources), n), np.inf)
+    queue = np.empty(n, np.int64)  # circular: a node is in it at most once
+    queued = np.zeros(n, np.bool_)
+    for row in range(len(sources)):
+        dist = out[row]
+        src = sources[row]
+        dist[src] = 0.0
+        queue[0], queued[src] = src, True
+        head, size, work = 0, 1, 0
+        while size and work <= 8 * n:
+            u = queue[head]
+            head = head + 1 if head + 1 < n else 0
+            size -= 1
+            queued[u] = False
+            du = dist[u]
+            for k in range(indptr[u], indptr[u + 1]):
+                work += 1
+                v = indices[k]
+                nd = du + weights[k]
+                if nd < dist[v] and nd <= limit:
+                    dist[v] = nd
+                    if not queued[v]:
+                        tail = head + size
+                        queue[tail if tail < n else tail - n] = v
+                        queued[v] = True
+                        size += 1
+        if size:  # gave up: clear the queue and run Dijkstra for this source
+            while size:
+                queued[queue[head]] = False
+                head = head + 1 if head + 1 < n else 0
+                size -= 1
+            dist[:] = np.inf
+            _dijkstra(indptr, indices, weights, src, limit, dist)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _dijkstra(indptr, indices, weights, src, limit, dist):  # pragma: no cover - compiled
+    """Dijkstra from one source into `dist` (all inf on entry); binary heap with lazy deletion."""
+    n = len(indptr) - 1
+    cap = len(indices) + 1
+    heap_d = np.empty(cap)
+    heap_v = np.empty(cap, np.int64)
+    done = np.zeros(n, np.bool_)
+    dist[src] = 0.0
+    heap_d[0], heap_v[0] = 0.0, src
+    size = 1
+    while size:
+        du, u = heap_d[0], heap_v[0]
+        size -= 1
+        last_d, last_v = heap_d[size], heap_v[size]
+        i = 0
+        while True:  # sift the last entry down from the root
+            c = 2 * i + 1
+            if c >= size:
+                break
+            if c + 1 < size and heap_d[c + 1] < heap_d[c]:
+                c += 1
+            if heap_d[c] < last_d:
+                heap_d[i], heap_v[i] = heap_d[c], heap_v[c]
+                i = c
+            else:
+                break
+        heap_d[i], heap_v[i] = last_d, last_v
+        if done[u]:
+            continue
+        done[u] = True
+        for k in range(indptr[u], indptr[u + 1]):
+            v = indices[k]
+            nd = du + weights[k]
+            if not done[v] and nd < dist[v] and nd <= limit:
+                dist[v] = nd
+                if size == cap:  # a node pushed again for every improvement: grow
+                    cap *= 2
+                    grown_d, grown_v = np.empty(cap), np.empty(cap, np.int64)
+                    grown_d[:size], grown_v[:size] = heap_d[:size], heap_v[:size]
+                    heap_d, heap_v = grown_d, grown_v
+                i = size
+                size += 1
+                while i > 0:  # sift up
+                    p = (i - 1) // 2
+                    if heap_d[p] > nd:
+                        heap_d[i], heap_v[i] = heap_d[p], heap_v[p]
+                        i = p
+                    else:
+                        break
+                heap_d[i], heap_v[i] = nd, v
+
+
+@njit(cache=True, nogil=True)
+def path_mask_stats(d_src, min_length, where, unsnapped_all):  # pragma: no cover - compiled
+    """APLS's pairs (s, t), s != t, reachable, with L >= min_length (or s unsnapped, `unsnapped_all`).
+
+    Returns:
+        (reachable pairs, selected pairs, largest selected L (0 if none)).
+    """
+    n = d_src.shape[0]
+    reach, count, longest = 0, 0, 0.0
+    for s in range(n):
+        free = unsnapped_all and where[s] < 0
+        for t in range(n):
+            d = d_src[s, t]
+            if s == t or not d < np.inf:
+                continue
+            reach += 1
+            if d >= min_length or free:
+                count += 1
+                if d > longest:
+                    longest = d
+    return reach, count, longest
+
+
+@njit(cache=True, nogil=True)
+def path_costs(d_src, min_length, where, unsnapped_all, row_of, d_dst, count):  # pragma: no cover - compiled
+    """min(1, |L - L'| / L) of every selected pair (1 where either end did not snap), row-major."""
+    n = d_src.shape[0]
+    cost = np.empty(count)
+    q = 0
+    for s in range(n):
+        ws = where[s]
+        free = unsnapped_all and ws < 0
+        for t in range(n):
+            d = d_src[s, t]
+            if s == t or not d < np.inf or not (d >= min_length or free):
+                continue
+            wt = where[t]
+            if ws >= 0 and wt >= 0:
+                c = abs(d - d_dst[row_of[ws], wt]) / d
+                cost[q] = c if c < 1.0 or c != c else 1.0
+            else:
+                cost[q] = 1.0
+            q += 1
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def dfs_subgraphs(indptr, indices, steps, starts, max_depth):  # pragma: no cover - compiled
+    """`propagate` from every start: (ptr (S + 1,), nodes) with start i's visited set in nodes[ptr[i]:ptr[i+1]]."""
+    n = len(indptr) - 1
+    seen = np.full(n, -1, np.int64)  # start row that visited the node
+    stack_v = np.empty(64, np.int64)
+    stack_d = np.empty(64)
+    nodes = np.empty(max(64, 4 * len(starts)), np.int64)
+    ptr = np.zeros(len(starts) + 1, np.int64)
+    q = 0
+    for row in range(len(starts)):
+        stack_v[0], stack_d[0] = starts[row], 0.0
+        top = 1
+        while top:
+            top -= 1
+            cur, depth = stack_v[top], stack_d[top]
+            if seen[cur] != row:
+                seen[cur] = row
+                if q == len(nodes):
+                    grown = np.empty(2 * len(nodes), np.int64)
+                    grown[:q] = nodes[:q]
+                    nodes = grown
+                nodes[q] = cur
+                q += 1
+            if depth >= max_depth:
+                continue
+            for k in range(indptr[cur], indptr[cur + 1]):
+                nei = indices[k]
+                if seen[nei] == row:
+                    continue
+                if top == len(stack_v):
+                    grown_v, grown_d = np.empty(2 * top, np.int64), np.empty(2 * top)
+                    grown_v[:top], grown_d[:top] = stack_v[:top], stack_d[:top]
+                    stack_v, stack_d = grown_v, grown_d
+                stack_v[top], stack_d[top] = nei, depth + steps[k]
+                top += 1
+        ptr[row + 1] = q
+    return ptr, nodes[:q].copy()
+
+
+@njit(cache=True, nogil=True)
+def greedy_match(a, b, n_a, n_b):  # pragma: no cover - compiled
+    """Accept pair k (in order) iff neither a[k] nor b[k] was taken by an earlier accepted pair."""
+    used_a = np.zeros(n_a, np.bool_)
+    used_b = np.zeros(n_b, np.bool_)
+    accepted = np.zeros(len(a), np.bool_)
+    for k in range(len(a)):
+        if not used_a[a[k]] and not used_b[b[k]]:
+            accepted[k] = used_a[a[k]] = used_b[b[k]] = True
+    return accepted
+
+
+@njit(cache=True, nogil=True)
+def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pair_ptr, pairs_by_pred, pp, gg, n_gt):  # pragma: no cover
+    """Matched pairs of every couple i: greedy over the frame's pairs (pred in sub-graph i, GT in
+    sub-graph i) in global priority order (pair index). `pairs_by_pred[pair_ptr[p]:pair_ptr[p+1]]`:
+    the pair indices of pred node p."""
+    n_s = len(ptr_p) - 1
+    in_g = np.full(n_gt, -1, np.int64)
+    used_p = np.full(len(pair_ptr) - 1, -1, np.int64)
+    used_g = np.full(n_gt, -1, np.int64)
+    matched = np.zeros(n_s, np.int64)
+    buf = np.empty(64, np.int64)
+    for i in range(n_s):
+        for j in range(ptr_g[i], ptr_g[i + 1]):
+            in_g[nodes_g[j]] = i
+        m = 0
+        for j in range(ptr_p[i], ptr_p[i + 1]):
+            p = nodes_p[j]
+            for k in range(pair_ptr[p], pair_ptr[p + 1]):
+                pair = pairs_by_pred[k]
+                if in_g[gg[pair]] == i:
+                    if m == len(buf):
+                        grown = np.empty(2 * m, np.int64)
+                        grown[:m] = buf[:m]
+                        buf = grown
+                    buf[m] = pair
+                    m += 1
+        cand = np.sort(buf[:m])
+        count = 0
+        for k in range(m):
+            p, g = pp[cand[k]], gg[cand[k]]
+            if used_p[p] != i and used_g[g] != i:
+                used_p[p] = used_g[g] = i
+                count += 1
+        matched[i] = count
+    return matched
+
+
+@njit(cache=True, nogil=True)
+def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
+    """Every point's nearest edge among those within `snap` (lowest edge index on ties).
+
+    Edges are cut into pieces of at most 2 `snap`, bucketed by the cell of their midpoints (cells of
+    `radius` = half a piece + `snap`); a point looks at the pieces of its 3 x 3 cells, which include
+    every edge within `snap` of it.
+
+    Returns:
+        (edge (P,) int64, t (P,) in [0, 1], projection (P, 2), distance (P,) inf where no edge is
+        within reach); edge 0, t 0 and projection (0, 0) where none is.
+    """
+    n_e, n_q = len(edges), len(points)
+    best = np.zeros(n_q, np.int64)
+    t_b = np.zeros(n_q)
+    proj_b = np.zeros((n_q, 2))
+    d_b = np.full(n_q, np.inf)
+    ax, ay = np.empty(n_e), np.empty(n_e)
+    abx, aby, den = np.empty(n_e), np.empty(n_e), np.empty(n_e)
+    pieces = np.empty(n_e, np.int64)
+    h = 2.0 * snap
+    half = 0.0
+    for e in range(n_e):
+        ax[e], ay[e] = nodes[edges[e, 0], 0], nodes[edges[e, 0], 1]
+        abx[e], aby[e] = nodes[edges[e, 1], 0] - ax[e], nodes[edges[e, 1], 1] - ay[e]
+        den[e] = abx[e] ** 2 + aby[e] ** 2
+        length = np.sqrt(den[e])
+        pieces[e] = max(1, int(np.ceil(length / h)))
+        half = max(half, length / pieces[e] / 2.0)
+    cell = (half + snap) * (1.0 + 1e-9) + 1e-9
+    n_p = int(pieces.sum())
+    cx, cy = np.empty(n_p, np.int64), np.empty(n_p, np.int64)
+    piece_edge = np.empty(n_p, np.int64)
+    j = 0
+    for e in range(n_e):
+        for k in range(pieces[e]):
+            f = (k + 0.5) / pieces[e]
+            cx[j] = int(np.floor((ax[e] + f * abx[e]) / cell))
+            cy[j] = int(np.floor((ay[e] + f * aby[e]) / cell))
+            piece_edge[j] = e
+            j += 1
+    x0, y0 = cx.min() - 1, cy.min() - 1
+    ny = cy.max() - y0 + 2
+    nx = cx.max() - x0 + 2
+    key = (cx - x0) * ny + (cy - y0)
+    order = np.argsort(key)
+    key_s = key[order]
+    for q in range(n_q):
+        px, py = points[q, 0], points[q, 1]
+        qx = int(np.floor(px / cell)) - x0 if np.isfinite(px) else -2
+        qy = int(np.floor(py / cell)) - y0 if np.isfinite(py) else -2
+        if qx < 0 or qy < 0 or qx >= nx or qy >= ny:
+            continue
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                if qx + dx < 0 or qy + dy < 0 or qy + dy >= ny:
+                    continue
+                k0 = (qx + dx) * ny + qy + dy
+                i = np.searchsorted(key_s, k0)
+                while i < n_p and key_s[i] == k0:
+                    e = piece_edge[order[i]]
+                    i += 1
+                    apx, apy = px - ax[e], py - ay[e]
+                    t = (apx * abx[e] + apy * aby[e]) / den[e] if den[e] > 0 else 0.0
+                    t = min(max(t, 0.0), 1.0)
+                    prx, pry = ax[e] + t * abx[e], ay[e] + t * aby[e]
+                    d = np.sqrt((px - prx) ** 2 + (py - pry) ** 2)
+                    if d < d_b[q] or (d == d_b[q] and e < best[q]):
+                        best[q], t_b[q], d_b[q] = e, t, d
+                        proj_b[q, 0], proj_b[q, 1] = prx, pry
+    for q in range(n_q):  # candidates only within snap, as the callers use them
+        if not d_b[q] <= snap:
+            best[q], t_b[q], d_b[q] = 0, 0.0, np.inf
+            proj_b[q, 0], proj_b[q, 1] = 0.0, 0.0
+    return best, t_b, proj_b, d_b

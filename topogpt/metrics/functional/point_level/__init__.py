@@ -51,9 +51,7 @@ from topogpt.metrics.functional.point_level.graphs import _chain_and_merge as _c
 from topogpt.metrics.functional.point_level.graphs import _clip as _clip
 from topogpt.metrics.functional.point_level.graphs import _first_occurrence as _first_occurrence
 from topogpt.metrics.functional.point_level.graphs import _junctions as _junctions
-from topogpt.metrics.functional.point_level.graphs import _row_key as _row_key
 from topogpt.metrics.functional.point_level.kernels import dfs_subgraphs
-from topogpt.metrics.functional.point_level.matching import _DENSE_TABLE as _DENSE_TABLE
 from topogpt.metrics.functional.point_level.matching import (
     _candidate_pairs,
     _InterpGraph,
@@ -62,9 +60,7 @@ from topogpt.metrics.functional.point_level.matching import (
     interpolate_graph,
     rtree_order,
 )
-from topogpt.metrics.functional.point_level.matching import _grid_pairs as _grid_pairs
 from topogpt.metrics.functional.point_level.matching import _neighbour_pairs as _neighbour_pairs
-from topogpt.metrics.functional.point_level.matching import _sorted_pairs as _sorted_pairs
 
 __all__ = [
     "POINT_METRICS",

@@ -11,7 +11,13 @@ from scipy.spatial import cKDTree
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph
-from topogpt.metrics.functional.point_level.kernels import nearest_edges, path_costs, path_mask_stats, shortest_paths
+from topogpt.metrics.functional.point_level.kernels import (
+    check_extent,
+    nearest_edges,
+    path_costs,
+    path_mask_stats,
+    shortest_paths,
+)
 
 
 def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
@@ -42,6 +48,7 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
             np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0),
         )
         return nodes, e, length, where
+    check_extent("APLS graph nodes", 2.0 * cfg.apls_snap, nodes)
     best, t_b, proj_b, d_b = nearest_edges(points, nodes, edges, cfg.apls_snap)
     ok = d_b <= cfg.apls_snap
     ea, eb = edges[best, 0], edges[best, 1]

@@ -18,24 +18,28 @@ from scipy.sparse.csgraph import connected_components
 
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
+from topogpt.metrics.functional.point_level.kernels import first_occurrence
 
 
 # ------------------------------------------------------------------------- row de-duplication
-def _row_key(rows: np.ndarray) -> np.ndarray:
-    """One sortable scalar per row with the rows' equality: packed int64 for integer rows whose
-    ranges fit, complex128 for 2-column float rows (-0.0 == 0.0, as np.unique), else a void view."""
+def _row_keys(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two int64 halves of one key per row with the rows' equality (-0.0 == 0.0, as np.unique), and
+    the rows equal to no other (NaN): packed integers for integer rows whose ranges fit, the bits of
+    both coordinates for 2-column float rows."""
     rows = np.ascontiguousarray(rows)
-    if rows.dtype.kind in "iu" and len(rows):
+    n = len(rows)
+    if rows.dtype.kind in "iu":
         lo = rows.min(axis=0)
         span = (rows.max(axis=0) - lo + 1).astype(np.float64)
         if float(np.prod(span)) < 2.0**62:
-            key = np.zeros(len(rows), np.int64)
+            key = np.zeros(n, np.int64)
             for c in range(rows.shape[1]):
                 key = key * int(span[c]) + (rows[:, c] - lo[c])
-            return key
+            return key, np.zeros(n, np.int64), np.zeros(n, bool)
     if rows.dtype == np.float64 and rows.shape[1] == 2:
-        return (rows + 0.0).view(np.complex128).ravel()
-    raise TypeError(f"_row_key: unsupported rows {rows.dtype} {rows.shape}")
+        bits = np.ascontiguousarray(rows + 0.0).view(np.int64)
+        return bits[:, 0].copy(), bits[:, 1].copy(), np.isnan(rows).any(axis=1)
+    raise TypeError(f"_row_keys: unsupported rows {rows.dtype} {rows.shape}")
 
 
 def _first_occurrence(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,21 +48,9 @@ def _first_occurrence(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         (first (G,) sorted indices of every group's first row, group (N,) of every row in 0..G-1).
     """
-    n = len(rows)
-    if n == 0:
+    if len(rows) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    key = _row_key(rows)
-    order = np.argsort(key, kind="stable")
-    sk = key[order]
-    new = np.empty(n, bool)
-    new[0] = True
-    new[1:] = sk[1:] != sk[:-1]
-    firsts = order[new]  # stable: the lowest index of every group
-    rank = np.empty(len(firsts), np.int64)
-    rank[np.argsort(firsts, kind="stable")] = np.arange(len(firsts))
-    group = np.empty(n, np.int64)
-    group[order] = rank[np.cumsum(new) - 1]
-    return np.sort(firsts), group
+    return first_occurrence(*_row_keys(rows))
 
 
 # ------------------------------------------------------------------------------ graphs from lanes

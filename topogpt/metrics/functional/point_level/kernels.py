@@ -12,6 +12,10 @@
 - `subgraph_match_counts`: that matching for every (pred sub-graph, GT sub-graph) couple, over the
   frame's candidate pairs restricted to the couple, in their global priority order.
 
+- `nearest_edges` / `close_pairs`: APLS's snapping candidates and GEO's node pairs from a grid of
+  cells (sorted cell keys, no table), exact distances for the candidates.
+- `first_occurrence`: equal rows grouped in first-occurrence order (hash table).
+
 Compiled on first use and cached beside this file (`cache=True`); no Python loop over points or
 pairs remains in the hot path.
 """
@@ -20,6 +24,21 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+
+def check_extent(what: str, cell: float, *arrays: np.ndarray) -> None:
+    """A clear error where coordinates are not finite or span more grid cells than int64 keys hold."""
+    pts = np.concatenate([np.asarray(x, np.float64).reshape(-1, 2) for x in arrays])
+    if not len(pts):
+        return
+    if not np.isfinite(pts).all():
+        raise ValueError(f"point-level metrics: {what} have non-finite coordinates")
+    cells = (pts.max(axis=0) - pts.min(axis=0)) / cell + 3.0
+    if float(cells[0]) * float(cells[1]) > 2.0**60:
+        raise ValueError(
+            f"point-level metrics: {what} span {pts.min(axis=0).tolist()} to {pts.max(axis=0).tolist()}, "
+            f"too far for a grid of cells of {cell:g}: are the coordinates in metres?"
+        )
 
 
 @njit(cache=True, nogil=True)
@@ -287,22 +306,16 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
         half = max(half, length / pieces[e] / 2.0)
     cell = (half + snap) * (1.0 + 1e-9) + 1e-9
     n_p = int(pieces.sum())
-    cx, cy = np.empty(n_p, np.int64), np.empty(n_p, np.int64)
+    mx, my = np.empty(n_p), np.empty(n_p)
     piece_edge = np.empty(n_p, np.int64)
     j = 0
     for e in range(n_e):
         for k in range(pieces[e]):
             f = (k + 0.5) / pieces[e]
-            cx[j] = int(np.floor((ax[e] + f * abx[e]) / cell))
-            cy[j] = int(np.floor((ay[e] + f * aby[e]) / cell))
+            mx[j], my[j] = ax[e] + f * abx[e], ay[e] + f * aby[e]
             piece_edge[j] = e
             j += 1
-    x0, y0 = cx.min() - 1, cy.min() - 1
-    ny = cy.max() - y0 + 2
-    nx = cx.max() - x0 + 2
-    key = (cx - x0) * ny + (cy - y0)
-    order = np.argsort(key)
-    key_s = key[order]
+    x0, y0, nx, ny, starts, keys, order = _grid(mx, my, cell)
     for q in range(n_q):
         px, py = points[q, 0], points[q, 1]
         qx = int(np.floor(px / cell)) - x0 if np.isfinite(px) else -2
@@ -311,13 +324,12 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
             continue
         for dx in range(-1, 2):
             for dy in range(-1, 2):
-                if qx + dx < 0 or qy + dy < 0 or qy + dy >= ny:
+                if qx + dx < 0 or qx + dx >= nx or qy + dy < 0 or qy + dy >= ny:
                     continue
                 k0 = (qx + dx) * ny + qy + dy
-                i = np.searchsorted(key_s, k0)
-                while i < n_p and key_s[i] == k0:
+                lo, hi = _cell_range(starts, keys, k0)
+                for i in range(lo, hi):
                     e = piece_edge[order[i]]
-                    i += 1
                     apx, apy = px - ax[e], py - ay[e]
                     t = (apx * abx[e] + apy * aby[e]) / den[e] if den[e] > 0 else 0.0
                     t = min(max(t, 0.0), 1.0)
@@ -331,3 +343,139 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
             best[q], t_b[q], d_b[q] = 0, 0.0, np.inf
             proj_b[q, 0], proj_b[q, 1] = 0.0, 0.0
     return best, t_b, proj_b, d_b
+
+
+@njit(cache=True, nogil=True)
+def first_occurrence(k1, k2, never_equal):  # pragma: no cover - compiled
+    """Rows (k1[i], k2[i]) grouped in first-occurrence order by an open-addressing hash table.
+
+    Args:
+        k1, k2: (N,) int64 halves of every row's key (equal rows, equal keys).
+        never_equal: (N,) bool, rows equal to no other (NaN coordinates).
+
+    Returns:
+        (first (G,) ascending index of every group's first row, group (N,) in 0..G-1).
+    """
+    n = len(k1)
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    slot_row = np.full(size, -1, np.int64)
+    group = np.empty(n, np.int64)
+    first = np.empty(n, np.int64)
+    n_groups = 0
+    for i in range(n):
+        if never_equal[i]:
+            group[i] = n_groups
+            first[n_groups] = i
+            n_groups += 1
+            continue
+        h = (k1[i] * np.int64(-7046029254386353131)) ^ (k2[i] * np.int64(-4658895280553007687))
+        h ^= h >> np.int64(29)
+        s = h & (size - 1)
+        while True:
+            r = slot_row[s]
+            if r < 0:
+                slot_row[s] = i
+                group[i] = n_groups
+                first[n_groups] = i
+                n_groups += 1
+                break
+            if k1[r] == k1[i] and k2[r] == k2[i]:
+                group[i] = group[r]
+                break
+            s = (s + 1) & (size - 1)
+    return first[:n_groups].copy(), group
+
+
+#: Largest grid held as a dense table of cell starts (else sorted keys and binary search).
+_DENSE_CELLS = 1 << 22
+
+
+@njit(cache=True, nogil=True)
+def _grid(xs, ys, cell):  # pragma: no cover - compiled
+    """Points bucketed by cell: (x0, y0, nx, ny, starts, keys, order).
+
+    The points of cell key k = (cx - x0) * ny + (cy - y0) are order[lo:hi] with (lo, hi) =
+    `_cell_range`: from the table `starts` (nx * ny + 1) when the grid is small, else by binary
+    search in the sorted `keys`.
+    """
+    cx = np.floor(xs / cell).astype(np.int64)
+    cy = np.floor(ys / cell).astype(np.int64)
+    x0, y0 = cx.min() - 1, cy.min() - 1
+    nx, ny = cx.max() - x0 + 2, cy.max() - y0 + 2
+    key = (cx - x0) * ny + (cy - y0)
+    order = np.argsort(key, kind="mergesort")
+    keys = key[order]
+    if nx * ny <= _DENSE_CELLS:
+        starts = np.zeros(nx * ny + 1, np.int64)
+        for k in keys:
+            starts[k + 1] += 1
+        for k in range(nx * ny):
+            starts[k + 1] += starts[k]
+    else:
+        starts = np.zeros(0, np.int64)
+    return x0, y0, nx, ny, starts, keys, order
+
+
+@njit(cache=True, nogil=True)
+def _cell_range(starts, keys, k0):  # pragma: no cover - compiled
+    """(lo, hi): the sorted positions of cell k0's points."""
+    if len(starts):
+        return starts[k0], starts[k0 + 1]
+    lo, hi = 0, len(keys)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < k0:
+            lo = mid + 1
+        else:
+            hi = mid
+    end = lo
+    while end < len(keys) and keys[end] == k0:
+        end += 1
+    return lo, end
+
+
+@njit(cache=True, nogil=True)
+def close_pairs(a, b, radius, b_rank):  # pragma: no cover - compiled
+    """(a, b) index pairs with squared distance < radius^2 and that distance, in (a, b_rank[b]) order.
+
+    `b` bucketed in cells slightly larger than `radius`; each `a` point looks at its 3 x 3 cells.
+    """
+    cell = radius * (1.0 + 1e-9)
+    r2 = radius * radius
+    x0, y0, nx, ny, starts, keys, order = _grid(b[:, 0], b[:, 1], cell)
+    cap = max(64, 4 * len(a))
+    pa, pb, pr = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
+    q = 0
+    for i in range(len(a)):
+        qx = int(np.floor(a[i, 0] / cell)) - x0
+        qy = int(np.floor(a[i, 1] / cell)) - y0
+        if qx < 0 or qy < 0 or qx >= nx or qy >= ny:
+            continue
+        start = q
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                if qx + dx < 0 or qx + dx >= nx or qy + dy < 0 or qy + dy >= ny:
+                    continue
+                k0 = (qx + dx) * ny + qy + dy
+                lo, hi = _cell_range(starts, keys, k0)
+                for m in range(lo, hi):
+                    j = order[m]
+                    r = (b[j, 0] - a[i, 0]) ** 2 + (b[j, 1] - a[i, 1]) ** 2
+                    if r < r2:
+                        if q == cap:
+                            cap *= 2
+                            ga, gb, gr = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
+                            ga[:q], gb[:q], gr[:q] = pa[:q], pb[:q], pr[:q]
+                            pa, pb, pr = ga, gb, gr
+                        pa[q], pb[q], pr[q] = i, j, r
+                        q += 1
+        for u in range(start + 1, q):  # this a point's pairs by b rank (insertion sort: a few)
+            jb, jr, ku = pb[u], pr[u], b_rank[pb[u]]
+            v = u - 1
+            while v >= start and b_rank[pb[v]] > ku:
+                pb[v + 1], pr[v + 1] = pb[v], pr[v]
+                v -= 1
+            pb[v + 1], pr[v + 1] = jb, jr
+    return pa[:q].copy(), pb[:q].copy(), pr[:q].copy()

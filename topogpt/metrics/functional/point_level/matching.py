@@ -1,6 +1,6 @@
 """GEO / TOPO building blocks: CGNet's interpolated neighbour-list graph in decimetres
 (`_InterpGraph`, `interpolate_graph`), candidate (pred, GT) node pairs within the match radius in
-priority order (`_candidate_pairs`, from a uniform grid or KD-trees), the greedy one-to-one matcher
+priority order (`_candidate_pairs`, from a uniform grid), the greedy one-to-one matcher
 (`greedy_one_to_one`) and the greedy matching of every (pred sub-graph, GT sub-graph) couple
 (`_subgraph_match`), both compiled (`kernels`). The sub-graph propagation and
 `geo_topo` itself live in the package `__init__`.
@@ -11,14 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occurrence
-from topogpt.metrics.functional.point_level.kernels import greedy_match, subgraph_match_counts
-
-#: Largest (sub-graph x node) lookup table built as a dense array (else sorted search).
-_DENSE_TABLE = 1 << 25
+from topogpt.metrics.functional.point_level.kernels import (
+    check_extent,
+    close_pairs,
+    greedy_match,
+    subgraph_match_counts,
+)
 
 
 # -------------------------------------------------------------------------------- GEO / TOPO
@@ -111,32 +112,6 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     return _InterpGraph(pos, indptr, adj[:, 1].copy(), steps)
 
 
-def _grid_pairs(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Every (a, b) index pair in the same or neighbouring cells of a grid of cells slightly larger
-    than `radius` (a superset of the pairs closer than `radius`); None when the grid is too large."""
-    cell = radius * (1.0 + 1e-9)
-    cb = np.floor(b / cell).astype(np.int64)
-    ca = np.floor(a / cell).astype(np.int64)
-    lo = np.minimum(cb.min(axis=0), ca.min(axis=0)) - 1
-    cb, ca = cb - lo, ca - lo
-    ny = int(max(cb[:, 1].max(), ca[:, 1].max())) + 2
-    kb = cb[:, 0] * ny + cb[:, 1]
-    ka = ca[:, 0] * ny + ca[:, 1]
-    n_cells = int(max(kb.max(), ka.max())) + ny + 2
-    if n_cells > _DENSE_TABLE:
-        return None
-    order_b = np.argsort(kb, kind="stable")
-    count = np.bincount(kb, minlength=n_cells)  # b points per cell, cells in order_b
-    start = np.cumsum(count) - count
-    ias, ibs = [], []
-    for dk in (-ny - 1, -ny, -ny + 1, -1, 0, 1, ny - 1, ny, ny + 1):  # the 3 x 3 neighbouring cells
-        q = ka + dk
-        first, cnt = start[q], count[q]
-        ias.append(np.repeat(np.arange(len(ka)), cnt))
-        ibs.append(order_b[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - first, cnt)])
-    return np.concatenate(ias), np.concatenate(ibs)
-
-
 def rtree_order(pos: np.ndarray) -> np.ndarray:
     """Rank of every point in the order CGNet's `rtree` index returns it (`geotopo.topoMetric`).
 
@@ -170,26 +145,18 @@ def _candidate_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
 
-    Candidates from a uniform grid (`_grid_pairs`); KD-trees when the grid would be too large.
-    `gt_rank`: order GT nodes by this rank instead of their index (`rtree_order`).
+    `gt_rank`: order GT nodes by this rank instead of their index (`rtree_order`). Compiled:
+    `kernels.close_pairs`.
     """
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
         return z, z
-    grid = _grid_pairs(pred_pos, gt_pos, radius)
-    if grid is None:  # a tiny radius over a large box
-        coo = cKDTree(pred_pos).sparse_distance_matrix(cKDTree(gt_pos), radius * (1 + 1e-9), output_type="coo_matrix")
-        grid = coo.row.astype(np.int64), coo.col.astype(np.int64)
-    return _sorted_pairs(pred_pos, gt_pos, grid[0], grid[1], radius, gt_rank)
-
-
-def _sorted_pairs(pred_pos, gt_pos, pi, gi, radius, gt_rank=None) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate pairs (a superset) -> those with d^2 < radius^2, sorted by (d^2, pred, gt or gt_rank[gt])."""
-    r = (gt_pos[gi, 0] - pred_pos[pi, 0]) ** 2 + (gt_pos[gi, 1] - pred_pos[pi, 1]) ** 2
-    ok = r < radius * radius
-    pi, gi, r = pi[ok], gi[ok], r[ok]
-    order = np.argsort(pi * len(gt_pos) + (gi if gt_rank is None else gt_rank[gi]), kind="stable")
-    order = order[np.argsort(r[order], kind="stable")]  # = lexsort((gi, pi, r))
+    check_extent("GEO / TOPO nodes", radius, pred_pos, gt_pos)
+    rank = np.arange(len(gt_pos), dtype=np.int64) if gt_rank is None else np.asarray(gt_rank, np.int64)
+    pi, gi, r = close_pairs(
+        np.ascontiguousarray(pred_pos, np.float64), np.ascontiguousarray(gt_pos, np.float64), radius, rank
+    )
+    order = np.argsort(r, kind="stable")  # (d^2, pred, gt rank): the kernel lists (pred, gt rank)
     return pi[order], gi[order]
 
 

@@ -13,6 +13,7 @@ from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph
 from topogpt.metrics.functional.point_level.kernels import (
     check_extent,
+    csr_by_source,
     nearest_edges,
     path_costs,
     path_mask_stats,
@@ -133,12 +134,10 @@ def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray
         return np.zeros((0, n))
     # zero-length edges count as the smallest positive length (as when they lived in a sparse matrix)
     w = np.maximum(length, np.finfo(np.float64).tiny)
-    src = np.concatenate([edges[:, 0], edges[:, 1]])
-    order = np.argsort(src, kind="stable")
-    indptr = np.zeros(n + 1, np.int64)
-    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
-    dst = np.concatenate([edges[:, 1], edges[:, 0]])[order]
-    return shortest_paths(indptr, dst.astype(np.int64), np.concatenate([w, w])[order], sources.astype(np.int64), limit)
+    src = np.concatenate([edges[:, 0], edges[:, 1]]).astype(np.int64)
+    dst = np.concatenate([edges[:, 1], edges[:, 0]]).astype(np.int64)
+    indptr, dst, w = csr_by_source(n, src, dst, np.concatenate([w, w]))
+    return shortest_paths(indptr, dst, w, sources.astype(np.int64), limit)
 
 
 def _path_score(

@@ -479,3 +479,81 @@ def close_pairs(a, b, radius, b_rank):  # pragma: no cover - compiled
                 v -= 1
             pb[v + 1], pr[v + 1] = jb, jr
     return pa[:q].copy(), pb[:q].copy(), pr[:q].copy()
+
+
+@njit(cache=True, nogil=True)
+def interpolate_pairs(pairs, step, wx0, wx1, wy0, wy1, directed):  # pragma: no cover - compiled
+    """CGNet `interpolateGraph` on its neighbour pairs (L, 4) (x1, y1, x2, y2), decimetres.
+
+    Every pair cut into max(1, int(len / step)) pieces; a piece is kept when both its ends lie in
+    the window [wx0, wx1) x [wy0, wy1); nodes in first-insertion order (nk1, nk2 per piece, -0.0 ==
+    0.0 as in a dict), each neighbour added once, in insertion order (and back when undirected).
+
+    Returns:
+        (pos (N, 2), indptr (N + 1,), indices, steps) of the neighbour lists.
+    """
+    n_pieces = np.empty(len(pairs), np.int64)
+    for p in range(len(pairs)):
+        dx, dy = pairs[p, 0] - pairs[p, 2], pairs[p, 1] - pairs[p, 3]
+        n_pieces[p] = max(2, int(np.sqrt(dx**2 + dy**2) / step) + 1) - 1
+    total = int(n_pieces.sum())
+    seq = np.empty((2 * total, 2))
+    m = 0
+    for p in range(len(pairs)):
+        x1, y1, x2, y2 = pairs[p, 0], pairs[p, 1], pairs[p, 2], pairs[p, 3]
+        n_pts = n_pieces[p] + 1
+        px, py = x1, y1
+        for i in range(1, n_pts):
+            a = 1.0 - i / (n_pts - 1)
+            x = x1 * a + x2 * (1 - a)
+            y = y1 * a + y2 * (1 - a)
+            if wx0 <= x < wx1 and wy0 <= y < wy1 and wx0 <= px < wx1 and wy0 <= py < wy1:
+                seq[2 * m, 0], seq[2 * m, 1] = px + 0.0, py + 0.0
+                seq[2 * m + 1, 0], seq[2 * m + 1, 1] = x + 0.0, y + 0.0
+                m += 1
+            px, py = x, y
+    seq = seq[: 2 * m]
+    bits = seq.copy().view(np.int64)
+    first, ids = first_occurrence(bits[:, 0].copy(), bits[:, 1].copy(), np.zeros(2 * m, np.bool_))
+    pos = seq[first]
+    n_adj = m if directed else 2 * m
+    src, dst = np.empty(n_adj, np.int64), np.empty(n_adj, np.int64)
+    for k in range(m):
+        a, b = ids[2 * k], ids[2 * k + 1]
+        if directed:
+            src[k], dst[k] = a, b
+        else:  # newgraph[nk1] gets nk2, then newgraph[nk2] gets nk1
+            src[2 * k], dst[2 * k] = a, b
+            src[2 * k + 1], dst[2 * k + 1] = b, a
+    keep, _ = first_occurrence(src, dst, np.zeros(n_adj, np.bool_))
+    n = len(pos)
+    indptr = np.zeros(n + 1, np.int64)
+    for k in keep:
+        indptr[src[k] + 1] += 1
+    for v in range(n):
+        indptr[v + 1] += indptr[v]
+    fill = indptr[:-1].copy()
+    indices = np.empty(len(keep), np.int64)
+    steps = np.empty(len(keep))
+    for k in keep:  # stable by source: each list in insertion order
+        u, v = src[k], dst[k]
+        indices[fill[u]] = v
+        steps[fill[u]] = np.sqrt((pos[u, 0] - pos[v, 0]) ** 2 + (pos[u, 1] - pos[v, 1]) ** 2)
+        fill[u] += 1
+    return pos, indptr, indices, steps
+
+
+@njit(cache=True, nogil=True)
+def csr_by_source(n, src, dst, w):  # pragma: no cover - compiled
+    """(indptr, dst, w) grouped by source node, each group in input order (a stable counting sort)."""
+    indptr = np.zeros(n + 1, np.int64)
+    for u in src:
+        indptr[u + 1] += 1
+    for v in range(n):
+        indptr[v + 1] += indptr[v]
+    fill = indptr[:-1].copy()
+    out_dst, out_w = np.empty(len(src), np.int64), np.empty(len(src))
+    for k in range(len(src)):
+        out_dst[fill[src[k]]], out_w[fill[src[k]]] = dst[k], w[k]
+        fill[src[k]] += 1
+    return indptr, out_dst, out_w

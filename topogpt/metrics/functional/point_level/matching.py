@@ -17,7 +17,9 @@ from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occ
 from topogpt.metrics.functional.point_level.kernels import (
     check_extent,
     close_pairs,
+    csr_by_source,
     greedy_match,
+    interpolate_pairs,
     subgraph_match_counts,
 )
 
@@ -64,7 +66,8 @@ def _neighbour_pairs(graph: PointGraph, float32: bool = False) -> np.ndarray:
 
 
 def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
-    """CGNet `interpolateGraph`: every edge cut into max(1, int(len / step)) pieces inside the window."""
+    """CGNet `interpolateGraph`: every edge cut into max(1, int(len / step)) pieces inside the window
+    (compiled: `kernels.interpolate_pairs`)."""
     step = cfg.interp_dist * 10.0
     wx = np.asarray(cfg.geo_window_x or cfg.bev_x, dtype=np.float64) * 10.0
     wy = np.asarray(cfg.geo_window_y or cfg.bev_y, dtype=np.float64) * 10.0
@@ -72,44 +75,12 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     empty = _InterpGraph(np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(pairs) == 0:
         return empty
-    x1, y1, x2, y2 = pairs.T
-    n_pts = np.maximum(2, (np.sqrt((x1 - x2) ** 2 + (y1 - y2) ** 2) / step).astype(np.int64) + 1)  # L
-    n_pieces = n_pts - 1
-    pair_of = np.repeat(np.arange(len(pairs)), n_pieces)
-    start = np.concatenate([[0], np.cumsum(n_pieces)[:-1]])
-    i = np.arange(len(pair_of)) - start[pair_of] + 1  # 1..L-1
-    a = 1.0 - i / (n_pts[pair_of] - 1)
-    x = x1[pair_of] * a + x2[pair_of] * (1 - a)
-    y = y1[pair_of] * a + y2[pair_of] * (1 - a)
-    first = i == 1
-    px = np.where(first, x1[pair_of], np.roll(x, 1))
-    py = np.where(first, y1[pair_of], np.roll(y, 1))
-
-    def inside(u, v):
-        return (u >= wx[0]) & (u < wx[1]) & (v >= wy[0]) & (v < wy[1])
-
-    keep = inside(x, y) & inside(px, py)
-    p1 = np.stack([px[keep], py[keep]], axis=1)
-    p2 = np.stack([x[keep], y[keep]], axis=1)
-    if len(p1) == 0:
+    pos, indptr, indices, steps = interpolate_pairs(
+        np.ascontiguousarray(pairs), step, float(wx[0]), float(wx[1]), float(wy[0]), float(wy[1]), cfg.directed
+    )
+    if len(pos) == 0:
         return empty
-    # node insertion order: nk1, nk2, nk1, nk2, ... (first occurrence); -0.0 == 0.0 as in a dict
-    seq = np.stack([p1, p2], axis=1).reshape(-1, 2) + 0.0
-    first_occ, ids = _first_occurrence(seq)
-    ids = ids.reshape(-1, 2)
-    pos = seq[first_occ]
-    src, dst = ids[:, 0], ids[:, 1]
-    if not cfg.directed:
-        # newgraph[nk1] gets nk2, then newgraph[nk2] gets nk1: interleave to keep the list order
-        src, dst = np.stack([src, dst], axis=1).ravel(), np.stack([dst, src], axis=1).ravel()
-    adj = np.stack([src, dst], axis=1)
-    adj = adj[_first_occurrence(adj)[0]]
-    order = np.argsort(adj[:, 0], kind="stable")
-    adj = adj[order]
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(adj[:, 0], minlength=len(pos)))])
-    d = pos[adj[:, 0]] - pos[adj[:, 1]]
-    steps = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
-    return _InterpGraph(pos, indptr, adj[:, 1].copy(), steps)
+    return _InterpGraph(pos, indptr, indices, steps)
 
 
 def rtree_order(pos: np.ndarray) -> np.ndarray:
@@ -202,8 +173,7 @@ def _subgraph_match(
     (ptr_p, nodes_p), (ptr_g, nodes_g) = sub_p, sub_g
     size_p, size_g = np.diff(ptr_p), np.diff(ptr_g)
     pp, gg = np.asarray(pp, np.int64), np.asarray(gg, np.int64)
-    by_pred = np.argsort(pp, kind="stable")  # the pairs of every pred node, in priority order
-    pair_ptr = np.zeros(n_pred + 1, np.int64)
-    np.cumsum(np.bincount(pp, minlength=n_pred), out=pair_ptr[1:])
+    # the pairs of every pred node, in priority order
+    pair_ptr, by_pred, _ = csr_by_source(n_pred, pp, np.arange(len(pp), dtype=np.int64), np.zeros(len(pp)))
     matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pair_ptr, by_pred, pp, gg, n_gt)
     return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)

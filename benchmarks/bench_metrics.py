@@ -8,8 +8,10 @@ are timed on the same frames in the same run, interleaved (a devkit run, then ou
 times), best time of each; the speed-up is the ratio of the two. Ours is the batched path of
 `LaneLevelMetrics` / `lane_level_metrics` (`lane_frame_records`); the frame-by-frame path
 (`lane_frame_record` per frame, as `topogpt.evaluate` calls it) is timed beside it. Point level:
-frames/s (best of a few runs), also against the previous exact implementation
-(`tests/unit/metrics/reference_point_level.py`, same results bit for bit).
+frames/s (best of a few runs), and against the previous exact implementation
+(`tests/unit/metrics/reference_point_level.py`, same results bit for bit) on the same frames,
+interleaved like the lane level. The first call loads the compiled kernels (or compiles them, a few
+seconds, after a fresh install); it is not timed.
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ def bench_lane(n: int, n_devkit: int, repeats: int = 5) -> None:
     )
 
 
-def bench_point(n: int, n_reference: int = 10) -> None:
+def bench_point(n: int, n_reference: int = 10, repeats: int = 5) -> None:
     try:
         from topogpt.metrics.functional.point_level import point_level_metrics
     except ImportError as e:
@@ -119,18 +121,23 @@ def bench_point(n: int, n_reference: int = 10) -> None:
         targets.append(frames.to_graph(gl, gt))
         preds.append(frames.to_graph(pl, pt))
         nodes.append(targets[-1].num_lanes * targets[-1].num_points)
-    point_level_metrics(preds[:2], targets[:2])  # warm-up
-    fps = n / best_of(lambda: point_level_metrics(preds, targets), repeats=2)
+    point_level_metrics(preds[:2], targets[:2])  # warm-up (loads or compiles the numba kernels)
+    fps = n / best_of(lambda: point_level_metrics(preds, targets), repeats=3)
     print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: ours {fps:8.1f} frames/s ({n} frames)")
     if n_reference:
         import reference_point_level as ref  # the exact implementation before the speed work (tests)
 
         sub_p, sub_t = preds[:n_reference], targets[:n_reference]
-        ref_fps = n_reference / best_of(lambda: ref.point_level_metrics(sub_p, sub_t), repeats=2)
-        ours_sub = n_reference / best_of(lambda: point_level_metrics(sub_p, sub_t), repeats=2)
+        t_ref, t_ours = [], []
+        for _ in range(repeats):  # interleaved, so that both see the same load
+            t_ref.append(best_of(lambda: ref.point_level_metrics(sub_p, sub_t), 1))
+            t_ours.append(best_of(lambda: point_level_metrics(sub_p, sub_t), 3))
+        ratios = np.array(t_ref) / np.array(t_ours)
         print(
-            f"point level, first {n_reference} frames: ours {ours_sub:8.1f} frames/s, previous implementation "
-            f"{ref_fps:8.1f} frames/s; speed-up {ours_sub / ref_fps:.1f}x (CGNet's networkx evaluator: 0.4-2.3 s/frame)"
+            f"point level, the same {n_reference} frames, {repeats} interleaved rounds, best of each: previous "
+            f"implementation {n_reference / min(t_ref):6.1f} frames/s, ours {n_reference / min(t_ours):6.1f} frames/s; "
+            f"speed-up {min(t_ref) / min(t_ours):.1f}x (per round {ratios.min():.1f}-{ratios.max():.1f}x; "
+            "CGNet's networkx evaluator: 0.4-2.3 s/frame)"
         )
 
 
@@ -138,13 +145,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--devkit-frames", type=int, default=20, help="frames both lane levels are timed on")
-    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds of the lane-level timing")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds of both comparisons")
     ap.add_argument(
         "--reference-frames", type=int, default=10, help="frames for the previous point-level code (0: skip)"
     )
     args = ap.parse_args()
     bench_lane(args.frames, args.devkit_frames, args.repeats)
-    bench_point(args.frames, args.reference_frames)
+    bench_point(args.frames, args.reference_frames, args.repeats)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,9 @@ default_split: train
 scene:
   pose_spacing: 3.0
   min_pose_distance: 3.0
+  # keep every scene's clipped lane boundaries in the shards: the camera DataModules render the marks from them
+  # (3.7x the shard size, 24 -> 88 MB at the main job's box; a record reads in 65 instead of 32 us)
+  with_boundaries: true
 num_workers: 2
 poses_per_unit: 128
 chunk_size: 64

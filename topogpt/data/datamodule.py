@@ -38,6 +38,24 @@ from topogpt.data.tokenizer import LaneTokenizer
 log = logging.getLogger(__name__)
 
 
+def _warn_without_boundaries(data_dir: str, warned: set[str]) -> None:
+    """Say once per folder (`warned`) when cameras will render a dataset prepared without its lane boundaries."""
+    stats = Path(data_dir) / "stats.json"
+    if data_dir in warned or not stats.exists():
+        return
+    import json
+
+    scene = json.loads(stats.read_text()).get("config", {}).get("scene", {})
+    if not scene.get("with_boundaries", False):
+        warned.add(data_dir)
+        log.warning(
+            "%s was prepared without lane boundaries (scene.with_boundaries false): the cameras render lane marks "
+            "from the centerlines offset by half a lane width; prepare it again with --scene.with_boundaries true "
+            "(configs/prepare/carla.yaml's default) for the map's own boundaries",
+            data_dir,
+        )
+
+
 class LaneGraphDataModule(L.LightningDataModule):
     """Pre-training data over prepared litdata shards (`python -m topogpt.data.prepare`).
 
@@ -152,6 +170,8 @@ class LaneGraphDataModule(L.LightningDataModule):
     def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []
         for d in self.data_dirs:
+            if self.sensors is not None:
+                _warn_without_boundaries(d, self.__dict__.setdefault("_warned_bounds", set()))
             for split in splits:
                 path = self._split_dir(d, split)
                 if not (path / "index.json").exists():

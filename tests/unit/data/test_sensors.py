@@ -3,6 +3,8 @@ augmentation so that GT lanes projected with the moved rig land on the rendered 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,8 @@ from topogpt.data.sensors import CameraRenderer, SensorConfig, move_rigs, rig_of
 from topogpt.data.tokenizer import LaneTokenizer
 
 PLAIN = RenderConfig(vehicles=(0, 0), brightness=0.0, exposure=0.0, white_balance=0.0, noise=0.0)
+
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def road(y: float, x0: float = -45.0, x1: float = 45.0) -> np.ndarray:
@@ -101,11 +105,14 @@ def test_mirror_keeps_the_rig_proper_and_flips_views():
     np.testing.assert_allclose(after[ok, 0, 1], before[ok, 0, 1], atol=1e-9)
 
 
-def test_datamodule_yields_camera_batches(carla_small):
+def test_datamodule_yields_camera_batches(carla_small, caplog):
     dm = LaneGraphDataModule(
         data_dir=str(carla_small), num_workers=0, batch_size=2, sensors=SensorConfig(rig="openlanev2_B", scale=0.1)
     )
-    dm.setup("fit")
+    with caplog.at_level("WARNING", logger="topogpt.data.datamodule"):
+        dm.setup("fit")
+    # carla_small keeps no boundaries: rendering falls back to offset centerlines, and says so once
+    assert sum("prepared without lane boundaries" in r.getMessage() for r in caplog.records) == 1
     b = next(iter(dm.train_dataloader()))
     v = next(iter(dm.val_dataloader()))
     for batch in (b, v):
@@ -120,28 +127,20 @@ def test_datamodule_yields_camera_batches(carla_small):
 
 @pytest.fixture(scope="module")
 def carla_bounds(tmp_path_factory):
-    """Town02 prepared with its lane boundaries (`scene.with_boundaries`), as its own validation split."""
-    from topogpt.data.prepare import PrepareConfig, prepare
-    from topogpt.data.scenes import RetrievalConfig
+    """Town02 prepared through the shipped configs/prepare/carla.yaml (which keeps the lane boundaries), as
+    its own validation split, with sparse poses."""
+    from topogpt.data.prepare import main as prepare_main
 
     out = tmp_path_factory.mktemp("carla_bounds")
-    prepare(
-        PrepareConfig(
-            source="carla",
-            towns=["Town02"],
-            output_dir=str(out),
-            splits={"validation": ["carla_Town02"]},
-            default_split="train",
-            scene=RetrievalConfig(pose_spacing=40.0, min_pose_distance=30.0, with_boundaries=True),
-            num_workers=1,
-            poses_per_unit=16,
-            chunk_size=16,
-        )
-    )
+    prepare_main(
+        ["--config", str(ROOT / "configs/prepare/carla.yaml"), "--towns", "[Town02]", "--output_dir", str(out),
+         "--splits", "{validation: [carla_Town02]}", "--scene.pose_spacing", "40", "--scene.min_pose_distance", "30",
+         "--num_workers", "1", "--poses_per_unit", "16", "--chunk_size", "16"]
+    )  # fmt: skip
     return out
 
 
-def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds):
+def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds, caplog):
     from litdata import StreamingDataset
 
     from topogpt.data.render import infer_marks
@@ -160,6 +159,8 @@ def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds):
     assert record_bounds({k: v for k, v in rec.items() if not k.startswith(("left_", "right_"))}) is None
     dm = LaneGraphDataModule(data_dir=str(carla_bounds), train_split="validation", num_workers=0, batch_size=2,
                              sensors=SensorConfig(rig="openlanev2_B", scale=0.1))  # fmt: skip
-    dm.setup("fit")
+    with caplog.at_level("WARNING", logger="topogpt.data.datamodule"):
+        dm.setup("fit")
+    assert not any("without lane boundaries" in r.getMessage() for r in caplog.records)
     b = next(iter(dm.train_dataloader()))
     assert b["images"].shape == (2, 6, 3, 96, 160) and len(b["scene_id"]) == 2

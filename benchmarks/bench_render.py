@@ -19,6 +19,7 @@ from litdata import StreamingDataset
 
 from topogpt.data.cameras import camera_rig
 from topogpt.data.render import RenderConfig, RoadScene, draw_texture, place_vehicles, render_frame, vehicle_views
+from topogpt.data.sensors import record_bounds
 
 
 def best(fn, repeats: int) -> float:
@@ -41,10 +42,11 @@ def main() -> None:
     ds = StreamingDataset(a.data)
     step = max(1, len(ds) // a.scenes)
     recs = [ds[i] for i in range(0, len(ds), step)][: a.scenes]
-    scenes = [RoadScene(r["lanes"], r["edges"]) for r in recs]
+    scenes = [RoadScene(r["lanes"], r["edges"], bounds=record_bounds(r)) for r in recs]
     lanes = np.mean([len(s.lanes) for s in scenes])
     cfg = RenderConfig()
-    print(f"{len(scenes)} scenes of {a.data}, {lanes:.1f} lanes each on average; OpenCV threads: 1")
+    marks = "the map's lane boundaries" if scenes[0].bounds is not None else "centerlines offset (no boundaries kept)"
+    print(f"{len(scenes)} scenes of {a.data}, {lanes:.1f} lanes each on average, marks from {marks}; OpenCV threads: 1")
     for preset in ("openlanev2_A", "openlanev2_B"):
         rig = camera_rig(preset, a.scale)
         report(preset, rig, scenes, [rig.jittered(i) for i in range(len(scenes))], cfg, a)

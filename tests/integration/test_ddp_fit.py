@@ -1,5 +1,6 @@
 """The multi-node path on the CPU: `python cli.py fit` with 2 DDP ranks (gloo) trains, validates with metrics synced
-across the ranks, checkpoints and resumes; the ranks read disjoint scenes that together cover the split each epoch."""
+across the ranks, checkpoints and resumes; the ranks read disjoint scenes that together cover the split each epoch,
+over the CARLA shards and over the OpenLane-V2 layout (camera batches, two loader workers per rank)."""
 
 import json
 import os
@@ -18,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[2]
 def _fit(data_dir, out, epochs, extra=()):
     args = [
         "fit", "--config", str(ROOT / "configs/pretrain/base.yaml"), "--config", str(ROOT / "configs/debug/tiny.yaml"),
-        f"--data.init_args.data_dir={data_dir}", "--data.init_args.prepare_config=null",
-        "--data.init_args.train_split=train", "--data.init_args.val_subset=null",
+        *(() if data_dir is None else (f"--data.init_args.data_dir={data_dir}", "--data.init_args.prepare_config=null",
+                                       "--data.init_args.train_split=train", "--data.init_args.val_subset=null")),
         "--trainer.fast_dev_run=false", f"--trainer.max_epochs={epochs}", "--trainer.limit_val_batches=2",
         "--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp",
         f"--trainer.default_root_dir={out}", "--trainer.logger=false", "--trainer.enable_progress_bar=false",
@@ -59,3 +60,31 @@ def test_two_rank_ddp_fit_validates_synced_checkpoints_and_resumes(carla_small, 
     resumed = _fit(carla_small, tmp_path, 3, [f"--ckpt_path={tmp_path}/ckpt/last.ckpt"])
     assert [r["step"] for r in resumed] == [steps * 3 // 2] * 2
     assert set(resumed[0]["scenes"]) == {"2"} and not set(resumed[0]["scenes"]["2"]) & set(resumed[1]["scenes"]["2"])
+
+
+@pytest.mark.ddp
+@pytest.mark.slow
+def test_two_rank_ddp_fit_on_openlanev2_reads_disjoint_frames(carla_small, tmp_path):
+    """A real 2-rank fit over the OpenLane-V2 DataModule (our export of 8 training frames, subset A), two loader
+    workers per rank: each epoch the ranks read disjoint frames that together cover the split, and validate alike."""
+    from topogpt.data.export import ExportConfig, export
+    from topogpt.data.render import RenderConfig
+
+    root = tmp_path / "olv2"
+    export(ExportConfig(data_dir=str(carla_small), output_dir=str(root), subset="A", scale=0.125, limit=8,
+                        frames_per_segment=4, render=RenderConfig(vehicles=(0, 0))))  # fmt: skip
+    data = tmp_path / "olv2.yaml"
+    data.write_text(
+        "data:\n  class_path: topogpt.data.openlanev2.OpenLaneV2DataModule\n  init_args:\n"
+        f"    root: {root}\n    subset: A\n    image_scale: 1.0\n    batch_size: 1\n    num_workers: 2\n"
+        "    tokenizer:\n      max_lanes: 60\n"
+    )
+    ranks = _fit(None, tmp_path / "run", 2, ["--config", str(data)])
+    frames = {f"train/{p.parent.parent.name}/{p.stem}" for p in (root / "train").glob("*/info/*.json")}
+    assert len(frames) == 8 and [r["world_size"] for r in ranks] == [2, 2]
+    for epoch in ("0", "1"):
+        a, b = (r["scenes"][epoch] for r in ranks)
+        assert len(a) == len(b) == 4 and not set(a) & set(b) and set(a) | set(b) == frames
+    assert ranks[0]["scenes"]["0"] != ranks[0]["scenes"]["1"]  # reshuffled each epoch
+    for x, y in zip(ranks[0]["val"], ranks[1]["val"], strict=True):  # synced validation
+        assert x == pytest.approx(y, rel=1e-6)

@@ -207,7 +207,7 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
         return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
     sub_p = propagate_all(pi_, mp[sel], depth)
     sub_g = propagate_all(gi_, mg[sel], depth)
-    p_sub, r_sub = _subgraph_match(sub_p, sub_g, (pp, gg), n_p, n_g)
+    p_sub, r_sub = _subgraph_match(sub_p, sub_g, (pp, gg), n_p)
     return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
 
 

@@ -16,7 +16,6 @@ from topogpt.metrics.functional.point_level.kernels import (
     csr_by_source,
     nearest_edges,
     path_costs,
-    path_mask_stats,
     shortest_paths,
 )
 
@@ -128,16 +127,20 @@ def _renaming_snap(
     return split, n + np.arange(len(split))
 
 
-def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
-    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
-    if len(sources) == 0:
-        return np.zeros((0, n))
+def _csr(n: int, edges: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The undirected graph as CSR (indptr, neighbours, lengths): both directions of every edge."""
     # zero-length edges count as the smallest positive length (as when they lived in a sparse matrix)
     w = np.maximum(length, np.finfo(np.float64).tiny)
     src = np.concatenate([edges[:, 0], edges[:, 1]]).astype(np.int64)
     dst = np.concatenate([edges[:, 1], edges[:, 0]]).astype(np.int64)
-    indptr, dst, w = csr_by_source(n, src, dst, np.concatenate([w, w]))
-    return shortest_paths(indptr, dst, w, sources.astype(np.int64), limit)
+    return csr_by_source(n, src, dst, np.concatenate([w, w]))
+
+
+def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
+    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
+    if len(sources) == 0:
+        return np.zeros((0, n))
+    return shortest_paths(*_csr(n, edges, length), np.asarray(sources, np.int64), limit)
 
 
 def _path_score(
@@ -147,31 +150,23 @@ def _path_score(
     src_und: tuple[np.ndarray, np.ndarray] | None = None,
     dst_und: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> float:
-    """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length.
+    """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length
+    (`kernels.path_costs`); NaN without such pairs.
 
-    Pairs in row-major order (as np.nonzero lists them). Paths in `dst` longer than twice the
-    longest `src` path cost 1 whatever their length (|L - L'| / L >= 1), so the second Dijkstra
-    stops there.
+    Pairs in row-major order (as np.nonzero lists them), so the mean adds the same numbers in the
+    same order as over a mask of an (N, N) matrix.
     """
     e_s, l_s = src_und if src_und is not None else _undirected(src)
-    n = src.num_nodes
-    d_src = _shortest(n, e_s, l_s, np.arange(n))  # (N, N)
-    unsnapped_all = cfg.apls_unsnapped_all_pairs
-    reach, count, longest = path_mask_stats(d_src, cfg.apls_min_length, np.zeros(n, np.int64), False)
-    if not (count or (unsnapped_all and reach)):
-        return float("nan")
     e_d = dst_und[0] if dst_und is not None else _undirected(dst)[0]
     nodes2, edges2, len2, where = _snap(src.nodes, dst.nodes, e_d, cfg)
-    if unsnapped_all:  # CGNet: an unsnapped start costs 1 for every reachable node
-        _, count, longest = path_mask_stats(d_src, cfg.apls_min_length, where, True)
-        if not count:
-            return float("nan")
-    snapped = np.unique(where[where >= 0])
-    d_dst = _shortest(len(nodes2), edges2, len2, snapped, limit=2.0 * longest)  # (S, N2)
-    row_of = np.full(len(nodes2), -1, np.int64)
-    row_of[snapped] = np.arange(len(snapped))
-    cost = path_costs(d_src, cfg.apls_min_length, where, unsnapped_all, row_of, d_dst, count)
-    return 1.0 - float(cost.mean())
+    cost = path_costs(
+        _csr(src.num_nodes, e_s, l_s),
+        _csr(len(nodes2), edges2, len2),
+        where,
+        cfg.apls_min_length,
+        cfg.apls_unsnapped_all_pairs,
+    )
+    return 1.0 - float(cost.mean()) if len(cost) else float("nan")
 
 
 def apls(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> float:

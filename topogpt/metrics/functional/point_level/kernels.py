@@ -4,16 +4,17 @@
   (label correcting, Dijkstra where that would take long). Every distance is the smallest
   left-to-right sum of edge lengths along a path: the same float the scipy / networkx Dijkstra
   computes, whatever order nodes are reached in.
-- `path_mask_stats` / `path_costs`: APLS's node pairs (row-major, as `np.nonzero` lists them) and
-  their costs, without (N, N) masks.
+- `path_costs`: APLS's node pairs (row-major, as `np.nonzero` lists them) and their costs, one
+  source at a time, without (N, N) matrices.
 - `dfs_subgraphs`: CGNet's `propagateByDistance` (LIFO stack, neighbours pushed in list order,
   visited when popped, depth summed along the DFS path) from many starts.
 - `greedy_match`: the sequential greedy one-to-one matching of pairs given in priority order.
 - `subgraph_match_counts`: that matching for every (pred sub-graph, GT sub-graph) couple, over the
   frame's candidate pairs restricted to the couple, in their global priority order.
-
 - `nearest_edges` / `close_pairs`: APLS's snapping candidates and GEO's node pairs from a grid of
-  cells (sorted cell keys, no table), exact distances for the candidates.
+  cells (a table of cell starts, or sorted cell keys for a sparse grid), exact distances for the
+  candidates.
+- `interpolate_pairs`: CGNet's edge interpolation into neighbour lists.
 - `first_occurrence`: equal rows grouped in first-occurrence order (hash table).
 
 Compiled on first use and cached beside this file (`cache=True`); no Python loop over points or
@@ -42,48 +43,59 @@ def check_extent(what: str, cell: float, *arrays: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def shortest_paths(indptr, indices, weights, sources, limit):  # pragma: no cover - compiled
-    """(S, n) shortest path lengths from `sources` (inf where unreachable or longer than `limit`).
+def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  # pragma: no cover - compiled
+    """Shortest path lengths from `src` into `dist` (all inf on entry; inf beyond `limit`).
 
-    Label correcting with a FIFO queue: on the tree-like lane graphs every node is reached once, in
-    linear time. Its result is the Dijkstra result to the bit: both end at the least fixed point of
-    d[v] = min(d[u] + w), which float addition, being monotone, makes the smallest left-to-right
-    sum along any path. A source whose queue work passes 8 n (many cycles) is redone by Dijkstra.
+    Label correcting with a stack of the nodes to expand (each at most once on it): on the tree-like
+    lane graphs every node is reached once, in linear time. Its result is the Dijkstra result to the
+    bit: both end at the least fixed point of d[v] = min(d[u] + w), which float addition, being
+    monotone, makes the smallest left-to-right sum along any path. A search whose work passes 8 n
+    (many cycles) is redone by Dijkstra.
+
+    Returns:
+        the number of nodes reached, listed in `touched` (-1: after Dijkstra, reset `dist` whole).
     """
     n = len(indptr) - 1
+    dist[src] = 0.0
+    queue[0], queued[src], touched[0] = src, True, src
+    size, work, reached = 1, 0, 1
+    while size and work <= 8 * n:
+        size -= 1
+        u = queue[size]
+        queued[u] = False
+        du = dist[u]
+        lo, hi = indptr[u], indptr[u + 1]
+        work += hi - lo
+        for k in range(lo, hi):
+            v = indices[k]
+            nd = du + weights[k]
+            if nd < dist[v] and nd <= limit:
+                if dist[v] == np.inf:
+                    touched[reached] = v
+                    reached += 1
+                dist[v] = nd
+                if not queued[v]:
+                    queue[size] = v
+                    queued[v] = True
+                    size += 1
+    if size == 0:
+        return reached
+    while size:  # gave up: clear the stack and run Dijkstra
+        size -= 1
+        queued[queue[size]] = False
+    dist[:] = np.inf
+    _dijkstra(indptr, indices, weights, src, limit, dist)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def shortest_paths(indptr, indices, weights, sources, limit):  # pragma: no cover - compiled
+    """(S, n) shortest path lengths from `sources` (inf where unreachable or longer than `limit`)."""
+    n = len(indptr) - 1
     out = np.full((len(sources), n), np.inf)
-    queue = np.empty(n, np.int64)  # circular: a node is in it at most once
-    queued = np.zeros(n, np.bool_)
+    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
     for row in range(len(sources)):
-        dist = out[row]
-        src = sources[row]
-        dist[src] = 0.0
-        queue[0], queued[src] = src, True
-        head, size, work = 0, 1, 0
-        while size and work <= 8 * n:
-            u = queue[head]
-            head = head + 1 if head + 1 < n else 0
-            size -= 1
-            queued[u] = False
-            du = dist[u]
-            for k in range(indptr[u], indptr[u + 1]):
-                work += 1
-                v = indices[k]
-                nd = du + weights[k]
-                if nd < dist[v] and nd <= limit:
-                    dist[v] = nd
-                    if not queued[v]:
-                        tail = head + size
-                        queue[tail if tail < n else tail - n] = v
-                        queued[v] = True
-                        size += 1
-        if size:  # gave up: clear the queue and run Dijkstra for this source
-            while size:
-                queued[queue[head]] = False
-                head = head + 1 if head + 1 < n else 0
-                size -= 1
-            dist[:] = np.inf
-            _dijkstra(indptr, indices, weights, src, limit, dist)
+        _sssp(indptr, indices, weights, sources[row], limit, out[row], queue, queued, touched)
     return out
 
 
@@ -141,49 +153,69 @@ def _dijkstra(indptr, indices, weights, src, limit, dist):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
-def path_mask_stats(d_src, min_length, where, unsnapped_all):  # pragma: no cover - compiled
-    """APLS's pairs (s, t), s != t, reachable, with L >= min_length (or s unsnapped, `unsnapped_all`).
+def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragma: no cover - compiled
+    """APLS's one-way costs: for every pair (s, t), s != t, connected in the source graph with L >= min_length
+    (or any L where s did not snap, `unsnapped_all`), in row-major order: min(1, |L - L'| / L), L' the path
+    length between their snapped nodes in the other graph (1 where either did not snap or L' is inf).
 
-    Returns:
-        (reachable pairs, selected pairs, largest selected L (0 if none)).
+    One source at a time: its shortest paths in the source graph, then (limited to twice its longest
+    selected L: a longer L' costs 1 either way) from its snapped node in the other graph.
     """
-    n = d_src.shape[0]
-    reach, count, longest = 0, 0, 0.0
-    for s in range(n):
-        free = unsnapped_all and where[s] < 0
-        for t in range(n):
-            d = d_src[s, t]
-            if s == t or not d < np.inf:
-                continue
-            reach += 1
-            if d >= min_length or free:
-                count += 1
-                if d > longest:
-                    longest = d
-    return reach, count, longest
-
-
-@njit(cache=True, nogil=True)
-def path_costs(d_src, min_length, where, unsnapped_all, row_of, d_dst, count):  # pragma: no cover - compiled
-    """min(1, |L - L'| / L) of every selected pair (1 where either end did not snap), row-major."""
-    n = d_src.shape[0]
-    cost = np.empty(count)
+    ip_s, ix_s, w_s = src_graph
+    ip_d, ix_d, w_d = dst_graph
+    n, n2 = len(ip_s) - 1, len(ip_d) - 1
+    d_s, d_d = np.full(n, np.inf), np.full(n2, np.inf)
+    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
+    queue2, queued2, touched2 = np.empty(n2, np.int64), np.zeros(n2, np.bool_), np.empty(n2, np.int64)
+    cost = np.empty(max(16, n), np.float64)
     q = 0
     for s in range(n):
+        reached = _sssp(ip_s, ix_s, w_s, s, np.inf, d_s, queue, queued, touched)
         ws = where[s]
         free = unsnapped_all and ws < 0
-        for t in range(n):
-            d = d_src[s, t]
-            if s == t or not d < np.inf or not (d >= min_length or free):
-                continue
-            wt = where[t]
-            if ws >= 0 and wt >= 0:
-                c = abs(d - d_dst[row_of[ws], wt]) / d
-                cost[q] = c if c < 1.0 or c != c else 1.0
-            else:
-                cost[q] = 1.0
-            q += 1
-    return cost
+        longest, any_pair = 0.0, False
+        for k in range(reached if reached >= 0 else 0):
+            d = d_s[touched[k]]
+            if touched[k] != s and (d >= min_length or free):
+                any_pair = True
+                longest = max(longest, d)
+        if reached < 0:  # after Dijkstra: every node
+            for t in range(n):
+                d = d_s[t]
+                if t != s and d < np.inf and (d >= min_length or free):
+                    any_pair = True
+                    longest = max(longest, d)
+        if any_pair:
+            reached2 = 0
+            if ws >= 0:
+                reached2 = _sssp(ip_d, ix_d, w_d, ws, 2.0 * longest, d_d, queue2, queued2, touched2)
+            for t in range(n):
+                d = d_s[t]
+                if t == s or not d < np.inf or not (d >= min_length or free):
+                    continue
+                if q == len(cost):
+                    grown = np.empty(2 * q)
+                    grown[:q] = cost[:q]
+                    cost = grown
+                wt = where[t]
+                if ws >= 0 and wt >= 0:
+                    c = abs(d - d_d[wt]) / d
+                    cost[q] = c if c < 1.0 or c != c else 1.0
+                else:
+                    cost[q] = 1.0
+                q += 1
+            if ws >= 0:
+                if reached2 < 0:
+                    d_d[:] = np.inf
+                else:
+                    for k in range(reached2):
+                        d_d[touched2[k]] = np.inf
+        if reached < 0:
+            d_s[:] = np.inf
+        else:
+            for k in range(reached):
+                d_s[touched[k]] = np.inf
+    return cost[:q].copy()
 
 
 @njit(cache=True, nogil=True)
@@ -239,39 +271,60 @@ def greedy_match(a, b, n_a, n_b):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pair_ptr, pairs_by_pred, pp, gg, n_gt):  # pragma: no cover
-    """Matched pairs of every couple i: greedy over the frame's pairs (pred in sub-graph i, GT in
-    sub-graph i) in global priority order (pair index). `pairs_by_pred[pair_ptr[p]:pair_ptr[p+1]]`:
-    the pair indices of pred node p."""
+def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred):  # pragma: no cover - compiled
+    """Matched pairs of every couple i: the greedy over the frame's pairs (pred in sub-graph i, GT in
+    sub-graph i) in global priority order, for all couples in one pass over the pairs.
+
+    Each pair (p, g), in order, is offered to every couple whose pred sub-graph holds p (an inverted
+    index) and accepted there when g is in its GT sub-graph and neither is taken yet: the sequential
+    greedy of every couple at once, without sorting any couple's pairs.
+    """
     n_s = len(ptr_p) - 1
-    in_g = np.full(n_gt, -1, np.int64)
-    used_p = np.full(len(pair_ptr) - 1, -1, np.int64)
-    used_g = np.full(n_gt, -1, np.int64)
-    matched = np.zeros(n_s, np.int64)
-    buf = np.empty(64, np.int64)
+    # pred node -> (couple, entry) of its sub-graph memberships
+    inv_ptr = np.zeros(n_pred + 1, np.int64)
+    for j in range(len(nodes_p)):
+        inv_ptr[nodes_p[j] + 1] += 1
+    for v in range(n_pred):
+        inv_ptr[v + 1] += inv_ptr[v]
+    fill = inv_ptr[:-1].copy()
+    inv_sub = np.empty(len(nodes_p), np.int64)
+    for i in range(n_s):
+        for j in range(ptr_p[i], ptr_p[i + 1]):
+            inv_sub[fill[nodes_p[j]]] = i
+            fill[nodes_p[j]] += 1
+    used_p = np.zeros(len(nodes_p), np.bool_)
+    # (couple, GT node) memberships in an open-addressing table: state 1 member, 2 taken
+    n_gt = 1
+    for j in range(len(nodes_g)):
+        n_gt = max(n_gt, nodes_g[j] + 1)
+    for q in range(len(gg)):
+        n_gt = max(n_gt, gg[q] + 1)
+    size = 1
+    while size < 2 * len(nodes_g) + 2:
+        size *= 2
+    keys = np.full(size, -1, np.int64)
+    state = np.zeros(size, np.int8)
     for i in range(n_s):
         for j in range(ptr_g[i], ptr_g[i + 1]):
-            in_g[nodes_g[j]] = i
-        m = 0
-        for j in range(ptr_p[i], ptr_p[i + 1]):
-            p = nodes_p[j]
-            for k in range(pair_ptr[p], pair_ptr[p + 1]):
-                pair = pairs_by_pred[k]
-                if in_g[gg[pair]] == i:
-                    if m == len(buf):
-                        grown = np.empty(2 * m, np.int64)
-                        grown[:m] = buf[:m]
-                        buf = grown
-                    buf[m] = pair
-                    m += 1
-        cand = np.sort(buf[:m])
-        count = 0
-        for k in range(m):
-            p, g = pp[cand[k]], gg[cand[k]]
-            if used_p[p] != i and used_g[g] != i:
-                used_p[p] = used_g[g] = i
-                count += 1
-        matched[i] = count
+            key = i * n_gt + nodes_g[j]
+            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
+            while keys[h] >= 0 and keys[h] != key:
+                h = (h + 1) & (size - 1)
+            keys[h], state[h] = key, 1
+    matched = np.zeros(n_s, np.int64)
+    for q in range(len(pp)):
+        p, g = pp[q], gg[q]
+        for e in range(inv_ptr[p], inv_ptr[p + 1]):
+            if used_p[e]:
+                continue
+            key = inv_sub[e] * n_gt + g
+            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
+            while keys[h] >= 0 and keys[h] != key:
+                h = (h + 1) & (size - 1)
+            if keys[h] == key and state[h] == 1:
+                state[h] = 2
+                used_p[e] = True
+                matched[inv_sub[e]] += 1
     return matched
 
 
@@ -400,6 +453,8 @@ def _grid(xs, ys, cell):  # pragma: no cover - compiled
     `_cell_range`: from the table `starts` (nx * ny + 1) when the grid is small, else by binary
     search in the sorted `keys`.
     """
+    if (xs.max() - xs.min()) / cell * ((ys.max() - ys.min()) / cell) > 2.0**60:
+        raise ValueError("point-level metrics: coordinates too far apart for a grid of cells (are they metres?)")
     cx = np.floor(xs / cell).astype(np.int64)
     cy = np.floor(ys / cell).astype(np.int64)
     x0, y0 = cx.min() - 1, cy.min() - 1
@@ -557,3 +612,18 @@ def csr_by_source(n, src, dst, w):  # pragma: no cover - compiled
         out_dst[fill[src[k]]], out_w[fill[src[k]]] = dst[k], w[k]
         fill[src[k]] += 1
     return indptr, out_dst, out_w
+
+
+@njit(cache=True, nogil=True)
+def break_ties_by_index(keys, order):  # pragma: no cover - compiled
+    """Make `order` (an argsort of `keys`, any algorithm) stable in place: each run of equal keys by index."""
+    i = 0
+    n = len(order)
+    while i < n:
+        j = i + 1
+        while j < n and keys[order[j]] == keys[order[i]]:
+            j += 1
+        if j - i > 1:
+            order[i:j].sort()
+        i = j
+    return order

@@ -15,9 +15,8 @@ import numpy as np
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occurrence
 from topogpt.metrics.functional.point_level.kernels import (
-    check_extent,
+    break_ties_by_index,
     close_pairs,
-    csr_by_source,
     greedy_match,
     interpolate_pairs,
     subgraph_match_counts,
@@ -122,12 +121,12 @@ def _candidate_pairs(
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
         return z, z
-    check_extent("GEO / TOPO nodes", radius, pred_pos, gt_pos)
     rank = np.arange(len(gt_pos), dtype=np.int64) if gt_rank is None else np.asarray(gt_rank, np.int64)
     pi, gi, r = close_pairs(
         np.ascontiguousarray(pred_pos, np.float64), np.ascontiguousarray(gt_pos, np.float64), radius, rank
     )
-    order = np.argsort(r, kind="stable")  # (d^2, pred, gt rank): the kernel lists (pred, gt rank)
+    # (d^2, pred, gt rank): the kernel lists (pred, gt rank); a quicksort made stable is 4x numpy's stable sort
+    order = break_ties_by_index(r, np.argsort(r))
     return pi[order], gi[order]
 
 
@@ -158,7 +157,6 @@ def _subgraph_match(
     sub_g: tuple[np.ndarray, np.ndarray],
     pairs: tuple[np.ndarray, np.ndarray],
     n_pred: int,
-    n_gt: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Greedy matching of every (pred sub-graph, GT sub-graph) couple; returns (p, r) per couple.
 
@@ -167,13 +165,10 @@ def _subgraph_match(
         sub_g: (ptr (S + 1,), GT nodes) likewise.
         pairs: the frame's candidate (pred, GT) pairs in priority order.
         n_pred: predicted nodes in the frame.
-        n_gt: GT nodes in the frame.
     """
     pp, gg = pairs
     (ptr_p, nodes_p), (ptr_g, nodes_g) = sub_p, sub_g
     size_p, size_g = np.diff(ptr_p), np.diff(ptr_g)
     pp, gg = np.asarray(pp, np.int64), np.asarray(gg, np.int64)
-    # the pairs of every pred node, in priority order
-    pair_ptr, by_pred, _ = csr_by_source(n_pred, pp, np.arange(len(pp), dtype=np.int64), np.zeros(len(pp)))
-    matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pair_ptr, by_pred, pp, gg, n_gt)
+    matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred)
     return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)

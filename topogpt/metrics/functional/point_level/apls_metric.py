@@ -7,7 +7,6 @@ C = 1 - mean |L - L'| / L (`_path_score`) and `apls`, the harmonic mean of both 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.graphs import PointGraph
@@ -15,6 +14,7 @@ from topogpt.metrics.functional.point_level.kernels import (
     check_extent,
     csr_by_source,
     nearest_edges,
+    nearest_nodes,
     path_costs,
     shortest_paths,
 )
@@ -61,7 +61,7 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
         where[ok & ~near_a & near_b] = eb[ok & ~near_a & near_b]
         # A node of the graph within `apls_reuse` wins over any edge: with clipped lanes, border
         # segments overlap, and splitting another lane's edge under an existing node would cut paths.
-        d_node, nearest = cKDTree(nodes).query(points)
+        nearest, d_node = nearest_nodes(points, nodes, cfg.apls_reuse)  # lowest node index on ties
         on_node = ok & (d_node <= cfg.apls_reuse)
         where[on_node] = nearest[on_node]
         split = np.flatnonzero(ok & ~near_a & ~near_b & ~on_node)

@@ -582,34 +582,55 @@ def interpolate_pairs(pairs, step, wx0, wx1, wy0, wy1, directed):  # pragma: no 
         dx, dy = pairs[p, 0] - pairs[p, 2], pairs[p, 1] - pairs[p, 3]
         n_pieces[p] = max(2, int(np.sqrt(dx**2 + dy**2) / step) + 1) - 1
     total = int(n_pieces.sum())
-    seq = np.empty((2 * total, 2))
-    m = 0
+    # nodes in first-insertion order through an open-addressing table on the coordinates (-0.0 == 0.0);
+    # a piece's first end is the previous piece's second end whenever both were kept
+    size = 1
+    while size < 4 * total + 4:
+        size *= 2
+    slot = np.full(size, -1, np.int64)
+    pos = np.empty((2 * total, 2))
+    ids = np.empty(2 * total, np.int64)
+    n_nodes, m = 0, 0
     for p in range(len(pairs)):
         x1, y1, x2, y2 = pairs[p, 0], pairs[p, 1], pairs[p, 2], pairs[p, 3]
         n_pts = n_pieces[p] + 1
         px, py = x1, y1
+        prev_kept = False
         for i in range(1, n_pts):
             a = 1.0 - i / (n_pts - 1)
             x = x1 * a + x2 * (1 - a)
             y = y1 * a + y2 * (1 - a)
-            if wx0 <= x < wx1 and wy0 <= y < wy1 and wx0 <= px < wx1 and wy0 <= py < wy1:
-                seq[2 * m, 0], seq[2 * m, 1] = px + 0.0, py + 0.0
-                seq[2 * m + 1, 0], seq[2 * m + 1, 1] = x + 0.0, y + 0.0
+            kept = wx0 <= x < wx1 and wy0 <= y < wy1 and wx0 <= px < wx1 and wy0 <= py < wy1
+            if kept:
+                for end in range(2):
+                    if end == 0 and prev_kept:
+                        ids[2 * m] = ids[2 * m - 1]
+                        continue
+                    u, v = (px + 0.0, py + 0.0) if end == 0 else (x + 0.0, y + 0.0)
+                    h = (np.int64(u * 1024.0) * np.int64(-7046029254386353131)) ^ (
+                        np.int64(v * 1024.0) * np.int64(-4658895280553007687)
+                    )
+                    h = (h ^ (h >> np.int64(29))) & (size - 1)
+                    while slot[h] >= 0 and not (pos[slot[h], 0] == u and pos[slot[h], 1] == v):
+                        h = (h + 1) & (size - 1)
+                    if slot[h] < 0:
+                        slot[h] = n_nodes
+                        pos[n_nodes, 0], pos[n_nodes, 1] = u, v
+                        n_nodes += 1
+                    ids[2 * m + end] = slot[h]
                 m += 1
+            prev_kept = kept
             px, py = x, y
-    seq = seq[: 2 * m]
-    bits = seq.copy().view(np.int64)
-    first, ids = first_occurrence(bits[:, 0].copy(), bits[:, 1].copy(), np.zeros(2 * m, np.bool_))
-    pos = seq[first]
+    pos = pos[:n_nodes].copy()
     n_adj = m if directed else 2 * m
     src, dst = np.empty(n_adj, np.int64), np.empty(n_adj, np.int64)
     for k in range(m):
-        a, b = ids[2 * k], ids[2 * k + 1]
+        n1, n2 = ids[2 * k], ids[2 * k + 1]
         if directed:
-            src[k], dst[k] = a, b
+            src[k], dst[k] = n1, n2
         else:  # newgraph[nk1] gets nk2, then newgraph[nk2] gets nk1
-            src[2 * k], dst[2 * k] = a, b
-            src[2 * k + 1], dst[2 * k + 1] = b, a
+            src[2 * k], dst[2 * k] = n1, n2
+            src[2 * k + 1], dst[2 * k + 1] = n2, n1
     keep, _ = first_occurrence(src, dst, np.zeros(n_adj, np.bool_))
     n = len(pos)
     indptr = np.zeros(n + 1, np.int64)

@@ -2,6 +2,7 @@
 point level on lane graphs of about 500 nodes.
 
     python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 20] [--repeats 5] [--reference-frames 10]
+    python benchmarks/bench_metrics.py --point-trees /tmp/old   # point level of another checkout against this one
 
 Lane level: ours and the devkit (when importable: `pip install --no-deps -r requirements/devkit.txt`)
 are timed on the same frames in the same run, interleaved (a devkit run, then ours, `--repeats`
@@ -17,6 +18,7 @@ seconds, after a fresh install); it is not timed.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -104,14 +106,10 @@ def bench_lane(n: int, n_devkit: int, repeats: int = 5) -> None:
     )
 
 
-def bench_point(n: int, n_reference: int = 10, repeats: int = 5) -> None:
-    try:
-        from topogpt.metrics.functional.point_level import point_level_metrics
-    except ImportError as e:
-        print(f"point level: not timed ({e})")
-        return
+def point_frames(n: int) -> tuple[list, list]:
+    """n (pred, GT) LaneGraph pairs of 45 lanes x 11 points (about 495 GT nodes)."""
     rng = np.random.default_rng(1)
-    preds, targets, nodes = [], [], []
+    preds, targets = [], []
     while len(targets) < n:
         gl, gt = frames.make_gt(rng, k=11, roads=4)
         if len(gl) < 45:
@@ -120,7 +118,17 @@ def bench_point(n: int, n_reference: int = 10, repeats: int = 5) -> None:
         pl, pt = frames.perturb(rng, gl, gt, strength=0.5)
         targets.append(frames.to_graph(gl, gt))
         preds.append(frames.to_graph(pl, pt))
-        nodes.append(targets[-1].num_lanes * targets[-1].num_points)
+    return preds, targets
+
+
+def bench_point(n: int, n_reference: int = 10, repeats: int = 5) -> None:
+    try:
+        from topogpt.metrics.functional.point_level import point_level_metrics
+    except ImportError as e:
+        print(f"point level: not timed ({e})")
+        return
+    preds, targets = point_frames(n)
+    nodes = [t.num_lanes * t.num_points for t in targets]
     point_level_metrics(preds[:2], targets[:2])  # warm-up (loads or compiles the numba kernels)
     fps = n / best_of(lambda: point_level_metrics(preds, targets), repeats=3)
     print(f"point level, ~{int(np.mean(nodes))} lane-point nodes per GT graph: ours {fps:8.1f} frames/s ({n} frames)")
@@ -141,6 +149,44 @@ def bench_point(n: int, n_reference: int = 10, repeats: int = 5) -> None:
         )
 
 
+_TREE_TIMER = """
+import pickle, sys, time
+sys.path.insert(0, sys.argv[1])
+from topogpt.metrics.functional.point_level import point_level_metrics
+preds, targets = pickle.load(open(sys.argv[2], "rb"))
+point_level_metrics(preds[:2], targets[:2])
+best = float("inf")
+for _ in range(int(sys.argv[3])):
+    t = time.perf_counter()
+    point_level_metrics(preds, targets)
+    best = min(best, time.perf_counter() - t)
+print(len(preds) / best)
+"""
+
+
+def bench_point_trees(trees: list[str], n: int, rounds: int = 3, repeats: int = 7) -> None:
+    """Point level of other checkouts (e.g. `git worktree add /tmp/old <rev>`) against this one, each in its
+    own process on the same frames, the processes interleaved `rounds` times, best of `repeats` in each."""
+    import pickle
+    import subprocess
+    import tempfile
+
+    preds, targets = point_frames(n)
+    with tempfile.NamedTemporaryFile(suffix=".pkl", delete=False) as f:
+        pickle.dump((preds, targets), f)
+    fps: dict[str, list[float]] = {t: [] for t in [str(ROOT), *trees]}
+    for _ in range(rounds):
+        for tree in fps:
+            cmd = [sys.executable, "-c", _TREE_TIMER, tree, f.name, str(repeats)]
+            env = {**os.environ, "PYTHONPATH": tree}
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+            fps[tree].append(float(out.stdout.strip().splitlines()[-1]))
+    ours = max(fps[str(ROOT)])
+    for tree, v in fps.items():
+        print(f"point level, {tree}: {max(v):6.1f} frames/s (rounds {min(v):.1f}-{max(v):.1f}); "
+              f"this tree {ours / max(v):.2f}x")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=50)
@@ -149,7 +195,11 @@ def main() -> None:
     ap.add_argument(
         "--reference-frames", type=int, default=10, help="frames for the previous point-level code (0: skip)"
     )
+    ap.add_argument("--point-trees", nargs="*", default=[], help="other checkouts: time only their point level")
     args = ap.parse_args()
+    if args.point_trees:
+        bench_point_trees(args.point_trees, args.frames)
+        return
     bench_lane(args.frames, args.devkit_frames, args.repeats)
     bench_point(args.frames, args.reference_frames, args.repeats)
 

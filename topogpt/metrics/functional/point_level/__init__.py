@@ -2,13 +2,12 @@
 
 Definitions: docs/metrics.md, "Point level"; reference: CGNet's evaluator (XiaoMi/CGNet,
 `projects/mmdet3d_plugin/datasets/topo_eval/`), which uses networkx, rtree and Python loops over point
-pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)); distances use cKDTree and
-broadcasting, shortest paths scipy.sparse.csgraph, the greedy one-to-one matcher runs as rounds of
-"locally dominant" pairs (the same result as the sequential greedy for a strict order of the pairs).
-The loops that cannot be vectorised (TOPO's depth-first sub-graphs, whose visiting order defines
-the metric; Dijkstra; the greedy matchings) are compiled with numba (`kernels`), each the sequential
-definition; `propagate` is that definition in Python. tests/unit/metrics/reference_point_level.py
-keeps the earlier per-start implementation, and the tests check that both give the same bits.
+pairs. Here graphs are arrays (nodes (N, 2), directed edges (E, 2)), and the loops that cannot be
+vectorised (shortest paths, TOPO's depth-first sub-graphs, whose visiting order defines the metric,
+the greedy matchings, the cell grids of snapping and matching, CGNet's interpolation) are compiled
+with numba, each the sequential definition; `propagate` is the DFS's definition in Python.
+tests/unit/metrics/reference_point_level.py keeps the first implementation, and the tests check
+that both give the same bits.
 
 Orders that CGNet leaves to hashing or rtree (and which can change a result on ties) are fixed:
 nodes in first-occurrence order (lane by lane, point by point), edges grouped by source node in that
@@ -18,10 +17,10 @@ Units: metres, except inside GEO / TOPO, which work on CGNet's decimetre keys in
 
 Layout: `config` (PointLevelConfig, PRESETS, resolve_config), `graphs` (point graphs from lanes,
 G-IoU, SDA), `matching` (interpolation, candidate pairs, greedy matching, sub-graph matching),
-`apls_metric` (APLS), `kernels` (the compiled loops); imports run one way, config <- graphs <-
-matching <- apls_metric <- this package, and kernels below all of them. TOPO's sub-graph
-propagation and `geo_topo` stay here. Every name of the former single module `point_level.py` is
-still an attribute of this package.
+`apls_metric` (APLS), `graph_kernels` / `grid_kernels` (the compiled loops); imports run one way,
+config <- graphs <- matching <- apls_metric <- this package, the kernels below all of them. TOPO's
+sub-graph propagation and `geo_topo` stay here. Every name of the former single module
+`point_level.py` is still an attribute of this package.
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ from topogpt.metrics.functional.point_level.apls_metric import _snap as _snap
 from topogpt.metrics.functional.point_level.apls_metric import _undirected as _undirected
 from topogpt.metrics.functional.point_level.apls_metric import apls
 from topogpt.metrics.functional.point_level.config import PRESETS, PointLevelConfig, resolve_config
+from topogpt.metrics.functional.point_level.graph_kernels import dfs_subgraphs
 from topogpt.metrics.functional.point_level.graphs import (
     PointGraph,
     _f1,
@@ -51,7 +51,6 @@ from topogpt.metrics.functional.point_level.graphs import _chain_and_merge as _c
 from topogpt.metrics.functional.point_level.graphs import _clip as _clip
 from topogpt.metrics.functional.point_level.graphs import _first_occurrence as _first_occurrence
 from topogpt.metrics.functional.point_level.graphs import _junctions as _junctions
-from topogpt.metrics.functional.point_level.kernels import dfs_subgraphs
 from topogpt.metrics.functional.point_level.matching import (
     _candidate_pairs,
     _InterpGraph,
@@ -112,7 +111,7 @@ def propagate(adj: tuple[list[int], list[int], list[float]], start: int, max_dep
 
 
 def propagate_all(adj: _InterpGraph, starts: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """`propagate` from every start (compiled: `kernels.dfs_subgraphs`), each sub-graph's set once.
+    """`propagate` from every start (compiled: `graph_kernels.dfs_subgraphs`), each sub-graph's set once.
 
     Returns:
         (ptr (S + 1,), nodes): start i's sub-graph is nodes[ptr[i]:ptr[i + 1]].

@@ -1,6 +1,6 @@
 """APLS (average path length similarity): unique undirected edges with lengths (`_undirected`),
 snapping one graph's nodes into the other (`_snap`: reuse a nearby node, else split the nearest edge
-within `apls_snap`), shortest paths by Dijkstra (`_shortest`, compiled: `kernels`), the one-way path score
+within `apls_snap`), shortest paths by Dijkstra (`_shortest`, compiled: `graph_kernels`), the one-way path score
 C = 1 - mean |L - L'| / L (`_path_score`) and `apls`, the harmonic mean of both directions.
 """
 
@@ -9,15 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
+from topogpt.metrics.functional.point_level.graph_kernels import csr_by_source, path_costs, shortest_paths
 from topogpt.metrics.functional.point_level.graphs import PointGraph
-from topogpt.metrics.functional.point_level.kernels import (
-    check_extent,
-    csr_by_source,
-    nearest_edges,
-    nearest_nodes,
-    path_costs,
-    shortest_paths,
-)
+from topogpt.metrics.functional.point_level.grid_kernels import check_extent, nearest_edges, nearest_nodes
 
 
 def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +145,7 @@ def _path_score(
     dst_und: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> float:
     """C = 1 - mean cost over ordered pairs of `src` nodes connected in `src` with L >= min length
-    (`kernels.path_costs`); NaN without such pairs.
+    (`graph_kernels.path_costs`); NaN without such pairs.
 
     Pairs in row-major order (as np.nonzero lists them), so the mean adds the same numbers in the
     same order as over a mask of an (N, N) matrix.

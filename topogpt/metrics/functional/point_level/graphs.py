@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
-from topogpt.metrics.functional.point_level.kernels import first_occurrence
+from topogpt.metrics.functional.point_level.grid_kernels import first_occurrence
 
 
 # ------------------------------------------------------------------------- row de-duplication

@@ -2,7 +2,7 @@
 (`_InterpGraph`, `interpolate_graph`), candidate (pred, GT) node pairs within the match radius in
 priority order (`_candidate_pairs`, from a uniform grid), the greedy one-to-one matcher
 (`greedy_one_to_one`) and the greedy matching of every (pred sub-graph, GT sub-graph) couple
-(`_subgraph_match`), both compiled (`kernels`). The sub-graph propagation and
+(`_subgraph_match`), both compiled (`graph_kernels`). The sub-graph propagation and
 `geo_topo` itself live in the package `__init__`.
 """
 
@@ -13,14 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
+from topogpt.metrics.functional.point_level.graph_kernels import greedy_match, subgraph_match_counts
 from topogpt.metrics.functional.point_level.graphs import PointGraph, _first_occurrence
-from topogpt.metrics.functional.point_level.kernels import (
-    break_ties_by_index,
-    close_pairs,
-    greedy_match,
-    interpolate_pairs,
-    subgraph_match_counts,
-)
+from topogpt.metrics.functional.point_level.grid_kernels import break_ties_by_index, close_pairs, interpolate_pairs
 
 
 # -------------------------------------------------------------------------------- GEO / TOPO
@@ -66,7 +61,7 @@ def _neighbour_pairs(graph: PointGraph, float32: bool = False) -> np.ndarray:
 
 def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     """CGNet `interpolateGraph`: every edge cut into max(1, int(len / step)) pieces inside the window
-    (compiled: `kernels.interpolate_pairs`)."""
+    (compiled: `grid_kernels.interpolate_pairs`)."""
     step = cfg.interp_dist * 10.0
     wx = np.asarray(cfg.geo_window_x or cfg.bev_x, dtype=np.float64) * 10.0
     wy = np.asarray(cfg.geo_window_y or cfg.bev_y, dtype=np.float64) * 10.0
@@ -116,7 +111,7 @@ def _candidate_pairs(
     """(pred, gt) index pairs with squared distance < radius^2, sorted by (d^2, pred, gt).
 
     `gt_rank`: order GT nodes by this rank instead of their index (`rtree_order`). Compiled:
-    `kernels.close_pairs`.
+    `grid_kernels.close_pairs`.
     """
     if len(pred_pos) == 0 or len(gt_pos) == 0:
         z = np.zeros(0, np.int64)
@@ -131,7 +126,7 @@ def _candidate_pairs(
 
 
 def greedy_one_to_one(a: np.ndarray, b: np.ndarray, dense: bool = False) -> np.ndarray:
-    """Sequential greedy matching of pairs given in priority order (compiled: `kernels.greedy_match`).
+    """Sequential greedy matching of pairs given in priority order (compiled: `graph_kernels.greedy_match`).
 
     A pair is accepted iff neither of its nodes was taken by an earlier accepted pair.
 

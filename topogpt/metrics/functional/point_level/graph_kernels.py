@@ -1,0 +1,355 @@
+"""Compiled (numba) graph searches and matchings of the point-level metrics, each the sequential
+definition it replaces.
+
+- `shortest_paths`: single-source shortest paths from every source on an undirected CSR graph
+  (label correcting, Dijkstra where that would take long). Every distance is the smallest
+  left-to-right sum of edge lengths along a path: the same float the scipy / networkx Dijkstra
+  computes, whatever order nodes are reached in.
+- `path_costs`: APLS's node pairs (row-major, as `np.nonzero` lists them) and their costs, one
+  source at a time over its connected component, without (N, N) matrices.
+- `dfs_subgraphs`: CGNet's `propagateByDistance` (LIFO stack, neighbours pushed in list order,
+  visited when popped, depth summed along the DFS path) from many starts.
+- `greedy_match`: the sequential greedy one-to-one matching of pairs given in priority order.
+- `subgraph_match_counts`: that matching for every (pred sub-graph, GT sub-graph) couple, over the
+  frame's candidate pairs restricted to the couple, in their global priority order.
+- `csr_by_source`: edges grouped by source node (a stable counting sort).
+
+Compiled on first use and cached beside this file (`cache=True`). Geometry (cell grids, hashing,
+interpolation): `grid_kernels`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  # pragma: no cover - compiled
+    """Shortest path lengths from `src` into `dist` (all inf on entry; inf beyond `limit`).
+
+    Label correcting with a FIFO queue of the nodes to expand (each at most once in it): on the
+    tree-like lane graphs every node is reached once, in linear time (about 1.2 expansions a node on
+    the benchmark's graphs, against 1.6 for a stack). Its result is the Dijkstra result to the
+    bit: both end at the least fixed point of d[v] = min(d[u] + w), which float addition, being
+    monotone, makes the smallest left-to-right sum along any path. A search whose work passes 8 n
+    (many cycles) is redone by Dijkstra.
+
+    Returns:
+        the number of nodes reached, listed in `touched` (-1: after Dijkstra, reset `dist` whole).
+    """
+    n = len(indptr) - 1
+    dist[src] = 0.0
+    queue[0], queued[src], touched[0] = src, True, src
+    head, size, work, reached = 0, 1, 0, 1
+    while size and work <= 8 * n:
+        u = queue[head]
+        head = head + 1 if head + 1 < n else 0
+        size -= 1
+        queued[u] = False
+        du = dist[u]
+        lo, hi = indptr[u], indptr[u + 1]
+        work += hi - lo
+        for k in range(lo, hi):
+            v = indices[k]
+            nd = du + weights[k]
+            if nd < dist[v] and nd <= limit:
+                if dist[v] == np.inf:
+                    touched[reached] = v
+                    reached += 1
+                dist[v] = nd
+                if not queued[v]:
+                    tail = head + size
+                    queue[tail if tail < n else tail - n] = v
+                    queued[v] = True
+                    size += 1
+    if size == 0:
+        return reached
+    while size:  # gave up: clear the queue and run Dijkstra
+        queued[queue[head]] = False
+        head = head + 1 if head + 1 < n else 0
+        size -= 1
+    dist[:] = np.inf
+    _dijkstra(indptr, indices, weights, src, limit, dist)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def shortest_paths(indptr, indices, weights, sources, limit):  # pragma: no cover - compiled
+    """(S, n) shortest path lengths from `sources` (inf where unreachable or longer than `limit`)."""
+    n = len(indptr) - 1
+    out = np.full((len(sources), n), np.inf)
+    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
+    for row in range(len(sources)):
+        _sssp(indptr, indices, weights, sources[row], limit, out[row], queue, queued, touched)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _dijkstra(indptr, indices, weights, src, limit, dist):  # pragma: no cover - compiled
+    """Dijkstra from one source into `dist` (all inf on entry); binary heap with lazy deletion."""
+    n = len(indptr) - 1
+    cap = len(indices) + 1
+    heap_d = np.empty(cap)
+    heap_v = np.empty(cap, np.int64)
+    done = np.zeros(n, np.bool_)
+    dist[src] = 0.0
+    heap_d[0], heap_v[0] = 0.0, src
+    size = 1
+    while size:
+        du, u = heap_d[0], heap_v[0]
+        size -= 1
+        last_d, last_v = heap_d[size], heap_v[size]
+        i = 0
+        while True:  # sift the last entry down from the root
+            c = 2 * i + 1
+            if c >= size:
+                break
+            if c + 1 < size and heap_d[c + 1] < heap_d[c]:
+                c += 1
+            if heap_d[c] < last_d:
+                heap_d[i], heap_v[i] = heap_d[c], heap_v[c]
+                i = c
+            else:
+                break
+        heap_d[i], heap_v[i] = last_d, last_v
+        if done[u]:
+            continue
+        done[u] = True
+        for k in range(indptr[u], indptr[u + 1]):
+            v = indices[k]
+            nd = du + weights[k]
+            if not done[v] and nd < dist[v] and nd <= limit:
+                dist[v] = nd
+                if size == cap:  # a node pushed again for every improvement: grow
+                    cap *= 2
+                    grown_d, grown_v = np.empty(cap), np.empty(cap, np.int64)
+                    grown_d[:size], grown_v[:size] = heap_d[:size], heap_v[:size]
+                    heap_d, heap_v = grown_d, grown_v
+                i = size
+                size += 1
+                while i > 0:  # sift up
+                    p = (i - 1) // 2
+                    if heap_d[p] > nd:
+                        heap_d[i], heap_v[i] = heap_d[p], heap_v[p]
+                        i = p
+                    else:
+                        break
+                heap_d[i], heap_v[i] = nd, v
+
+
+@njit(cache=True, nogil=True)
+def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragma: no cover - compiled
+    """APLS's one-way costs: for every pair (s, t), s != t, connected in the source graph with L >= min_length
+    (or any L where s did not snap, `unsnapped_all`), in row-major order: min(1, |L - L'| / L), L' the path
+    length between their snapped nodes in the other graph (1 where either did not snap or L' is inf).
+
+    One source at a time: its shortest paths in the source graph, then (limited to twice its longest
+    selected L: a longer L' costs 1 either way) from its snapped node in the other graph.
+    """
+    ip_s, ix_s, w_s = src_graph
+    ip_d, ix_d, w_d = dst_graph
+    n, n2 = len(ip_s) - 1, len(ip_d) - 1
+    d_s, d_d = np.full(n, np.inf), np.full(n2, np.inf)
+    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
+    queue2, queued2, touched2 = np.empty(n2, np.int64), np.zeros(n2, np.bool_), np.empty(n2, np.int64)
+    # connected components of the source graph, each one's nodes ascending: a source reaches exactly its own
+    label = np.full(n, -1, np.int64)
+    n_comp = 0
+    for r in range(n):
+        if label[r] >= 0:
+            continue
+        label[r], queue[0], size = n_comp, r, 1
+        while size:
+            size -= 1
+            u = queue[size]
+            for k in range(ip_s[u], ip_s[u + 1]):
+                if label[ix_s[k]] < 0:
+                    label[ix_s[k]] = n_comp
+                    queue[size] = ix_s[k]
+                    size += 1
+        n_comp += 1
+    comp_ptr = np.zeros(n_comp + 1, np.int64)
+    for t in range(n):
+        comp_ptr[label[t] + 1] += 1
+    for c in range(n_comp):
+        comp_ptr[c + 1] += comp_ptr[c]
+    fill = comp_ptr[:-1].copy()
+    comp_nodes = np.empty(n, np.int64)
+    for t in range(n):
+        comp_nodes[fill[label[t]]] = t
+        fill[label[t]] += 1
+    cost = np.empty(max(16, n), np.float64)
+    q = 0
+    for s in range(n):
+        lo, hi = comp_ptr[label[s]], comp_ptr[label[s] + 1]
+        if hi - lo < 2:
+            continue
+        reached = _sssp(ip_s, ix_s, w_s, s, np.inf, d_s, queue, queued, touched)
+        ws = where[s]
+        free = unsnapped_all and ws < 0
+        longest, any_pair = 0.0, False
+        for j in range(lo, hi):
+            t = comp_nodes[j]
+            d = d_s[t]
+            if t != s and (d >= min_length or free):
+                any_pair = True
+                longest = max(longest, d)
+        if any_pair:
+            reached2 = 0
+            if ws >= 0:
+                reached2 = _sssp(ip_d, ix_d, w_d, ws, 2.0 * longest, d_d, queue2, queued2, touched2)
+            if q + hi - lo > len(cost):
+                grown = np.empty(2 * (q + hi - lo))
+                grown[:q] = cost[:q]
+                cost = grown
+            for j in range(lo, hi):
+                t = comp_nodes[j]
+                d = d_s[t]
+                if t == s or not (d >= min_length or free):
+                    continue
+                wt = where[t]
+                if ws >= 0 and wt >= 0:
+                    c = abs(d - d_d[wt]) / d
+                    cost[q] = c if c < 1.0 or c != c else 1.0
+                else:
+                    cost[q] = 1.0
+                q += 1
+            if ws >= 0:
+                if reached2 < 0:
+                    d_d[:] = np.inf
+                else:
+                    for k in range(reached2):
+                        d_d[touched2[k]] = np.inf
+        if reached < 0:
+            d_s[:] = np.inf
+        else:
+            for k in range(reached):
+                d_s[touched[k]] = np.inf
+    return cost[:q].copy()
+
+
+@njit(cache=True, nogil=True)
+def dfs_subgraphs(indptr, indices, steps, starts, max_depth):  # pragma: no cover - compiled
+    """`propagate` from every start: (ptr (S + 1,), nodes) with start i's visited set in nodes[ptr[i]:ptr[i+1]]."""
+    n = len(indptr) - 1
+    seen = np.full(n, -1, np.int64)  # start row that visited the node
+    stack_v = np.empty(64, np.int64)
+    stack_d = np.empty(64)
+    nodes = np.empty(max(64, 4 * len(starts)), np.int64)
+    ptr = np.zeros(len(starts) + 1, np.int64)
+    q = 0
+    for row in range(len(starts)):
+        stack_v[0], stack_d[0] = starts[row], 0.0
+        top = 1
+        while top:
+            top -= 1
+            cur, depth = stack_v[top], stack_d[top]
+            if seen[cur] != row:
+                seen[cur] = row
+                if q == len(nodes):
+                    grown = np.empty(2 * len(nodes), np.int64)
+                    grown[:q] = nodes[:q]
+                    nodes = grown
+                nodes[q] = cur
+                q += 1
+            if depth >= max_depth:
+                continue
+            for k in range(indptr[cur], indptr[cur + 1]):
+                nei = indices[k]
+                if seen[nei] == row:
+                    continue
+                if top == len(stack_v):
+                    grown_v, grown_d = np.empty(2 * top, np.int64), np.empty(2 * top)
+                    grown_v[:top], grown_d[:top] = stack_v[:top], stack_d[:top]
+                    stack_v, stack_d = grown_v, grown_d
+                stack_v[top], stack_d[top] = nei, depth + steps[k]
+                top += 1
+        ptr[row + 1] = q
+    return ptr, nodes[:q].copy()
+
+
+@njit(cache=True, nogil=True)
+def greedy_match(a, b, n_a, n_b):  # pragma: no cover - compiled
+    """Accept pair k (in order) iff neither a[k] nor b[k] was taken by an earlier accepted pair."""
+    used_a = np.zeros(n_a, np.bool_)
+    used_b = np.zeros(n_b, np.bool_)
+    accepted = np.zeros(len(a), np.bool_)
+    for k in range(len(a)):
+        if not used_a[a[k]] and not used_b[b[k]]:
+            accepted[k] = used_a[a[k]] = used_b[b[k]] = True
+    return accepted
+
+
+@njit(cache=True, nogil=True)
+def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred):  # pragma: no cover - compiled
+    """Matched pairs of every couple i: the greedy over the frame's pairs (pred in sub-graph i, GT in
+    sub-graph i) in global priority order, for all couples in one pass over the pairs.
+
+    Each pair (p, g), in order, is offered to every couple whose pred sub-graph holds p (an inverted
+    index) and accepted there when g is in its GT sub-graph and neither is taken yet: the sequential
+    greedy of every couple at once, without sorting any couple's pairs.
+    """
+    n_s = len(ptr_p) - 1
+    # pred node -> (couple, entry) of its sub-graph memberships
+    inv_ptr = np.zeros(n_pred + 1, np.int64)
+    for j in range(len(nodes_p)):
+        inv_ptr[nodes_p[j] + 1] += 1
+    for v in range(n_pred):
+        inv_ptr[v + 1] += inv_ptr[v]
+    fill = inv_ptr[:-1].copy()
+    inv_sub = np.empty(len(nodes_p), np.int64)
+    for i in range(n_s):
+        for j in range(ptr_p[i], ptr_p[i + 1]):
+            inv_sub[fill[nodes_p[j]]] = i
+            fill[nodes_p[j]] += 1
+    used_p = np.zeros(len(nodes_p), np.bool_)
+    # (couple, GT node) memberships in an open-addressing table: state 1 member, 2 taken
+    n_gt = 1
+    for j in range(len(nodes_g)):
+        n_gt = max(n_gt, nodes_g[j] + 1)
+    for q in range(len(gg)):
+        n_gt = max(n_gt, gg[q] + 1)
+    size = 1
+    while size < 2 * len(nodes_g) + 2:
+        size *= 2
+    keys = np.full(size, -1, np.int64)
+    state = np.zeros(size, np.int8)
+    for i in range(n_s):
+        for j in range(ptr_g[i], ptr_g[i + 1]):
+            key = i * n_gt + nodes_g[j]
+            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
+            while keys[h] >= 0 and keys[h] != key:
+                h = (h + 1) & (size - 1)
+            keys[h], state[h] = key, 1
+    matched = np.zeros(n_s, np.int64)
+    for q in range(len(pp)):
+        p, g = pp[q], gg[q]
+        for e in range(inv_ptr[p], inv_ptr[p + 1]):
+            if used_p[e]:
+                continue
+            key = inv_sub[e] * n_gt + g
+            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
+            while keys[h] >= 0 and keys[h] != key:
+                h = (h + 1) & (size - 1)
+            if keys[h] == key and state[h] == 1:
+                state[h] = 2
+                used_p[e] = True
+                matched[inv_sub[e]] += 1
+    return matched
+
+
+@njit(cache=True, nogil=True)
+def csr_by_source(n, src, dst, w):  # pragma: no cover - compiled
+    """(indptr, dst, w) grouped by source node, each group in input order (a stable counting sort)."""
+    indptr = np.zeros(n + 1, np.int64)
+    for u in src:
+        indptr[u + 1] += 1
+    for v in range(n):
+        indptr[v + 1] += indptr[v]
+    fill = indptr[:-1].copy()
+    out_dst, out_w = np.empty(len(src), np.int64), np.empty(len(src))
+    for k in range(len(src)):
+        out_dst[fill[src[k]]], out_w[fill[src[k]]] = dst[k], w[k]
+        fill[src[k]] += 1
+    return indptr, out_dst, out_w

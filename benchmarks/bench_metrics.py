@@ -11,8 +11,8 @@ times), best time of each; the speed-up is the ratio of the two. Ours is the bat
 (`lane_frame_record` per frame, as `topogpt.evaluate` calls it) is timed beside it. Point level:
 frames/s (best of a few runs), and against the previous exact implementation
 (`tests/unit/metrics/reference_point_level.py`, same results bit for bit) on the same frames,
-interleaved like the lane level. The first call loads the compiled kernels (or compiles them, a few
-seconds, after a fresh install); it is not timed.
+interleaved like the lane level. The first call loads the compiled kernels (or compiles them, about 30 s
+on 2 cores, where `scripts/setup.sh` has not); it is not timed.
 """
 
 from __future__ import annotations

@@ -9,3 +9,5 @@ python -m pip install -q -e ".[dev]"
 python -m pip install -q --no-deps -r requirements/devkit.txt
 # ...and check that the tests can import it (tests/unit/metrics/devkit_oracle.py says why not).
 python -c "import sys; sys.path.insert(0, 'tests/unit/metrics'); import devkit_oracle; sys.exit(devkit_oracle.load_devkit()[1])"
+# The point-level metrics' compiled loops: built once here (about 30 s on 2 cores), then loaded from numba's cache.
+python -c "from topogpt.metrics.functional.point_level import compile_kernels; compile_kernels()"

@@ -67,6 +67,7 @@ __all__ = [
     "PointGraph",
     "PointLevelConfig",
     "apls",
+    "compile_kernels",
     "geo_topo",
     "graph_iou",
     "greedy_one_to_one",
@@ -218,6 +219,20 @@ def point_level_frame(pred: LaneGraph, target: LaneGraph, cfg: PointLevelConfig)
         warnings.simplefilter("ignore", RuntimeWarning)
         geo, topo, jtopo = geo_topo(g, p, cfg)
     return np.array([graph_iou(g, p, cfg), split_detection_accuracy(g, p, cfg), geo, topo, jtopo, apls(g, p, cfg)])
+
+
+def compile_kernels() -> None:
+    """Compile the point level's numba kernels, or load them from numba's cache beside the modules: one
+    built-in scene scored against a shifted copy of itself with each preset's code path. The first call
+    after an install takes about 30 s on a 2-core CPU (`scripts/setup.sh` makes it), later ones under 1 s.
+    """
+    from topogpt.data.examples import example_graphs
+
+    g = example_graphs()[0]
+    moved = LaneGraph(g.lanes + np.float32(0.3), g.edges, name=g.name)
+    for preset in ("openlanev2", "cgnet_reference"):
+        point_level_frame(moved, g, PRESETS[preset])
+    point_level_frame(moved, g, resolve_config(directed=False))
 
 
 def point_level_compute(sums: np.ndarray, counts: np.ndarray) -> dict[str, float]:

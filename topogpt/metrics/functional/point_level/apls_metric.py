@@ -1,7 +1,8 @@
 """APLS (average path length similarity): unique undirected edges with lengths (`_undirected`),
 snapping one graph's nodes into the other (`_snap`: reuse a nearby node, else split the nearest edge
-within `apls_snap`), shortest paths by Dijkstra (`_shortest`, compiled: `graph_kernels`), the one-way path score
-C = 1 - mean |L - L'| / L (`_path_score`) and `apls`, the harmonic mean of both directions.
+within `apls_snap`), the one-way path score C = 1 - mean |L - L'| / L (`_path_score`, its searches and
+costs compiled: `graph_kernels.path_costs`) and `apls`, the harmonic mean of both directions.
+`_shortest` runs the same searches into an (S, n) matrix (the tests hold it against scipy's Dijkstra).
 """
 
 from __future__ import annotations

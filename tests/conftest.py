@@ -1,4 +1,5 @@
 import os
+from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
@@ -7,6 +8,8 @@ import pytest
 os.environ.setdefault("WANDB_MODE", "offline")
 
 REQUIRE_DEVKIT = "TOPOGPT_REQUIRE_DEVKIT"
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def devkit_missing(why: str) -> NoReturn:
@@ -78,4 +81,19 @@ def carla_small(tmp_path_factory):
             chunk_size=16,
         )
     )
+    return out
+
+
+@pytest.fixture(scope="session")
+def carla_bounds(tmp_path_factory):
+    """Town02 prepared through the shipped configs/prepare/carla.yaml (which keeps the lane boundaries), as
+    its own validation split, with sparse poses."""
+    from topogpt.data.prepare import main as prepare_main
+
+    out = tmp_path_factory.mktemp("carla_bounds")
+    prepare_main(
+        ["--config", str(ROOT / "configs/prepare/carla.yaml"), "--towns", "[Town02]", "--output_dir", str(out),
+         "--splits", "{validation: [carla_Town02]}", "--scene.pose_spacing", "40", "--scene.min_pose_distance", "30",
+         "--num_workers", "1", "--poses_per_unit", "16", "--chunk_size", "16"]
+    )  # fmt: skip
     return out

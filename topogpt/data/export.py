@@ -40,7 +40,8 @@ from topogpt.data.cameras import GROUND_Z, camera_rig
 from topogpt.data.dataset import LaneGraphDataset
 from topogpt.data.geometry import resample_lanes
 from topogpt.data.render import RenderConfig, RoadScene, infer_marks, render_frame
-from topogpt.data.shards import atomic_pickle, record_to_graph
+from topogpt.data.sensors import graph_and_bounds
+from topogpt.data.shards import atomic_pickle
 
 log = logging.getLogger(__name__)
 
@@ -160,15 +161,15 @@ def export(cfg: ExportConfig) -> dict[str, int]:
         prev_map = None
         for i in tqdm(range(n), desc=f"export {split}", unit="frame"):
             rec = ds[i]
-            g = record_to_graph(rec)
+            g, bounds = graph_and_bounds(rec)  # the map's lane boundaries where the shards keep them
+            scene = RoadScene(g.lanes, g.edges, bounds=bounds)
+            marks = infer_marks(scene, cfg.render)  # the marks drawn, and the annotation's junction flags
             if rec["map"] != prev_map or count == cfg.frames_per_segment:
                 seg, count, prev_map = seg + 1, 0, rec["map"]
             segment = f"{seg:05d}"
             ts = str(t0 + dt * (i + 1))
             frame_rig = rig.jittered(np.random.default_rng([cfg.seed, 1, i]))
-            images = render_frame(
-                RoadScene(g.lanes, g.edges), frame_rig, cfg.render, np.random.default_rng([cfg.seed, 2, i])
-            )
+            images = render_frame(scene, frame_rig, cfg.render, np.random.default_rng([cfg.seed, 2, i]), marks=marks)
             sensor = frame_rig.to_openlanev2()
             for c, cam in enumerate(frame_rig.names):
                 rel = f"{split}/{segment}/image/{cam}/{ts}.jpg"
@@ -179,7 +180,7 @@ def export(cfg: ExportConfig) -> dict[str, int]:
                     raise OSError(f"export: could not write {path}")
                 sensor[cam] = {"image_path": rel, **sensor[cam]}
             x, y, heading = (float(v) for v in rec["pose"])
-            junction = infer_marks(RoadScene(g.lanes, g.edges), cfg.render).junction
+            junction = marks.junction
             frame = {
                 "version": "v2.2.1",
                 "segment_id": segment,

@@ -435,7 +435,11 @@ class Palette:
 
 
 def draw_texture(
-    scene: RoadScene, cfg: RenderConfig, rng: np.random.Generator, palette: Palette | None = None
+    scene: RoadScene,
+    cfg: RenderConfig,
+    rng: np.random.Generator,
+    palette: Palette | None = None,
+    marks: Marks | None = None,
 ) -> np.ndarray:
     """The (rows, cols) uint8 grey-level ground texture of a scene (rows along y, columns along x): the class
     levels OFFROAD / ASPHALT (with noise) / WHITE / YELLOW; `texture_rgb` colours it."""
@@ -448,7 +452,7 @@ def draw_texture(
         cv2.fillPoly(tex, [poly], ASPHALT, cv2.LINE_8, _SHIFT)  # one call per lane: a union
     a = cfg.noise / 32.0  # the tile's spread is 32 grey levels around 128, at most 2.5 of them
     tex = cv2.addWeighted(tex, 1.0, noise, a, -128.0 * a)
-    marks = infer_marks(scene, cfg)
+    marks = infer_marks(scene, cfg) if marks is None else marks
     runs, classes = marks.runs(cfg.dash, _fixed(marks.points, cfg))
     mw = max(2, int(round(cfg.mark_width / cfg.res)))
     for klass, level in ((SOLID, WHITE), (DASHED, WHITE), (CENTRE, YELLOW)):
@@ -557,13 +561,15 @@ def render_frame(
     cfg: RenderConfig | None = None,
     seed: int | np.random.Generator = 0,
     pad_to: int = 32,
+    marks: Marks | None = None,
 ) -> np.ndarray:
     """Every camera's image of `scene`: (S, H, W, 3) uint8 RGB, each view at the top left of a canvas of
-    `rig.padded_hw(pad_to)` (K unchanged), zeros elsewhere. Deterministic for an int seed."""
+    `rig.padded_hw(pad_to)` (K unchanged), zeros elsewhere. Deterministic for an int seed. `marks`: the
+    scene's `infer_marks`, when the caller has them already."""
     cfg = cfg or RenderConfig()
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     palette = Palette.draw(rng)
-    tex = draw_texture(scene, cfg, rng, palette)
+    tex = draw_texture(scene, cfg, rng, palette, marks)
     vehicles = place_vehicles(scene, cfg, rng)
     colours = rng.uniform(20, 230, (len(vehicles), 3))
     views = vehicle_views(vehicles, colours, rig)

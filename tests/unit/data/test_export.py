@@ -123,3 +123,23 @@ def test_shipped_export_configs_parse(path):
     cfg = parse_config(["--config", str(path)])
     assert cfg.subset in path.stem and set(cfg.splits) == {"train", "val"}
     assert (ROOT / "configs" / "prepare" / "carla.yaml").exists()
+
+
+def test_export_renders_the_maps_boundaries_and_infers_marks_once(carla_bounds, tmp_path, monkeypatch):
+    import topogpt.data.export as ex
+
+    seen, inferred = [], []
+    real_render, real_infer = ex.render_frame, ex.infer_marks
+    monkeypatch.setattr(
+        ex, "render_frame", lambda scene, *a, **k: seen.append(scene.bounds) or real_render(scene, *a, **k)
+    )
+    import topogpt.data.render as render
+
+    for module in (ex, render):  # the export's own call and any inside the renderer
+        monkeypatch.setattr(module, "infer_marks", lambda *a, **k: inferred.append(1) or real_infer(*a, **k))
+    cfg = ExportConfig(data_dir=str(carla_bounds), output_dir=str(tmp_path), subset="B", scale=0.1, limit=2,
+                       splits={"val": "validation"}, render=RenderConfig(vehicles=(0, 0)))  # fmt: skip
+    export(cfg)
+    assert len(seen) == 2 and all(b for b in seen)  # the shards' boundaries reach the renderer
+    assert {side for b in seen for _, side, _, _ in b} == {"left", "right"}
+    assert len(inferred) == 2  # one mark inference per frame: drawn and annotated from the same marks

@@ -3,8 +3,6 @@ augmentation so that GT lanes projected with the moved rig land on the rendered 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -20,8 +18,6 @@ from topogpt.data.sensors import CameraRenderer, SensorConfig, move_rigs, rig_of
 from topogpt.data.tokenizer import LaneTokenizer
 
 PLAIN = RenderConfig(vehicles=(0, 0), brightness=0.0, exposure=0.0, white_balance=0.0, noise=0.0)
-
-ROOT = Path(__file__).resolve().parents[3]
 
 
 def road(y: float, x0: float = -45.0, x1: float = 45.0) -> np.ndarray:
@@ -123,21 +119,6 @@ def test_datamodule_yields_camera_batches(carla_small, caplog):
     with pytest.raises(ValueError, match="unknown rig"):
         SensorConfig(rig="openlanev2_C")
     assert camera_rig("openlanev2_B", 0.1).padded_hw(32) == (96, 160)
-
-
-@pytest.fixture(scope="module")
-def carla_bounds(tmp_path_factory):
-    """Town02 prepared through the shipped configs/prepare/carla.yaml (which keeps the lane boundaries), as
-    its own validation split, with sparse poses."""
-    from topogpt.data.prepare import main as prepare_main
-
-    out = tmp_path_factory.mktemp("carla_bounds")
-    prepare_main(
-        ["--config", str(ROOT / "configs/prepare/carla.yaml"), "--towns", "[Town02]", "--output_dir", str(out),
-         "--splits", "{validation: [carla_Town02]}", "--scene.pose_spacing", "40", "--scene.min_pose_distance", "30",
-         "--num_workers", "1", "--poses_per_unit", "16", "--chunk_size", "16"]
-    )  # fmt: skip
-    return out
 
 
 def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds, caplog):

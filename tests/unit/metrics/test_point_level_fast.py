@@ -90,7 +90,7 @@ def test_compiled_dfs_equals_sequential_dfs(directed):
     assert revisits > 0  # merges: nodes reached from two sides, where the DFS order decides
 
 
-def test_compiled_dijkstra_equals_scipy():
+def test_compiled_searches_equal_scipy_dijkstra():
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
@@ -108,7 +108,20 @@ def test_compiled_dijkstra_equals_scipy():
             src = rng.choice(n, size=min(n, 40), replace=False)
             for limit in (np.inf, 12.5):
                 want = dijkstra(m, directed=False, indices=src, limit=limit)
-                np.testing.assert_array_equal(fast._shortest(n, e, length, src, limit), want)
+                np.testing.assert_array_equal(_searches(n, e, length, src, limit), want)
+
+
+def _searches(n, edges, length, sources, limit):
+    """(S, n) distances from APLS's compiled single-source search (`graph_kernels._sssp`), one source at a time."""
+    from topogpt.metrics.functional.point_level.apls_metric import _csr
+    from topogpt.metrics.functional.point_level.graph_kernels import _sssp
+
+    graph = _csr(n, edges, length)
+    out = np.full((len(sources), n), np.inf)
+    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, bool), np.empty(n, np.int64)
+    for row, s in enumerate(sources):
+        _sssp(*graph, int(s), float(limit), out[row], queue, queued, touched)
+    return out
 
 
 def test_first_occurrence_equals_np_unique():

@@ -32,7 +32,6 @@ import numpy as np
 
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.metrics.functional.point_level.apls_metric import _path_score as _path_score
-from topogpt.metrics.functional.point_level.apls_metric import _shortest as _shortest
 from topogpt.metrics.functional.point_level.apls_metric import _snap as _snap
 from topogpt.metrics.functional.point_level.apls_metric import _undirected as _undirected
 from topogpt.metrics.functional.point_level.apls_metric import apls
@@ -207,7 +206,7 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
         return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
     sub_p = propagate_all(pi_, mp[sel], depth)
     sub_g = propagate_all(gi_, mg[sel], depth)
-    p_sub, r_sub = _subgraph_match(sub_p, sub_g, (pp, gg), n_p)
+    p_sub, r_sub = _subgraph_match(sub_p, sub_g, (pp, gg), n_p, n_g)
     return _f1(geo_p, geo_r), scaled_f1(is_topo, topo_empty), scaled_f1(is_junction, nan)
 
 

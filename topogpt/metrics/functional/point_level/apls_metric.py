@@ -2,7 +2,6 @@
 snapping one graph's nodes into the other (`_snap`: reuse a nearby node, else split the nearest edge
 within `apls_snap`), the one-way path score C = 1 - mean |L - L'| / L (`_path_score`, its searches and
 costs compiled: `graph_kernels.path_costs`) and `apls`, the harmonic mean of both directions.
-`_shortest` runs the same searches into an (S, n) matrix (the tests hold it against scipy's Dijkstra).
 """
 
 from __future__ import annotations
@@ -10,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
-from topogpt.metrics.functional.point_level.graph_kernels import csr_by_source, path_costs, shortest_paths
+from topogpt.metrics.functional.point_level.graph_kernels import csr_by_source, path_costs
 from topogpt.metrics.functional.point_level.graphs import PointGraph
-from topogpt.metrics.functional.point_level.grid_kernels import check_extent, nearest_edges, nearest_nodes
+from topogpt.metrics.functional.point_level.grid_kernels import nearest_edges, nearest_nodes
 
 
 def _undirected(graph: PointGraph) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +42,6 @@ def _snap(points: np.ndarray, nodes: np.ndarray, edges: np.ndarray, cfg: PointLe
             np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1) if len(edges) else np.zeros(0),
         )
         return nodes, e, length, where
-    check_extent("APLS graph nodes", 2.0 * cfg.apls_snap, nodes)
     best, t_b, proj_b, d_b = nearest_edges(points, nodes, edges, cfg.apls_snap)
     ok = d_b <= cfg.apls_snap
     ea, eb = edges[best, 0], edges[best, 1]
@@ -129,13 +127,6 @@ def _csr(n: int, edges: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.
     src = np.concatenate([edges[:, 0], edges[:, 1]]).astype(np.int64)
     dst = np.concatenate([edges[:, 1], edges[:, 0]]).astype(np.int64)
     return csr_by_source(n, src, dst, np.concatenate([w, w]))
-
-
-def _shortest(n: int, edges: np.ndarray, length: np.ndarray, sources: np.ndarray, limit: float = np.inf) -> np.ndarray:
-    """(S, n) shortest path lengths on the undirected weighted graph (inf if unreachable or > limit)."""
-    if len(sources) == 0:
-        return np.zeros((0, n))
-    return shortest_paths(*_csr(n, edges, length), np.asarray(sources, np.int64), limit)
 
 
 def _path_score(

@@ -1,18 +1,16 @@
 """Compiled (numba) graph searches and matchings of the point-level metrics, each the sequential
 definition it replaces.
 
-- `shortest_paths`: single-source shortest paths from every source on an undirected CSR graph
-  (label correcting, Dijkstra where that would take long). Every distance is the smallest
-  left-to-right sum of edge lengths along a path: the same float the scipy / networkx Dijkstra
-  computes, whatever order nodes are reached in.
 - `path_costs`: APLS's node pairs (row-major, as `np.nonzero` lists them) and their costs, one
-  source at a time over its connected component, without (N, N) matrices.
+  source at a time over its connected component, without (N, N) matrices; its searches (`_sssp`:
+  label correcting, Dijkstra where that would take long) give every distance as the smallest
+  left-to-right sum of edge lengths along a path, the float the scipy / networkx Dijkstra computes.
 - `dfs_subgraphs`: CGNet's `propagateByDistance` (LIFO stack, neighbours pushed in list order,
   visited when popped, depth summed along the DFS path) from many starts.
 - `greedy_match`: the sequential greedy one-to-one matching of pairs given in priority order.
 - `subgraph_match_counts`: that matching for every (pred sub-graph, GT sub-graph) couple, over the
   frame's candidate pairs restricted to the couple, in their global priority order.
-- `csr_by_source`: edges grouped by source node (a stable counting sort).
+- `group_by` / `csr_by_source`: items grouped by a small integer key (a stable counting sort).
 
 Compiled on first use and cached beside this file (`cache=True`). Geometry (cell grids, hashing,
 interpolation): `grid_kernels`.
@@ -72,17 +70,6 @@ def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  
     dist[:] = np.inf
     _dijkstra(indptr, indices, weights, src, limit, dist)
     return -1
-
-
-@njit(cache=True, nogil=True)
-def shortest_paths(indptr, indices, weights, sources, limit):  # pragma: no cover - compiled
-    """(S, n) shortest path lengths from `sources` (inf where unreachable or longer than `limit`)."""
-    n = len(indptr) - 1
-    out = np.full((len(sources), n), np.inf)
-    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
-    for row in range(len(sources)):
-        _sssp(indptr, indices, weights, sources[row], limit, out[row], queue, queued, touched)
-    return out
 
 
 @njit(cache=True, nogil=True)
@@ -169,16 +156,7 @@ def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragm
                     queue[size] = ix_s[k]
                     size += 1
         n_comp += 1
-    comp_ptr = np.zeros(n_comp + 1, np.int64)
-    for t in range(n):
-        comp_ptr[label[t] + 1] += 1
-    for c in range(n_comp):
-        comp_ptr[c + 1] += comp_ptr[c]
-    fill = comp_ptr[:-1].copy()
-    comp_nodes = np.empty(n, np.int64)
-    for t in range(n):
-        comp_nodes[fill[label[t]]] = t
-        fill[label[t]] += 1
+    comp_ptr, comp_nodes = group_by(n_comp, label)
     cost = np.empty(max(16, n), np.float64)
     q = 0
     for s in range(n):
@@ -216,17 +194,19 @@ def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragm
                     cost[q] = 1.0
                 q += 1
             if ws >= 0:
-                if reached2 < 0:
-                    d_d[:] = np.inf
-                else:
-                    for k in range(reached2):
-                        d_d[touched2[k]] = np.inf
-        if reached < 0:
-            d_s[:] = np.inf
-        else:
-            for k in range(reached):
-                d_s[touched[k]] = np.inf
+                _reset(d_d, touched2, reached2)
+        _reset(d_s, touched, reached)
     return cost[:q].copy()
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _reset(dist, touched, reached):  # pragma: no cover - compiled
+    """`dist` back to all inf after an `_sssp` that reached `reached` nodes (-1: all of them may be set)."""
+    if reached < 0:
+        dist[:] = np.inf
+    else:
+        for k in range(reached):
+            dist[touched[k]] = np.inf
 
 
 @njit(cache=True, nogil=True)
@@ -282,7 +262,7 @@ def greedy_match(a, b, n_a, n_b):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred):  # pragma: no cover - compiled
+def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred, n_gt):  # pragma: no cover - compiled
     """Matched pairs of every couple i: the greedy over the frame's pairs (pred in sub-graph i, GT in
     sub-graph i) in global priority order, for all couples in one pass over the pairs.
 
@@ -291,25 +271,12 @@ def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred):  # pr
     greedy of every couple at once, without sorting any couple's pairs.
     """
     n_s = len(ptr_p) - 1
-    # pred node -> (couple, entry) of its sub-graph memberships
-    inv_ptr = np.zeros(n_pred + 1, np.int64)
-    for j in range(len(nodes_p)):
-        inv_ptr[nodes_p[j] + 1] += 1
-    for v in range(n_pred):
-        inv_ptr[v + 1] += inv_ptr[v]
-    fill = inv_ptr[:-1].copy()
-    inv_sub = np.empty(len(nodes_p), np.int64)
+    couple_p = np.empty(len(nodes_p), np.int64)  # the couple of every pred sub-graph entry
     for i in range(n_s):
-        for j in range(ptr_p[i], ptr_p[i + 1]):
-            inv_sub[fill[nodes_p[j]]] = i
-            fill[nodes_p[j]] += 1
+        couple_p[ptr_p[i] : ptr_p[i + 1]] = i
+    inv_ptr, inv = group_by(n_pred, nodes_p)  # pred node -> its entries
     used_p = np.zeros(len(nodes_p), np.bool_)
     # (couple, GT node) memberships in an open-addressing table: state 1 member, 2 taken
-    n_gt = 1
-    for j in range(len(nodes_g)):
-        n_gt = max(n_gt, nodes_g[j] + 1)
-    for q in range(len(gg)):
-        n_gt = max(n_gt, gg[q] + 1)
     size = 1
     while size < 2 * len(nodes_g) + 2:
         size *= 2
@@ -317,39 +284,54 @@ def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred):  # pr
     state = np.zeros(size, np.int8)
     for i in range(n_s):
         for j in range(ptr_g[i], ptr_g[i + 1]):
-            key = i * n_gt + nodes_g[j]
-            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
-            while keys[h] >= 0 and keys[h] != key:
-                h = (h + 1) & (size - 1)
-            keys[h], state[h] = key, 1
+            h = _slot(keys, i * n_gt + nodes_g[j])
+            keys[h], state[h] = i * n_gt + nodes_g[j], 1
     matched = np.zeros(n_s, np.int64)
     for q in range(len(pp)):
-        p, g = pp[q], gg[q]
-        for e in range(inv_ptr[p], inv_ptr[p + 1]):
+        for e in inv[inv_ptr[pp[q]] : inv_ptr[pp[q] + 1]]:
             if used_p[e]:
                 continue
-            key = inv_sub[e] * n_gt + g
-            h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & (size - 1)
-            while keys[h] >= 0 and keys[h] != key:
-                h = (h + 1) & (size - 1)
-            if keys[h] == key and state[h] == 1:
+            h = _slot(keys, couple_p[e] * n_gt + gg[q])
+            if state[h] == 1:
                 state[h] = 2
                 used_p[e] = True
-                matched[inv_sub[e]] += 1
+                matched[couple_p[e]] += 1
     return matched
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _slot(keys, key):  # pragma: no cover - compiled
+    """The slot of `key` in an open-addressing table of non-negative keys (-1 = empty; size a power of 2):
+    where it is, else the empty slot where it would go."""
+    mask = len(keys) - 1
+    h = ((key * np.int64(-7046029254386353131)) >> np.int64(17)) & mask
+    while keys[h] >= 0 and keys[h] != key:
+        h = (h + 1) & mask
+    return h
+
+
+@njit(cache=True, nogil=True)
+def group_by(n, keys):  # pragma: no cover - compiled
+    """Items grouped by key in 0..n-1, each group in input order (a stable counting sort).
+
+    Returns:
+        (ptr (n + 1,), order): the items of key k are order[ptr[k]:ptr[k + 1]].
+    """
+    ptr = np.zeros(n + 1, np.int64)
+    for k in keys:
+        ptr[k + 1] += 1
+    for v in range(n):
+        ptr[v + 1] += ptr[v]
+    fill = ptr[:-1].copy()
+    order = np.empty(len(keys), np.int64)
+    for i in range(len(keys)):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    return ptr, order
 
 
 @njit(cache=True, nogil=True)
 def csr_by_source(n, src, dst, w):  # pragma: no cover - compiled
-    """(indptr, dst, w) grouped by source node, each group in input order (a stable counting sort)."""
-    indptr = np.zeros(n + 1, np.int64)
-    for u in src:
-        indptr[u + 1] += 1
-    for v in range(n):
-        indptr[v + 1] += indptr[v]
-    fill = indptr[:-1].copy()
-    out_dst, out_w = np.empty(len(src), np.int64), np.empty(len(src))
-    for k in range(len(src)):
-        out_dst[fill[src[k]]], out_w[fill[src[k]]] = dst[k], w[k]
-        fill[src[k]] += 1
-    return indptr, out_dst, out_w
+    """(indptr, dst, w) grouped by source node, each group in input order."""
+    indptr, order = group_by(n, src)
+    return indptr, dst[order], w[order]

@@ -5,7 +5,9 @@
   distances for the candidates; `break_ties_by_index` makes a quicksort of their distances stable.
 - `first_occurrence`: equal rows grouped in first-occurrence order (hash table).
 - `interpolate_pairs`: CGNet's edge interpolation into neighbour lists.
-- `check_extent`: a clear error for coordinates no grid can hold.
+
+A grid refuses, with a `ValueError` that says why, coordinates that are not finite or too far
+apart for int64 cell keys.
 
 Compiled on first use and cached beside this file (`cache=True`). Searches and matchings:
 `graph_kernels`.
@@ -16,20 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-
-def check_extent(what: str, cell: float, *arrays: np.ndarray) -> None:
-    """A clear error where coordinates are not finite or span more grid cells than int64 keys hold."""
-    pts = np.concatenate([np.asarray(x, np.float64).reshape(-1, 2) for x in arrays])
-    if not len(pts):
-        return
-    if not np.isfinite(pts).all():
-        raise ValueError(f"point-level metrics: {what} have non-finite coordinates")
-    cells = (pts.max(axis=0) - pts.min(axis=0)) / cell + 3.0
-    if float(cells[0]) * float(cells[1]) > 2.0**60:
-        raise ValueError(
-            f"point-level metrics: {what} span {pts.min(axis=0).tolist()} to {pts.max(axis=0).tolist()}, "
-            f"too far for a grid of cells of {cell:g}: are the coordinates in metres?"
-        )
+from topogpt.metrics.functional.point_level.graph_kernels import group_by
 
 
 @njit(cache=True, nogil=True)
@@ -151,6 +140,8 @@ def _grid(xs, ys, cell):  # pragma: no cover - compiled
     `_cell_range`: from the table `starts` (nx * ny + 1) when the grid is small, else by binary
     search in the sorted `keys`.
     """
+    if not (np.isfinite(xs).all() and np.isfinite(ys).all()):
+        raise ValueError("point-level metrics: non-finite coordinates (a graph node or a lane point)")
     if (xs.max() - xs.min()) / cell * ((ys.max() - ys.min()) / cell) > 2.0**60:
         raise ValueError("point-level metrics: coordinates too far apart for a grid of cells (are they metres?)")
     cx = np.floor(xs / cell).astype(np.int64)
@@ -310,21 +301,10 @@ def interpolate_pairs(pairs, step, wx0, wx1, wy0, wy1, directed):  # pragma: no 
             src[2 * k], dst[2 * k] = n1, n2
             src[2 * k + 1], dst[2 * k + 1] = n2, n1
     keep, _ = first_occurrence(src, dst, np.zeros(n_adj, np.bool_))
-    n = len(pos)
-    indptr = np.zeros(n + 1, np.int64)
-    for k in keep:
-        indptr[src[k] + 1] += 1
-    for v in range(n):
-        indptr[v + 1] += indptr[v]
-    fill = indptr[:-1].copy()
-    indices = np.empty(len(keep), np.int64)
-    steps = np.empty(len(keep))
-    for k in keep:  # stable by source: each list in insertion order
-        u, v = src[k], dst[k]
-        indices[fill[u]] = v
-        steps[fill[u]] = np.sqrt((pos[u, 0] - pos[v, 0]) ** 2 + (pos[u, 1] - pos[v, 1]) ** 2)
-        fill[u] += 1
-    return pos, indptr, indices, steps
+    indptr, order = group_by(len(pos), src[keep])  # stable by source: each list in insertion order
+    heads, tails = src[keep][order], dst[keep][order]
+    steps = np.sqrt((pos[heads, 0] - pos[tails, 0]) ** 2 + (pos[heads, 1] - pos[tails, 1]) ** 2)
+    return pos, indptr, tails, steps
 
 
 @njit(cache=True, nogil=True)

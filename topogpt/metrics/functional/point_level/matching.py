@@ -152,6 +152,7 @@ def _subgraph_match(
     sub_g: tuple[np.ndarray, np.ndarray],
     pairs: tuple[np.ndarray, np.ndarray],
     n_pred: int,
+    n_gt: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Greedy matching of every (pred sub-graph, GT sub-graph) couple; returns (p, r) per couple.
 
@@ -160,10 +161,11 @@ def _subgraph_match(
         sub_g: (ptr (S + 1,), GT nodes) likewise.
         pairs: the frame's candidate (pred, GT) pairs in priority order.
         n_pred: predicted nodes in the frame.
+        n_gt: GT nodes in the frame.
     """
     pp, gg = pairs
     (ptr_p, nodes_p), (ptr_g, nodes_g) = sub_p, sub_g
     size_p, size_g = np.diff(ptr_p), np.diff(ptr_g)
     pp, gg = np.asarray(pp, np.int64), np.asarray(gg, np.int64)
-    matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred)
+    matched = subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred, n_gt)
     return matched / np.maximum(size_p, 1), matched / np.maximum(size_g, 1)

@@ -29,7 +29,7 @@ from litdata import StreamingDataLoader
 
 from topogpt.data.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.dataset import LaneGraphDataset
+from topogpt.data.dataset import LaneGraphDataset, prepared_scene_config
 from topogpt.data.mixture import MixtureDataset
 from topogpt.data.pipeline import BatchCollator, SampleBuilder
 from topogpt.data.sensors import CameraRenderer, SensorConfig, graph_and_bounds
@@ -38,16 +38,10 @@ from topogpt.data.tokenizer import LaneTokenizer
 log = logging.getLogger(__name__)
 
 
-def _warn_without_boundaries(data_dir: str, warned: set[str]) -> None:
-    """Say once per folder (`warned`) when cameras will render a dataset prepared without its lane boundaries."""
-    stats = Path(data_dir) / "stats.json"
-    if data_dir in warned or not stats.exists():
-        return
-    import json
-
-    scene = json.loads(stats.read_text()).get("config", {}).get("scene", {})
-    if not scene.get("with_boundaries", False):
-        warned.add(data_dir)
+def _warn_without_boundaries(data_dir: str) -> None:
+    """Say when cameras will render a dataset prepared without its lane boundaries."""
+    scene = prepared_scene_config(data_dir)
+    if scene is not None and not scene.get("with_boundaries", False):
         log.warning(
             "%s was prepared without lane boundaries (scene.with_boundaries false): the cameras render lane marks "
             "from the centerlines offset by half a lane width; prepare it again with --scene.with_boundaries true "
@@ -170,8 +164,6 @@ class LaneGraphDataModule(L.LightningDataModule):
     def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []
         for d in self.data_dirs:
-            if self.sensors is not None:
-                _warn_without_boundaries(d, self.__dict__.setdefault("_warned_bounds", set()))
             for split in splits:
                 path = self._split_dir(d, split)
                 if not (path / "index.json").exists():
@@ -204,6 +196,8 @@ class LaneGraphDataModule(L.LightningDataModule):
         if stage in (None, "fit") and self.train_set is None:
             self.train_set = self._dataset(self.train_splits, True, self.hparams.data_fraction, True)
         if self.val_set is None:
+            for d in self.data_dirs if self.sensors is not None else ():  # once per module
+                _warn_without_boundaries(d)
             self.val_set = self._dataset([self.hparams.val_split], False, 1.0, False)
             if self.hparams.val_subset is not None and len(self.data_dirs) == 1:
                 n = min(self.hparams.val_subset, len(self.val_set))

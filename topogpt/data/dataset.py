@@ -36,8 +36,8 @@ from topogpt.data.lane_graph import LaneGraph
 from topogpt.data.shards import record_to_graph
 
 
-def prepared_scene_range(data_dir: str | Path) -> tuple[tuple[float, float], tuple[float, float]] | None:
-    """(x_range, y_range) a prepared dataset's scenes were cut at (its stats.json `config.scene`), or None.
+def prepared_scene_config(data_dir: str | Path) -> dict[str, Any] | None:
+    """The scene retrieval settings a dataset was prepared with (its stats.json `config.scene`), or None.
 
     None for a data_dir without stats.json (prepared by hand) or with an older one that lacks the prepare config.
     """
@@ -46,6 +46,15 @@ def prepared_scene_range(data_dir: str | Path) -> tuple[tuple[float, float], tup
         return None
     try:
         scene = json.loads(stats.read_text())["config"]["scene"]
+    except (KeyError, TypeError, ValueError):
+        return None
+    return scene if isinstance(scene, dict) else None
+
+
+def prepared_scene_range(data_dir: str | Path) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """(x_range, y_range) a prepared dataset's scenes were cut at (`prepared_scene_config`), or None."""
+    scene = prepared_scene_config(data_dir)
+    try:
         return tuple(map(float, scene["x_range"])), tuple(map(float, scene["y_range"]))
     except (KeyError, TypeError, ValueError):
         return None

@@ -164,7 +164,7 @@ def test_loss_fragments_set_only_their_switches():
         "full": {},
         "no_flow": {"adapter.steps": 0},
         "align_only": {"lane_weight": 0.0},
-        "lane_only": {"flow_weight": 0.0, "align_weight": 0.0},
+        "lane_only": {"align_weight": 0.0},
     }.items():
         cfg = _parse(FT_BASE, FT_TINY, CONFIGS / "finetune" / "losses" / f"{name}.yaml").model.init_args
         for key in ("flow_weight", "align_weight", "lane_weight"):

@@ -15,7 +15,9 @@ Training (TopoGPT / DESIGN.md): the flow-matching loss on the linear path z_t = 
 L_flow = MSE(v(z_t, t), x1 - x0) at t ~ logit-normal(0, 1) (`flow_loss`, CrossFlow without its sigma_min), and
 the F-step Euler unroll from x0 (`unroll`), differentiable end to end, whose output X_bev feeds L_align =
 MSE(X_bev, x1) and the ALST lane loss. The same F is used at inference, because the model is trained for that
-discretisation; F = 0 is the paper's "without flow" ablation.
+discretisation. F = 0 is the paper's "without flow" ablation (Table 5, and Table 6's N_flow = 0): "the output
+features of the DiT model are directly used as X_bev", i.e. the DiT runs once on x0 (at t = 0) and its output is
+X_bev itself, a direct regression with no path and no L_flow (`direct`).
 """
 
 from __future__ import annotations
@@ -127,7 +129,8 @@ class FlowAdapterConfig:
     mlp_ratio: float = 4.0
     """MLP hidden width / D."""
     steps: int = 6
-    """Euler steps F of the unroll (N_flow), the same in training and inference; 0 = no flow (identity)."""
+    """Euler steps F of the unroll (N_flow), the same in training and inference; 0 = no flow: the DiT's output on the
+    BEV tokens is X_bev itself (`FlowAdapter.direct`)."""
     time_sampling: TimeSampling = "logit_normal"
     """Distribution of t in `flow_loss`: "logit_normal" (sigmoid of N(0, 1), SD3 / CrossFlow) or "uniform"."""
     checkpoint: bool = False
@@ -146,7 +149,7 @@ class FlowAdapterConfig:
         if not self.mlp_ratio > 0 or int(self.width * self.mlp_ratio) < 1:
             raise ValueError(f"{name}: mlp_ratio must be > 0 (and width * mlp_ratio >= 1), got {self.mlp_ratio!r}")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
-            raise ValueError(f"{name}: steps must be an int >= 0 (0 = no flow), got {self.steps!r}")
+            raise ValueError(f"{name}: steps must be an int >= 0 (0 = no flow: the DiT maps directly), got {self.steps!r}")
         if self.time_sampling not in ("logit_normal", "uniform"):
             raise ValueError(f"{name}: time_sampling must be 'logit_normal' or 'uniform', got {self.time_sampling!r}")
         if not isinstance(self.checkpoint, bool):
@@ -368,7 +371,7 @@ class FlowAdapter(nn.Module):
 
         Args:
             x0: (B, N, D) BEV source tokens.
-            steps: F, default `config.steps`; 0 returns x0 itself (the "without flow" ablation).
+            steps: F >= 1, default `config.steps` (for F = 0 use `forward`, which maps with `direct`).
 
         Returns:
             (B, N, D) adapted tokens x_F, the ALST prefix.
@@ -376,19 +379,35 @@ class FlowAdapter(nn.Module):
         # B batch, N tokens, D width, F flow steps
         self._check_tokens("x0", x0)
         steps = self._check_steps(steps)
-        x, dt = x0, 1.0 / max(steps, 1)
-        use_ckpt = self.config.checkpoint and torch.is_grad_enabled()
+        if steps == 0:
+            raise ValueError("FlowAdapter.unroll: steps must be >= 1 (0 steps is no flow: FlowAdapter.direct)")
+        x, dt = x0, 1.0 / steps
         for k in range(steps):
             t = torch.full((x0.shape[0],), k / steps, device=x0.device, dtype=torch.float32)  # (B,)
-            if use_ckpt:
-                x = activation_checkpoint(self._euler_step, x, t, dt, use_reentrant=False)
-            else:
-                x = self._euler_step(x, t, dt)
+            x = self._run(self._euler_step, x, t, dt)
         return x
 
+    def direct(self, x0: torch.Tensor) -> torch.Tensor:
+        """The paper's "without flow" adapter: the DiT's output on x0 (at t = 0) is X_bev itself (module docstring).
+
+        No path and no Euler step: the velocity field's network is used as a plain token-to-token regression, trained
+        by L_align and L_lane only. At init its output is 0 (DiT's zeroed final layer), and every parameter of the DiT
+        receives a gradient from the first step on.
+        """
+        self._check_tokens("x0", x0)
+        t = torch.zeros(x0.shape[0], device=x0.device, dtype=torch.float32)  # (B,)
+        return self._run(self.velocity, x0, t)
+
+    def _run(self, fn, *args):
+        """fn(*args), with its activations recomputed in backward where `config.checkpoint` asks and grad is on."""
+        if self.config.checkpoint and torch.is_grad_enabled():
+            return activation_checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
     def forward(self, x0: torch.Tensor, steps: int | None = None) -> torch.Tensor:
-        """`unroll`: (B, N, D) BEV tokens -> (B, N, D) adapted tokens."""
-        return self.unroll(x0, steps)
+        """(B, N, D) BEV tokens -> (B, N, D) adapted tokens X_bev: `unroll` over F >= 1 steps, `direct` for F = 0."""
+        steps = self._check_steps(steps)
+        return self.direct(x0) if steps == 0 else self.unroll(x0, steps)
 
 
 __all__ = [

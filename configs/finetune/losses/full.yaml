@@ -1,5 +1,5 @@
-# Table 5, the full adapter: L_flow + L_align + L_lane with N_flow unrolled steps (the defaults, spelled out).
-# A value of configs/sweeps/finetune_losses.yaml; or add it to a fine-tuning run with --config.
+# Table 5, the full adapter: with flow, L_flow + L_align + L_lane over N_flow unrolled steps (the defaults, spelled
+# out). A value of configs/sweeps/finetune_losses.yaml (and the OpenLane-V2 loss sweeps); or add it with --config.
 model:
   init_args:
     flow_weight: 1.0

@@ -1,6 +1,5 @@
-# Table 5, L_lane only: the lane cross-entropy through the unrolled steps, no flow or alignment loss.
-# A value of configs/sweeps/finetune_losses.yaml; or add it to a fine-tuning run with --config.
+# Table 5, with flow, L_lane only: flow matching (L_flow, the unrolled Euler steps) and the lane cross-entropy through
+# them; no alignment loss on X_bev. A value of configs/sweeps/finetune_losses.yaml (and the OpenLane-V2 loss sweeps).
 model:
   init_args:
-    flow_weight: 0.0
     align_weight: 0.0

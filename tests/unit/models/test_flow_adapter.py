@@ -1,4 +1,4 @@
-"""Flow adapter: identity at init, the F = 0 ablation, gradients through the unroll, determinism, flow loss,
+"""Flow adapter: identity at init, the F = 0 ablation (the DiT used directly), gradients through the unroll, determinism, flow loss,
 a tiny overfit, activation checkpointing, embeddings and shape contracts."""
 
 import math
@@ -51,17 +51,23 @@ def test_zero_velocity_and_identity_unroll_at_init():
     assert torch.equal(m(x0), x0)
 
 
-def test_steps_zero_is_the_identity_even_after_training_like_perturbation():
-    m = make()
-    with torch.no_grad():
-        for p in m.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    x0, _ = pair()
-    assert not torch.allclose(m.unroll(x0), x0)  # the flow does move tokens now
-    assert torch.equal(m.unroll(x0, steps=0), x0)
-    m0 = make(steps=0)
-    m0.load_state_dict(m.state_dict())
-    assert torch.equal(m0(x0), x0)
+def test_steps_zero_is_the_dits_output_used_directly():
+    """The paper's "without flow" (Table 5) and N_flow = 0 (Table 6): the DiT runs once on x0, at t = 0, and its
+    output is X_bev (no Euler step, no residual); every DiT parameter gets a gradient."""
+    m = perturb(make(steps=0))
+    x0, x1 = pair()
+    want = m.velocity(x0, torch.zeros(2))
+    assert torch.equal(m(x0), want) and torch.equal(m.direct(x0), want)
+    assert not torch.allclose(want, x0) and not torch.allclose(want, x0 + want)
+    m3 = make(steps=3)
+    m3.load_state_dict(m.state_dict())
+    assert torch.equal(m3(x0, steps=0), want)  # steps given per call select the same mapping
+    assert torch.equal(make(steps=0)(x0), torch.zeros_like(x0))  # at init: DiT's zeroed final layer
+    F.mse_loss(m(x0), x1).backward()
+    for name, p in m.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    with pytest.raises(ValueError, match="FlowAdapter.direct"):
+        m.unroll(x0, steps=0)
 
 
 def test_reset_parameters_restores_the_identity():

@@ -1,6 +1,7 @@
 # The CPU main job's data with cameras: the scenes of configs/data/carla_half.yaml (same box, raster and tokenizer,
 # so a checkpoint pre-trained on it fine-tunes here) with subset A's seven cameras rendered for every scene at 1/16
-# of Argoverse 2's resolution, and no condition degradation (fine-tuning's flow target is the clean GT raster).
+# of Argoverse 2's resolution, and no condition degradation (a pre-training setting: fine-tuning reads the GT raster,
+# never the degraded condition, so drawing one would be wasted work).
 # configs/finetune/carla_tiny.yaml uses it.
 class_path: topogpt.data.datamodule.CarlaDataModule
 init_args:

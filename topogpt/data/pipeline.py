@@ -7,8 +7,11 @@ code that the per-scene API (`GlobalAugment.__call__`, `LaneTokenizer.encode`, `
 raster and the crop after augmentation share one box: the tokenizer's `BEVGrid`.
 
 Output keys follow the batch contract of docs/design.md: `tokens` (B, T) int64, `token_mask` (B, T)
-bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of the augmented
-target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch. With `sensors` (a
+bool, `raster` (B, 2, Y, X) float32, the raster of the target lanes (never degraded), `null_condition` (B,) bool,
+`graph` (list of the augmented target LaneGraphs, for metrics), plus `skips`, per-reason counts over the batch.
+With `degradation` also `condition` (B, 2, Y, X) float32: the degraded raster that pre-training conditions on
+(`null_condition` flags its dropped rows). Degradation writes `condition` and nothing else, so a consumer of `raster`
+(fine-tuning's flow target) gets the GT raster whatever the data's settings. With `sensors` (a
 `CameraRenderer`): `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego` (B, S, 4, 4)
 float32, `image_hw` (B, S, 2) int64 (each view's size inside its padded canvas), rendered before the augmentation
 and moved with it (`topogpt.data.sensors`); the renderer draws from its own child generator, so the rest of the
@@ -77,11 +80,12 @@ class SampleBuilder:
             bev = self.tokenizer.bev
             params = self.augment.sample(rng, n)  # drawn as GlobalAugment.union draws them
             union = self.augment.apply_union(union, *params).crop(bev.x_range, bev.y_range)  # back into the box
+        rasterizer = self.rasterizer
+        raster = rasterizer.union(union, n)  # the target's raster: the GT, never degraded
+        condition, null = None, np.zeros(n, bool)
         if self.degradation is not None:
             cond, null = self.degradation.union(union, n, rng)
-        else:
-            cond, null = union, np.zeros(n, bool)
-        raster = self.rasterizer.union(cond, n)
+            condition = rasterizer.union(cond, n)
         ids, mask, stats = self.tokenizer.encode_union(union, n, self.max_length)
         skips = dict(union.skips)
         for name, row in zip(("lanes_over_cap", "clipped_control_coords", "collapsed_lanes"), stats, strict=False):
@@ -94,6 +98,8 @@ class SampleBuilder:
             "null_condition": null,
             "skips": skips,
         }
+        if condition is not None:
+            out["condition"] = condition
         if self.keep_graphs:
             out["graph"] = union.split(n, names=[g.name for g in graphs])
         if cameras is not None:
@@ -154,7 +160,7 @@ class BatchCollator:
             "scene_id": [g.name for g in graphs],
             **{
                 key: torch.from_numpy(out[key])
-                for key in ("images", "intrinsics", "cam_to_ego", "image_hw")
+                for key in ("condition", "images", "intrinsics", "cam_to_ego", "image_hw")
                 if key in out
             },
         }
@@ -169,3 +175,8 @@ def _stack_padded(arrays: list[np.ndarray]) -> np.ndarray:
     for i, a in enumerate(arrays):
         out[(i, *(slice(0, n) for n in a.shape))] = a
     return out
+
+
+def condition_of(batch: dict[str, Any]) -> Any:
+    """The raster a pre-training batch conditions on: `condition` where the data degrades it, else `raster`."""
+    return batch["condition"] if "condition" in batch else batch["raster"]

@@ -4,7 +4,9 @@
 ``[scene tokens ; ids[:, :-1]]``, the target ``ids[:, 1:]``, cross-entropy over real tokens only (PAD and
 positions outside `token_mask` are ignored; `topogpt.losses`). Batches follow the docs/design.md contract:
 `tokens` (B, T) int64, `token_mask` (B, T) bool, `raster` (B, 2, Y, X) float32, `graph` list of LaneGraph,
-optional `null_condition` (B,) bool (condition dropout: the encoder's learned null tokens replace the scene).
+optional `null_condition` (B,) bool (condition dropout: the encoder's learned null tokens replace the scene) and
+`condition` (B, 2, Y, X), the degraded raster of training batches (condition degradation, a pre-training setting
+of the data): the module conditions on `condition` where the batch has one, else on `raster`.
 
 The model is a preset (`topogpt.config.name_to_config`) with field overrides, the paper's ALST or, with
 `point_heads`, the `ALSTWithPointHeads` variant; its vocabulary, sequence length and raster size come from the
@@ -12,8 +14,7 @@ BEV grid and the tokenizer, which the CLI links from the DataModule.
 
 Every `eval_every_n_epochs` validation epochs, the first `num_eval_samples` validation samples (a
 fixed subset as long as the validation loader does not shuffle) are greedily decoded from their
-condition (the batch's raster and `null_condition`: give the validation loader undegraded conditions
-for full-raster scores) and scored against their graphs with the paper's lane-level metrics
+condition (the batch's `condition` or raster, and `null_condition`; validation loaders do not degrade) and scored against their graphs with the paper's lane-level metrics
 (`LaneLevelMetrics`, OpenLane-V2 semantics, synced across DDP ranks): `val/M-P`, `val/M-R`, `val/M-T`,
 `val/P@1.0`, `val/R@1.0` and `val/lane_f1` (harmonic mean of M-P and M-R). A GT-vs-generated image
 (`topogpt.viz`) goes to the logger when it supports images (W&B, TensorBoard) and to
@@ -38,6 +39,7 @@ from topogpt.checkpoints import load_checkpoint
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.pipeline import condition_of
 from topogpt.data.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
@@ -213,7 +215,7 @@ class PretrainModule(LaneModule):
         if "token_mask" in batch:
             valid &= batch["token_mask"][:, 1:].bool()
         null = batch.get("null_condition")
-        prefix, grid = self.encoder(batch["raster"], null)  # (B, 2, Y, X) -> (B, N, D)
+        prefix, grid = self.encoder(condition_of(batch), null)  # (B, 2, Y, X) -> (B, N, D)
         context = self.alst.condition(prefix, grid)  # computed once for the logits and the endpoint loss
         logits = self.alst(prefix, tokens[:, :-1], grid, select=valid, context=context)  # (S, V)
         sigma = self.hparams.point_label_sigma if train else 0.0
@@ -241,7 +243,7 @@ class PretrainModule(LaneModule):
         if self.eval_epoch() and dataloader_idx == 0 and "graph" in batch:
             null = batch.get("null_condition")
             null = torch.zeros(b, dtype=torch.bool) if null is None else null.detach().bool().cpu()
-            for r, g, nc in zip(batch["raster"], batch["graph"], null, strict=True):
+            for r, g, nc in zip(condition_of(batch), batch["graph"], null, strict=True):
                 if len(self._eval) >= self.hparams.num_eval_samples:
                     break
                 self._eval.append((r.detach(), g, nc))
@@ -293,5 +295,5 @@ class PretrainModule(LaneModule):
         if "raster" not in batch:
             raise ValueError(f"PretrainModule.predict_step: batch lacks field 'raster' (has {sorted(batch)})")
         return self.generate_graphs(
-            batch["raster"], batch.get("null_condition"), self.hparams.predict_temperature, self.hparams.predict_top_k
+            condition_of(batch), batch.get("null_condition"), self.hparams.predict_temperature, self.hparams.predict_top_k
         )

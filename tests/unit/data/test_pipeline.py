@@ -53,16 +53,18 @@ def test_scene_pipeline_batch_contract_and_reproducibility():
     assert a["null_condition"].shape == (n,) and len(a["graph"]) == n
     assert np.array_equal(a["tokens"], b["tokens"]) and np.array_equal(a["raster"], b["raster"])
     tok = pipe.tokenizer
+    full = np.stack([rasterize(g) for g in a["graph"]])
+    assert np.array_equal(a["raster"], full)  # the raster is the target's: degradation never reaches it
+    cond = a["condition"]
+    assert cond.shape == a["raster"].shape and np.array_equal(cond, b["condition"])
+    assert not np.array_equal(cond, full)  # ... it went to the condition
     for i, g in enumerate(a["graph"]):
         # Targets keep every lane of the augmented scene; null conditions draw nothing.
         assert np.array_equal(a["tokens"][i, : a["token_mask"][i].sum()], tok.encode(g))
         if a["null_condition"][i]:
-            assert not a["raster"][i].any()
+            assert not cond[i].any()
     # The condition never draws more than the target has.
-    full = np.stack([rasterize(g) for g in a["graph"]])
-    drawn = (a["raster"] != 0).any(1)
-    assert (drawn <= ((full != 0).any(1) | drawn)).all()
-    assert drawn.sum() <= (full != 0).any(1).sum()
+    assert (cond != 0).any(1).sum() <= (full != 0).any(1).sum()
 
 
 def test_scene_pipeline_without_augmentation_is_plain_encoding():
@@ -72,4 +74,4 @@ def test_scene_pipeline_without_augmentation_is_plain_encoding():
     ids, mask = tok.encode_batch(gs)
     assert np.array_equal(out["tokens"], ids) and np.array_equal(out["token_mask"], mask)
     assert np.array_equal(out["raster"], np.stack([rasterize(g) for g in gs]))
-    assert not out["null_condition"].any()
+    assert not out["null_condition"].any() and "condition" not in out

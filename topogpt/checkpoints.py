@@ -53,6 +53,18 @@ label, the attention kernel (float rounding only), dropout (a training regularis
 the initialisation scale (unused when weights are loaded)."""
 
 
+def module_kind(ckpt: Mapping[str, Any]) -> str | None:
+    """"finetune" (a FinetuneModule's), "pretrain" (a PretrainModule's) or None, from a checkpoint's hyper-parameters."""
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, Mapping):
+        return None
+    if "scheme" in hp and "adapter" in hp:
+        return "finetune"
+    if "config" in hp and ("bev" in hp or "tokenizer" in hp):
+        return "pretrain"
+    return None
+
+
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used; the message names the file and what is wrong with it."""
 

@@ -21,10 +21,17 @@ run's config). It reads a local checkpoint file with `topogpt.checkpoints.load_c
 before fit / validate / test / predict compares it with the model the command line built (`check_model_matches`):
 each architecture field that differs is named with both values. `last` / `hpc` / `best` / `registry:...` and
 remote URLs stay Lightning's to resolve; `last` is checked too where it finds a local file.
+
+A FinetuneModule checkpoint stands alone: its architecture (preset, config, point heads) and every weight are in it.
+With `--ckpt_path` naming one (fit to resume, validate, test, predict) and a FinetuneModule on the command line, the
+CLI takes the model fields the command line leaves unset from the checkpoint, and sets `pretrained` and
+`bev_encoder.weights` to None: the starting weights are the checkpoint's, so the pre-training file and the backbone's
+ImageNet weights are not read (and need not exist). Fields the command line does set are compared as always.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import warnings
 from pathlib import Path
@@ -37,7 +44,13 @@ from lightning.pytorch.cli import LightningCLI
 
 import topogpt.data.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
 import topogpt.data.openlanev2  # noqa: F401 - and OpenLaneV2DataModule
-from topogpt.checkpoints import check_model_matches, load_checkpoint
+from topogpt.checkpoints import check_model_matches, load_checkpoint, module_kind
+
+log = logging.getLogger(__name__)
+
+FINETUNE_CLASS = "topogpt.lightning.finetune.FinetuneModule"
+ARCHITECTURE = ("preset", "config", "point_heads")
+"""The FinetuneModule fields a standalone checkpoint supplies where the command line leaves them unset."""
 
 CKPT_KEYWORDS = ("last", "hpc", "best")
 """`ckpt_path` values Lightning resolves itself (and `registry` / `registry:<name>`, the model registry's)."""
@@ -63,7 +76,21 @@ class TopoGPTCLI(LightningCLI):
         if subcommand:
             path = local_ckpt_path(self.config[subcommand].get("ckpt_path"))
             if path is not None:
-                load_checkpoint(path)
+                self.restore_finetuned(subcommand, load_checkpoint(path), path)
+
+    def restore_finetuned(self, subcommand: str, ckpt: dict[str, Any], path: Path) -> None:
+        """A FinetuneModule built to load a FinetuneModule checkpoint takes its architecture from it and reads no
+        starting weights (module docstring)."""
+        model = self.config[subcommand].get("model")
+        if model is None or model.get("class_path") != FINETUNE_CLASS or module_kind(ckpt) != "finetune":
+            return
+        init, hp = model.get("init_args") or {}, ckpt["hyper_parameters"]
+        if init.get("pretrained"):
+            log.info("--ckpt_path %s: every weight comes from it; pretrained %s is not read", path, init["pretrained"])
+        restore: dict[str, Any] = {"pretrained": None, "bev_encoder": {"weights": None}}
+        restore |= {k: hp[k] for k in ARCHITECTURE if init.get(k) is None and k in hp}
+        cfg = {subcommand: {"model": {"class_path": FINETUNE_CLASS, "init_args": restore}}}
+        self.config = self.parser.parse_object(cfg, self.config)
 
     def before_fit(self) -> None:  # noqa: D102
         self.check_ckpt_path("fit")

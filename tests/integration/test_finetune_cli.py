@@ -1,6 +1,7 @@
 """The handoff through the CLI, on real (small) CARLA shards: a tiny pre-training fit -> its checkpoint -> a tiny
 fine-tuning fit from it (frozen parts unchanged, resumable), then `predict` on frames in the OpenLane-V2 layout
--> a submission that `topogpt.evaluate` and the devkit score alike."""
+-> a submission that `topogpt.evaluate` and the devkit score alike; the fine-tuned checkpoint loads, validates,
+predicts and resumes with the pre-training file deleted, and round-trips through the Hugging Face layout."""
 
 from __future__ import annotations
 
@@ -116,17 +117,13 @@ def olv2_b(carla_small, tmp_path_factory):
     return root
 
 
-def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
-    pretrained, finetuned, olv2_b, tmp_path, devkit_missing
-):
-    out, _ = finetuned
-    sub_path = tmp_path / "submission.pkl"
-    cli_main(
+def _predict(ckpt, olv2_b, sub_path, subcommand="predict", extra=()):
+    """`cli.py predict` (or validate) of the exported subset-B frames from a fine-tuned checkpoint alone."""
+    return cli_main(
         [
-            "predict",
+            subcommand,
             *_configs(FT),
-            f"--model.init_args.pretrained={pretrained}",
-            f"--ckpt_path={out}/ckpt/last.ckpt",
+            f"--ckpt_path={ckpt}",
             "--data=topogpt.data.openlanev2.OpenLaneV2DataModule",
             f"--data.init_args.root={olv2_b}",
             "--data.init_args.subset=B",
@@ -135,10 +132,21 @@ def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
             "--data.init_args.num_workers=0",
             "--data.init_args.tokenizer.max_lanes=60",
             "--trainer.fast_dev_run=false",
-            "--trainer.callbacks+=topogpt.lightning.submission.SubmissionWriter",
-            f"--trainer.callbacks.output={sub_path}",
+            *(
+                ("--trainer.callbacks+=topogpt.lightning.submission.SubmissionWriter",
+                 f"--trainer.callbacks.output={sub_path}") if subcommand == "predict" else ("--trainer.limit_val_batches=1",)
+            ),
+            *extra,
         ]
-    )
+    )  # fmt: skip
+
+
+def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
+    pretrained, finetuned, olv2_b, tmp_path, devkit_missing
+):
+    out, _ = finetuned
+    sub_path = tmp_path / "submission.pkl"
+    _predict(f"{out}/ckpt/last.ckpt", olv2_b, sub_path)
     sub = pickle.loads(sub_path.read_bytes())
     gt_path = olv2_b / "data_dict_subset_B_val.pkl"
     gt = pickle.loads(gt_path.read_bytes())
@@ -170,3 +178,53 @@ def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
         assert res["DET_l"] == pytest.approx(want["DET_l"], abs=1e-9)
         assert res["TOP_ll"] == pytest.approx(want["TOP_ll"], abs=1e-9)
     assert res["DET_l"] > 0.9 and np.isfinite(res["TOP_ll"])  # the GT through the writer scores (near) perfectly
+
+
+def test_a_finetuned_checkpoint_stands_alone(carla_small, pretrained, olv2_b, tmp_path):
+    """With its pre-training file deleted, a fine-tuned checkpoint loads (`load_from_checkpoint`, the Hugging Face
+    layout), validates, predicts the same submission as before the deletion, and resumes."""
+    import shutil
+
+    from topogpt.lightning.finetune import FinetuneModule
+
+    own = tmp_path / "pretrained.ckpt"
+    shutil.copy(pretrained, own)
+    out = tmp_path / "ft"
+    _fit(FT, carla_small, out, 2, [f"--model.init_args.pretrained={own}"])
+    ckpt = out / "ckpt" / "last.ckpt"
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert saved["hyper_parameters"]["pretrained"] is None and saved["pretrained_from"] == str(own)
+    assert any(k.startswith("encoder.") for k in saved["state_dict"])  # the frozen scene encoder too
+    before = _predict(ckpt, olv2_b, tmp_path / "before.pkl")
+    assert before.model.pretrained_from == str(own)
+    own.unlink()
+
+    after = _predict(ckpt, olv2_b, tmp_path / "after.pkl")
+    a, b = (pickle.loads((tmp_path / f"{n}.pkl").read_bytes())["results"] for n in ("before", "after"))
+    assert a.keys() == b.keys() and a
+    for token in a:
+        pa, pb = a[token]["predictions"], b[token]["predictions"]
+        assert np.array_equal(pa["topology_lclc"], pb["topology_lclc"])
+        assert [lane["points"].tolist() for lane in pa["lane_centerline"]] == [
+            lane["points"].tolist() for lane in pb["lane_centerline"]
+        ]
+    val = _predict(ckpt, olv2_b, None, "validate")
+    assert val.trainer.state.finished and np.isfinite(float(val.trainer.callback_metrics["val/loss"]))
+    # resuming needs no pre-training file either, even when the command line still names it
+    cli = _fit(FT, carla_small, out, 3, [f"--model.init_args.pretrained={own}", f"--ckpt_path={ckpt}"])
+    assert cli.trainer.global_step == 3
+
+    module = FinetuneModule.load_from_checkpoint(ckpt, map_location="cpu")
+    batch = next(iter(after.datamodule.predict_dataloader()))
+    graphs = module.predict_graphs(batch)
+    hub = tmp_path / "hub"
+    module.save_pretrained(hub)
+    assert sorted(p.name for p in hub.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    loaded = FinetuneModule.from_pretrained(hub)
+    mine, theirs = module.state_dict(), loaded.state_dict()
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    for g, h in zip(graphs, loaded.predict_graphs(batch), strict=True):
+        assert np.array_equal(g.lanes, h.lanes) and np.array_equal(g.edges, h.edges)
+    (hub / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="no model.safetensors"):
+        FinetuneModule.from_pretrained(hub)

@@ -7,7 +7,12 @@
   `val/gen_lanes_per_scene`, plus a GT-vs-generated picture (`log_image`);
 - `eval_epoch()`: whether this validation epoch decodes (every `eval_every_n_epochs`, never in the sanity check);
 - `configure_optimizers()`: the `optimizer` / `scheduler` callables over the trainable parameters, weight decay on
-  matrices only (`param_groups`), the `WarmupCosineLR` ending at the run's last optimizer step.
+  matrices only (`param_groups`), the `WarmupCosineLR` ending at the run's last optimizer step;
+- the Hugging Face layout (`huggingface_hub.PyTorchModelHubMixin`): `module.save_pretrained(dir)` writes
+  `config.json` (`hub_config()`: the hyper-parameters that rebuild the module, JSON) and `model.safetensors` (every
+  weight), plus a model card; `FinetuneModule.from_pretrained(dir)` (or a Hub repo id, where there is internet)
+  rebuilds the module from the config and loads the weights strictly from `model.safetensors`, never from a pickle,
+  so loading a shared model runs no code of its. `push_to_hub` shares it.
 
 Subclasses set `self.bev`, `self.val_lanes`, optionally `self.val_points`, `self.optimizer_fn`, `self.scheduler_fn`
 and have `eval_every_n_epochs` and `num_log_images` among their hyper-parameters.
@@ -15,6 +20,7 @@ and have `eval_every_n_epochs` and `num_log_images` among their hyper-parameters
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from typing import Any
@@ -22,6 +28,7 @@ from typing import Any
 import cv2
 import lightning as L
 import numpy as np
+from huggingface_hub import PyTorchModelHubMixin
 
 from topogpt.data.lane_graph import LaneGraph
 from topogpt.lightning.schedule import WarmupCosineLR
@@ -38,8 +45,60 @@ def param_groups(named: list[tuple[str, int]]) -> list[list[str]]:
     return [decay, [n for n, _ in named if n not in keep]]
 
 
-class LaneModule(L.LightningModule):
-    """Shared validation scoring, image logging and optimisation (module docstring)."""
+HUB_WEIGHTS = "model.safetensors"
+"""The weights file of a `save_pretrained` folder (the only one `from_pretrained` reads)."""
+
+
+class LaneModule(
+    L.LightningModule,
+    PyTorchModelHubMixin,
+    library_name="topogpt",
+    license="apache-2.0",
+    tags=["lane-topology", "autonomous-driving", "openlane-v2"],
+):
+    """Shared validation scoring, image logging, optimisation and the Hugging Face layout (module docstring)."""
+
+    # ------------------------------------------------------------------ the Hugging Face layout
+    def hub_config(self) -> dict[str, Any]:
+        """The hyper-parameters that rebuild this module, as JSON (`config.json`), with its class path."""
+        hp = {k: v for k, v in dict(self.hparams).items() if not k.startswith("_")}
+        return {**json.loads(json.dumps(hp, default=_plain)), "_class_path": f"{type(self).__module__}.{type(self).__name__}"}
+
+    def save_pretrained(self, save_directory: str | os.PathLike, *, config: dict | None = None, **kwargs: Any) -> Any:
+        """Write `config.json` (`hub_config()` unless given), `model.safetensors` and a model card to a folder."""
+        return super().save_pretrained(save_directory, config=config or self.hub_config(), **kwargs)
+
+    @classmethod
+    def _from_pretrained(
+        cls,
+        *,
+        model_id: str,
+        revision: str | None,
+        cache_dir: Any,
+        force_download: bool,
+        local_files_only: bool,
+        token: Any,
+        map_location: str = "cpu",
+        strict: bool = True,
+        **model_kwargs: Any,
+    ) -> Any:
+        """The module built from `config.json`, its weights loaded strictly from `model.safetensors` alone."""
+        if os.path.isdir(model_id):
+            weights = os.path.join(model_id, HUB_WEIGHTS)
+            if not os.path.isfile(weights):
+                raise FileNotFoundError(
+                    f"{model_id}: no {HUB_WEIGHTS} (a folder written by save_pretrained holds config.json and "
+                    f"{HUB_WEIGHTS}; pickled weights are not read)"
+                )
+        else:
+            from huggingface_hub import hf_hub_download
+
+            weights = hf_hub_download(
+                repo_id=model_id, filename=HUB_WEIGHTS, revision=revision, cache_dir=cache_dir,
+                force_download=force_download, token=token, local_files_only=local_files_only,
+            )  # fmt: skip
+        model = cls(**model_kwargs)
+        return cls._load_as_safetensor(model, weights, map_location, strict)
 
     def eval_epoch(self) -> bool:
         """Whether this validation epoch greedy-decodes its fixed subset."""
@@ -140,3 +199,12 @@ class LaneModule(L.LightningModule):
         if isinstance(scheduler, WarmupCosineLR) and scheduler.max_steps is None and self._trainer is not None:
             scheduler.set_max_steps_from_trainer(self._schedule_end())
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def _plain(value: Any) -> Any:
+    """JSON for the values hyper-parameters hold besides plain data (tuples serialise as lists already)."""
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:
+        return value.item()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"hyper-parameter value {value!r} ({type(value).__name__}) is not JSON")

@@ -12,11 +12,17 @@ the field named). Per batch (the docs/design.md contract with cameras: `images`,
     L = flow_weight * L_flow(x0, x1) + align_weight * MSE(X_bev, x1) + lane_weight * CE(ALST(X_bev), tokens)
 
 L_flow is the velocity MSE on z_t = (1 - t) x0 + t x1 (`FlowAdapter.flow_loss`); L_lane is back-propagated through
-the unrolled steps into the adapter, the BEV encoder and the backbone. The paper's ablations are settings:
-"without flow" = `adapter.steps: 0` (BEV tokens straight into ALST; L_flow then has nothing to train and is
-skipped), "L_align only" = `lane_weight: 0`, "L_lane only" = `flow_weight: 0, align_weight: 0`, N_flow =
-`adapter.steps`. The data's condition degradation must be off: the target is the clean GT raster (a batch with a
-null condition is refused).
+the unrolled steps into the adapter, the BEV encoder and the backbone. The paper's ablations are settings (the rows
+of Tables 5 and 6, `configs/finetune/losses/`):
+- "w/o flow" = `adapter.steps: 0` = Table 6's N_flow = 0: the DiT runs once and its output is X_bev
+  (`FlowAdapter.direct`), trained by L_align + L_lane; there is no path, so no L_flow;
+- "w/ flow, L_align only" = `lane_weight: 0`: L_flow + L_align. Nothing then back-propagates into ALST, so its
+  trainable part (LoRA, or all of it) is frozen: under DDP no parameter is left without a gradient;
+- "w/ flow, L_lane only" = `align_weight: 0`: L_flow + L_lane;
+- N_flow = `adapter.steps`.
+The flow target is the batch's `raster`, the GT raster of its lanes: condition degradation (a pre-training setting of
+the data) writes a separate `condition` field that this module never reads (`topogpt.data.pipeline`), so no data
+setting can hand it a degraded target.
 
 Schemes (the paper's Table 4) say what of ALST trains; the BEV encoder, the adapter and the height head always do:
 - `scratch`: ALST randomly initialised and trained in full; there is no pre-trained scene encoder, so no flow
@@ -24,6 +30,14 @@ Schemes (the paper's Table 4) say what of ALST trains; the BEV encoder, the adap
   Scratch"); a checkpoint, when given, only supplies the architecture;
 - `freeze`: the pre-trained ALST frozen; `lora`: frozen, with LoRA adapters (`topogpt.models.lora`) that train;
 - `full`: the pre-trained ALST trained in full.
+
+A fine-tuned checkpoint stands alone: it holds the resolved architecture (preset, config, point heads), the BEV
+grid, the tokenizer and every weight, the frozen scene encoder included, and saves `pretrained` (and the backbone's
+initial `weights`) as None, so `load_from_checkpoint`, `cli.py validate / predict --ckpt_path` and resuming never
+read the pre-training file (the CLI takes the architecture from the checkpoint; `topogpt.cli`). `pretrained` matters
+only when a fine-tuning run starts; the file it named is kept as `pretrained_from` in the checkpoint.
+`save_pretrained(dir)` / `FinetuneModule.from_pretrained(dir)` write and read the Hugging Face layout
+(`topogpt.lightning.base.LaneModule`).
 
 Inference (validation decodes, `predict_step`): the deterministic Euler steps, greedy decoding under the lane grammar
 (`topogpt.generate`), topology from endpoints within the tokenizer's 0.5 m, lanes lifted to 3-D by `height`:
@@ -46,7 +60,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from topogpt.checkpoints import CheckpointError, field_mismatches, load_checkpoint
+from topogpt.checkpoints import CheckpointError, field_mismatches, load_checkpoint, module_kind
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
@@ -177,6 +191,13 @@ class FinetuneModule(LaneModule):
         for name, w in (("flow_weight", flow_weight), ("align_weight", align_weight), ("lane_weight", lane_weight)):
             if not (w >= 0 and np.isfinite(w)):
                 raise ValueError(f"FinetuneModule: {name} must be a finite number >= 0, got {w}")
+        if scheme == "scratch" and lane_weight == 0:
+            raise ValueError(
+                "FinetuneModule: scheme 'scratch' has no pre-trained flow target, so L_lane alone trains: lane_weight "
+                "must be > 0"
+            )
+        if flow_weight == align_weight == lane_weight == 0:
+            raise ValueError("FinetuneModule: flow_weight, align_weight and lane_weight are all 0: nothing trains")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.bev = BEVGrid.coerce(bev)
         self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
@@ -187,19 +208,18 @@ class FinetuneModule(LaneModule):
             "height": _settings(HeightSettings, height),
         }
         state = None
+        self.pretrained_from: str | None = None  # the PretrainModule file the starting weights came from
+        self._restored = False  # set when a fine-tuning checkpoint is loaded into this module (resume)
         if pretrained:
-            state, cfg, heads = self._from_checkpoint(str(pretrained), preset, config, point_heads)
-        elif scheme != "scratch":
-            raise ValueError(
-                f"FinetuneModule: scheme {scheme!r} needs a pre-trained model: set --model.init_args.pretrained "
-                "<PretrainModule checkpoint> (only scheme 'scratch' trains without one)"
-            )
-        else:
-            cfg = self._config(preset or "topogpt-tiny", overrides_dict(config))
-            heads = point_heads if point_heads is None or isinstance(point_heads, PointHeadsConfig) else None
-            heads = PointHeadsConfig(**point_heads) if isinstance(point_heads, dict) else heads
+            state, cfg, heads, preset = self._from_checkpoint(str(pretrained), preset, config, point_heads)
+            self.pretrained_from = str(pretrained)
+        else:  # scratch, or the architecture of a fine-tuning checkpoint that is about to be loaded
+            preset = preset or "topogpt-tiny"
+            cfg = self._config(preset, overrides_dict(config))
+            heads = None if point_heads is None else PointHeadsConfig(**_plain_heads(point_heads))
         self.model_config, self.point_heads_config = cfg, heads
         self.hparams.update(
+            preset=preset,
             config={k: v for k, v in cfg.to_dict().items() if k not in DATA_FIELDS},
             point_heads=None if heads is None else asdict(heads),
             bev=asdict(self.bev),
@@ -217,6 +237,9 @@ class FinetuneModule(LaneModule):
             self.alst.requires_grad_(False)
         elif scheme == "lora":
             add_lora(self.alst, self.settings["lora"])
+        if lane_weight == 0 and scheme != "freeze":  # "L_align only": no loss reaches ALST, so nothing of it trains
+            log.info("FinetuneModule: lane_weight 0 (L_align only): ALST (and its LoRA) frozen, nothing reaches it")
+            self.alst.requires_grad_(False)
         self.has_target = scheme != "scratch"
         if not self.has_target and (flow_weight > 0 or align_weight > 0):
             log.info("FinetuneModule: scheme 'scratch' has no pre-trained flow target: L_flow and L_align are off")
@@ -244,12 +267,18 @@ class FinetuneModule(LaneModule):
 
     def _from_checkpoint(
         self, path: str, preset: str | None, config: Any, point_heads: Any
-    ) -> tuple[dict[str, torch.Tensor], ModelConfig, PointHeadsConfig | None]:
-        """Read a PretrainModule checkpoint and check it against this run (module docstring)."""
+    ) -> tuple[dict[str, torch.Tensor], ModelConfig, PointHeadsConfig | None, str]:
+        """Read a PretrainModule checkpoint and check it against this run (module docstring): its weights, resolved
+        model config, point-heads settings and preset name."""
         where = f"--model.init_args.pretrained {path}"
         ckpt = load_checkpoint(path, mmap=False)
         if is_legacy(ckpt):
             upgrade_checkpoint(ckpt, where=where)
+        if module_kind(ckpt) == "finetune":
+            raise CheckpointError(
+                f"{where}: a FinetuneModule checkpoint, not a PretrainModule one: resume or predict with it through "
+                "--ckpt_path (it holds every weight); `pretrained` names the pre-training run's checkpoint"
+            )
         hp, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
         missing = [k for k in ("config", "bev", "tokenizer") if not isinstance(hp, dict) or k not in hp]
         if missing or not isinstance(state, dict) or not any(k.startswith("alst.") for k in state):
@@ -273,8 +302,8 @@ class FinetuneModule(LaneModule):
                 f"{where}: the pre-trained model does not fit this run:\n  " + "\n  ".join(diffs) + "\nFine-tune "
                 "with the pre-training run's data settings (bev, tokenizer) and leave the model fields unset."
             )
-        cfg = self._config(str(hp.get("preset") or "topogpt-tiny"), dict(hp["config"]))
-        return state, cfg, None if ph is None else PointHeadsConfig(**ph)
+        name = str(hp.get("preset") or "topogpt-tiny")
+        return state, self._config(name, dict(hp["config"])), None if ph is None else PointHeadsConfig(**ph), name
 
     def train(self, mode: bool = True) -> FinetuneModule:
         """The frozen scene encoder stays in eval mode."""
@@ -282,9 +311,41 @@ class FinetuneModule(LaneModule):
         self.encoder.eval()
         return self
 
+    # ------------------------------------------------------------------ a checkpoint that stands alone
+    @staticmethod
+    def standalone_hparams(hparams: dict[str, Any]) -> dict[str, Any]:
+        """The hyper-parameters that rebuild this module from its own weights: `pretrained` and the backbone's initial
+        `weights` are None (every weight is in the checkpoint); the architecture is the resolved one."""
+        hp = dict(hparams)
+        hp["pretrained"] = None
+        hp["bev_encoder"] = {**dict(hp.get("bev_encoder") or {}), "weights": None}
+        return hp
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Save the standalone hyper-parameters (module docstring) and where the starting weights came from."""
+        checkpoint["hyper_parameters"] = self.standalone_hparams(checkpoint.get("hyper_parameters") or {})
+        checkpoint["pretrained_from"] = self.pretrained_from
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A fine-tuning checkpoint is restored (resume, validate, predict): its weights replace the starting ones."""
+        self._restored = True
+        self.pretrained_from = checkpoint.get("pretrained_from", self.pretrained_from)
+
+    def on_fit_start(self) -> None:
+        """Refuse to fine-tune an ALST that holds no pre-trained weights (no `pretrained`, nothing restored)."""
+        if self.has_target and self.pretrained_from is None and not self._restored:
+            raise ValueError(
+                f"FinetuneModule: scheme {self.hparams.scheme!r} fine-tunes a pre-trained ALST: set "
+                "--model.init_args.pretrained <PretrainModule checkpoint> (only scheme 'scratch' trains without one), "
+                "or resume a fine-tuning run with --ckpt_path"
+            )
+
+    def hub_config(self) -> dict[str, Any]:  # noqa: D102 - LaneModule
+        return self.standalone_hparams(super().hub_config())
+
     # ------------------------------------------------------------------ core
     def _check_batch(self, batch: dict[str, Any], target: bool = True) -> None:
-        """Camera fields present; with `target` (training, validation) also `tokens`, `raster`, no null condition."""
+        """Camera fields present; with `target` (training, validation) also `tokens` and `raster` (the GT raster)."""
         lacking = [k for k in CAMERA_FIELDS if k not in batch]
         if lacking:
             raise ValueError(
@@ -297,12 +358,6 @@ class FinetuneModule(LaneModule):
         for key in ("tokens", "raster"):
             if key not in batch:
                 raise ValueError(f"FinetuneModule: batch lacks field {key!r} (has {sorted(batch)})")
-        null = batch.get("null_condition")
-        if self.has_target and null is not None and bool(null.any()):
-            raise ValueError(
-                "FinetuneModule: batch field 'null_condition' is set: the flow target is the clean GT raster; turn "
-                "the DataModule's condition degradation off (--data.init_args.degradation null)"
-            )
 
     def bev_tokens(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """Camera fields -> (x0 (B, N, D) BEV tokens, (B, C, Y, X) BEV feature map)."""
@@ -319,7 +374,7 @@ class FinetuneModule(LaneModule):
         loss = x_bev.new_zeros(())
         if self.has_target:
             with torch.no_grad():
-                x1, _ = self.encoder(batch["raster"])  # (B, 2, Y, X) -> (B, N, D), the frozen target
+                x1, _ = self.encoder(batch["raster"])  # the GT raster (B, 2, Y, X) -> (B, N, D), the frozen target
             x1 = x1.to(x_bev.dtype)
             out["align"] = F.mse_loss(x_bev.float(), x1.float())
             out["cosine"] = token_cosine(x_bev.detach(), x1)
@@ -339,31 +394,41 @@ class FinetuneModule(LaneModule):
             if h.lane_weight > 0:
                 loss = loss + h.lane_weight * out["lane"]
         if self.height_head is not None:
-            z = self.height_loss(bev, batch.get("graph"))
+            z = self.height_loss(bev, batch.get("graph"), train)
             if z is not None:
                 out["height"] = z
                 loss = loss + self.settings["height"].weight * z
         out["loss"] = loss
         return out
 
-    def height_loss(self, bev: torch.Tensor, graphs: list[LaneGraph] | None) -> torch.Tensor | None:
-        """L1 of the height map against the GT lanes' z at their points (None when no frame has z)."""
-        if not graphs:
-            return None
+    def height_loss(self, bev: torch.Tensor, graphs: list[LaneGraph] | None, train: bool = False) -> torch.Tensor | None:
+        """L1 of the height map against the GT lanes' z at their points.
+
+        In training a batch must carry lane graphs with z (else the head could never learn: an error says so); a batch
+        whose frames hold no lane points gives a zero loss that still reaches the head (DDP needs every gradient).
+        Outside training, None when no frame has z.
+        """
+        with_z = [g for g in graphs or () if g.z is not None]
+        if not with_z:
+            if not train:
+                return None
+            raise ValueError(
+                "FinetuneModule: height.mode 'head' trains on the GT lanes' z, but the training batch has "
+                f"{'no lane graphs' if not graphs else 'no graph with z'} (OpenLaneV2DataModule frames have z; map-only "
+                "DataModules with rendered cameras do not: use height.mode constant there)"
+            )
         pts = [
             np.concatenate([g.lanes.reshape(-1, 2), g.z.reshape(-1, 1)], 1) if g.z is not None else None for g in graphs
         ]
-        n = max((len(p) for p in pts if p is not None), default=0)
-        if n == 0:
-            return None
+        n = max(1, max((len(p) for p in pts if p is not None), default=0))
         arr = np.zeros((len(pts), n, 3), np.float32)
-        mask = np.zeros((len(pts), n), bool)
+        mask = np.zeros((len(pts), n), np.float32)
         for i, p in enumerate(pts):
             if p is not None:
-                arr[i, : len(p)], mask[i, : len(p)] = p, True
+                arr[i, : len(p)], mask[i, : len(p)] = p, 1.0
         arr_t, mask_t = torch.from_numpy(arr).to(bev.device), torch.from_numpy(mask).to(bev.device)
         z = self.height_head(bev, arr_t[..., :2])  # (B, P)
-        return (z - arr_t[..., 2]).abs()[mask_t].mean()
+        return ((z - arr_t[..., 2]).abs() * mask_t).sum() / mask_t.sum().clamp(min=1.0)
 
     # ------------------------------------------------------------------ steps
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:

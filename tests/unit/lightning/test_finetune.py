@@ -132,29 +132,48 @@ def test_a_checkpoint_that_is_not_a_pretrain_module_is_refused(tmp_path):
         FinetuneModule(pretrained=str(path), bev=BEV, tokenizer=TOKENIZER, **SMALL)
     with pytest.raises(CheckpointError, match="no such checkpoint file"):
         FinetuneModule(pretrained=str(tmp_path / "missing.ckpt"), bev=BEV, tokenizer=TOKENIZER, **SMALL)
-    with pytest.raises(ValueError, match="needs a pre-trained model"):
-        FinetuneModule(bev=BEV, tokenizer=TOKENIZER, **SMALL)
-    FinetuneModule(scheme="scratch", preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, **SMALL)  # no checkpoint
+    # without a checkpoint the module is only an architecture (what a fine-tuning checkpoint's weights load into):
+    # a fit from it is refused before the first step
+    bare = FinetuneModule(preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, **SMALL)
+    with pytest.raises(ValueError, match="fine-tunes a pre-trained ALST: set --model.init_args.pretrained"):
+        bare.on_fit_start()
+    bare.on_load_checkpoint({})  # ... unless a fine-tuning checkpoint was restored into it
+    bare.on_fit_start()
+    FinetuneModule(scheme="scratch", preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, **SMALL).on_fit_start()
+    with pytest.raises(ValueError, match="lane_weight must be > 0"):
+        FinetuneModule(scheme="scratch", preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, lane_weight=0.0, **SMALL)
+    with pytest.raises(ValueError, match="all 0: nothing trains"):
+        FinetuneModule(preset="topogpt-debug", bev=BEV, tokenizer=TOKENIZER, lane_weight=0.0, flow_weight=0.0,
+                       align_weight=0.0, **SMALL)  # fmt: skip
 
 
-def test_batches_without_cameras_or_with_null_conditions_are_refused(pretrained, batch):
+def test_batches_without_cameras_are_refused_and_the_condition_is_never_read(pretrained, batch):
     m = make(pretrained)
     with pytest.raises(ValueError, match=r"lacks camera field\(s\) \['images'.*sensors"):
         m.losses({k: v for k, v in batch.items() if k not in ("images", "intrinsics", "cam_to_ego")})
-    null = {**batch, "null_condition": torch.ones(2, dtype=torch.bool)}
-    with pytest.raises(ValueError, match="degradation"):
-        m.losses(null)
+    # a pre-training batch's degraded condition and null flags do not reach the flow target: `raster` alone does
+    torch.manual_seed(3)
+    clean = m.losses(batch)
+    degraded = {**batch, "condition": torch.zeros_like(batch["raster"]), "null_condition": torch.ones(2, dtype=torch.bool)}
+    torch.manual_seed(3)
+    out = m.losses(degraded)
+    for key in ("align", "flow", "lane", "loss"):
+        assert torch.equal(out[key], clean[key]), key
+    torch.manual_seed(3)
+    assert not torch.equal(m.losses({**batch, "raster": torch.zeros_like(batch["raster"])})["align"], clean["align"])
 
 
-def test_zero_flow_steps_feed_the_bev_tokens_straight_to_alst(pretrained, batch):
+def test_zero_flow_steps_use_the_dits_output_as_the_bev_tokens(pretrained, batch):
+    """Table 5's "w/o flow" / Table 6's N_flow = 0: X_bev is the DiT's output on the BEV tokens; no L_flow."""
     m = make(pretrained, adapter={"depth": 1, "heads": 2, "steps": 0})
     with torch.no_grad():
         for p in m.adapter.parameters():
             p.add_(torch.randn_like(p))
         x0, _ = m.bev_tokens(batch)
-        assert torch.equal(m.adapter(x0), x0)
+        assert torch.equal(m.adapter(x0), m.adapter.velocity(x0, torch.zeros(2)))
+        assert not torch.allclose(m.adapter(x0), x0)
     out = m.losses(batch, train=True)
-    assert "flow" not in out and torch.isfinite(out["loss"])
+    assert "flow" not in out and {"align", "lane"} <= set(out) and torch.isfinite(out["loss"])
 
 
 def test_inference_is_deterministic_and_lifts_lanes_to_3d(pretrained, batch):

@@ -406,11 +406,22 @@ def main(argv: Iterable[str] | None = None) -> int:
     ap.add_argument("--preset", default="openlanev2", choices=sorted(PRESETS), help="point-level parameter set")
     ap.add_argument("--score-free", action="store_true", help="ignore confidences: every prediction counts")
     ap.add_argument("--method", default=None, help="name in the table (default: the submission's 'method')")
+    ap.add_argument(
+        "--frames",
+        default="all",
+        choices=("all", "predicted"),
+        help="all: every GT frame must be predicted (an official split); predicted: score the GT frames the "
+        "submission predicts (a split of the run's own, e.g. split_mode geographic over a data root)",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(list(argv) if argv is not None else None)
     try:
         gt = read_ground_truth(args.gt)
         method, pred = read_predictions(args.pred, score_free=args.score_free)
+        if args.frames == "predicted":
+            kept = {t: f for t, f in gt.items() if t in pred}
+            print(f"scoring the {len(kept)} of {len(gt)} GT frames the submission predicts (--frames predicted)")
+            gt = kept
         results = evaluate(
             gt, pred, preset=args.preset, progress=not args.no_progress, gt_name=args.gt, pred_name=args.pred
         )

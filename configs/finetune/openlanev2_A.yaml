@@ -4,6 +4,12 @@
 # tokenizer as this data):
 #   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/openlanev2_A.yaml \
 #     --config configs/trainer/gpu.yaml --model.init_args.pretrained <paper pre-training>/checkpoints/last.ckpt
+# Then predict the validation split into a submission and score it (the fine-tuned checkpoint holds every weight):
+#   python cli.py predict --config configs/finetune/base.yaml --config configs/finetune/openlanev2_A.yaml \
+#     --config configs/finetune/submission.yaml --ckpt_path <fine-tuning run>/checkpoints/last.ckpt
+#   python -m topogpt.evaluate --gt data/OpenLane-V2/data_dict_subset_A_val.pkl --pred runs/submission.pkl
+# Tables 4-6: configs/sweeps/openlanev2_A_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
+# configs/rehearse/finetune.yaml (tests/rehearsal runs this file that way).
 model:
   init_args:
     scheme: lora
@@ -41,6 +47,7 @@ data:
     root: data/OpenLane-V2
     subset: A
     image_scale: 0.5  # TopoNet's
+    degradation: null  # a pre-training setting: fine-tuning reads the GT raster, never the degraded condition
     batch_size: 8
     num_workers: 8
 trainer:

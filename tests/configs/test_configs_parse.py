@@ -1,4 +1,5 @@
-"""Every shipped YAML parses with the CLI it is written for (nothing is fitted)."""
+"""Every shipped YAML parses with the CLI it is written for (nothing is fitted). That every one also runs is the
+rehearsal tier's (tests/rehearsal/test_coverage.py)."""
 
 from pathlib import Path
 
@@ -28,25 +29,6 @@ def _parse(*files: Path, extra: list[str] | None = None):
     kw = {"subclass_mode_model": True, "subclass_mode_data": True, "args": args, "run": False}
     cli = ParseOnlyCLI(L.LightningModule, L.LightningDataModule, **kw)
     return cli.config
-
-
-def test_every_config_is_covered_by_a_test():
-    covered = {
-        BASE,
-        *RUNS,
-        CONFIGS / "debug" / "tiny.yaml",
-        CONFIGS / "debug" / "finetune_tiny.yaml",  # tests/integration/test_finetune_cli.py
-        *CONFIGS.glob("trainer/*.yaml"),
-        *CONFIGS.glob("sweeps/*.yaml"),
-        *CONFIGS.glob("model/*.yaml"),  # parsed through the runs that include them (test below)
-        *CONFIGS.glob("data/*.yaml"),
-        *CONFIGS.glob("experiment/*.yaml"),
-        *CONFIGS.glob("finetune/*.yaml"),  # test_finetune_runs_parse and the tests below
-        *CONFIGS.glob("finetune/losses/*.yaml"),  # through configs/sweeps/finetune_losses.yaml
-    }
-    covered |= set(CONFIGS.glob("prepare/*.yaml"))  # prepare configs: tests/unit/data/test_prepare.py
-    covered |= set(CONFIGS.glob("export/*.yaml"))  # export configs: tests/unit/data/test_export.py
-    assert set(CONFIGS.rglob("*.yaml")) == covered
 
 
 def test_every_yaml_opens_with_a_comment_saying_what_it_is_for():

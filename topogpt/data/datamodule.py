@@ -38,6 +38,19 @@ from topogpt.data.tokenizer import LaneTokenizer
 log = logging.getLogger(__name__)
 
 
+CHECKOUT = Path(__file__).resolve().parents[2]
+"""The project checkout of an editable install (where `configs/` lives)."""
+
+
+def shipped_path(path: str) -> Path:
+    """A relative path that does not exist here, but does in the checkout (`configs/prepare/carla.yaml` from another
+    working directory), resolved there; any other path as it is."""
+    p = Path(path)
+    if p.is_absolute() or p.exists() or not (CHECKOUT / p).exists():
+        return p
+    return CHECKOUT / p
+
+
 def _warn_without_boundaries(data_dir: str) -> None:
     """Say when cameras will render a dataset prepared without its lane boundaries."""
     scene = prepared_scene_config(data_dir)
@@ -157,9 +170,10 @@ class LaneGraphDataModule(L.LightningDataModule):
 
         box = ["--scene.x_range", str(list(self.bev.x_range)), "--scene.y_range", str(list(self.bev.y_range))]
         box += ["--scene.max_lanes", str(self.tokenizer.max_lanes)]
+        config = shipped_path(self.hparams.prepare_config)
         for d in missing:
-            log.info("preparing %s with %s", d, self.hparams.prepare_config)
-            prepare_main(["--config", self.hparams.prepare_config, "--output_dir", d, *box])
+            log.info("preparing %s with %s", d, config)
+            prepare_main(["--config", str(config), "--output_dir", d, *box])
 
     def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []

@@ -481,6 +481,13 @@ class OpenLaneV2DataModule(L.LightningDataModule):
             both = concat(train, val)
             both = both.select(official_train(both, h.subset) & both.annotated)
             t, v = geographic_split(both, h.val_share, h.region_size, h.region_margin, h.seed)
+            if not t.any() or not v.any():
+                raise ValueError(
+                    f"OpenLaneV2DataModule: the geographic split of {h.root} (subset {h.subset}, {len(both)} frames) "
+                    f"leaves {int(t.sum())} training and {int(v.sum())} validation frames: its regions of "
+                    f"region_size={h.region_size} m fall {'all to training' if t.any() else 'all to validation'} "
+                    f"(val_share {h.val_share}); a smaller region_size (or another seed) splits this data"
+                )
             train, val = both.select(t), both.select(v)
         log.info(
             "OpenLane-V2 %s (%s): %d training and %d validation frames", h.subset, h.split_mode, len(train), len(val)

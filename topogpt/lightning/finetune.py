@@ -365,7 +365,11 @@ class FinetuneModule(LaneModule):
         return out["tokens"], out["bev"]
 
     def losses(self, batch: dict[str, Any], train: bool = False) -> dict[str, torch.Tensor]:
-        """The weighted "loss" and its parts ("lane", "flow", "align", "cosine", "height"), "logits" / "valid"."""
+        """The weighted "loss" and its parts ("lane", "flow", "align", "cosine", "height"), "logits" / "valid".
+
+        In training (`train`) only the parts with a weight > 0 are computed (a row of Table 5 computes its own losses);
+        validation computes L_align and L_lane whatever the weights, so every row reports them.
+        """
         self._check_batch(batch)
         h = self.hparams
         x0, bev = self.bev_tokens(batch)
@@ -376,9 +380,10 @@ class FinetuneModule(LaneModule):
             with torch.no_grad():
                 x1, _ = self.encoder(batch["raster"])  # the GT raster (B, 2, Y, X) -> (B, N, D), the frozen target
             x1 = x1.to(x_bev.dtype)
-            out["align"] = F.mse_loss(x_bev.float(), x1.float())
             out["cosine"] = token_cosine(x_bev.detach(), x1)
-            loss = loss + h.align_weight * out["align"]
+            if h.align_weight > 0 or not train:  # validation reports it whatever the row trains with
+                out["align"] = F.mse_loss(x_bev.float(), x1.float())
+                loss = loss + h.align_weight * out["align"]
             if h.flow_weight > 0 and self.adapter.config.steps > 0:
                 out["flow"] = self.adapter.flow_loss(x0, x1)
                 loss = loss + h.flow_weight * out["flow"]

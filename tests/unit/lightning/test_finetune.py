@@ -208,3 +208,60 @@ def test_hparams_hold_the_resolved_model_for_resume(pretrained):
     h = m.hparams
     assert h.config["n_embd"] == 32 and h.bev == asdict(BEV) and h.tokenizer["max_lanes"] == 30
     assert h.adapter["steps"] == 2 and h.lora["rank"] == 2 and h.bev_encoder["depth"] == 18
+
+
+# ------------------------------------------------------------------ the rows of Tables 4-6
+#: row -> (the losses it computes, the parts that receive gradients); "lora" = ALST's LoRA weights, "alst" = the rest
+ROWS = {
+    "schemes:scratch": ({"lane"}, {"bev_encoder", "adapter", "alst"}),
+    "schemes:freeze": ({"flow", "align", "lane"}, {"bev_encoder", "adapter"}),
+    "schemes:lora": ({"flow", "align", "lane"}, {"bev_encoder", "adapter", "lora"}),
+    "schemes:full": ({"flow", "align", "lane"}, {"bev_encoder", "adapter", "alst"}),
+    "losses:no_flow": ({"align", "lane"}, {"bev_encoder", "adapter", "lora"}),  # w/o flow: the DiT, no L_flow
+    "losses:align_only": ({"flow", "align"}, {"bev_encoder", "adapter"}),  # w/ flow, L_align only: no LoRA
+    "losses:lane_only": ({"flow", "lane"}, {"bev_encoder", "adapter", "lora"}),  # w/ flow, L_lane only
+    "losses:full": ({"flow", "align", "lane"}, {"bev_encoder", "adapter", "lora"}),
+    **{f"steps:{n}": ({"align", "lane"} if n == 0 else {"flow", "align", "lane"}, {"bev_encoder", "adapter", "lora"})
+       for n in (0, 3, 6, 9)},
+}  # fmt: skip
+
+
+def _row_settings(row: str) -> dict:
+    """The FinetuneModule settings of a row, read from the shipped OpenLane-V2 sweep and loss fragment."""
+    import yaml
+
+    from tests.rehearsal.runs import ROOT
+    from topogpt.tools.sweep import grid, load_sweep
+
+    table, value = row.split(":")
+    for args in grid(load_sweep(ROOT / f"configs/sweeps/openlanev2_A_{table}.yaml")):
+        key, _, got = args[-1].removeprefix("--").partition("=")
+        if key == "config" and got.endswith(f"/{value}.yaml"):
+            return yaml.safe_load((ROOT / got).read_text())["model"]["init_args"]
+        if key == "model.init_args.scheme" and got == value:
+            return {"scheme": value}
+        if key == "model.init_args.adapter.steps" and got == value:
+            return {"adapter": {"steps": int(value)}}
+    raise AssertionError(f"no point {row} in the OpenLane-V2 sweeps")
+
+
+@pytest.mark.parametrize("row", list(ROWS))
+def test_each_table_row_computes_its_losses_and_trains_its_parts(pretrained, batch, row):
+    losses, parts = ROWS[row]
+    kw = _row_settings(row)
+    kw["adapter"] = {**SMALL["adapter"], **kw.get("adapter", {})}
+    m = make(pretrained, **kw)
+    m.train()
+    out = m.losses(batch, train=True)
+    assert {k for k in ("flow", "align", "lane") if k in out} == losses
+    out["loss"].backward()
+
+    def part(name: str) -> str:
+        top = name.split(".")[0]
+        return ("lora" if "lora_" in name else "alst") if top == "alst" else top
+
+    trainable = {n: p for n, p in m.named_parameters() if p.requires_grad}
+    assert {part(n) for n in trainable} == parts
+    unused = [n for n, p in trainable.items() if p.grad is None]
+    assert not unused, unused[:5]  # DDP's default strategy refuses a trainable parameter without a gradient
+    assert all(p.grad is None for n, p in m.named_parameters() if not p.requires_grad)

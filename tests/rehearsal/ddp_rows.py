@@ -1,0 +1,37 @@
+"""Run rehearsals under DDP, one process per rank: `python tests/rehearsal/ddp_rows.py WORKSPACE OUT ROW ...`.
+
+Rank 0 is started by the test; Lightning's DDP launcher starts rank 1 with the same command line, and both ranks run
+every row in turn, in one process group (Lightning reuses it from the second Trainer on). Each ROW is a sweep point
+(`sweep:<file>:<i>`, tests/rehearsal/runs.py) rehearsed with configs/trainer/gpu.yaml's strategy on
+`--trainer.devices=2`; each rank writes OUT/rank<r>.json: the optimizer steps every row took and the world size.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from tests.rehearsal.runs import GPU, ROOT, rehearse, sweep_points  # noqa: E402
+
+
+def main(workspace: str, out: str, rows: list[str]) -> None:
+    os.chdir(workspace)
+    strategy = yaml.safe_load((ROOT / GPU).read_text())["trainer"]["strategy"]
+    points = sweep_points()
+    steps, world = {}, None
+    for row in rows:
+        cli = rehearse(points[row], extra=("--trainer.devices=2", f"--trainer.strategy={strategy}"))
+        steps[row], world = cli.trainer.global_step, cli.trainer.world_size
+        rank = cli.trainer.global_rank
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / f"rank{rank}.json").write_text(json.dumps({"steps": steps, "world_size": world}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2], sys.argv[3:])

@@ -175,7 +175,8 @@ def pretrain_row(args, device, autocast, peak) -> tuple[list[tuple[str, str, str
     batch = _batch_of(scene, module, b, device)
     dt, flops = _train_rate(module, batch, device, args.steps, autocast)
     positions = b * (batch["tokens"].shape[1] - 1 + module.model_config.n_scene_tokens)
-    setting = f"{module.hparams.preset}, batch {b} x {batch['tokens'].shape[1]} tokens + {module.model_config.n_scene_tokens} scene"
+    n_scene = module.model_config.n_scene_tokens
+    setting = f"{module.hparams.preset}, batch {b} x {batch['tokens'].shape[1]} tokens + {n_scene} scene"
     rows = [
         ("pre-training", setting, f"{positions / dt:,.0f} tokens/s ({dt * 1e3:.1f} ms/step)"),
         ("pre-training", "MFU", f"{100 * flops / dt / peak[0]:.1f} % of {peak[0] / 1e12:.1f} TFLOP/s ({peak[1]})"),
@@ -208,8 +209,9 @@ def finetune_rows(args, device, autocast, pretrained: Path) -> list[tuple[str, s
             figure = f"out of memory ({_peak_memory(device)} at the failure)"
         depth = module.hparams.bev_encoder["depth"]
         hw = tuple(batch["images"].shape[-2:])
-        setting = (f"ResNet-{depth}, {batch['images'].shape[1]} views {hw[0]}x{hw[1]} (scale {rig_scale}), batch {b}, "
-                   f"N_flow {module.hparams.adapter['steps']}, checkpointing {'on' if checkpointing else 'off'}")  # fmt: skip
+        views = f"{batch['images'].shape[1]} views {hw[0]}x{hw[1]} (scale {rig_scale})"
+        flow = f"N_flow {module.hparams.adapter['steps']}"
+        setting = f"ResNet-{depth}, {views}, batch {b}, {flow}, checkpointing {'on' if checkpointing else 'off'}"
         rows.append(("fine-tuning step", setting, figure))
         del module, cli
     return rows
@@ -222,8 +224,12 @@ def camera_batch(b: int, scale: float, device: torch.device) -> dict[str, torch.
     canvas, k, hw = ImagePipeline(scale, crop_front=True)(blank, rig.intrinsics)
     images = torch.randint(0, 256, (b, *canvas.shape), dtype=torch.uint8)
     rep = lambda a, dt: torch.from_numpy(np.repeat(np.asarray(a, dt)[None], b, 0)).to(device)  # noqa: E731
-    return {"images": images.to(device), "intrinsics": rep(k, np.float32), "cam_to_ego": rep(rig.cam_to_ego, np.float32),
-            "image_hw": rep(hw, np.int64)}  # fmt: skip
+    return {
+        "images": images.to(device),
+        "intrinsics": rep(k, np.float32),
+        "cam_to_ego": rep(rig.cam_to_ego, np.float32),
+        "image_hw": rep(hw, np.int64),
+    }
 
 
 class LongScenes:
@@ -257,16 +263,13 @@ def decode_rows(module, device, autocast) -> list[tuple[str, str, str]]:
     for b in (1, 16):
         with autocast():
             prefix, grid = module.encoder(raster[None].expand(b, -1, -1, -1))
-
-            def run():
-                decoder = LongScenes(module.alst, module.tokenizer.eos_id)
-                return generate(decoder, prefix, grid, module.tokenizer, max_lanes=DECODE_LANES,
-                                constraints=module.decode_constraints)  # fmt: skip
-
-            run()  # warm-up
+            decoder = LongScenes(module.alst, module.tokenizer.eos_id)
+            args = (decoder, prefix, grid, module.tokenizer)
+            kw = {"max_lanes": DECODE_LANES, "constraints": module.decode_constraints}
+            generate(*args, **kw)  # warm-up
             _sync(device)
             t0 = time.perf_counter()
-            out = run()
+            out = generate(*args, **kw)
             _sync(device)
             dt = time.perf_counter() - t0
         tokens = int((out.ids[:, 1:] != module.tokenizer.pad_id).sum())  # generated: all but SOS and the padding

@@ -54,7 +54,7 @@ the initialisation scale (unused when weights are loaded)."""
 
 
 def module_kind(ckpt: Mapping[str, Any]) -> str | None:
-    """"finetune" (a FinetuneModule's), "pretrain" (a PretrainModule's) or None, from a checkpoint's hyper-parameters."""
+    """The kind of a checkpoint: "finetune" (a FinetuneModule's), "pretrain" (a PretrainModule's) or None."""
     hp = ckpt.get("hyper_parameters")
     if not isinstance(hp, Mapping):
         return None

@@ -134,7 +134,9 @@ def _predict(ckpt, olv2_b, sub_path, subcommand="predict", extra=()):
             "--trainer.fast_dev_run=false",
             *(
                 ("--trainer.callbacks+=topogpt.lightning.submission.SubmissionWriter",
-                 f"--trainer.callbacks.output={sub_path}") if subcommand == "predict" else ("--trainer.limit_val_batches=1",)
+                 f"--trainer.callbacks.output={sub_path}")
+                if subcommand == "predict"
+                else ("--trainer.limit_val_batches=1",)
             ),
             *extra,
         ]

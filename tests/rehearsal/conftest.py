@@ -8,8 +8,8 @@ what the shipped configs name by relative path, linked to the session's fixtures
 - `data/carla_half`: three CARLA towns (Town01 train, Town06 highway, Town02 validation) prepared by the shipped
   configs/prepare/carla.yaml at the main job's box, sparse poses; `data/carla`: the same towns at the paper's box;
 - `data/openlanev2_carla_A` / `_B`: our OpenLane-V2 export of `data/carla_half` (configs/export/carla_A.yaml /
-  carla_B.yaml as shipped, `--limit` frames per split, images at a quarter of their scale), and `data/OpenLane-V2`, the root the OpenLane-V2 run files
-  read: the export of the workspace's subset;
+  carla_B.yaml as shipped, `--limit` frames per split, images at a quarter of their scale), and
+  `data/OpenLane-V2`, the root the OpenLane-V2 run files read: the export of the workspace's subset;
 - `runs/pretrain_main.ckpt`, `runs/pretrain_paper.ckpt`, `runs/pretrain_debug.ckpt`: the checkpoints the fine-tuning
   runs start from (the sweeps name the first two), made by rehearsing the main job, the paper's S pre-training and
   the debug run.

@@ -58,7 +58,8 @@ class Run:
     def argv(self, subcommand: str = "fit", extra: tuple[str, ...] = ()) -> list[str]:
         """`cli.py` arguments: the run files, the fragment, the run's arguments, then `extra`."""
         files = [*self.configs, FRAGMENTS[self.stage]]
-        return [subcommand, *(a for c in files for a in ("--config", str(ROOT / c))), *map(_absolute, self.args), *extra]
+        configs = [a for c in files for a in ("--config", str(ROOT / c))]
+        return [subcommand, *configs, *map(_absolute, self.args), *extra]
 
 
 def _absolute(arg: str) -> str:
@@ -72,14 +73,20 @@ def _absolute(arg: str) -> str:
 PRETRAINED_MAIN = "--model.init_args.pretrained=runs/pretrain_main.ckpt"
 PRETRAINED_PAPER = "--model.init_args.pretrained=runs/pretrain_paper.ckpt"
 PRETRAINED_DEBUG = "--model.init_args.pretrained=runs/pretrain_debug.ckpt"
-GEOGRAPHIC = ("--data.init_args.split_mode=geographic", "--data.init_args.region_size=100", "--data.init_args.region_margin=10")
+GEOGRAPHIC = (
+    "--data.init_args.split_mode=geographic",
+    "--data.init_args.region_size=100",
+    "--data.init_args.region_margin=10",
+)
 """The geographic split, its regions shrunk with the data: the export's 24 frames span 340 m, one 400 m region."""
 
 RUNS: dict[str, Run] = {
     # pre-training: the paper's recipe at each size, on the mixture and (configs/data/carla.yaml) on CARLA
     **{f"pretrain:{s}": Run((*PAPER, f"configs/pretrain/{s}.yaml", GPU)) for s in ("S", "M", "L")},
     "pretrain:S_on_carla": Run(
-        (*PAPER, "configs/pretrain/S.yaml", GPU), ("--data", "configs/data/carla.yaml"), files=("configs/data/carla.yaml",)
+        (*PAPER, "configs/pretrain/S.yaml", GPU),
+        ("--data", "configs/data/carla.yaml"),
+        files=("configs/data/carla.yaml",),
     ),
     "pretrain:main_job": Run(MAIN),
     "pretrain:main_job_x4": Run((*MAIN, "configs/experiment/carla_tiny_x4.yaml")),
@@ -112,7 +119,10 @@ PREDICT: dict[str, tuple[str | None, str, str, tuple[str, ...]]] = {
     # against, evaluate's frame option); predict_carla_*.yaml, where among the run files already, writes it itself
     **{
         f"finetune:openlanev2_{s}": (
-            "configs/finetune/submission.yaml", "runs/submission.pkl", f"data/OpenLane-V2/data_dict_subset_{s}_val.pkl", ()
+            "configs/finetune/submission.yaml",
+            "runs/submission.pkl",
+            f"data/OpenLane-V2/data_dict_subset_{s}_val.pkl",
+            (),
         )
         for s in "AB"
     },
@@ -137,8 +147,12 @@ PREDICT: dict[str, tuple[str | None, str, str, tuple[str, ...]]] = {
 
 PREDICT_FILES = ("configs/finetune/submission.yaml", "configs/finetune/predict_carla_B.yaml")
 SCRIPT_FILES = (  # what scripts/whole_path.sh runs (test_whole_path.py)
-    *MAIN, FT, "configs/finetune/carla_tiny.yaml", "configs/finetune/predict_carla_A.yaml", "configs/export/carla_A.yaml",
-)  # fmt: skip
+    *MAIN,
+    FT,
+    "configs/finetune/carla_tiny.yaml",
+    "configs/finetune/predict_carla_A.yaml",
+    "configs/export/carla_A.yaml",
+)
 FIXTURE_FILES = (  # what the fixtures prepare and export with (conftest.py, tests/integration/sources.py)
     *(f"configs/prepare/{s}.yaml" for s in ("av2", "nuplan", "waymo", "carla")),
     "configs/export/carla_A.yaml",

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from tests.rehearsal.runs import sweep_points, rehearse
+from tests.rehearsal.runs import rehearse, sweep_points
 
 POINTS = sweep_points()
 

@@ -62,7 +62,8 @@ class LaneModule(
     def hub_config(self) -> dict[str, Any]:
         """The hyper-parameters that rebuild this module, as JSON (`config.json`), with its class path."""
         hp = {k: v for k, v in dict(self.hparams).items() if not k.startswith("_")}
-        return {**json.loads(json.dumps(hp, default=_plain)), "_class_path": f"{type(self).__module__}.{type(self).__name__}"}
+        cls = type(self)
+        return {**json.loads(json.dumps(hp, default=_plain)), "_class_path": f"{cls.__module__}.{cls.__name__}"}
 
     def save_pretrained(self, save_directory: str | os.PathLike, *, config: dict | None = None, **kwargs: Any) -> Any:
         """Write `config.json` (`hub_config()` unless given), `model.safetensors` and a model card to a folder."""

@@ -406,7 +406,9 @@ class FinetuneModule(LaneModule):
         out["loss"] = loss
         return out
 
-    def height_loss(self, bev: torch.Tensor, graphs: list[LaneGraph] | None, train: bool = False) -> torch.Tensor | None:
+    def height_loss(
+        self, bev: torch.Tensor, graphs: list[LaneGraph] | None, train: bool = False
+    ) -> torch.Tensor | None:
         """L1 of the height map against the GT lanes' z at their points.
 
         In training a batch must carry lane graphs with z (else the head could never learn: an error says so); a batch
@@ -417,10 +419,11 @@ class FinetuneModule(LaneModule):
         if not with_z:
             if not train:
                 return None
+            lacking = "no lane graphs" if not graphs else "no graph with z"
             raise ValueError(
-                "FinetuneModule: height.mode 'head' trains on the GT lanes' z, but the training batch has "
-                f"{'no lane graphs' if not graphs else 'no graph with z'} (OpenLaneV2DataModule frames have z; map-only "
-                "DataModules with rendered cameras do not: use height.mode constant there)"
+                f"FinetuneModule: height.mode 'head' trains on the GT lanes' z, but the training batch has {lacking} "
+                "(OpenLaneV2DataModule frames have z; map-only DataModules with rendered cameras do not: use "
+                "height.mode constant there)"
             )
         pts = [
             np.concatenate([g.lanes.reshape(-1, 2), g.z.reshape(-1, 1)], 1) if g.z is not None else None for g in graphs

@@ -14,7 +14,8 @@ BEV grid and the tokenizer, which the CLI links from the DataModule.
 
 Every `eval_every_n_epochs` validation epochs, the first `num_eval_samples` validation samples (a
 fixed subset as long as the validation loader does not shuffle) are greedily decoded from their
-condition (the batch's `condition` or raster, and `null_condition`; validation loaders do not degrade) and scored against their graphs with the paper's lane-level metrics
+condition (the batch's `condition` or raster, and `null_condition`; validation loaders do not degrade) and scored
+against their graphs with the paper's lane-level metrics
 (`LaneLevelMetrics`, OpenLane-V2 semantics, synced across DDP ranks): `val/M-P`, `val/M-R`, `val/M-T`,
 `val/P@1.0`, `val/R@1.0` and `val/lane_f1` (harmonic mean of M-P and M-R). A GT-vs-generated image
 (`topogpt.viz`) goes to the logger when it supports images (W&B, TensorBoard) and to
@@ -295,5 +296,8 @@ class PretrainModule(LaneModule):
         if "raster" not in batch:
             raise ValueError(f"PretrainModule.predict_step: batch lacks field 'raster' (has {sorted(batch)})")
         return self.generate_graphs(
-            condition_of(batch), batch.get("null_condition"), self.hparams.predict_temperature, self.hparams.predict_top_k
+            condition_of(batch),
+            batch.get("null_condition"),
+            self.hparams.predict_temperature,
+            self.hparams.predict_top_k,
         )

@@ -89,7 +89,8 @@ def resolve_weights(depth: int, weights: str | os.PathLike | None) -> WeightsEnu
     Args:
         depth: ResNet depth (18, 34 or 50).
         weights: None (random init); a torchvision weights name, short ("IMAGENET1K_V1", "DEFAULT") or full
-            ("ResNet50_Weights.IMAGENET1K_V2"); "none" / "null" (a command line's None); or the path of a local state_dict file of the torchvision ResNet
+            ("ResNet50_Weights.IMAGENET1K_V2"); "none" / "null" (a command line's None); or the path of a local
+            state_dict file of the torchvision ResNet
             (a path-like, a string with a path separator, a .pth/.pt/.ckpt/.bin name, or an existing file).
 
     Returns:

@@ -149,7 +149,7 @@ class FlowAdapterConfig:
         if not self.mlp_ratio > 0 or int(self.width * self.mlp_ratio) < 1:
             raise ValueError(f"{name}: mlp_ratio must be > 0 (and width * mlp_ratio >= 1), got {self.mlp_ratio!r}")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
-            raise ValueError(f"{name}: steps must be an int >= 0 (0 = no flow: the DiT maps directly), got {self.steps!r}")
+            raise ValueError(f"{name}: steps must be an int >= 0 (0 = no flow: the DiT maps), got {self.steps!r}")
         if self.time_sampling not in ("logit_normal", "uniform"):
             raise ValueError(f"{name}: time_sampling must be 'logit_normal' or 'uniform', got {self.time_sampling!r}")
         if not isinstance(self.checkpoint, bool):

@@ -159,3 +159,16 @@ def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
     assert cfg.source == "carla" and cfg.output_dir == str(tmp_path / "carla_half") and cfg.scene.k == 20
     assert (cfg.scene.x_range, cfg.scene.y_range) == ((-26.0, 26.0), (-16.0, 16.0))
     assert cfg.scene.max_lanes == init["tokenizer"]["max_lanes"] == 60
+
+
+def test_a_shipped_prepare_config_resolves_from_another_working_directory(tmp_path, monkeypatch):
+    """`prepare_config: configs/prepare/carla.yaml` names the checkout's file when the run's working directory is
+    elsewhere (scripts/whole_path.sh with TOPOGPT_WORK); a file of that name in the working directory wins."""
+    from topogpt.data.datamodule import CHECKOUT, shipped_path
+
+    monkeypatch.chdir(tmp_path)
+    assert shipped_path("configs/prepare/carla.yaml") == CHECKOUT / "configs/prepare/carla.yaml"
+    (tmp_path / "configs/prepare").mkdir(parents=True)
+    (tmp_path / "configs/prepare/carla.yaml").write_text("source: carla\n")
+    assert shipped_path("configs/prepare/carla.yaml") == Path("configs/prepare/carla.yaml")
+    assert shipped_path("mine.yaml") == Path("mine.yaml")  # neither here nor there: as given (refused by prepare)

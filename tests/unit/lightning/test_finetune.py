@@ -130,6 +130,11 @@ def test_a_checkpoint_that_is_not_a_pretrain_module_is_refused(tmp_path):
     torch.save({"state_dict": {"w": torch.zeros(2)}, "hyper_parameters": {"lr": 1.0}}, path)
     with pytest.raises(CheckpointError, match="not a PretrainModule checkpoint"):
         FinetuneModule(pretrained=str(path), bev=BEV, tokenizer=TOKENIZER, **SMALL)
+    fine = tmp_path / "finetuned.ckpt"
+    torch.save({"state_dict": {"alst.w": torch.zeros(2)}, "hyper_parameters": {"scheme": "lora", "adapter": {},
+                "config": {}, "bev": {}, "tokenizer": {}}}, fine)  # fmt: skip
+    with pytest.raises(CheckpointError, match="a FinetuneModule checkpoint, not a PretrainModule one"):
+        FinetuneModule(pretrained=str(fine), bev=BEV, tokenizer=TOKENIZER, **SMALL)
     with pytest.raises(CheckpointError, match="no such checkpoint file"):
         FinetuneModule(pretrained=str(tmp_path / "missing.ckpt"), bev=BEV, tokenizer=TOKENIZER, **SMALL)
     # without a checkpoint the module is only an architecture (what a fine-tuning checkpoint's weights load into):
@@ -154,7 +159,8 @@ def test_batches_without_cameras_are_refused_and_the_condition_is_never_read(pre
     # a pre-training batch's degraded condition and null flags do not reach the flow target: `raster` alone does
     torch.manual_seed(3)
     clean = m.losses(batch)
-    degraded = {**batch, "condition": torch.zeros_like(batch["raster"]), "null_condition": torch.ones(2, dtype=torch.bool)}
+    degraded = {**batch, "condition": torch.zeros_like(batch["raster"])}
+    degraded["null_condition"] = torch.ones(2, dtype=torch.bool)
     torch.manual_seed(3)
     out = m.losses(degraded)
     for key in ("align", "flow", "lane", "loss"):

@@ -139,6 +139,24 @@ def test_perfect_submission_scores_100(tmp_path, gt_frames, capsys):
     assert "100.0" in table
 
 
+def test_frames_predicted_scores_a_split_of_ones_own(tmp_path, gt_frames, capsys):
+    """A submission of some of the root's frames (a geographic split's validation) fails against the whole root, and
+    scores those frames alone with --frames predicted."""
+    root = write_gt_root(tmp_path / "OpenLane-V2", gt_frames)
+    sub = submission(gt_frames)
+    del sub["results"][TOKENS[0]]
+    pred = tmp_path / "results.pkl"
+    pred.write_bytes(pickle.dumps(sub))
+    assert ev.main(["--gt", str(root), "--pred", str(pred), "--no-progress"]) == 2
+    assert "no prediction for 1 GT frame(s)" in capsys.readouterr().err
+    out = tmp_path / "out.json"
+    assert ev.main(["--gt", str(root), "--pred", str(pred), "--json", str(out), "--no-progress", "--frames",
+                    "predicted"]) == 0  # fmt: skip
+    assert "scoring the 2 of 3 GT frames" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert res["frames"] == 2 and res["M-R"] == pytest.approx(1.0)
+
+
 def test_best_f1_operating_point_drops_low_confidence_false_lanes(tmp_path, gt_frames):
     gt = write_gt_pickle(tmp_path / "data_dict_subset_A_val.pkl", gt_frames)
     pred = tmp_path / "results.pkl"

@@ -255,6 +255,7 @@ def test_weight_names_resolve_without_downloading():
     assert resolve_weights(18, "ResNet18_Weights.IMAGENET1K_V1") is w18
     assert resolve_weights(50, "ResNet50_Weights.IMAGENET1K_V2") is torchvision.models.ResNet50_Weights.IMAGENET1K_V2
     assert resolve_weights(50, None) is None
+    assert all(resolve_weights(50, v) is None for v in ("null", "None", "none", ""))  # a command line's None
     with pytest.raises(ValueError, match="resnet18"):
         resolve_weights(18, "ResNet50_Weights.IMAGENET1K_V2")
     with pytest.raises(ValueError, match="IMAGENET1K_V9"):

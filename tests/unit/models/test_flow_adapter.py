@@ -1,5 +1,5 @@
-"""Flow adapter: identity at init, the F = 0 ablation (the DiT used directly), gradients through the unroll, determinism, flow loss,
-a tiny overfit, activation checkpointing, embeddings and shape contracts."""
+"""Flow adapter: identity at init, the F = 0 ablation (the DiT used directly), gradients through the unroll,
+determinism, flow loss, a tiny overfit, activation checkpointing, embeddings and shape contracts."""
 
 import math
 

@@ -171,6 +171,20 @@ def sweep_points() -> dict[str, Run]:
     return out
 
 
+OPENLANEV2_POINTS = [name for name in sweep_points() if name.startswith("sweep:openlanev2_")]
+"""The points of the OpenLane-V2 sweeps (Tables 4-6), rehearsed under two-rank DDP (test_ddp.py)."""
+
+
+def point_settings(run: Run) -> dict[str, str]:
+    """The model hyper-parameters a sweep point sets directly (`--model.init_args.<name>=<value>`), as strings."""
+    out = {}
+    for arg in run.args:
+        key, _, value = arg.removeprefix("--").partition("=")
+        if key.startswith("model.init_args.") and key.count(".") == 2 and key != "model.init_args.pretrained":
+            out[key.rsplit(".", 1)[1]] = value
+    return out
+
+
 def covered() -> set[str]:
     """Every config file (relative to the checkout) that a rehearsal, the whole-path script or a fixture uses, with the
     files they include (`data: ../data/x.yaml`)."""

@@ -1,5 +1,6 @@
 """Every point of every sweep file rehearsed: the sweep's run files, configs/rehearse/<stage>.yaml, then the point's
-arguments (as `wandb agent` passes them), two training steps and a validation each."""
+arguments (as `wandb agent` passes them), two training steps and a validation each. The OpenLane-V2 sweeps' points
+(Tables 4-6) run under two-rank DDP, as their configs/trainer/gpu.yaml asks: tests/rehearsal/test_ddp.py."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import math
 
 import pytest
 
-from tests.rehearsal.runs import rehearse, sweep_points
+from tests.rehearsal.runs import OPENLANEV2_POINTS, point_settings, rehearse, sweep_points
 
-POINTS = sweep_points()
+POINTS = {name: run for name, run in sweep_points().items() if name not in OPENLANEV2_POINTS}
 
 
 @pytest.mark.slow
@@ -20,7 +21,5 @@ def test_sweep_point_trains_and_validates(name, workspace):
         cli = rehearse(run)
     assert cli.trainer.state.finished and cli.trainer.global_step == 2, name
     assert math.isfinite(float(cli.trainer.callback_metrics["val/loss"]))
-    for arg in run.args:  # the point's setting reached the model or the data
-        key, _, value = arg.removeprefix("--").partition("=")
-        if key.startswith("model.init_args.") and key.count(".") == 2 and key != "model.init_args.pretrained":
-            assert str(cli.model.hparams[key.rsplit(".", 1)[1]]) == value, arg
+    for key, value in point_settings(run).items():  # the point's setting reached the model
+        assert str(cli.model.hparams[key]) == value, (name, key)

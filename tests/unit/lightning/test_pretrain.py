@@ -269,3 +269,20 @@ def test_validation_scores_are_the_lane_level_metrics_of_the_decoded_subset():
     assert scores["M-P"] == 1.0 and scores["M-R"] == pytest.approx(half)
     assert scores["lane_f1"] == pytest.approx(2 * half / (1 + half))
     assert module.val_lanes.sizes == []  # reset for the next validation
+
+
+def test_the_hugging_face_layout_round_trips(tmp_path):
+    """save_pretrained writes config.json + model.safetensors; from_pretrained rebuilds the same model offline."""
+    import json
+
+    from topogpt.models.point_heads import PointHeadsConfig
+
+    torch.manual_seed(0)
+    module = PretrainModule(preset="topogpt-debug", point_heads=PointHeadsConfig(pointer_dim=8), endpoint_loss_weight=0.5)
+    module.save_pretrained(tmp_path / "hub")
+    config = json.loads((tmp_path / "hub" / "config.json").read_text())
+    assert config["_class_path"] == "topogpt.lightning.pretrain.PretrainModule" and config["preset"] == "topogpt-debug"
+    loaded = PretrainModule.from_pretrained(tmp_path / "hub")
+    mine, theirs = module.state_dict(), loaded.state_dict()
+    assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+    assert loaded.hparams.point_heads == module.hparams.point_heads and loaded.bev == module.bev

@@ -278,7 +278,8 @@ def test_the_hugging_face_layout_round_trips(tmp_path):
     from topogpt.models.point_heads import PointHeadsConfig
 
     torch.manual_seed(0)
-    module = PretrainModule(preset="topogpt-debug", point_heads=PointHeadsConfig(pointer_dim=8), endpoint_loss_weight=0.5)
+    heads = PointHeadsConfig(pointer_dim=8)
+    module = PretrainModule(preset="topogpt-debug", point_heads=heads, endpoint_loss_weight=0.5)
     module.save_pretrained(tmp_path / "hub")
     config = json.loads((tmp_path / "hub" / "config.json").read_text())
     assert config["_class_path"] == "topogpt.lightning.pretrain.PretrainModule" and config["preset"] == "topogpt-debug"

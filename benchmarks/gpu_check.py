@@ -43,6 +43,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_train import mm_peak  # noqa: E402 - the CPU's measured peak, as bench_train reports it
 
 from topogpt.cli import cli_main  # noqa: E402
 from topogpt.data.cameras import camera_rig  # noqa: E402
@@ -105,11 +108,7 @@ def device_peak(device: torch.device, given: float | None) -> tuple[float, str]:
             if all(part in name for part in key.split()):
                 return tflops * 1e12, f"{key} bf16 dense"
         return float("nan"), f"unknown device {name!r}: give --peak-tflops"
-    n = 1024
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    torch.mm(a, b)
-    best = min(_timed(lambda: torch.mm(a, b), device) for _ in range(5))
-    return 2 * n**3 / best, "measured fp32 torch.mm"
+    return mm_peak(device="cpu"), "measured fp32 torch.mm"
 
 
 def _timed(fn, device: torch.device) -> float:
@@ -187,7 +186,6 @@ def pretrain_row(args, device, autocast, peak) -> tuple[list[tuple[str, str, str
 
 def finetune_rows(args, device, autocast, pretrained: Path) -> list[tuple[str, str, str]]:
     rows = []
-    rig_scale = None
     for checkpointing in (True, False):
         extra = [*ONE_DEVICE, f"--trainer.accelerator={device.type if device.type == 'cpu' else 'gpu'}",
                  f"--model.init_args.pretrained={pretrained}", "--model.init_args.bev_encoder.weights=null",

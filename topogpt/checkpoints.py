@@ -53,16 +53,10 @@ label, the attention kernel (float rounding only), dropout (a training regularis
 the initialisation scale (unused when weights are loaded)."""
 
 
-def module_kind(ckpt: Mapping[str, Any]) -> str | None:
-    """The kind of a checkpoint: "finetune" (a FinetuneModule's), "pretrain" (a PretrainModule's) or None."""
+def is_finetune_checkpoint(ckpt: Mapping[str, Any]) -> bool:
+    """Whether a checkpoint is a FinetuneModule's (its hyper-parameters hold a fine-tuning scheme and adapter)."""
     hp = ckpt.get("hyper_parameters")
-    if not isinstance(hp, Mapping):
-        return None
-    if "scheme" in hp and "adapter" in hp:
-        return "finetune"
-    if "config" in hp and ("bev" in hp or "tokenizer" in hp):
-        return "pretrain"
-    return None
+    return isinstance(hp, Mapping) and "scheme" in hp and "adapter" in hp
 
 
 class CheckpointError(ValueError):

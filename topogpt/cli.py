@@ -44,7 +44,7 @@ from lightning.pytorch.cli import LightningCLI
 
 import topogpt.data.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
 import topogpt.data.openlanev2  # noqa: F401 - and OpenLaneV2DataModule
-from topogpt.checkpoints import check_model_matches, load_checkpoint, module_kind
+from topogpt.checkpoints import check_model_matches, is_finetune_checkpoint, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -82,12 +82,14 @@ class TopoGPTCLI(LightningCLI):
         """A FinetuneModule built to load a FinetuneModule checkpoint takes its architecture from it and reads no
         starting weights (module docstring)."""
         model = self.config[subcommand].get("model")
-        if model is None or model.get("class_path") != FINETUNE_CLASS or module_kind(ckpt) != "finetune":
+        if model is None or model.get("class_path") != FINETUNE_CLASS or not is_finetune_checkpoint(ckpt):
             return
+        from topogpt.lightning.finetune import FinetuneModule  # here only: pre-training runs need none of it
+
         init, hp = model.get("init_args") or {}, ckpt["hyper_parameters"]
         if init.get("pretrained"):
             log.info("--ckpt_path %s: every weight comes from it; pretrained %s is not read", path, init["pretrained"])
-        restore: dict[str, Any] = {"pretrained": None, "bev_encoder": {"weights": None}}
+        restore = FinetuneModule.standalone_hparams({})  # the init args that name starting weights, unset
         restore |= {k: hp[k] for k in ARCHITECTURE if init.get(k) is None and k in hp}
         cfg = {subcommand: {"model": {"class_path": FINETUNE_CLASS, "init_args": restore}}}
         self.config = self.parser.parse_object(cfg, self.config)

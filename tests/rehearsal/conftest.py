@@ -19,14 +19,12 @@ So no run needs a path override: the configs are used as shipped, plus the rehea
 
 from __future__ import annotations
 
-import contextlib
-import os
 from pathlib import Path
 
 import pytest
 
 from tests.integration.sources import prepare_sources
-from tests.rehearsal.runs import CONFIGS, EXPORT_LIMIT, EXPORT_SCALE, ROOT, Workspace, rehearse
+from tests.rehearsal.runs import CONFIGS, EXPORT_LIMIT, EXPORT_SCALE, Workspace, rehearse
 
 
 @pytest.fixture(scope="session")
@@ -68,7 +66,7 @@ def exports(carla_half, tmp_path_factory) -> dict[str, Path]:
     out = {}
     for subset in ("A", "B"):
         root = tmp_path_factory.mktemp(f"openlanev2_carla_{subset}")
-        with _cwd(_linked(tmp_path_factory.mktemp("export_ws"), {"data/carla_half": carla_half})):
+        with Workspace(tmp_path_factory.mktemp("export_ws"), {"data/carla_half": carla_half}):
             export_main(["--config", str(CONFIGS / "export" / f"carla_{subset}.yaml"), "--output_dir", str(root),
                          "--limit", str(EXPORT_LIMIT), "--scale", str(EXPORT_SCALE)])  # fmt: skip
         out[subset] = root
@@ -110,23 +108,3 @@ def workspace(data_links, checkpoints, tmp_path):
         return Workspace(tmp_path / f"ws_{subset}", links)
 
     return make
-
-
-def _linked(root: Path, links: dict[str, Path]) -> Path:
-    for rel, target in links.items():
-        (root / rel).parent.mkdir(parents=True, exist_ok=True)
-        (root / rel).symlink_to(target)
-    return root
-
-
-@contextlib.contextmanager
-def _cwd(path: Path):
-    old = os.getcwd()
-    os.chdir(path)
-    try:
-        yield path
-    finally:
-        os.chdir(old)
-
-
-__all__ = ["ROOT"]

@@ -1,10 +1,11 @@
-"""Run rehearsals under DDP, one process per rank: `python tests/rehearsal/ddp_rows.py WORKSPACE OUT ROW ...`.
+"""Run rehearsals under DDP, one process per rank: `python tests/rehearsal/ddp_rows.py WORKSPACES OUT ROW ...`
+(WORKSPACES: the folder holding the `workspace` fixture's ws_A and ws_B).
 
 Rank 0 is started by the test; Lightning's DDP launcher starts rank 1 with the same command line, and both ranks run
 every row in turn, in one process group (Lightning reuses it from the second Trainer on). Each ROW is a sweep point
 (`sweep:<file>:<i>`, tests/rehearsal/runs.py) rehearsed with configs/trainer/gpu.yaml's strategy on
-`--trainer.devices=2`, in WORKSPACE/<its subset>; each rank writes OUT/rank<r>.json: per row the optimizer steps it
-took, its validation loss and the hyper-parameters its point sets, and the world size.
+`--trainer.devices=2`, in WORKSPACES/ws_<its subset>; each rank writes OUT/rank<r>.json: per row the optimizer steps
+it took, its validation loss and the hyper-parameters its point sets, and the world size.
 """
 
 from __future__ import annotations
@@ -21,13 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from tests.rehearsal.runs import GPU, ROOT, rehearse, sweep_points  # noqa: E402
 
 
-def main(workspace: str, out: str, rows: list[str]) -> None:
+def main(workspaces: str, out: str, rows: list[str]) -> None:
     strategy = yaml.safe_load((ROOT / GPU).read_text())["trainer"]["strategy"]
     points = sweep_points()
     record, world, rank = {}, None, 0
     for row in rows:
         run = points[row]
-        os.chdir(Path(workspace) / run.subset)
+        os.chdir(Path(workspaces) / f"ws_{run.subset}")
         cli = rehearse(run, extra=("--trainer.devices=2", f"--trainer.strategy={strategy}"))
         hparams = {k: str(v) for k, v in cli.model.hparams.items() if isinstance(v, (str, int, float))}
         val = float(cli.trainer.callback_metrics["val/loss"])

@@ -145,7 +145,6 @@ PREDICT: dict[str, tuple[str | None, str, str, tuple[str, ...]]] = {
     ),
 }  # fmt: skip
 
-PREDICT_FILES = ("configs/finetune/submission.yaml", "configs/finetune/predict_carla_B.yaml")
 SCRIPT_FILES = (  # what scripts/whole_path.sh runs (test_whole_path.py)
     *MAIN,
     FT,
@@ -188,7 +187,8 @@ def point_settings(run: Run) -> dict[str, str]:
 def covered() -> set[str]:
     """Every config file (relative to the checkout) that a rehearsal, the whole-path script or a fixture uses, with the
     files they include (`data: ../data/x.yaml`)."""
-    files = set(FRAGMENTS.values()) | set(SCRIPT_FILES) | set(FIXTURE_FILES) | set(PREDICT_FILES)
+    files = set(FRAGMENTS.values()) | set(SCRIPT_FILES) | set(FIXTURE_FILES)
+    files |= {config for config, *_ in PREDICT.values() if config}
     for run in (*RUNS.values(), *sweep_points().values()):
         files |= set(run.configs) | set(run.files)
         files |= {a.partition("=")[2] for a in run.args if a.startswith("--config=")}

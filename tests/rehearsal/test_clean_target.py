@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import yaml
 
-from tests.rehearsal.runs import RUNS
+from tests.rehearsal.runs import ROOT, RUNS
 from topogpt.cli import cli_main
 from topogpt.data.augment import ConditionDegradation
 from topogpt.data.lane_graph import LaneGraph
@@ -26,6 +27,9 @@ def test_a_training_batch_raster_is_the_gt_raster(name, workspace):
         dm = cli.datamodule
         dm.prepare_data()
         dm.setup("fit")
+        if name == "finetune:carla_tiny":  # its data is configs/data/carla_half_cameras.yaml: rendered rig A, no C.D.
+            shipped = yaml.safe_load((ROOT / "configs/data/carla_half_cameras.yaml").read_text())["init_args"]
+            assert dm.sensors.cfg.rig == shipped["sensors"]["rig"] and dm.hparams.degradation is None
         builder = dm.train_collate.builder
         builder.keep_graphs = True  # the augmented target graphs ride along, to draw their raster
         for degradation in (builder.degradation, ConditionDegradation(p_null=0.5, max_drop_rate=0.9)):

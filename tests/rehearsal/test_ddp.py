@@ -20,9 +20,11 @@ from tests.rehearsal.runs import OPENLANEV2_POINTS, ROOT, point_settings, sweep_
 @pytest.mark.slow
 def test_every_table_row_trains_under_two_rank_ddp(workspace, tmp_path):
     rows = OPENLANEV2_POINTS
-    assert len(rows) == 24  # 2 subsets x 3 tables x 4 rows
-    for subset in ("A", "B"):  # the workspaces the script changes into, tmp/A and tmp/B
-        os.rename(workspace(subset).root, tmp_path / subset)
+    files = {row.split(":")[1] for row in rows}
+    assert files == {f"openlanev2_{s}_{t}" for s in "AB" for t in ("schemes", "losses", "steps")}  # configs/sweeps/
+    assert len(rows) == 24  # 2 subsets x 3 tables (4, 5, 6) x 4 rows
+    for subset in ("A", "B"):  # the workspaces the script changes into: tmp_path/ws_A, tmp_path/ws_B
+        workspace(subset)
     out = tmp_path / "ranks"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline"}
     proc = subprocess.run(

@@ -60,7 +60,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from topogpt.checkpoints import CheckpointError, field_mismatches, load_checkpoint, module_kind
+from topogpt.checkpoints import CheckpointError, field_mismatches, is_finetune_checkpoint, load_checkpoint
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.bev import PAPER_BEV, BEVGrid
 from topogpt.data.lane_graph import LaneGraph
@@ -274,7 +274,7 @@ class FinetuneModule(LaneModule):
         ckpt = load_checkpoint(path, mmap=False)
         if is_legacy(ckpt):
             upgrade_checkpoint(ckpt, where=where)
-        if module_kind(ckpt) == "finetune":
+        if is_finetune_checkpoint(ckpt):
             raise CheckpointError(
                 f"{where}: a FinetuneModule checkpoint, not a PretrainModule one: resume or predict with it through "
                 "--ckpt_path (it holds every weight); `pretrained` names the pre-training run's checkpoint"
@@ -315,7 +315,8 @@ class FinetuneModule(LaneModule):
     @staticmethod
     def standalone_hparams(hparams: dict[str, Any]) -> dict[str, Any]:
         """The hyper-parameters that rebuild this module from its own weights: `pretrained` and the backbone's initial
-        `weights` are None (every weight is in the checkpoint); the architecture is the resolved one."""
+        `weights` are None (every weight is in the checkpoint); the architecture is the resolved one. Of `{}`: just
+        those two, the overrides the CLI applies when it restores a fine-tuning checkpoint."""
         hp = dict(hparams)
         hp["pretrained"] = None
         hp["bev_encoder"] = {**dict(hp.get("bev_encoder") or {}), "weights": None}

@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import SEP, LaneConstraints, constrained_decode
 
 

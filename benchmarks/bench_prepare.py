@@ -5,7 +5,7 @@
 Single process: per town, read (lanelet2), merge, cut every scene; CPU time (time.process_time) of
 the scene cutting only is what "per core" means. Prints the per-town counts (lanelets, merged lanes,
 forks, merges, scenes) and the lanes-per-scene distribution. `--full` also times a complete
-`topogpt.data.prepare` run (shards included) into a temporary directory. Never asserts anything.
+`topogpt.data.maps.prepare` run (shards included) into a temporary directory. Never asserts anything.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from topogpt.data.merge import merge_lanes, non_branching_joints
-from topogpt.data.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.sources.carla import TOWNS, fetch_carla_maps
-from topogpt.data.sources.lanelet2 import read_lanelet2
+from topogpt.data.maps.merge import merge_lanes, non_branching_joints
+from topogpt.data.maps.scenes import RetrievalConfig, SceneCutter
+from topogpt.data.maps.sources.carla import TOWNS, fetch_carla_maps
+from topogpt.data.maps.sources.lanelet2 import read_lanelet2
 
 
 def main() -> None:
@@ -76,7 +76,7 @@ def main() -> None:
     hist, _ = np.histogram(v, bins=edges)
     print("histogram: " + ", ".join(f"[{a},{b}): {h}" for a, b, h in zip(edges[:-1], edges[1:], hist, strict=False)))
     if args.full:
-        from topogpt.data.prepare import PrepareConfig, prepare
+        from topogpt.data.maps.prepare import PrepareConfig, prepare
 
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()

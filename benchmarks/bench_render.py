@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 from litdata import StreamingDataset
 
-from topogpt.data.cameras import camera_rig
-from topogpt.data.render import RenderConfig, RoadScene, draw_texture, place_vehicles, render_frame, vehicle_views
-from topogpt.data.sensors import record_bounds
+from topogpt.data.cameras.rig import camera_rig
+from topogpt.data.cameras.render import RenderConfig, RoadScene, draw_texture, place_vehicles, render_frame, vehicle_views
+from topogpt.data.cameras.sensors import record_bounds
 
 
 def best(fn, repeats: int) -> float:

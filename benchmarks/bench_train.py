@@ -1,6 +1,6 @@
 """Training throughput: samples/s and achieved FLOP/s against this machine's measured `torch.mm` peak.
 
-The batch is real: the built-in example scenes (`topogpt.data.examples`), tokenised and rasterised, the
+The batch is real: the built-in example scenes (`topogpt.data.scene.examples`), tokenised and rasterised, the
 same tensors a DataModule yields. FLOPs per step (forward + backward) are counted once by
 `torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions, attention); the timed loop is
 `PretrainModule.losses` + backward + AdamW step. The peak is the best of a few square fp32 `torch.mm`
@@ -20,9 +20,9 @@ import warnings
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from topogpt.data.examples import example_graphs
-from topogpt.data.raster import rasterize_batch
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.raster import rasterize_batch
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning import PretrainModule
 from topogpt.models import count_parameters
 

@@ -48,11 +48,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_train import mm_peak  # noqa: E402 - the CPU's measured peak, as bench_train reports it
 
 from topogpt.cli import cli_main  # noqa: E402
-from topogpt.data.cameras import camera_rig  # noqa: E402
-from topogpt.data.examples import example_graphs  # noqa: E402
-from topogpt.data.lane_graph import LaneGraph  # noqa: E402
-from topogpt.data.openlanev2 import ImagePipeline  # noqa: E402
-from topogpt.data.raster import Rasterizer  # noqa: E402
+from topogpt.data.cameras.rig import camera_rig  # noqa: E402
+from topogpt.data.scene.examples import example_graphs  # noqa: E402
+from topogpt.data.scene.lane_graph import LaneGraph  # noqa: E402
+from topogpt.data.openlanev2.datamodule import ImagePipeline  # noqa: E402
+from topogpt.data.scene.raster import Rasterizer  # noqa: E402
 from topogpt.generate import generate  # noqa: E402
 
 PEAK_TFLOPS = {"H200": 989.4, "H100 SXM": 989.4, "H100 NVL": 835.0, "H100 PCIe": 756.0, "H100": 989.4,

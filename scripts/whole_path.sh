@@ -32,7 +32,7 @@ ln -sfn "$(realpath "$PRETRAINED")" runs/pretrain_main.ckpt  # the fine-tuning s
 python "$ROOT/cli.py" fit "${FT[@]}" --model.init_args.pretrained runs/pretrain_main.ckpt
 FINETUNED=$(newest)
 [ -f data/openlanev2_carla_A/data_dict_subset_A_val.pkl ] || \
-  python -m topogpt.data.export --config "$ROOT/configs/export/carla_A.yaml" --splits '{val: validation}' "${EXPORT[@]}"
+  python -m topogpt.data.openlanev2.export --config "$ROOT/configs/export/carla_A.yaml" --splits '{val: validation}' "${EXPORT[@]}"
 python "$ROOT/cli.py" predict "${PREDICT[@]}" --ckpt_path "$FINETUNED"
 python -m topogpt.evaluate --gt data/openlanev2_carla_A/data_dict_subset_A_val.pkl \
   --pred runs/submission_carla_A.pkl --json runs/submission_carla_A.json

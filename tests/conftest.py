@@ -65,8 +65,8 @@ def carla_small(tmp_path_factory):
 
     The split layout of `configs/prepare/carla.yaml`, so `CarlaDataModule`'s default splits find their folders.
     """
-    from topogpt.data.prepare import PrepareConfig, prepare
-    from topogpt.data.scenes import RetrievalConfig
+    from topogpt.data.maps.prepare import PrepareConfig, prepare
+    from topogpt.data.maps.scenes import RetrievalConfig
 
     out = tmp_path_factory.mktemp("carla_small")
     prepare(
@@ -88,7 +88,7 @@ def carla_small(tmp_path_factory):
 def carla_bounds(tmp_path_factory):
     """Town02 prepared through the shipped configs/prepare/carla.yaml (which keeps the lane boundaries), as
     its own validation split, with sparse poses."""
-    from topogpt.data.prepare import main as prepare_main
+    from topogpt.data.maps.prepare import main as prepare_main
 
     out = tmp_path_factory.mktemp("carla_bounds")
     prepare_main(

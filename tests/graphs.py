@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import strategies as st
 
-from topogpt.data.geometry import evaluate_bezier, resample_lanes
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.geometry import evaluate_bezier, resample_lanes
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 def smooth_path(rng: np.random.Generator, start: np.ndarray, heading: float, length: float, n: int = 60) -> np.ndarray:

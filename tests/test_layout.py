@@ -54,17 +54,17 @@ def test_the_import_graph_has_no_cycle():
 def test_the_bev_default_literal_lives_in_one_module():
     literal = re.compile(r"\(\s*-\s*52(\.0*)?\s*,\s*52(\.0*)?\s*\)|\(\s*-\s*32(\.0*)?\s*,\s*32(\.0*)?\s*\)")
     holders = sorted(str(p.relative_to(ROOT)) for p in SOURCES if literal.search(p.read_text()))
-    assert holders == ["topogpt/data/bev.py"]
+    assert holders == ["topogpt/data/scene/bev.py"]
 
 
 def test_only_the_geometry_owner_and_the_tokenizer_define_special_ids_and_tokens_per_lane():
-    owners = {"topogpt/data/bev.py", "topogpt/data/tokenizer.py"}
+    owners = {"topogpt/data/scene/bev.py", "topogpt/data/scene/tokenizer.py"}
     definition = re.compile(
         r"^\s*(class\s+SpecialToken\b|(PAD|SOS|SEP|EOS|NUM_SPECIAL|GROUP|LANE_TOKENS|TOKENS_PER_LANE)\s*=\s*\d)", re.M
     )
     found = sorted(str(p.relative_to(ROOT)) for p in SOURCES if definition.search(p.read_text()))
     assert set(found) <= owners, found
-    assert "topogpt/data/bev.py" in found
+    assert "topogpt/data/scene/bev.py" in found
 
 
 def test_no_package_file_is_over_600_lines():

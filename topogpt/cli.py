@@ -42,8 +42,8 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
-import topogpt.data.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
-import topogpt.data.openlanev2  # noqa: F401 - and OpenLaneV2DataModule
+import topogpt.data.batches.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
+import topogpt.data.openlanev2.datamodule  # noqa: F401 - and OpenLaneV2DataModule
 from topogpt.checkpoints import check_model_matches, is_finetune_checkpoint, load_checkpoint
 
 log = logging.getLogger(__name__)

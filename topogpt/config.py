@@ -7,7 +7,7 @@ A run names its preset and overrides fields (`PretrainModule(preset=..., config=
 `model.init_args.preset` / `model.init_args.config.<field>`): YAML never re-lists a preset.
 
 `vocab_size`, `block_size` and `raster_size` belong to the data: the `PretrainModule` sets them from its
-tokenizer and BEV grid (`topogpt.data.bev`); their defaults are the paper's.
+tokenizer and BEV grid (`topogpt.data.scene.bev`); their defaults are the paper's.
 
 Parameter counts of the presets (`topogpt.models.count_parameters`, `python -m topogpt.models`): scene
 encoder + ALST, token embedding and LM head included (untied), KV cache excluded (it is not a parameter). The
@@ -23,7 +23,7 @@ import typing
 from dataclasses import dataclass, field, fields, make_dataclass
 from typing import Any, Literal
 
-from topogpt.data.bev import NUM_SPECIAL, PAPER_BEV, max_length
+from topogpt.data.scene.bev import NUM_SPECIAL, PAPER_BEV, max_length
 
 #: `ModelConfig.attention_kernel` values ("auto": PyTorch's own choice).
 ATTENTION_KERNELS = ("auto", "math", "flash", "efficient", "cudnn")

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.lane_graph import MIN_LANE_LENGTH, LaneGraph
+from topogpt.data.scene.lane_graph import MIN_LANE_LENGTH, LaneGraph
 from topogpt.metrics.functional.lane_level import (
     THRESHOLDS,
     lane_frame_record,

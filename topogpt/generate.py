@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, SpecialToken, lane_groups, max_length
-from topogpt.data.geometry import bernstein, unit_steps
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import LANE_TOKENS, NUM_SPECIAL, SpecialToken, lane_groups, max_length
+from topogpt.data.scene.geometry import bernstein, unit_steps
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 PAD, SOS, SEP, EOS = (int(t) for t in (SpecialToken.PAD, SpecialToken.SOS, SpecialToken.SEP, SpecialToken.EOS))
 

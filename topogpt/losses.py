@@ -1,7 +1,7 @@
 """Training losses of the pre-training stage: next-token cross-entropy (one-hot or with Gaussian point targets)
 and the auxiliary endpoint loss of the point-heads variant.
 
-Both take the point grid from the tokenizer's `BEVGrid` (`topogpt.data.bev`): bins, cell <-> token ids and bin
+Both take the point grid from the tokenizer's `BEVGrid` (`topogpt.data.scene.bev`): bins, cell <-> token ids and bin
 sizes in metres, so a target spread over neighbouring cells is spread over metres, not cells.
 """
 
@@ -13,8 +13,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from topogpt.data.bev import NUM_SPECIAL, BEVGrid, lane_groups
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import NUM_SPECIAL, BEVGrid, lane_groups
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
 def point_targets(target: torch.Tensor, sigma: float, bev: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:

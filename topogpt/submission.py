@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 def frame_token(name: str) -> tuple[str, str, str]:

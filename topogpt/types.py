@@ -1,4 +1,4 @@
-"""Small shared types: the channel indices of the scene raster (token ids live in `topogpt.data.bev`)."""
+"""Small shared types: the channel indices of the scene raster (token ids live in `topogpt.data.scene.bev`)."""
 
 from enum import IntEnum
 

@@ -1,6 +1,6 @@
 """Pictures of lane graphs in their BEV box (OpenCV, RGB uint8): for validation images, tools and notebooks.
 
-Every drawing takes the `BEVGrid` (`topogpt.data.bev`) whose box it shows, with y up (left of the ego at the
+Every drawing takes the `BEVGrid` (`topogpt.data.scene.bev`) whose box it shows, with y up (left of the ego at the
 top), x to the right; the picture has the raster's size unless `size` says otherwise.
 """
 
@@ -9,10 +9,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.cameras import CameraRig
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import occupancy
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.cameras.rig import CameraRig
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import occupancy
 
 
 def draw_lane_graph(

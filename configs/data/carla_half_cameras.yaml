@@ -3,7 +3,7 @@
 # of Argoverse 2's resolution, and no condition degradation (a pre-training setting: fine-tuning reads the GT raster,
 # never the degraded condition, so drawing one would be wasted work).
 # configs/finetune/carla_tiny.yaml uses it.
-class_path: topogpt.data.datamodule.CarlaDataModule
+class_path: topogpt.data.batches.datamodule.CarlaDataModule
 init_args:
   data_dir: data/carla_half
   bev:

@@ -36,4 +36,4 @@ model:
   init_args:
     scheme: lora
 data:
-  class_path: topogpt.data.datamodule.CarlaDataModule
+  class_path: topogpt.data.batches.datamodule.CarlaDataModule

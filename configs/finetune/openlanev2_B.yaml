@@ -42,7 +42,7 @@ model:
     num_eval_samples: 256
     eval_batch_size: 32
 data:
-  class_path: topogpt.data.openlanev2.OpenLaneV2DataModule
+  class_path: topogpt.data.openlanev2.datamodule.OpenLaneV2DataModule
   init_args:
     root: data/OpenLane-V2
     subset: B

@@ -1,5 +1,5 @@
 # Pre-training scenes from Argoverse 2 map archives (your own copy of AV2 Motion Forecasting / Sensor).
-# python -m topogpt.data.prepare --config configs/prepare/av2.yaml --paths '["/data/av2/train/*/log_map_archive_*.json"]'
+# python -m topogpt.data.maps.prepare --config configs/prepare/av2.yaml --paths '["/data/av2/train/*/log_map_archive_*.json"]'
 # One map per log. Scene poses: the ego track of the motion-forecasting scenario parquet beside the archive
 # (scenario_<id>.parquet in the same directory), else sampled along the centerlines; stats.json names the source of
 # each map's poses (maps[].pose_source: "logs" or "sampled along lanes") and counts them (pose_sources).

@@ -1,5 +1,5 @@
 # Pre-training scenes from nuPlan maps (your own copy of the nuPlan maps and, optionally, log databases).
-# python -m topogpt.data.prepare --config configs/prepare/nuplan.yaml \
+# python -m topogpt.data.maps.prepare --config configs/prepare/nuplan.yaml \
 #   --paths '["/data/nuplan/maps/us-nv-las-vegas-strip/*/map.gpkg"]' --log_paths '["/data/nuplan/splits/mini/*.db"]'
 # With log_paths: one map per log (ego poses from the log, subsampled every min_pose_distance metres),
 # splits by log name; without: poses sampled along the lanes, splits by map (city) name (stats.json: pose_source

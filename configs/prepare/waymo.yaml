@@ -1,5 +1,5 @@
 # Pre-training scenes from Waymo Open Motion Scenario TFRecords (your own copy; no TensorFlow needed).
-# python -m topogpt.data.prepare --config configs/prepare/waymo.yaml \
+# python -m topogpt.data.maps.prepare --config configs/prepare/waymo.yaml \
 #   --paths '["/data/womd/scenario/training/training.tfrecord-*"]'
 # One map per scenario, ego poses = the SDC's valid states subsampled every min_pose_distance metres (a scenario
 # without them: poses sampled along its lanes; stats.json's pose_source / pose_sources say which).

@@ -34,4 +34,4 @@ trainer:
 model:
   class_path: topogpt.lightning.pretrain.PretrainModule
 data:
-  class_path: topogpt.data.datamodule.CarlaDataModule
+  class_path: topogpt.data.batches.datamodule.CarlaDataModule

@@ -5,7 +5,7 @@
 #   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/openlanev2_A.yaml \
 #     --config configs/trainer/gpu.yaml --config configs/rehearse/finetune.yaml \
 #     --model.init_args.pretrained <a rehearsed pre-training run>/checkpoints/last.ckpt
-# Images keep the data's scale: rehearse on a small export (python -m topogpt.data.export ... --limit 16).
+# Images keep the data's scale: rehearse on a small export (python -m topogpt.data.openlanev2.export ... --limit 16).
 trainer:
   accelerator: cpu
   devices: 1

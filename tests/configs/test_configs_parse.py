@@ -41,7 +41,7 @@ def test_every_yaml_opens_with_a_comment_saying_what_it_is_for():
 def test_pretrain_runs_parse(run):
     cfg = _parse(BASE, run)
     assert cfg.model.class_path == "topogpt.lightning.pretrain.PretrainModule"
-    assert cfg.data.class_path.startswith("topogpt.data.datamodule.")
+    assert cfg.data.class_path.startswith("topogpt.data.batches.datamodule.")
 
 
 @pytest.mark.parametrize("run", PAPER, ids=lambda p: p.stem)
@@ -101,7 +101,7 @@ def test_debug_config_instantiates_with_sizes_from_the_data():
 
 def test_main_job_prepares_its_scenes_at_its_own_box(monkeypatch, tmp_path):
     """The main job's DataModule hands its BEV box and lane cap to the prepare run it starts."""
-    import topogpt.data.prepare as prepare
+    import topogpt.data.maps.prepare as prepare
 
     d = cli_main(["--config", str(BASE), "--config", str(CONFIGS / "pretrain" / "carla_tiny.yaml")], run=False)
     dm = d.datamodule

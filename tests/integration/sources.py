@@ -15,7 +15,7 @@ import numpy as np
 from tests.unit.data.sources.av2_fixtures import default_tracks, write_av2_scenario
 from tests.unit.data.sources.test_nuplan import write_gpkg, write_log_db
 from tests.unit.data.sources.test_waymo import fixture_scenario, tfrecord
-from topogpt.data.prepare import parse_config, prepare
+from topogpt.data.maps.prepare import parse_config, prepare
 
 ROOT = Path(__file__).resolve().parents[2]
 #: the AV's path in the AV2 scenarios: along lane 10, then into lane 12's turn (see av2_fixtures.EGO_WAYPOINTS)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from topogpt.data.dataset import LaneGraphDataset
+from topogpt.data.batches.dataset import LaneGraphDataset
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -67,15 +67,15 @@ def test_two_rank_ddp_fit_validates_synced_checkpoints_and_resumes(carla_small, 
 def test_two_rank_ddp_fit_on_openlanev2_reads_disjoint_frames(carla_small, tmp_path):
     """A real 2-rank fit over the OpenLane-V2 DataModule (our export of 8 training frames, subset A), two loader
     workers per rank: each epoch the ranks read disjoint frames that together cover the split, and validate alike."""
-    from topogpt.data.export import ExportConfig, export
-    from topogpt.data.render import RenderConfig
+    from topogpt.data.openlanev2.export import ExportConfig, export
+    from topogpt.data.cameras.render import RenderConfig
 
     root = tmp_path / "olv2"
     export(ExportConfig(data_dir=str(carla_small), output_dir=str(root), subset="A", scale=0.125, limit=8,
                         frames_per_segment=4, render=RenderConfig(vehicles=(0, 0))))  # fmt: skip
     data = tmp_path / "olv2.yaml"
     data.write_text(
-        "data:\n  class_path: topogpt.data.openlanev2.OpenLaneV2DataModule\n  init_args:\n"
+        "data:\n  class_path: topogpt.data.openlanev2.datamodule.OpenLaneV2DataModule\n  init_args:\n"
         f"    root: {root}\n    subset: A\n    image_scale: 1.0\n    batch_size: 1\n    num_workers: 2\n"
         "    tokenizer:\n      max_lanes: 60\n"
     )

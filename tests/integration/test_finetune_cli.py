@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from topogpt.cli import cli_main
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.export import ExportConfig, export
-from topogpt.data.render import RenderConfig
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.openlanev2.export import ExportConfig, export
+from topogpt.data.cameras.render import RenderConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 PRE = [str(ROOT / "configs/pretrain/base.yaml"), str(ROOT / "configs/debug/tiny.yaml")]
@@ -124,7 +124,7 @@ def _predict(ckpt, olv2_b, sub_path, subcommand="predict", extra=()):
             subcommand,
             *_configs(FT),
             f"--ckpt_path={ckpt}",
-            "--data=topogpt.data.openlanev2.OpenLaneV2DataModule",
+            "--data=topogpt.data.openlanev2.datamodule.OpenLaneV2DataModule",
             f"--data.init_args.root={olv2_b}",
             "--data.init_args.subset=B",
             "--data.init_args.image_scale=0.5",
@@ -167,7 +167,7 @@ def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
     if kit is None:
         devkit_missing(why)
     # the predicted submission, and the GT written back through the same writer (a non-trivial score)
-    from topogpt.data.openlanev2 import OpenLaneV2Index
+    from topogpt.data.openlanev2.datamodule import OpenLaneV2Index
     from topogpt.submission import submission, write_submission
 
     index = OpenLaneV2Index.read(olv2_b, "B", "val")

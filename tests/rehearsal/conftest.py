@@ -46,7 +46,7 @@ def carla_paper(tmp_path_factory) -> Path:
 
 
 def _prepare_carla(out: Path, x_range: str, y_range: str) -> Path:
-    from topogpt.data.prepare import main as prepare_main
+    from topogpt.data.maps.prepare import main as prepare_main
 
     prepare_main(
         ["--config", str(CONFIGS / "prepare" / "carla.yaml"), "--towns", "[Town01, Town02, Town06]",
@@ -61,7 +61,7 @@ def _prepare_carla(out: Path, x_range: str, y_range: str) -> Path:
 @pytest.fixture(scope="session")
 def exports(carla_half, tmp_path_factory) -> dict[str, Path]:
     """Our OpenLane-V2 export of `carla_half`, subsets A and B, through the shipped configs/export/*.yaml."""
-    from topogpt.data.export import main as export_main
+    from topogpt.data.openlanev2.export import main as export_main
 
     out = {}
     for subset in ("A", "B"):

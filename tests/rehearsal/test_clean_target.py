@@ -11,9 +11,9 @@ import yaml
 
 from tests.rehearsal.runs import ROOT, RUNS
 from topogpt.cli import cli_main
-from topogpt.data.augment import ConditionDegradation
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Rasterizer
+from topogpt.data.batches.augment import ConditionDegradation
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import Rasterizer
 
 FINETUNE = [name for name in RUNS if name.startswith("finetune:")]
 

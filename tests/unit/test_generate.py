@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from topogpt.config import ModelConfig
-from topogpt.data.bev import BEVGrid
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import (
     EOS,
     PAD,
@@ -202,7 +202,7 @@ def test_real_scenes_never_violate_order_constraint(carla_small, sort_key, point
     """Tokenized real CARLA scenes satisfy the sort-order constraint (of either lane order, either point
     parameterisation, either token order: the xmin is the decoded curve's) at a 2.0 m tolerance, and
     the distinct constraint."""
-    from topogpt.data.dataset import LaneGraphDataset
+    from topogpt.data.batches.dataset import LaneGraphDataset
 
     tok = LaneTokenizer(sort_key=sort_key, point_param=point_param, point_order=point_order)
     graphs = [g for split in ("train", "validation") for g in LaneGraphDataset(carla_small / split) if g.num_lanes]

@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import rasterize_batch
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import rasterize_batch
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning import PretrainModule
 from topogpt.losses import point_targets, token_loss
 

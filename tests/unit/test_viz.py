@@ -5,9 +5,9 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.examples import example_graphs
-from topogpt.data.raster import Rasterizer
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.raster import Rasterizer
 from topogpt.viz import draw_lane_graph, render_comparison
 
 
@@ -42,8 +42,8 @@ def test_draw_lane_graph_puts_starts_and_lanes_where_the_box_says():
 
 
 def test_camera_mosaic_places_views_by_where_they_look_and_projects_lanes():
-    from topogpt.data.cameras import camera_rig
-    from topogpt.data.lane_graph import LaneGraph
+    from topogpt.data.cameras.rig import camera_rig
+    from topogpt.data.scene.lane_graph import LaneGraph
     from topogpt.viz import camera_mosaic
 
     rig = camera_rig("openlanev2_A", 1 / 8)

@@ -30,7 +30,7 @@ import lightning as L
 import numpy as np
 from huggingface_hub import PyTorchModelHubMixin
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.lightning.schedule import WarmupCosineLR
 from topogpt.viz import render_comparison
 

@@ -21,7 +21,7 @@ of Tables 5 and 6, `configs/finetune/losses/`):
 - "w/ flow, L_lane only" = `align_weight: 0`: L_flow + L_lane;
 - N_flow = `adapter.steps`.
 The flow target is the batch's `raster`, the GT raster of its lanes: condition degradation (a pre-training setting of
-the data) writes a separate `condition` field that this module never reads (`topogpt.data.pipeline`), so no data
+the data) writes a separate `condition` field that this module never reads (`topogpt.data.batches.pipeline`), so no data
 setting can hand it a degraded target.
 
 Schemes (the paper's Table 4) say what of ALST trains; the BEV encoder, the adapter and the height head always do:
@@ -62,9 +62,9 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from topogpt.checkpoints import CheckpointError, field_mismatches, is_finetune_checkpoint, load_checkpoint
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
 from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint

@@ -38,10 +38,10 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
 from topogpt.checkpoints import load_checkpoint
 from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import condition_of
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.batches.pipeline import condition_of
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
 from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint

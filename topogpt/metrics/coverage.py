@@ -12,8 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from topogpt.data.bev import BEVGrid
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 def near_polylines(points: np.ndarray, lanes: np.ndarray, radius: float, chunk: int = 1024) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional.lane_level import check_pairs
 from topogpt.metrics.functional.point_level import (
     POINT_METRICS,

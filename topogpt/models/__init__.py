@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 from topogpt.config import PAPER_PARAMETERS, ModelConfig, name_to_config
-from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.models.alst import ALST, apply_rope, build_mrope_cache, build_position_ids
 from topogpt.models.point_heads import ALSTWithPointHeads, PointHeadsConfig
 from topogpt.models.scene_encoder import SceneEncoder

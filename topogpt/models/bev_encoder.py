@@ -14,7 +14,7 @@ Three stages, each a module of its own:
   stride-2 convs and an adaptive average pool down to the scene-token grid, flattened row-major and projected
   to the ALST width by Linear + LayerNorm (as `SceneEncoder` does for the raster).
 
-Pixel convention (OpenCV, `topogpt.data.cameras`): pixel (u, v) = (column, row) with pixel centres at integer
+Pixel convention (OpenCV, `topogpt.data.cameras.rig`): pixel (u, v) = (column, row) with pixel centres at integer
 coordinates; image pixel i covers [i - 0.5, i + 0.5). A feature map of Wf columns computed from an image of W
 columns covers the same extent, so u_f = (u + 0.5) * Wf / W - 0.5 (the resize / align_corners=False rule;
 Simple-BEV's `scale_intrinsics` uses u * Wf / W, a shift of about half a feature pixel at stride 8).
@@ -32,7 +32,7 @@ import torchvision
 from torch.utils.checkpoint import checkpoint as activation_checkpoint
 from torchvision.models import WeightsEnum, get_model_weights, get_weight
 
-from topogpt.data.bev import BEVGrid
+from topogpt.data.scene.bev import BEVGrid
 from topogpt.models.scene_encoder import _groups
 
 #: (layer2, layer3) output channels per supported ResNet depth.

@@ -29,7 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from topogpt.config import ModelConfig
-from topogpt.data.bev import NUM_SPECIAL, BEVGrid
+from topogpt.data.scene.bev import NUM_SPECIAL, BEVGrid
 from topogpt.models.alst import ALST, Block, RMSNorm
 
 

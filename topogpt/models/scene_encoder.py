@@ -77,7 +77,7 @@ class SceneEncoder(nn.Module):
         """Encode a batch of rasters.
 
         Args:
-            raster: (B, C=2, Y, X) float direction raster (`topogpt.data.raster`).
+            raster: (B, C=2, Y, X) float direction raster (`topogpt.data.scene.raster`).
             null_condition: optional (B,) bool; True rows get the learned null tokens.
 
         Returns:

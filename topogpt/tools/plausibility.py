@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from scipy.stats import wasserstein_distance
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.tools.curves import write_panels
 
 #: statistic -> (unit, integer-valued)

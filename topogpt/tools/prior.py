@@ -75,10 +75,10 @@ import torch
 from tqdm import tqdm
 
 from topogpt.checkpoints import load_checkpoint
-from topogpt.data.dataset import LaneGraphDataset
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.merge import merge_graph
-from topogpt.data.raster import Rasterizer
+from topogpt.data.batches.dataset import LaneGraphDataset
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.maps.merge import merge_graph
+from topogpt.data.scene.raster import Rasterizer
 from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import plausibility
@@ -135,7 +135,7 @@ def prior_scenes(module, ckpt: str, data_dir: str | None, split: str, limit: int
     """(data_dir, non-empty scenes spread evenly over its split) for probing the prior `module` of `ckpt`.
 
     `data_dir` None: the one the checkpoint was trained on. A dataset cut at another BEV box than the prior's
-    is refused (`topogpt.data.dataset.check_scene_range`).
+    is refused (`topogpt.data.batches.dataset.check_scene_range`).
     """
     data_dir = data_dir or checkpoint_data_dir(ckpt)
     # evenly spread over the split, not one stretch of road

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     args, rest = ap.parse_known_args(argv)
 
     from topogpt.cli import cli_main
-    from topogpt.data.cameras import CameraRig
+    from topogpt.data.cameras.rig import CameraRig
     from topogpt.viz import camera_mosaic
 
     cli = cli_main([*rest, "--trainer.logger=false", "--data.init_args.num_workers=0"], run=False)

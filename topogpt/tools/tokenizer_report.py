@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.dataset import LaneGraphDataset, prepared_scene_range
-from topogpt.data.geometry import evaluate_bezier, frechet_distance
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.batches.dataset import LaneGraphDataset, prepared_scene_range
+from topogpt.data.scene.geometry import evaluate_bezier, frechet_distance
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
 def round_trip_stats(graphs: Iterable[LaneGraph], tokenizer: LaneTokenizer) -> dict[str, float]:
@@ -136,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> dict[int, dict[str, float]]:
         source = args.shards
         x_range, y_range = prepared_scene_range(Path(args.shards).parent) or (x_range, y_range)
     else:
-        from topogpt.data.examples import example_graphs
+        from topogpt.data.scene.examples import example_graphs
 
         graphs = example_graphs()
         source = "built-in example graphs"

@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from tests.graphs import inside_graph
-from topogpt.data.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.examples import example_graphs
-from topogpt.data.raster import occupancy, rasterize
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.raster import occupancy, rasterize
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
 def test_global_augment_is_seeded_and_reproducible():

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from topogpt.data.cameras import (
+from topogpt.data.cameras.rig import (
     GROUND_Z,
     NATIVE_HW,
     SUBSET_A_FRONT_ROWS,

@@ -5,9 +5,9 @@ import pytest
 import torch
 import yaml
 
-from topogpt.data.bev import BEVGrid
-from topogpt.data.datamodule import CarlaDataModule, LaneGraphDataModule
-from topogpt.data.prepare import parse_config
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.batches.datamodule import CarlaDataModule, LaneGraphDataModule
+from topogpt.data.maps.prepare import parse_config
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -150,7 +150,7 @@ def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
     bev = BEVGrid(**init["bev"])
     assert (bev.x_range, bev.y_range, bev.raster_size) == ((-26.0, 26.0), (-16.0, 16.0), (80, 128))
     calls = []
-    monkeypatch.setattr("topogpt.data.prepare.main", calls.append)
+    monkeypatch.setattr("topogpt.data.maps.prepare.main", calls.append)
     monkeypatch.chdir(ROOT)  # prepare_config is relative to the repository root
     dm = CarlaDataModule(data_dir=str(tmp_path / "carla_half"), bev=bev, tokenizer=init["tokenizer"])
     dm.prepare_data()
@@ -164,7 +164,7 @@ def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
 def test_a_shipped_prepare_config_resolves_from_another_working_directory(tmp_path, monkeypatch):
     """`prepare_config: configs/prepare/carla.yaml` names the checkout's file when the run's working directory is
     elsewhere (scripts/whole_path.sh with TOPOGPT_WORK); a file of that name in the working directory wins."""
-    from topogpt.data.datamodule import CHECKOUT, shipped_path
+    from topogpt.data.batches.datamodule import CHECKOUT, shipped_path
 
     monkeypatch.chdir(tmp_path)
     assert shipped_path("configs/prepare/carla.yaml") == CHECKOUT / "configs/prepare/carla.yaml"

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from topogpt.data.dataset import LaneGraphDataset, ShardError, collate_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import RetrievalConfig
-from topogpt.data.shards import record_boundaries
+from topogpt.data.batches.dataset import LaneGraphDataset, ShardError, collate_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.maps.prepare import PrepareConfig, prepare
+from topogpt.data.maps.scenes import RetrievalConfig
+from topogpt.data.maps.shards import record_boundaries
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def test_truncated_chunk_is_refused_at_open_naming_it(split_dir, tmp_path):
     msg = str(err.value)
     assert msg.startswith(f"{chunk}: chunk is {size // 2} bytes but {split / 'index.json'} says {size}")
     assert (
-        f"python -m topogpt.data.prepare --config <its prepare config> --output_dir {split.parent} --overwrite true"
+        f"python -m topogpt.data.maps.prepare --config <its prepare config> --output_dir {split.parent} --overwrite true"
         in msg
     )
 

@@ -1,4 +1,4 @@
-"""`python -m topogpt.data.export`: rendered frames in the OpenLane-V2 layout (frame JSONs, images, data_dict,
+"""`python -m topogpt.data.openlanev2.export`: rendered frames in the OpenLane-V2 layout (frame JSONs, images, data_dict,
 the devkit's collected pickles), read back by our own OpenLane-V2 readers."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from topogpt.data.cameras import GROUND_Z, CameraRig
-from topogpt.data.export import ExportConfig, export, main, parse_config
-from topogpt.data.render import RenderConfig
+from topogpt.data.cameras.rig import GROUND_Z, CameraRig
+from topogpt.data.openlanev2.export import ExportConfig, export, main, parse_config
+from topogpt.data.cameras.render import RenderConfig
 from topogpt.evaluate import read_ground_truth
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -126,14 +126,14 @@ def test_shipped_export_configs_parse(path):
 
 
 def test_export_renders_the_maps_boundaries_and_infers_marks_once(carla_bounds, tmp_path, monkeypatch):
-    import topogpt.data.export as ex
+    import topogpt.data.openlanev2.export as ex
 
     seen, inferred = [], []
     real_render, real_infer = ex.render_frame, ex.infer_marks
     monkeypatch.setattr(
         ex, "render_frame", lambda scene, *a, **k: seen.append(scene.bounds) or real_render(scene, *a, **k)
     )
-    import topogpt.data.render as render
+    import topogpt.data.cameras.render as render
 
     for module in (ex, render):  # the export's own call and any inside the renderer
         monkeypatch.setattr(module, "infer_marks", lambda *a, **k: inferred.append(1) or real_infer(*a, **k))

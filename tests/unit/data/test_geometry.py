@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from topogpt.data.geometry import (
+from topogpt.data.scene.geometry import (
     chamfer_distance,
     cumulative_length,
     evaluate_bezier,

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 
 from tests.graphs import inside_graph, random_graph, seeds
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 
 X, Y = (-52.0, 52.0), (-32.0, 32.0)
 

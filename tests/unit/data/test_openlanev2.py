@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from topogpt.data.datamodule import LaneGraphDataModule
-from topogpt.data.export import ExportConfig, export
-from topogpt.data.openlanev2 import (
+from topogpt.data.batches.datamodule import LaneGraphDataModule
+from topogpt.data.openlanev2.export import ExportConfig, export
+from topogpt.data.openlanev2.datamodule import (
     MAP_CHANGE_LOGS,
     ImagePipeline,
     OpenLaneV2DataModule,
@@ -23,8 +23,8 @@ from topogpt.data.openlanev2 import (
     official_train,
     photometric_distortion,
 )
-from topogpt.data.render import RenderConfig
-from topogpt.data.sensors import SensorConfig
+from topogpt.data.cameras.render import RenderConfig
+from topogpt.data.cameras.sensors import SensorConfig
 
 SCALE = 0.125
 
@@ -102,7 +102,7 @@ def test_lanes_project_onto_the_road_in_augmented_batches(olv2):
     dm.train_collate.builder.keep_graphs = True
     dm.setup("fit")
     b = next(iter(dm.train_dataloader()))
-    from topogpt.data.cameras import CameraRig
+    from topogpt.data.cameras.rig import CameraRig
 
     hits = []
     for i, g in enumerate(b["graph"]):

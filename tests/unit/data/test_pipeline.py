@@ -1,13 +1,13 @@
 import numpy as np
 
 from tests.graphs import inside_graph
-from topogpt.data.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import SampleBuilder
-from topogpt.data.raster import Rasterizer, rasterize
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.batches.pipeline import SampleBuilder
+from topogpt.data.scene.raster import Rasterizer, rasterize
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
 def _scenes():

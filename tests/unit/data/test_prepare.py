@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topogpt.data.dataset import LaneGraphDataset
-from topogpt.data.prepare import PrepareConfig, parse_config, prepare
-from topogpt.data.scenes import RetrievalConfig, validate_scene
-from topogpt.data.shards import assign_splits, name_share, record_to_graph, split_of
+from topogpt.data.batches.dataset import LaneGraphDataset
+from topogpt.data.maps.prepare import PrepareConfig, parse_config, prepare
+from topogpt.data.maps.scenes import RetrievalConfig, validate_scene
+from topogpt.data.maps.shards import assign_splits, name_share, record_to_graph, split_of
 
 ROOT = Path(__file__).resolve().parents[3]
 TOWNS = ["Town02", "Town01"]
@@ -119,11 +119,11 @@ def test_shipped_configs_parse(yaml_file):
     assert (cfg.scene.x_range, cfg.scene.y_range) == ((-52.0, 52.0), (-32.0, 32.0))
 
 
-# `python -m topogpt.data.prepare`, each scene unit followed by a 0.3 s sleep so that the run can be killed midway
+# `python -m topogpt.data.maps.prepare`, each scene unit followed by a 0.3 s sleep so that the run can be killed midway
 # (with num_workers 1 the units run in this process, and `prepare` looks `_scene_unit` up at call time).
 SLOW_PREPARE = """
 import sys, time
-import topogpt.data.prepare as p
+import topogpt.data.maps.prepare as p
 unit = p._scene_unit
 def slow_unit(args):
     out = unit(args)
@@ -144,7 +144,7 @@ def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
         "--scene.pose_spacing", "20", "--scene.min_pose_distance", "15",
         "--num_workers", "1", "--poses_per_unit", "8", "--chunk_size", "16",
     ]  # fmt: skip
-    cmd = [sys.executable, "-m", "topogpt.data.prepare", *args]
+    cmd = [sys.executable, "-m", "topogpt.data.maps.prepare", *args]
     proc = subprocess.Popen(
         [sys.executable, "-c", SLOW_PREPARE, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
@@ -207,7 +207,7 @@ def _l2_cfg(tmp_path, osm, **kw) -> PrepareConfig:
 
 
 def test_origin_is_passed_to_the_reader(tmp_path, monkeypatch):
-    import topogpt.data.prepare as prep
+    import topogpt.data.maps.prepare as prep
 
     real = prep.read_map
     calls = tmp_path / "calls.jsonl"
@@ -222,7 +222,7 @@ def test_origin_is_passed_to_the_reader(tmp_path, monkeypatch):
     stats = prepare(_l2_cfg(tmp_path, osm, origin=[49.0, 8.4]))
     assert [json.loads(x) for x in calls.read_text().splitlines()] == [{"source": "lanelet2", "origin": [49.0, 8.4]}]
     maps = list((tmp_path / "out" / ".work" / "maps").glob("*.pkl"))
-    from topogpt.data.shards import load_pickle
+    from topogpt.data.maps.shards import load_pickle
 
     (entry,) = load_pickle(maps[0])["entries"]
     flat, _ = entry["map"].flat()  # the map's own metres (x 0..30, y within 6 m), as written around that origin

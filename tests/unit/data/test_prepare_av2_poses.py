@@ -1,7 +1,7 @@
 """A prepared AV2 split from scenario fixtures has its scene origins on the ego track (issue 17, item 2).
 
 The fixtures are real AV2 motion-forecasting scenario directories (map archive + scenario parquet, see
-tests/unit/data/sources/av2_fixtures.py); `prepare` runs on them as a user runs it, and the shards are read back.
+tests/unit/data/maps/sources/av2_fixtures.py); `prepare` runs on them as a user runs it, and the shards are read back.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from tests.unit.data.sources.av2_fixtures import EGO_WAYPOINTS, default_tracks, drive, write_av2_scenario
-from topogpt.data.dataset import LaneGraphDataset
-from topogpt.data.merge import merge_lanes
-from topogpt.data.prepare import PrepareConfig, PrepareError, prepare
-from topogpt.data.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.sources.av2 import read_av2
+from topogpt.data.batches.dataset import LaneGraphDataset
+from topogpt.data.maps.merge import merge_lanes
+from topogpt.data.maps.prepare import PrepareConfig, PrepareError, prepare
+from topogpt.data.maps.scenes import RetrievalConfig, SceneCutter
+from topogpt.data.maps.sources.av2 import read_av2
 
 MIN_DISTANCE = 3.0  # metres of ego travel between two scenes
 SHIFT = {"0a1b2c3d-0000": 0.0, "9f8e7d6c-1111": 100.0}  # two scenarios, the second 100 m along x

@@ -19,13 +19,13 @@ from pathlib import Path
 
 import pytest
 
-import topogpt.data.prepare as prep
+import topogpt.data.maps.prepare as prep
 from tests.unit.data.sources.av2_fixtures import fixture_segments, write_av2
 from tests.unit.data.sources.map_fixtures import chain_map, write_lanelet2_osm
 from tests.unit.data.sources.test_nuplan import write_gpkg
 from tests.unit.data.sources.test_waymo import fixture_scenario, tfrecord
-from topogpt.data.prepare import PrepareConfig, PrepareError, prepare
-from topogpt.data.scenes import RetrievalConfig
+from topogpt.data.maps.prepare import PrepareConfig, PrepareError, prepare
+from topogpt.data.maps.scenes import RetrievalConfig
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -205,7 +205,7 @@ def test_map_worker_that_dies_or_raises(tmp_path, monkeypatch, workers, how, det
 def test_real_lanelet2_segfault_is_caught(tmp_path, monkeypatch):
     """Without the reader's reference check lanelet2 itself segfaults on the map (RoutingGraph): the worker's death
     names the file instead of hanging prepare (two workers) or killing it (one)."""
-    import topogpt.data.sources.lanelet2 as l2
+    import topogpt.data.maps.sources.lanelet2 as l2
 
     monkeypatch.setattr(l2, "check_references", lambda *a, **k: None)
     _, good, bad, _ = lanelet2_missing_way(tmp_path / "in")
@@ -244,10 +244,10 @@ def test_scene_worker_that_dies(tmp_path, monkeypatch):
         prepare(cfg("lanelet2", files, tmp_path / "out", 2))
 
 
-# `python -m topogpt.data.prepare` as a user runs it, with one map unit that segfaults in its worker.
+# `python -m topogpt.data.maps.prepare` as a user runs it, with one map unit that segfaults in its worker.
 DYING_PREPARE = """
 import os, signal, sys
-import topogpt.data.prepare as p
+import topogpt.data.maps.prepare as p
 real = p._map_unit
 def unit(args):
     if "b_bad" in args[1]:
@@ -267,5 +267,5 @@ def test_command_line_fails_fast_with_the_file(tmp_path):
     )
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("topogpt.data.prepare.PrepareError: prepare: the worker process reading map file")
+    assert last.startswith("topogpt.data.maps.prepare.PrepareError: prepare: the worker process reading map file")
     assert f"{files[1]} (lanelet2) was killed by SIGSEGV" in last

@@ -3,9 +3,9 @@ import pytest
 from hypothesis import example, given, settings
 
 from tests.graphs import inside_graph, seeds
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Rasterizer, occupancy, rasterize, rasterize_batch
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import Rasterizer, occupancy, rasterize, rasterize_batch
 from topogpt.types import RasterCh
 
 R = Rasterizer()

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from topogpt.data.cameras import camera_rig
-from topogpt.data.render import (
+from topogpt.data.cameras.rig import camera_rig
+from topogpt.data.cameras.render import (
     CENTRE,
     DASHED,
     NONE,
@@ -255,7 +255,7 @@ def carla_scenes(carla_small):
     """The first scenes of the real Town02 (validation) of the prepared CARLA fixture."""
     from litdata import StreamingDataset
 
-    from topogpt.data.shards import record_to_graph
+    from topogpt.data.maps.shards import record_to_graph
 
     ds = StreamingDataset(str(carla_small / "validation"))
     return [record_to_graph(ds[i]) for i in range(0, min(len(ds), 60), 10)]

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.merge import merge_lanes
-from topogpt.data.scenes import (
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.maps.merge import merge_lanes
+from topogpt.data.maps.scenes import (
     RetrievalConfig,
     SceneCutter,
     densify,
@@ -12,9 +12,9 @@ from topogpt.data.scenes import (
     thin_poses,
     validate_scene,
 )
-from topogpt.data.sources.base import GlobalMap
-from topogpt.data.sources.carla import fetch_carla_maps
-from topogpt.data.sources.lanelet2 import read_lanelet2
+from topogpt.data.maps.sources.base import GlobalMap
+from topogpt.data.maps.sources.carla import fetch_carla_maps
+from topogpt.data.maps.sources.lanelet2 import read_lanelet2
 
 X, Y = (-52.0, 52.0), (-32.0, 32.0)
 

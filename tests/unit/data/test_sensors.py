@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from topogpt.data.augment import GlobalAugment
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.cameras import camera_rig
-from topogpt.data.datamodule import LaneGraphDataModule
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import SampleBuilder
-from topogpt.data.render import RenderConfig
-from topogpt.data.sensors import CameraRenderer, SensorConfig, move_rigs, rig_of
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import GlobalAugment
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.cameras.rig import camera_rig
+from topogpt.data.batches.datamodule import LaneGraphDataModule
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.batches.pipeline import SampleBuilder
+from topogpt.data.cameras.render import RenderConfig
+from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, move_rigs, rig_of
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 PLAIN = RenderConfig(vehicles=(0, 0), brightness=0.0, exposure=0.0, white_balance=0.0, noise=0.0)
 
@@ -105,7 +105,7 @@ def test_datamodule_yields_camera_batches(carla_small, caplog):
     dm = LaneGraphDataModule(
         data_dir=str(carla_small), num_workers=0, batch_size=2, sensors=SensorConfig(rig="openlanev2_B", scale=0.1)
     )
-    with caplog.at_level("WARNING", logger="topogpt.data.datamodule"):
+    with caplog.at_level("WARNING", logger="topogpt.data.batches.datamodule"):
         dm.setup("fit")
     # carla_small keeps no boundaries: rendering falls back to offset centerlines, and says so once
     assert sum("prepared without lane boundaries" in r.getMessage() for r in caplog.records) == 1
@@ -124,15 +124,15 @@ def test_datamodule_yields_camera_batches(carla_small, caplog):
 def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds, caplog):
     from litdata import StreamingDataset
 
-    from topogpt.data.render import infer_marks
-    from topogpt.data.sensors import graph_and_bounds, record_bounds
+    from topogpt.data.cameras.render import infer_marks
+    from topogpt.data.cameras.sensors import graph_and_bounds, record_bounds
 
     rec = StreamingDataset(str(carla_bounds / "validation"))[0]
     g, bounds = graph_and_bounds(rec)
     assert bounds and {b[1] for b in bounds} == {"left", "right"}
     lanes = {b[2] for b in bounds}
     assert lanes <= set(range(g.num_lanes)) and len(lanes) >= g.num_lanes // 2  # parts belong to scene lanes
-    from topogpt.data.render import RoadScene
+    from topogpt.data.cameras.render import RoadScene
 
     marks = infer_marks(RoadScene(g.lanes, g.edges, bounds=bounds), RenderConfig())
     assert len(marks.points) and (marks.cls > 0).any()
@@ -140,7 +140,7 @@ def test_rendering_reads_the_map_boundaries_from_the_shards(carla_bounds, caplog
     assert record_bounds({k: v for k, v in rec.items() if not k.startswith(("left_", "right_"))}) is None
     dm = LaneGraphDataModule(data_dir=str(carla_bounds), train_split="validation", num_workers=0, batch_size=2,
                              sensors=SensorConfig(rig="openlanev2_B", scale=0.1))  # fmt: skip
-    with caplog.at_level("WARNING", logger="topogpt.data.datamodule"):
+    with caplog.at_level("WARNING", logger="topogpt.data.batches.datamodule"):
         dm.setup("fit")
     assert not any("without lane boundaries" in r.getMessage() for r in caplog.records)
     b = next(iter(dm.train_dataloader()))

@@ -4,10 +4,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.graphs import inside_graph, seeds
-from topogpt.data.bev import BEVGrid
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.tokenizer import LaneTokenizer, TokenizerError
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer, TokenizerError
 
 TOK = LaneTokenizer()
 
@@ -180,7 +180,7 @@ def test_start_sort_key_orders_lanes_by_start_and_decodes_the_same_lanes(seed):
 def test_on_curve_tokens_are_points_of_the_curve(seed):
     """point_param="on_curve": tokens quantise the fitted curve at t = 0, 1/3, 2/3, 1, and the decoded curve
     passes exactly through those bin centres; endpoints keep the half-bin bound and the lanes match the paper's."""
-    from topogpt.data.geometry import evaluate_bezier
+    from topogpt.data.scene.geometry import evaluate_bezier
 
     g = inside_graph(seed, n_chains=5)
     tok = LaneTokenizer(point_param="on_curve")

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import SampleBuilder
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.generate import generate
 from topogpt.lightning import PretrainModule, legacy
 from topogpt.lightning.base import param_groups

@@ -9,11 +9,11 @@ import pytest
 import torch
 from lightning.pytorch.loggers import CSVLogger
 
-from topogpt.data.bev import BEVGrid
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Rasterizer, rasterize_batch
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import Rasterizer, rasterize_batch
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning import PretrainModule, WarmupCosineLR
 from topogpt.models import ALST, ALSTWithPointHeads
 

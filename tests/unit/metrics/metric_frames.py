@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional.lane_level import resample_lanes_xy
 
 BEV_X, BEV_Y = (-52.0, 52.0), (-32.0, 32.0)

@@ -34,7 +34,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 
 #: Names of the metrics, in the order of `point_level_frame`'s output.
 POINT_METRICS = ("G-IoU", "SDA", "G-F1", "T-F1", "JT-F1", "APLS")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics import LaneLevelMetrics
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.metrics.functional.lane_level import (
@@ -237,7 +237,7 @@ def test_class_matches_functional_forward_pickle_clone_reset(frames_pairs, score
 
 @pytest.mark.parametrize("k1,k2", [(11, 11), (3, 7), (7, 3), (1, 4), (4, 1), (2, 2)])
 def test_skewed_frechet_equals_plain_recursion(k1, k2):
-    from topogpt.data.geometry import frechet_distance
+    from topogpt.data.scene.geometry import frechet_distance
 
     rng = np.random.default_rng(k1 * 10 + k2)
     a, b = rng.normal(size=(30, k1, 3)), rng.normal(size=(30, k2, 3))

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics import PointLevelMetrics
 from topogpt.metrics.functional import point_level_metrics
 from topogpt.metrics.functional.point_level import (

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional import point_level as pl
 
 FIXTURE = Path(__file__).resolve().parents[2] / "fixtures" / "cgnet" / "frames.npz"

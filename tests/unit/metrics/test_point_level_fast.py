@@ -13,7 +13,7 @@ import pytest
 import reference_point_level as ref
 from metric_frames import make_pairs, perturb, to_graph
 
-from topogpt.data.examples import example_graphs
+from topogpt.data.scene.examples import example_graphs
 from topogpt.metrics.functional import point_level as fast
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from topogpt.config import ModelConfig
-from topogpt.data.bev import BEVGrid
+from topogpt.data.scene.bev import BEVGrid
 from topogpt.generate import generate
 from topogpt.models import ALST, SceneEncoder, apply_rope, build_mrope_cache, build_position_ids
 from topogpt.models.point_heads import ALSTWithPointHeads, PointHeadsConfig

@@ -4,7 +4,7 @@ variant's settings and their validation."""
 import pytest
 
 from topogpt.config import PAPER_PARAMETERS, ModelConfig, name_to_config
-from topogpt.data.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.models import count_parameters
 from topogpt.models.point_heads import ALSTWithPointHeads, PointHeadsConfig
 

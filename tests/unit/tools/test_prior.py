@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from tests.unit.tools import random_prior_checkpoint
-from topogpt.data.bev import BEVGrid
-from topogpt.data.examples import example_graphs
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.examples import example_graphs
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.lightning import PretrainModule
 from topogpt.metrics import coverage
 from topogpt.metrics.functional import lane_level_metrics

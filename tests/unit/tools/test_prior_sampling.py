@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tests.unit.tools import random_prior_checkpoint
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.tools import plausibility, prior
 
 NO_EDGES = np.zeros((0, 2), np.int64)

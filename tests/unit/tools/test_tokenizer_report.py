@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from topogpt.data.examples import example_graphs
+from topogpt.data.scene.examples import example_graphs
 from topogpt.tools.tokenizer_report import format_report, main, tokenizer_report
 
 

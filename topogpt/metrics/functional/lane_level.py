@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional.lane_distances import (  # noqa: F401 (re-exported)
     FILL_DISTANCE,
     THRESHOLDS,

@@ -17,8 +17,8 @@ from tests.unit.data.sources.av2_fixtures import (
     write_av2_scenario,
     write_scenario_parquet,
 )
-from topogpt.data.merge import merge_lanes, non_branching_joints
-from topogpt.data.sources.av2 import POSE_COLUMNS, midline, read_av2, read_ego_poses, scenario_path
+from topogpt.data.maps.merge import merge_lanes, non_branching_joints
+from topogpt.data.maps.sources.av2 import POSE_COLUMNS, midline, read_av2, read_ego_poses, scenario_path
 
 __all__ = ["fixture_segments", "pts", "segment", "write_av2"]  # re-exported for older imports
 
@@ -236,7 +236,7 @@ def test_droppable_items_are_counted_and_logged(tmp_path, caplog, case):
     segs = fixture_segments()
     mutate(segs)
     p = write_av2(tmp_path / "log_map_archive_skip.json", segs)
-    with caplog.at_level(logging.DEBUG, logger="topogpt.data.sources"):
+    with caplog.at_level(logging.DEBUG, logger="topogpt.data.maps.sources"):
         m = read_av2(p)
     assert m.skips == counted
     assert sorted(m.ids.tolist()) == kept
@@ -352,7 +352,7 @@ def test_bad_ego_rows_are_dropped_and_counted(tmp_path, caplog):
         k: pa.concat_arrays([v, dup[k]]) if isinstance(v, pa.Array) else np.concatenate([v, dup[k]])
         for k, v in cols.items()
     }
-    with caplog.at_level(logging.WARNING, logger="topogpt.data.sources"):
+    with caplog.at_level(logging.WARNING, logger="topogpt.data.maps.sources"):
         m = read_av2(_write(tmp_path, cols))
     assert m.skips["nonfinite_ego_poses"] == 4 and m.skips["duplicate_ego_timesteps"] == 1
     ego = drive(EGO_WAYPOINTS)

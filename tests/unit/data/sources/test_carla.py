@@ -3,8 +3,8 @@ import zipfile
 
 import pytest
 
-from topogpt.data.sources import carla
-from topogpt.data.sources.carla import default_cache_dir, fetch_carla_maps, unpack_maps
+from topogpt.data.maps.sources import carla
+from topogpt.data.maps.sources.carla import default_cache_dir, fetch_carla_maps, unpack_maps
 
 
 def _fake_wheel(path):

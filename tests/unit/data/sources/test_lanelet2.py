@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from map_fixtures import ORDINARY_ORIGIN, chain_map, ordinary_map, straight, write_lanelet2_osm
 
-from topogpt.data.merge import endpoint_gaps
-from topogpt.data.sources import read_map
-from topogpt.data.sources.carla import TOWNS, fetch_carla_maps
-from topogpt.data.sources.lanelet2 import INVERTED_ID_OFFSET, read_lanelet2
+from topogpt.data.maps.merge import endpoint_gaps
+from topogpt.data.maps.sources import read_map
+from topogpt.data.maps.sources.carla import TOWNS, fetch_carla_maps
+from topogpt.data.maps.sources.lanelet2 import INVERTED_ID_OFFSET, read_lanelet2
 
 #: Counts of the CARLA towns read before the reader took lanelet2's semantics (commit a2ad2dc):
 #: lanes, edges, forks, merges of the GlobalMap, then lanes, edges, forks, merges after merge_lanes.
@@ -109,8 +109,8 @@ def test_carla_right_hand_traffic(carla_dir):
 
 def test_ring_road_osm_merges_to_one_ring_lane(tmp_path):
     """Four lanelets closing a loop (outer bound 60 m square): one ring lane after merging, scenes valid."""
-    from topogpt.data.merge import merge_lanes, non_branching_joints
-    from topogpt.data.scenes import SceneCutter, validate_scene
+    from topogpt.data.maps.merge import merge_lanes, non_branching_joints
+    from topogpt.data.maps.scenes import SceneCutter, validate_scene
 
     c = np.array([[0, 0], [60, 0], [60, 60], [0, 60]], float)  # centerline corners, counter-clockwise
     lls = []
@@ -142,7 +142,7 @@ def test_ring_road_osm_merges_to_one_ring_lane(tmp_path):
 
 @pytest.mark.parametrize("town", TOWNS)
 def test_carla_counts_unchanged(carla_dir, town):
-    from topogpt.data.merge import merge_lanes
+    from topogpt.data.maps.merge import merge_lanes
 
     m = read_lanelet2(carla_dir / f"carla_{town}" / f"carla_{town}.osm")
     g = merge_lanes(m)
@@ -245,7 +245,7 @@ def test_two_way_lanelet_gives_two_lanes(tmp_path):
 
 def test_non_vehicle_lanelets_skipped_and_counted(tmp_path, caplog):
     path = _ordinary(tmp_path)
-    with caplog.at_level(logging.INFO, logger="topogpt.data.sources.lanelet2"):
+    with caplog.at_level(logging.INFO, logger="topogpt.data.maps.sources.lanelet2"):
         m = read_lanelet2(path)
     assert not {40, 41, 42, -40, -41, -42} & set(m.ids.tolist())
     assert m.skips["not_passable_vehicle"] == 3
@@ -284,7 +284,7 @@ def test_origin_from_metadata_and_argument(tmp_path, caplog):
 
 def test_no_origin_far_from_map_warns_with_distortion(tmp_path, caplog):
     path = _ordinary(tmp_path, metadata=False)
-    with caplog.at_level(logging.WARNING, logger="topogpt.data.sources.lanelet2"):
+    with caplog.at_level(logging.WARNING, logger="topogpt.data.maps.sources.lanelet2"):
         read_lanelet2(path)
     assert "no projection origin given" in caplog.text
     msg = next(r.getMessage() for r in caplog.records if "from the projection origin" in r.getMessage())
@@ -297,7 +297,7 @@ def test_no_origin_far_from_map_warns_with_distortion(tmp_path, caplog):
     x = 6371.0 * math.radians(5.4) * math.cos(math.radians(49.0))  # km east of the central meridian
     assert abs(scale - 100 * (0.9996 * (1 + x**2 / (2 * 6371.0**2)) - 1)) < 0.005
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="topogpt.data.sources.lanelet2"):
+    with caplog.at_level(logging.WARNING, logger="topogpt.data.maps.sources.lanelet2"):
         read_lanelet2(path, origin=(49.2, 8.4))  # 22 km: fine
     assert not caplog.records
 
@@ -374,7 +374,7 @@ def test_broken_references_never_reach_lanelet2(tmp_path):
 
     path = _ordinary(tmp_path)
     _corrupt(path, f'ref="{_member(path, 12, "left")}" role="left"', 'ref="999999" role="left"')
-    code = f"from topogpt.data.sources.lanelet2 import read_lanelet2\nread_lanelet2({str(path)!r})"
+    code = f"from topogpt.data.maps.sources.lanelet2 import read_lanelet2\nread_lanelet2({str(path)!r})"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 1 and "ValueError" in res.stderr and "missing way 999999" in res.stderr
 

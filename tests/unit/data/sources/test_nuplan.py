@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import shapely
 
-from topogpt.data.merge import merge_lanes
-from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import RetrievalConfig
-from topogpt.data.sources.nuplan import (
+from topogpt.data.maps.merge import merge_lanes
+from topogpt.data.maps.prepare import PrepareConfig, prepare
+from topogpt.data.maps.scenes import RetrievalConfig
+from topogpt.data.maps.sources.nuplan import (
     CONNECTOR_ID_OFFSET,
     gpkg_header,
     parse_gpkg_geometry,

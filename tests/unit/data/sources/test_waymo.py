@@ -6,10 +6,10 @@ import struct
 import numpy as np
 import pytest
 
-from topogpt.data.merge import merge_lanes
-from topogpt.data.prepare import PrepareConfig, prepare
-from topogpt.data.scenes import RetrievalConfig
-from topogpt.data.sources.waymo import _crc32c_small, crc32c, iter_tfrecord, masked_crc32c, read_waymo
+from topogpt.data.maps.merge import merge_lanes
+from topogpt.data.maps.prepare import PrepareConfig, prepare
+from topogpt.data.maps.scenes import RetrievalConfig
+from topogpt.data.maps.sources.waymo import _crc32c_small, crc32c, iter_tfrecord, masked_crc32c, read_waymo
 
 
 # ------------------------------------------------------------------ wire-format encoder

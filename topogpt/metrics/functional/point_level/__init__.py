@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional.point_level.apls_metric import _path_score as _path_score
 from topogpt.metrics.functional.point_level.apls_metric import _snap as _snap
 from topogpt.metrics.functional.point_level.apls_metric import _undirected as _undirected
@@ -225,7 +225,7 @@ def compile_kernels() -> None:
     built-in scene scored against a shifted copy of itself with each preset's code path. The first call
     after an install takes about 30 s on a 2-core CPU (`scripts/setup.sh` makes it), later ones under 1 s.
     """
-    from topogpt.data.examples import example_graphs
+    from topogpt.data.scene.examples import example_graphs
 
     g = example_graphs()[0]
     moved = LaneGraph(g.lanes + np.float32(0.3), g.edges, name=g.name)

@@ -1,6 +1,6 @@
 """Parameters of the point-level metrics: `PointLevelConfig` (every threshold, window and reference
 quirk, any field settable by name), the named `PRESETS` ("openlanev2": our defaults on the paper's BEV
-box `topogpt.data.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator code, which clamps no point;
+box `topogpt.data.scene.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator code, which clamps no point;
 "cgnet_nuscenes": the same after the crop of CGNet's nuScenes data pipeline, lane points clamped into
 its 30 m x 60 m patch) and `resolve_config`, which picks a preset and replaces fields. Definitions:
 docs/metrics.md, "Point level".
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
-from topogpt.data.bev import PAPER_BEV
+from topogpt.data.scene.bev import PAPER_BEV
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.metrics.functional.point_level.config import PointLevelConfig
 from topogpt.metrics.functional.point_level.grid_kernels import first_occurrence
 

@@ -1,8 +1,8 @@
 """Camera data for map-only sources: a rendered rig per scene, moved with the global augmentation.
 
-A rendered rig is just another sensor: `SensorConfig` names a preset rig (`topogpt.data.cameras`), its
+A rendered rig is just another sensor: `SensorConfig` names a preset rig (`topogpt.data.cameras.rig`), its
 scale, per-frame calibration jitter and the rendering options; `CameraRenderer` renders every scene of a
-batch through its own jittered rig (`topogpt.data.render.render_frame`, before augmentation: the images
+batch through its own jittered rig (`topogpt.data.cameras.render.render_frame`, before augmentation: the images
 show the scene as the car sees it) and `move_rigs` applies the batch's global augmentation to the rigs,
 so that one transform moves lanes, raster and cameras together and GT lanes projected with the moved
 rig land on the rendered markings:
@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from topogpt.data.bev import BEVGrid
-from topogpt.data.cameras import RIGS, CameraRig, camera_rig, front_crop_rows
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.render import RenderConfig, RoadScene, render_frame
-from topogpt.data.shards import record_boundaries, record_to_graph
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.cameras.rig import RIGS, CameraRig, camera_rig, front_crop_rows
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.cameras.render import RenderConfig, RoadScene, render_frame
+from topogpt.data.maps.shards import record_boundaries, record_to_graph
 
 
 @dataclass(frozen=True)
@@ -34,13 +34,13 @@ class SensorConfig:
     """Rendered cameras of a map-only DataModule.
 
     Args:
-        rig: a preset of `topogpt.data.cameras.RIGS` (`openlanev2_A`: 7 cameras, `openlanev2_B`: 6).
+        rig: a preset of `topogpt.data.cameras.rig.RIGS` (`openlanev2_A`: 7 cameras, `openlanev2_B`: 6).
         scale: image scale of the preset (1/8: 1550 x 2048 -> 194 x 256 on subset A).
         jitter: per-frame calibration jitter (CameraRig.jittered defaults) on training and validation.
         pad_to: every view is padded (bottom / right) to a common size, a multiple of this.
         crop_front: cut subset A's portrait front camera to TopoNet's rows 356:1906 (of 2048), as the
             OpenLane-V2 image pipeline does, so rendered and real batches have one shape.
-        render: rendering options (`topogpt.data.render.RenderConfig`); its box is set to the DataModule's.
+        render: rendering options (`topogpt.data.cameras.render.RenderConfig`); its box is set to the DataModule's.
     """
 
     rig: str = "openlanev2_A"

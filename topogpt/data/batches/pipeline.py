@@ -14,7 +14,7 @@ With `degradation` also `condition` (B, 2, Y, X) float32: the degraded raster th
 (fine-tuning's flow target) gets the GT raster whatever the data's settings. With `sensors` (a
 `CameraRenderer`): `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego` (B, S, 4, 4)
 float32, `image_hw` (B, S, 2) int64 (each view's size inside its padded canvas), rendered before the augmentation
-and moved with it (`topogpt.data.sensors`); the renderer draws from its own child generator, so the rest of the
+and moved with it (`topogpt.data.cameras.sensors`); the renderer draws from its own child generator, so the rest of the
 batch is the same with and without cameras.
 """
 
@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from topogpt.data.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.raster import Rasterizer
-from topogpt.data.sensors import CameraRenderer, move_rigs
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.raster import Rasterizer
+from topogpt.data.cameras.sensors import CameraRenderer, move_rigs
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
 @dataclass

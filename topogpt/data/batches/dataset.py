@@ -12,7 +12,7 @@ Damaged shards are refused by name too: opening a local split compares every chu
 split's `index.json` (it must exist and, uncompressed, be `chunk_bytes` long; a stat per chunk, no data read), so
 a chunk truncated by a full disk or an interrupted copy fails at once (`ShardError`), not as litdata's "hung or
 crashed download" some steps into training; a read that still fails names its chunk. Either way the fix is to
-prepare the dataset again (`python -m topogpt.data.prepare ... --overwrite true`). A chunk of the right size
+prepare the dataset again (`python -m topogpt.data.maps.prepare ... --overwrite true`). A chunk of the right size
 whose contents are damaged is named by litdata when the split is iterated, and gets the same advice.
 
 Distributed: litdata gives every rank (torch.distributed or the WORLD_SIZE / GLOBAL_RANK environment)
@@ -31,9 +31,9 @@ from typing import Any
 
 from litdata import StreamingDataset
 
-from topogpt.data.bev import BEVGrid
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.shards import record_to_graph
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.maps.shards import record_to_graph
 
 
 def prepared_scene_config(data_dir: str | Path) -> dict[str, Any] | None:
@@ -72,7 +72,7 @@ def check_scene_range(data_dir: str | Path, bev: BEVGrid, who: str) -> None:
         raise ValueError(
             f"{who}: {Path(data_dir) / 'stats.json'} config.scene x_range={list(have[0])} y_range={list(have[1])}, "
             f"but the BEV grid is x_range={list(bev.x_range)} y_range={list(bev.y_range)}; set the bev box to the "
-            "prepared one, or prepare a data_dir with this box (python -m topogpt.data.prepare --config ... "
+            "prepared one, or prepare a data_dir with this box (python -m topogpt.data.maps.prepare --config ... "
             "--scene.x_range ... --scene.y_range ...)"
         )
 
@@ -83,7 +83,7 @@ class ShardError(RuntimeError):
 
 def _reprepare(data_dir: str | Path) -> str:
     return (
-        f"prepare the dataset again: python -m topogpt.data.prepare --config <its prepare config> "
+        f"prepare the dataset again: python -m topogpt.data.maps.prepare --config <its prepare config> "
         f"--output_dir {data_dir} --overwrite true"
     )
 
@@ -122,7 +122,7 @@ def check_chunks(input_dir: str | Path) -> None:
 
 
 class LaneGraphDataset(StreamingDataset):
-    """Scenes of one prepared split (a litdata directory written by `topogpt.data.prepare`).
+    """Scenes of one prepared split (a litdata directory written by `topogpt.data.maps.prepare`).
 
     Args:
         input_dir: the split directory, e.g. `data/carla/train` (local path or a litdata remote URL).

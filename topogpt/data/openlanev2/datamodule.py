@@ -41,12 +41,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from topogpt.data.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.cameras import front_crop_rows
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.pipeline import BatchCollator, SampleBuilder
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.cameras.rig import front_crop_rows
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
 
@@ -256,7 +256,7 @@ class OpenLaneV2Index:
         n = np.diff(starts)
         lanes = self.points[starts[0] : starts[-1]]
         if (n != n[0]).any():  # lanes of different lengths: resample all to the longest count
-            from topogpt.data.geometry import resample_polylines
+            from topogpt.data.scene.geometry import resample_polylines
 
             lanes = resample_polylines(lanes.astype(np.float64), starts - starts[0], int(n.max())).astype(np.float32)
         else:

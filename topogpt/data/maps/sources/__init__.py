@@ -1,6 +1,6 @@
 """Map readers: every format -> GlobalMap (see base.py). One file per format."""
 
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap
+from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap
 
 #: Alias: the map-level lane type.
 MapLanes = GlobalMap
@@ -16,20 +16,20 @@ def read_map(source: str, path, **kwargs) -> list[GlobalMap]:
     `origin=(lat, lon)`, `participant='vehicle'`, `location='de'` (see `read_lanelet2`).
     """
     if source == "lanelet2":
-        from topogpt.data.sources.lanelet2 import read_lanelet2
+        from topogpt.data.maps.sources.lanelet2 import read_lanelet2
 
         return [read_lanelet2(path, **kwargs)]
     if source == "av2":
-        from topogpt.data.sources.av2 import read_av2
+        from topogpt.data.maps.sources.av2 import read_av2
 
         return [read_av2(path, **kwargs)]
     if source == "nuplan":
-        from topogpt.data.sources.nuplan import read_nuplan
+        from topogpt.data.maps.sources.nuplan import read_nuplan
 
         out = read_nuplan(path, **kwargs)
         return out if isinstance(out, list) else [out]
     if source == "waymo":
-        from topogpt.data.sources.waymo import read_waymo
+        from topogpt.data.maps.sources.waymo import read_waymo
 
         return list(read_waymo(path, **kwargs))
     raise ValueError(f"unknown map source {source!r}; expected lanelet2, av2, nuplan or waymo")

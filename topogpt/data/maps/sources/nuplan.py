@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap
-from topogpt.data.sources.base import _count as _add_skip
+from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap
+from topogpt.data.maps.sources.base import _count as _add_skip
 
 log = logging.getLogger(__name__)
 

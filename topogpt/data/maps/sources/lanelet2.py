@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap, _count
+from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap, _count
 
 log = logging.getLogger(__name__)
 

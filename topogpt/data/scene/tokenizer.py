@@ -2,8 +2,8 @@
 
 Grammar: ``<SOS> <SEP> t0 t1 t2 t3 <SEP> t0 t1 t2 t3 ... <EOS>`` then PAD, 5 tokens per lane.
 Each lane is a cubic Bezier with c0 = first point, c3 = last point and c1, c2 from a least-squares
-fit (`topogpt.data.geometry.fit_bezier`); every control point is quantised on the point grid of the
-tokenizer's `BEVGrid` (`topogpt.data.bev`: the paper's Q(v, vmax), bins, token ids and special ids).
+fit (`topogpt.data.scene.geometry.fit_bezier`); every control point is quantised on the point grid of the
+tokenizer's `BEVGrid` (`topogpt.data.scene.bev`: the paper's Q(v, vmax), bins, token ids and special ids).
 
 `point_param="on_curve"` (our option, not the paper's) quantises the curve's own points at t = 0, 1/3,
 2/3, 1 instead of its control points: the same endpoints, but the two inner tokens lie on the lane
@@ -31,9 +31,9 @@ from typing import Literal
 
 import numpy as np
 
-from topogpt.data.bev import LANE_TOKENS, NUM_SPECIAL, PAPER_BEV, POINT_ORDERS, BEVGrid, SpecialToken, max_length
-from topogpt.data.geometry import bernstein, evaluate_bezier, fit_bezier
-from topogpt.data.lane_graph import MIN_LANE_LENGTH, SORT_KEYS, LaneGraph, SortKey, spatial_order
+from topogpt.data.scene.bev import LANE_TOKENS, NUM_SPECIAL, PAPER_BEV, POINT_ORDERS, BEVGrid, SpecialToken, max_length
+from topogpt.data.scene.geometry import bernstein, evaluate_bezier, fit_bezier
+from topogpt.data.scene.lane_graph import MIN_LANE_LENGTH, SORT_KEYS, LaneGraph, SortKey, spatial_order
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 PointParam = Literal["control", "on_curve"]
 POINT_PARAMS: tuple[str, ...] = ("control", "on_curve")
 
-#: Order of a lane's four point tokens (`LaneTokenizer.point_order`, slots in `topogpt.data.bev.POINT_ORDERS`).
+#: Order of a lane's four point tokens (`LaneTokenizer.point_order`, slots in `topogpt.data.scene.bev.POINT_ORDERS`).
 PointOrder = Literal["paper", "ends_first"]
 
 #: (4, 4) control points -> curve points at t = 0, 1/3, 2/3, 1 (rows: the Bernstein basis at those t) ...
@@ -80,7 +80,7 @@ class LaneTokenizer:
     """Bezier lane tokenizer.
 
     Args:
-        bev: the BEV box and its point grid (bins per axis), `topogpt.data.bev.BEVGrid`.
+        bev: the BEV box and its point grid (bins per axis), `topogpt.data.scene.bev.BEVGrid`.
         max_lanes: lane cap; beyond it the lanes farthest from the ego are dropped and counted.
         endpoint_eps: decoding topology rule, metres: j succeeds i when |end(i) - start(j)| <= eps.
         k: points per decoded lane.
@@ -111,7 +111,7 @@ class LaneTokenizer:
         point_order: PointOrder = "paper",
     ) -> None:
         if not isinstance(bev, BEVGrid):
-            raise TypeError(f"LaneTokenizer: bev must be a topogpt.data.bev.BEVGrid, got {type(bev).__name__}")
+            raise TypeError(f"LaneTokenizer: bev must be a topogpt.data.scene.bev.BEVGrid, got {type(bev).__name__}")
         self.bev = bev
         if max_lanes < 1 or k < 2:
             raise ValueError(f"LaneTokenizer: max_lanes >= 1 and k >= 2 required, got {max_lanes}, {k}")

@@ -1,6 +1,6 @@
 """Prepare a pre-training dataset: map files -> merged maps -> scenes -> litdata shards + stats.json.
 
-    python -m topogpt.data.prepare --config configs/prepare/carla.yaml [--num_workers 4 ...]
+    python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml [--num_workers 4 ...]
 
 Work is split into units that are written atomically under `<output_dir>/.work/` and skipped when a
 rerun finds them, so a run killed at any point (even kill -9) resumes and ends with exactly the
@@ -49,10 +49,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.merge import merge_lanes
-from topogpt.data.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.shards import assign_splits, atomic_pickle, load_pickle, scene_record, write_shards
-from topogpt.data.sources import read_map
+from topogpt.data.maps.merge import merge_lanes
+from topogpt.data.maps.scenes import RetrievalConfig, SceneCutter
+from topogpt.data.maps.shards import assign_splits, atomic_pickle, load_pickle, scene_record, write_shards
+from topogpt.data.maps.sources import read_map
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def input_files(cfg: PrepareConfig) -> list[tuple[str, str]]:
     if cfg.source not in SOURCES:
         raise ValueError(f"prepare: unknown source {cfg.source!r}; expected one of {SOURCES}")
     if cfg.source == "carla":
-        from topogpt.data.sources.carla import TOWNS, carla_map_paths
+        from topogpt.data.maps.sources.carla import TOWNS, carla_map_paths
 
         towns = tuple(cfg.towns) if cfg.towns else TOWNS
         return [("lanelet2", str(p)) for p in carla_map_paths(cfg.cache_dir, towns)]
@@ -525,7 +525,7 @@ def parse_config(args: list[str] | None = None) -> PrepareConfig:
 
 
 def main(args: list[str] | None = None) -> dict[str, Any]:
-    """Command line (jsonargparse): `python -m topogpt.data.prepare --config configs/prepare/<source>.yaml`."""
+    """Command line (jsonargparse): `python -m topogpt.data.maps.prepare --config configs/prepare/<source>.yaml`."""
     cfg = parse_config(args)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stats = prepare(cfg)

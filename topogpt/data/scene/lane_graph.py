@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from topogpt.data.geometry import clip_polylines, resample_lanes, resample_polylines
+from topogpt.data.scene.geometry import clip_polylines, resample_lanes, resample_polylines
 
 log = logging.getLogger(__name__)
 

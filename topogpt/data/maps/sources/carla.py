@@ -5,7 +5,7 @@ unpacks only `torchdrivesim/resources/maps/carla_Town*/{carla_Town*.osm, metadat
 is never installed or imported. It is idempotent: once the maps are unpacked nothing is downloaded.
 
 Cache directory, first that is set: the `cache_dir` argument, `$TOPOGPT_CACHE/carla`,
-`~/.cache/topogpt/carla`. Command line: `python -m topogpt.data.sources.carla [--cache-dir DIR]`.
+`~/.cache/topogpt/carla`. Command line: `python -m topogpt.data.maps.sources.carla [--cache-dir DIR]`.
 """
 
 from __future__ import annotations

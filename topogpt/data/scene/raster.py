@@ -3,7 +3,7 @@
 Every pixel that a lane segment passes holds the unit direction (dx, dy) of that segment, i.e.
 towards the lane's next point; background pixels are 0. Layout (2, Y, X) float32, channel order
 `RasterCh.DX, RasterCh.DY`; the box, the size and the pixel convention are the `BEVGrid`'s
-(`topogpt.data.bev`: row index grows with y, ego left; column with x, forward). Where lanes overlap, the one drawn last
+(`topogpt.data.scene.bev`: row index grows with y, ego left; column with x, forward). Where lanes overlap, the one drawn last
 (higher lane index, later segment) wins, exactly as sequential OpenCV drawing.
 
 Two backends:
@@ -27,8 +27,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.types import RasterCh
 
 Backend = Literal["numpy", "opencv"]
@@ -39,7 +39,7 @@ class Rasterizer:
     """Rasterisation settings; call it on a LaneGraph.
 
     Args:
-        bev: the box and raster size (`topogpt.data.bev.BEVGrid`; the paper's 256 x 160 px over 104 m x 64 m).
+        bev: the box and raster size (`topogpt.data.scene.bev.BEVGrid`; the paper's 256 x 160 px over 104 m x 64 m).
         backend: "numpy" (vectorised) or "opencv" (reference).
     """
 

@@ -1,7 +1,7 @@
 """Built-in example lane graphs: road layouts built from lane geometry rules, for reports, benchmarks and tests.
 
 They are the map-independent stand-ins for when no map is at hand (the real maps come from
-`topogpt.data.sources`). Every layout follows the conventions a merged HD-map scene has: right-hand
+`topogpt.data.maps.sources`). Every layout follows the conventions a merged HD-map scene has: right-hand
 traffic, 3.5 m lanes, connected lanes share their endpoint exactly, lanes split only at forks and
 merges, K = 20 points per lane, cropped to the paper's BEV box.
 """
@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.geometry import evaluate_bezier
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.geometry import evaluate_bezier
+from topogpt.data.scene.lane_graph import LaneGraph
 
 LANE_WIDTH = 3.5
 

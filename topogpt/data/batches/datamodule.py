@@ -3,7 +3,7 @@
 Every module yields batches of the docs/design.md contract: `tokens` (B, T) int64, `token_mask` (B, T)
 bool, `raster` (B, 2, Y, X) float32, `null_condition` (B,) bool, `graph` (list of LaneGraph), `scene_id` (list
 of str); with `sensors` also `images` (B, S, 3, H, W) uint8 RGB, `intrinsics` (B, S, 3, 3) and `cam_to_ego`
-(B, S, 4, 4) float32 (cameras rendered from the scenes, `topogpt.data.sensors`). The samples are built in
+(B, S, 4, 4) float32 (cameras rendered from the scenes, `topogpt.data.cameras.sensors`). The samples are built in
 the loader workers by `SampleBuilder` (batched augmentation, condition degradation, raster, tokens, cameras)
 inside the `collate_fn`.
 
@@ -27,13 +27,13 @@ import lightning as L
 import torch
 from litdata import StreamingDataLoader
 
-from topogpt.data.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.bev import PAPER_BEV, BEVGrid
-from topogpt.data.dataset import LaneGraphDataset, prepared_scene_config
-from topogpt.data.mixture import MixtureDataset
-from topogpt.data.pipeline import BatchCollator, SampleBuilder
-from topogpt.data.sensors import CameraRenderer, SensorConfig, graph_and_bounds
-from topogpt.data.tokenizer import LaneTokenizer
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.batches.dataset import LaneGraphDataset, prepared_scene_config
+from topogpt.data.batches.mixture import MixtureDataset
+from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, graph_and_bounds
+from topogpt.data.scene.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ def _warn_without_boundaries(data_dir: str) -> None:
 
 
 class LaneGraphDataModule(L.LightningDataModule):
-    """Pre-training data over prepared litdata shards (`python -m topogpt.data.prepare`).
+    """Pre-training data over prepared litdata shards (`python -m topogpt.data.maps.prepare`).
 
     Args:
         data_dir: a prepared dataset directory (holding `<split>/` shard folders), or several for a
@@ -86,7 +86,7 @@ class LaneGraphDataModule(L.LightningDataModule):
         pad_to_max_length: pad every batch to `tokenizer.max_length` (static shapes, e.g. for
             compiled models) instead of the longest sequence in the batch.
         val_subset: at most this many validation scenes (None: all).
-        prepare_config: a `topogpt.data.prepare` YAML run by `prepare_data` when `data_dir` holds no
+        prepare_config: a `topogpt.data.maps.prepare` YAML run by `prepare_data` when `data_dir` holds no
             prepared `train_split` yet, with its scene box and lane cap set to this module's `bev` and tokenizer
             `max_lanes` (None: never prepare, fail with the path instead).
         seed: seed of shuffling and augmentation.
@@ -164,9 +164,9 @@ class LaneGraphDataModule(L.LightningDataModule):
             names = ", ".join(map(repr, self.train_splits))
             raise FileNotFoundError(
                 f"{type(self).__name__}: no prepared split(s) {names} under {missing}; run "
-                "`python -m topogpt.data.prepare --config configs/prepare/<source>.yaml` first"
+                "`python -m topogpt.data.maps.prepare --config configs/prepare/<source>.yaml` first"
             )
-        from topogpt.data.prepare import main as prepare_main
+        from topogpt.data.maps.prepare import main as prepare_main
 
         box = ["--scene.x_range", str(list(self.bev.x_range)), "--scene.y_range", str(list(self.bev.y_range))]
         box += ["--scene.max_lanes", str(self.tokenizer.max_lanes)]

@@ -25,9 +25,9 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.lane_graph import LaneGraph
-from topogpt.data.sources.base import GlobalMap
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.maps.sources.base import GlobalMap
 
 log = logging.getLogger(__name__)
 

@@ -32,8 +32,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from topogpt.data.bev import PAPER_BEV
-from topogpt.data.cameras import CameraRig
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.cameras.rig import CameraRig
 
 NONE, SOLID, DASHED, CENTRE = 0, 1, 2, 3  # CENTRE: a solid line between opposite directions (yellow)
 UNKNOWN = -1

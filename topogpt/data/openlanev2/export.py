@@ -1,6 +1,6 @@
 """Export rendered camera frames of a prepared map dataset in the OpenLane-V2 layout.
 
-    python -m topogpt.data.export --config configs/export/carla_A.yaml [--limit 64]
+    python -m topogpt.data.openlanev2.export --config configs/export/carla_A.yaml [--limit 64]
 
 Writes, for the subset's camera rig (`A`: the 7 Argoverse 2 cameras, `B`: the 6 nuScenes ones):
 
@@ -21,7 +21,7 @@ topology int8.
 
 Segments: consecutive scenes of one map, `frames_per_segment` each; timestamps advance 0.5 s per frame
 (subset A in nanoseconds, B in microseconds, as the originals). Each frame's rig is jittered with its own
-seed and rendered with `topogpt.data.render`, so the export is deterministic.
+seed and rendered with `topogpt.data.cameras.render`, so the export is deterministic.
 """
 
 from __future__ import annotations
@@ -36,12 +36,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.cameras import GROUND_Z, camera_rig
-from topogpt.data.dataset import LaneGraphDataset
-from topogpt.data.geometry import resample_lanes
-from topogpt.data.render import RenderConfig, RoadScene, infer_marks, render_frame
-from topogpt.data.sensors import graph_and_bounds
-from topogpt.data.shards import atomic_pickle
+from topogpt.data.cameras.rig import GROUND_Z, camera_rig
+from topogpt.data.batches.dataset import LaneGraphDataset
+from topogpt.data.scene.geometry import resample_lanes
+from topogpt.data.cameras.render import RenderConfig, RoadScene, infer_marks, render_frame
+from topogpt.data.cameras.sensors import graph_and_bounds
+from topogpt.data.maps.shards import atomic_pickle
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ class ExportConfig:
     """What to export.
 
     Args:
-        data_dir: a prepared dataset (`python -m topogpt.data.prepare`).
+        data_dir: a prepared dataset (`python -m topogpt.data.maps.prepare`).
         output_dir: the OpenLane-V2 root to write.
         subset: "A" (rig `openlanev2_A`) or "B" (`openlanev2_B`).
         splits: OpenLane-V2 split -> prepared split folder, e.g. {"train": "train", "val": "validation"}.
@@ -219,7 +219,7 @@ def parse_config(args: list[str] | None = None) -> ExportConfig:
 
 
 def main(args: list[str] | None = None) -> dict[str, int]:
-    """Command line: `python -m topogpt.data.export --config configs/export/carla_A.yaml`."""
+    """Command line: `python -m topogpt.data.openlanev2.export --config configs/export/carla_A.yaml`."""
     cfg = parse_config(args)
     out = export(cfg)
     print(json.dumps({"output_dir": cfg.output_dir, "frames": out}))

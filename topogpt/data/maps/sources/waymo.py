@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topogpt.data.sources.base import GlobalMap, _count
+from topogpt.data.maps.sources.base import GlobalMap, _count
 
 log = logging.getLogger(__name__)
 

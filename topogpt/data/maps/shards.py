@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 
 RECORD_KEYS = ("lanes", "edges", "ids", "pose", "source", "map", "pose_id", "scene_id")
 

@@ -55,8 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from topogpt.data.geometry import resample_polylines
-from topogpt.data.sources.base import UNKNOWN_MARK, GlobalMap, _count
+from topogpt.data.scene.geometry import resample_polylines
+from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap, _count
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 - `GlobalAugment`: one random mirror / rotation / translation applied to the LaneGraph *before* the
   raster and the tokens are made from it, so the two always agree. The sample builder
-  (`topogpt.data.pipeline.SampleBuilder`) then crops the result back to its BEV box (a lane leaving the box
+  (`topogpt.data.batches.pipeline.SampleBuilder`) then crops the result back to its BEV box (a lane leaving the box
   is cut there, edges survive only where both endpoints stay).
 - `ConditionDegradation`: degrade only the raster condition; the token target keeps every lane.
   With probability `p_null` the condition is dropped entirely (null condition: zero raster and the
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topogpt.data.lane_graph import LaneGraph
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,31 @@ environment.
 `check_model_matches` compares a checkpoint with the model it is about to be loaded into: the model class, the
 architecture hyper-parameters (`MODEL_HPARAMS`, field by field), then the shapes of the parameters both have;
 each difference is named with both values.
+
+`read_checkpoint` is what every loader calls (the CLI, PretrainModule, FinetuneModule, the tools): it reads the
+file (`load_checkpoint`), upgrades a checkpoint of an earlier version in memory (`upgrade_checkpoint`, below) and,
+when asked, checks its kind ("a PretrainModule checkpoint", "a FinetuneModule checkpoint"), each refusal a
+`CheckpointError` naming the file and what is missing.
+
+Checkpoints written before the BEV grid and the point-heads variant (topogpt <= commit 0461e14) load through a
+documented key mapping (one without `hyper_parameters.bev`); nothing else changes, so the upgraded module computes
+the same logits:
+
+- hyper-parameters `tokenizer.x_range`, `y_range`, `n_bins_x`, `n_bins_y` -> `bev.x_range`, ... (the same keys);
+- `config.raster_size` -> `bev.raster_size`; `config.vocab_size`, `block_size`, `point_grid` -> derived from
+  `bev` and `tokenizer`;
+- `config.point_axis_embedding`, `point_axis_head`, `point_scene_head`, `point_scene_embedding` (all four true)
+  -> `point_heads` (the `ALSTWithPointHeads` variant); `config.point_scene_dim` -> `point_heads.pointer_dim`;
+- state `alst.scene_point.*` -> `alst.pointer.*` (the endpoint head kept its name, `endpoint_head.*`);
+- optimizer states stay as they are: the parameters keep their order (resuming continues exactly).
+
+Options that were removed refuse a checkpoint that used them: `config.encoder_coords`, `tokenizer.bezier_param`
+other than "chord", `label_smoothing` other than 0, and point-head flags other than all four together.
 """
 
 from __future__ import annotations
 
+import io
 import pathlib
 import pickle
 import re
@@ -33,6 +54,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from topogpt.config import DATA_FIELDS
 
 SAFE_GLOBALS: tuple[type, ...] = (
     pathlib.PosixPath,
@@ -51,12 +74,6 @@ IGNORED_FIELDS = ("config.name", "config.attention_kernel", "config.dropout", "c
 """`ModelConfig` fields that leave the trained network what it is, so a resumed run may change them: the preset's
 label, the attention kernel (float rounding only), dropout (a training regulariser, like the loss settings) and
 the initialisation scale (unused when weights are loaded)."""
-
-
-def is_finetune_checkpoint(ckpt: Mapping[str, Any]) -> bool:
-    """Whether a checkpoint is a FinetuneModule's (its hyper-parameters hold a fine-tuning scheme and adapter)."""
-    hp = ckpt.get("hyper_parameters")
-    return isinstance(hp, Mapping) and "scheme" in hp and "adapter" in hp
 
 
 class CheckpointError(ValueError):
@@ -122,6 +139,167 @@ def _refused_global(e: BaseException) -> str:
     return m.group(1) if m else "a global that weights_only does not allow"
 
 
+# ------------------------------------------------------------------------------------ earlier versions
+BEV_KEYS = ("x_range", "y_range", "n_bins_x", "n_bins_y")
+POINT_FLAGS = ("point_axis_embedding", "point_axis_head", "point_scene_head", "point_scene_embedding")
+STATE_RENAMES = (("alst.scene_point.", "alst.pointer."), ("endpoint_loss.head.", "endpoint_head."))
+
+
+def is_legacy(checkpoint: Mapping[str, Any]) -> bool:
+    """Whether a checkpoint dict of a PretrainModule predates today's names: hyper-parameters without the BEV grid
+    (`upgrade_hparams`), or parameter names that `STATE_RENAMES` maps."""
+    hp = checkpoint.get("hyper_parameters") or {}
+    state = checkpoint.get("state_dict")
+    old_names = isinstance(state, Mapping) and any(str(k).startswith(_OLD_PREFIXES) for k in state)
+    return _legacy_hparams(hp) or old_names
+
+
+def _legacy_hparams(hp: Mapping[str, Any]) -> bool:
+    return isinstance(hp, Mapping) and "config" in hp and "bev" not in hp
+
+
+_OLD_PREFIXES = tuple(old for old, _ in STATE_RENAMES)
+
+
+def upgrade_hparams(hp: dict[str, Any], where: str = "checkpoint") -> dict[str, Any]:
+    """The hyper-parameters of a legacy PretrainModule under today's names (see the module docstring)."""
+    hp = dict(hp)
+    config = dict(hp.pop("config") or {})
+    tokenizer = dict(hp.get("tokenizer") or {})
+    bev = {k: tokenizer.pop(k) for k in BEV_KEYS if k in tokenizer}
+    if "raster_size" in config:
+        bev["raster_size"] = config.pop("raster_size")
+    flags = {f: bool(config.pop(f, False)) for f in POINT_FLAGS}
+    pointer_dim = config.pop("point_scene_dim", 32)
+    config.pop("point_grid", None)
+    if any(flags.values()):
+        if not all(flags.values()):
+            raise CheckpointError(
+                f"{where}: hyper_parameters.config point heads {flags}: only all four together are kept "
+                "(the ALSTWithPointHeads variant); this checkpoint's model no longer exists"
+            )
+        hp["point_heads"] = {"pointer_dim": int(pointer_dim)}
+    if config.pop("encoder_coords", False):
+        raise CheckpointError(f"{where}: hyper_parameters.config.encoder_coords=True, an option that was removed")
+    if tokenizer.pop("bezier_param", "chord") != "chord":
+        raise CheckpointError(
+            f"{where}: hyper_parameters.tokenizer.bezier_param is not 'chord', an option that was removed"
+        )
+    if hp.pop("label_smoothing", 0.0):
+        raise CheckpointError(f"{where}: hyper_parameters.label_smoothing is not 0, an option that was removed")
+    for k in DATA_FIELDS:
+        config.pop(k, None)  # derived from bev and tokenizer
+    hp.update(config=config, tokenizer=tokenizer, bev=bev)
+    return hp
+
+
+def rename_state(state_dict: dict[str, Any]) -> dict[str, Any]:
+    """A state dict under today's parameter names (`STATE_RENAMES`), in the same order."""
+    out = {}
+    for key, value in state_dict.items():
+        for old, new in STATE_RENAMES:
+            if key.startswith(old):
+                key = new + key[len(old) :]
+        out[key] = value
+    return out
+
+
+def upgrade_checkpoint(checkpoint: dict[str, Any], where: str = "checkpoint") -> dict[str, Any]:
+    """Upgrade a checkpoint dict of an earlier version in place (`is_legacy`): its hyper-parameters where they
+    predate the BEV grid, its parameter names (`rename_state`); a current checkpoint is left as it is."""
+    if _legacy_hparams(checkpoint.get("hyper_parameters") or {}):
+        checkpoint["hyper_parameters"] = upgrade_hparams(checkpoint["hyper_parameters"], where)
+    if isinstance(checkpoint.get("state_dict"), Mapping):
+        checkpoint["state_dict"] = rename_state(dict(checkpoint["state_dict"]))
+    return checkpoint
+
+
+# ------------------------------------------------------------------------------------ kinds
+PRETRAIN_HPARAMS = ("config", "bev", "tokenizer")
+"""What a PretrainModule checkpoint's hyper-parameters hold (after `upgrade_checkpoint`), besides `alst.*` weights."""
+
+
+def is_finetune_checkpoint(ckpt: Mapping[str, Any]) -> bool:
+    """Whether a checkpoint is a FinetuneModule's (its hyper-parameters hold a fine-tuning scheme and adapter)."""
+    hp = ckpt.get("hyper_parameters")
+    return isinstance(hp, Mapping) and "scheme" in hp and "adapter" in hp
+
+
+def is_pretrain_checkpoint(ckpt: Mapping[str, Any]) -> bool:
+    """Whether a checkpoint is a PretrainModule's (today's or an upgraded earlier one: `PRETRAIN_HPARAMS` and ALST
+    weights, and not a FinetuneModule's)."""
+    return not _pretrain_lacks(ckpt) and not is_finetune_checkpoint(ckpt)
+
+
+def _pretrain_lacks(ckpt: Mapping[str, Any]) -> str:
+    hp, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
+    missing = [k for k in PRETRAIN_HPARAMS if not isinstance(hp, Mapping) or k not in hp]
+    weights = (
+        ""
+        if isinstance(state, Mapping) and any(str(k).startswith("alst.") for k in state)
+        else ("weights have no alst.*" if isinstance(state, Mapping) else "weights missing")
+    )
+    return "; ".join(([f"hyper-parameters lack {missing}"] if missing else []) + ([weights] if weights else []))
+
+
+def check_kind(ckpt: Mapping[str, Any], kind: str, where: str) -> None:
+    """Refuse a checkpoint that is not a Lightning checkpoint of `kind` ("pretrain" or "finetune").
+
+    Raises:
+        CheckpointError: naming `where`, what the checkpoint is instead and the flag that takes it.
+    """
+    missing = [k for k in ("state_dict", "hyper_parameters") if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{where}: not a Lightning checkpoint (missing field(s) {missing})")
+    if kind == "pretrain":
+        if is_finetune_checkpoint(ckpt):
+            raise CheckpointError(
+                f"{where}: a FinetuneModule checkpoint, not a PretrainModule one: resume or predict with it through "
+                "--ckpt_path (it holds every weight); `pretrained` names the pre-training run's checkpoint"
+            )
+        lacks = _pretrain_lacks(ckpt)
+        if lacks:
+            raise CheckpointError(f"{where}: not a PretrainModule checkpoint ({lacks})")
+    elif kind == "finetune":
+        if not is_finetune_checkpoint(ckpt):
+            what = "a PretrainModule checkpoint" if is_pretrain_checkpoint(ckpt) else "not a topogpt checkpoint"
+            raise CheckpointError(
+                f"{where}: {what}, not a FinetuneModule one (its hyper-parameters lack a scheme and an adapter)"
+            )
+    else:
+        raise ValueError(f"check_kind: kind {kind!r}: use 'pretrain' or 'finetune'")
+
+
+def read_checkpoint(
+    path: str | Path, kind: str | None = None, where: str | None = None, mmap: bool = True
+) -> dict[str, Any]:
+    """A checkpoint dict read safely (`load_checkpoint`), upgraded when it is of an earlier version
+    (`upgrade_checkpoint`) and, with `kind`, checked to be one (`check_kind`).
+
+    Args:
+        path: a local checkpoint file.
+        kind: None (any), "pretrain" or "finetune".
+        where: how errors name the file (default: its path), e.g. "--model.init_args.pretrained runs/x.ckpt".
+        mmap: as for `load_checkpoint`; False reads the weights into memory (they are about to be used).
+    """
+    where = where or str(path)
+    ckpt = load_checkpoint(path, mmap=mmap)
+    if is_legacy(ckpt):
+        upgrade_checkpoint(ckpt, where=where)
+    if kind is not None:
+        check_kind(ckpt, kind, where)
+    return ckpt
+
+
+def as_buffer(ckpt: Mapping[str, Any]) -> io.BytesIO:
+    """A checkpoint dict as the bytes of a checkpoint file, for `load_from_checkpoint` (which takes a file object):
+    what Lightning builds is what was read and checked here."""
+    buf = io.BytesIO()
+    torch.save(dict(ckpt), buf)
+    buf.seek(0)
+    return buf
+
+
 # ------------------------------------------------------------------------------------ model comparison
 def _plain(value: Any) -> Any:
     """Tuples as lists, mappings as dicts, numpy / torch scalars as Python numbers, recursively."""
@@ -158,12 +336,10 @@ def hparam_mismatches(ckpt_hparams: Mapping[str, Any], model_hparams: Mapping[st
     """'field: checkpoint X, command line Y' for each architecture field that differs (`MODEL_HPARAMS`).
 
     Fields are compared where both sides have them; the checkpoint of an earlier version is upgraded first
-    (`topogpt.lightning.legacy`). `_class_path` (written by LightningCLI) is compared where both have it.
+    (`upgrade_hparams`). `_class_path` (written by LightningCLI) is compared where both have it.
     """
-    from topogpt.lightning.legacy import is_legacy, upgrade_hparams
-
     have, want = dict(ckpt_hparams), dict(model_hparams)
-    if is_legacy({"hyper_parameters": have}):
+    if _legacy_hparams(have):
         have = upgrade_hparams(have, where="checkpoint")
     out: list[str] = []
     if "_class_path" in have and "_class_path" in want and have["_class_path"] != want["_class_path"]:
@@ -181,8 +357,6 @@ def shape_mismatches(ckpt_state: Mapping[str, Any], model: torch.nn.Module, limi
     Names only one side has are left to the strict `load_state_dict` (which lists them); lazy (uninitialised)
     parameters are skipped. At most `limit` lines, plus a count of the rest.
     """
-    from topogpt.lightning.legacy import rename_state
-
     ckpt_state = rename_state(dict(ckpt_state))  # legacy names -> today's (identity for current checkpoints)
     out = []
     for name, tensor in model.state_dict().items():

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from topogpt.data.scene.bev import NUM_SPECIAL, BEVGrid, lane_groups
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
 
@@ -64,26 +66,25 @@ def token_loss(logits: torch.Tensor, target: torch.Tensor, bev: BEVGrid, sigma: 
     return -(weight * logp.gather(1, ids)).sum(1).mean()
 
 
-class EndpointLoss(nn.Module):
+class EndpointLoss:
     """Auxiliary start / end heat-map loss on the pointer cells of `ALSTWithPointHeads`.
 
-    A linear head scores every point cell as a lane start and as a lane end; the loss is the cross-entropy over
+    A linear head (`topogpt.models.point_heads.EndpointHead`, a layer of the model this loss only reads) scores
+    every point cell as a lane start and as a lane end; the loss is the cross-entropy over
     the cells against each scene's start / end cells (each target spread like the token loss's `sigma`). Every
     lane in the scene supervises the cells at once, where the decoder learns one lane per token; starts and
     ends inside the box (forks, merges) are where the tiny prior fails. Null-condition rows are skipped.
 
     Args:
-        pointer_dim: width dp of the pointer cell features.
+        head: (B, C, dp) pointer cells -> (B, C, 2) start / end logits.
         tokenizer: the lane tokenizer (its BEV grid, and the slot of a lane's end token).
         sigma: metres, as for `token_loss`.
     """
 
-    def __init__(self, pointer_dim: int, tokenizer: LaneTokenizer, sigma: float = 0.0) -> None:
-        super().__init__()
-        self.head = nn.Linear(pointer_dim, 2)  # (start, end) logits per point cell
-        self.tokenizer, self.sigma = tokenizer, float(sigma)
+    def __init__(self, head: nn.Module, tokenizer: LaneTokenizer, sigma: float = 0.0) -> None:
+        self.head, self.tokenizer, self.sigma = head, tokenizer, float(sigma)
 
-    def forward(
+    def __call__(
         self, cells: torch.Tensor, tokens: torch.Tensor, null_condition: torch.Tensor | None = None
     ) -> torch.Tensor:
         """Mean over all start and end targets of -sum_k w_k log softmax_cells(logits)[cell_k] (0 if none).
@@ -114,3 +115,40 @@ class EndpointLoss(nn.Module):
             nbr, weight = ids[:, None], torch.ones_like(ids, dtype=logp.dtype)[:, None]
         picked = logp[rows[:, None], nbr - NUM_SPECIAL, kind[:, None]]  # (E, K)
         return -(weight * picked).sum(1).mean()
+
+
+def height_loss(
+    head: nn.Module, bev: torch.Tensor, graphs: list[LaneGraph] | None, train: bool = False
+) -> torch.Tensor | None:
+    """L1 of a height head's map against the GT lanes' z at their points (`topogpt.models.height.HeightHead`).
+
+    In training a batch must carry lane graphs with z (else the head could never learn: an error says so); a batch
+    whose frames hold no lane points gives a zero loss that still reaches the head (DDP needs every gradient).
+    Outside training, None when no frame has z.
+
+    Args:
+        head: (B, C, Y, X) BEV map, (B, P, 2) ego points -> (B, P) heights.
+        bev: (B, C, Y, X) the BEV map of the batch.
+        graphs: the batch's GT lane graphs (their `z`, (M, K), where they have it).
+        train: whether the batch trains (see above).
+    """
+    with_z = [g for g in graphs or () if g.z is not None]
+    if not with_z:
+        if not train:
+            return None
+        lacking = "no lane graphs" if not graphs else "no graph with z"
+        raise ValueError(
+            f"FinetuneModule: height.mode 'head' trains on the GT lanes' z, but the training batch has {lacking} "
+            "(OpenLaneV2DataModule frames have z; map-only DataModules with rendered cameras do not: use "
+            "height.mode constant there)"
+        )
+    pts = [np.concatenate([g.lanes.reshape(-1, 2), g.z.reshape(-1, 1)], 1) if g.z is not None else None for g in graphs]
+    n = max(1, max((len(p) for p in pts if p is not None), default=0))
+    arr = np.zeros((len(pts), n, 3), np.float32)
+    mask = np.zeros((len(pts), n), np.float32)
+    for i, p in enumerate(pts):
+        if p is not None:
+            arr[i, : len(p)], mask[i, : len(p)] = p, 1.0
+    arr_t, mask_t = torch.from_numpy(arr).to(bev.device), torch.from_numpy(mask).to(bev.device)
+    z = head(bev, arr_t[..., :2])  # (B, P)
+    return ((z - arr_t[..., 2]).abs() * mask_t).sum() / mask_t.sum().clamp(min=1.0)

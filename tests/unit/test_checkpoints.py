@@ -103,8 +103,8 @@ def test_hparam_mismatches_name_each_field_and_both_values():
 
 
 def test_a_legacy_checkpoint_matches_the_model_built_from_it():
-    """The pre-BEV-grid fixture compares under today's names (`topogpt.lightning.legacy`)."""
-    from topogpt.lightning.legacy import upgrade_hparams
+    """The pre-BEV-grid fixture compares under today's names (`topogpt.checkpoints`)."""
+    from topogpt.checkpoints import upgrade_hparams
     from topogpt.lightning.pretrain import PretrainModule
 
     ckpt = load_checkpoint(LEGACY)

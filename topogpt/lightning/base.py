@@ -5,6 +5,11 @@
   synced across DDP ranks) and, where the module has them, the point-level metrics (`PointLevelMetrics`) of greedy
   decodes against their GT graphs, logged as `val/<metric>` with `val/lane_f1` (harmonic mean of M-P and M-R) and
   `val/gen_lanes_per_scene`, plus a GT-vs-generated picture (`log_image`);
+- the scene and the architecture: `setup_scene(bev, tokenizer)` (the BEV grid and the tokenizer, linked from the
+  DataModule), `resolve_config(preset, overrides)` (the preset with the data's fields), `record_architecture(...)`
+  (the resolved model as plain hyper-parameters, what a checkpoint rebuilds from);
+- teacher forcing and decoding: `scored_positions(batch)` (the targets the loss scores), `token_accuracy(...)`,
+  `in_chunks(n, decode)` (decoding `eval_batch_size` rows at a time, in eval mode);
 - `eval_epoch()`: whether this validation epoch decodes (every `eval_every_n_epochs`, never in the sanity check);
 - `configure_optimizers()`: the `optimizer` / `scheduler` callables over the trainable parameters, weight decay on
   matrices only (`param_groups`), the `WarmupCosineLR` ending at the run's last optimizer step;
@@ -23,14 +28,20 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable
+from dataclasses import asdict
 from typing import Any
 
 import cv2
 import lightning as L
 import numpy as np
+import torch
 from huggingface_hub import PyTorchModelHubMixin
 
+from topogpt.config import DATA_FIELDS, ModelConfig
+from topogpt.data.scene.bev import BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning.schedule import WarmupCosineLR
 from topogpt.viz import render_comparison
 
@@ -57,6 +68,68 @@ class LaneModule(
     tags=["lane-topology", "autonomous-driving", "openlane-v2"],
 ):
     """Shared validation scoring, image logging, optimisation and the Hugging Face layout (module docstring)."""
+
+    # ------------------------------------------------------------------ the scene and the architecture
+    def setup_scene(self, bev: Any, tokenizer: dict[str, Any] | None) -> None:
+        """`self.bev` and `self.tokenizer` from the (DataModule-linked) BEV grid and tokenizer options."""
+        self.bev = BEVGrid.coerce(bev)
+        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+
+    def resolve_config(self, preset: str, given: dict[str, Any], strict: bool = True) -> ModelConfig:
+        """The preset with the `given` overrides and the data's fields (vocabulary, sequence length, raster size).
+
+        `strict`: a data field among `given` must equal the data's (else a ValueError names it); otherwise it is
+        dropped (a checkpoint's config, resolved on the same data).
+        """
+        data = {"vocab_size": self.tokenizer.vocab_size, "block_size": self.tokenizer.max_length}
+        data["raster_size"] = self.bev.raster_size
+        for k in DATA_FIELDS:
+            if strict and k in given and tuple(np.atleast_1d(given[k])) != tuple(np.atleast_1d(data[k])):
+                raise ValueError(
+                    f"{type(self).__name__}: model config {k}={given[k]} but the BEV grid and tokenizer give {data[k]} "
+                    "(set bev / tokenizer instead: the model follows them)"
+                )
+        given = {k: v for k, v in given.items() if k not in DATA_FIELDS}
+        return ModelConfig.from_name(preset, **{**given, **data})
+
+    def record_architecture(self, config: ModelConfig, point_heads: Any, **extra: Any) -> None:
+        """The resolved architecture as plain hyper-parameters (hparams.yaml, checkpoints): the model config without
+        the data's fields, the point-heads settings, the BEV grid, the tokenizer options, and `extra`."""
+        self.hparams.update(
+            config={k: v for k, v in config.to_dict().items() if k not in DATA_FIELDS},
+            point_heads=None if point_heads is None else asdict(point_heads),
+            bev=asdict(self.bev),
+            tokenizer=self.tokenizer.options(),
+            **extra,
+        )
+
+    # ------------------------------------------------------------------ teacher forcing and decoding
+    def scored_positions(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target (B, T-1), valid (B, T-1)): the next tokens of `batch["tokens"]` and which of them the loss
+        scores (not PAD, and inside `token_mask` where the batch has one)."""
+        target = batch["tokens"][:, 1:]
+        valid = target != self.tokenizer.pad_id
+        if "token_mask" in batch:
+            valid &= batch["token_mask"][:, 1:].bool()
+        return target, valid
+
+    @staticmethod
+    def token_accuracy(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Share of the scored positions whose arg-max logit is the target ((S, V) logits of the `valid` ones)."""
+        return (logits.argmax(-1) == target[valid]).sum().float() / valid.sum().clamp(min=1)
+
+    def in_chunks(self, n: int, decode: Callable[[int, int], list[LaneGraph]]) -> list[LaneGraph]:
+        """`decode(start, stop)` over rows 0..n in chunks of `eval_batch_size`, in eval mode (restored after)."""
+        out: list[LaneGraph] = []
+        bs = max(1, self.hparams.eval_batch_size)
+        was_training = self.training
+        self.eval()
+        try:
+            for s in range(0, n, bs):
+                out.extend(decode(s, min(s + bs, n)))
+        finally:
+            self.train(was_training)
+        return out
 
     # ------------------------------------------------------------------ the Hugging Face layout
     def hub_config(self) -> dict[str, Any]:

@@ -37,7 +37,9 @@ initial `weights`) as None, so `load_from_checkpoint`, `cli.py validate / predic
 read the pre-training file (the CLI takes the architecture from the checkpoint; `topogpt.cli`). `pretrained` matters
 only when a fine-tuning run starts; the file it named is kept as `pretrained_from` in the checkpoint.
 `save_pretrained(dir)` / `FinetuneModule.from_pretrained(dir)` write and read the Hugging Face layout
-(`topogpt.lightning.base.LaneModule`).
+(`topogpt.lightning.base.LaneModule`). The parts' settings are the models' own configs (`BEVEncoderConfig`,
+`FlowAdapterConfig` without its width, `LoraConfig`, `HeightConfig`); the layers live in `topogpt.models`, the
+losses in `topogpt.losses`.
 
 Inference (validation decodes, `predict_step`): the deterministic Euler steps, greedy decoding under the lane grammar
 (`topogpt.generate`), topology from endpoints within the tokenizer's 0.5 m, lanes lifted to 3-D by `height`:
@@ -52,7 +54,7 @@ confidence, z filled); `topogpt.lightning.submission.SubmissionWriter` writes th
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any, Literal
 
 import numpy as np
@@ -60,86 +62,26 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from topogpt.checkpoints import CheckpointError, field_mismatches, is_finetune_checkpoint, load_checkpoint
-from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
+from topogpt.checkpoints import CheckpointError, field_mismatches, read_checkpoint
+from topogpt.config import ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
-from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
 from topogpt.lightning.schedule import WarmupCosineLR
-from topogpt.losses import token_loss
+from topogpt.losses import height_loss, token_loss
 from topogpt.metrics import LaneLevelMetrics, PointLevelMetrics
 from topogpt.models import SceneEncoder, build_alst
-from topogpt.models.bev_encoder import BEVEncoder, HeightHead
+from topogpt.models.bev_encoder import BEVEncoder, BEVEncoderConfig
 from topogpt.models.flow_adapter import FlowAdapter, FlowAdapterConfig, token_cosine
-from topogpt.models.lora import LoraSettings, add_lora
+from topogpt.models.height import HeightConfig, HeightHead, lift_lanes
+from topogpt.models.lora import LoraConfig, add_lora
 from topogpt.models.point_heads import PointHeadsConfig
 
 log = logging.getLogger(__name__)
 
 SCHEMES = ("scratch", "freeze", "lora", "full")
 CAMERA_FIELDS = ("images", "intrinsics", "cam_to_ego")
-
-
-@dataclass(frozen=True)
-class BEVEncoderSettings:
-    """`topogpt.models.bev_encoder.BEVEncoder` settings (the token grid and width follow the pre-trained model).
-
-    Args:
-        depth: ResNet depth (50: the paper's; 18 for CPU runs).
-        weights: None (random init), a torchvision weights name ("IMAGENET1K_V1"; downloaded once where there is
-            internet) or a local state-dict file.
-        channels: C of the fused image features and of the BEV map.
-        cells: (Y, X) BEV cells of the lift; None = half the raster's resolution.
-        z_range: metres of the voxel grid's height in the ego frame.
-        z_bins: voxel layers (folded into channels).
-        checkpoint: activation checkpointing in the backbone and the lift (memory at the paper's sizes).
-    """
-
-    depth: int = 50
-    weights: str | None = None
-    channels: int = 128
-    cells: tuple[int, int] | None = None
-    z_range: tuple[float, float] = (-3.0, 2.0)
-    z_bins: int = 8
-    checkpoint: bool = False
-
-
-@dataclass(frozen=True)
-class AdapterSettings:
-    """`topogpt.models.flow_adapter.FlowAdapterConfig` without its width (the pre-trained model's D)."""
-
-    depth: int = 2
-    heads: int = 4
-    mlp_ratio: float = 4.0
-    steps: int = 6
-    time_sampling: str = "logit_normal"
-    checkpoint: bool = False
-
-
-@dataclass(frozen=True)
-class HeightSettings:
-    """How predicted lanes get z (module docstring).
-
-    Args:
-        mode: "constant" (z = value) or "head" (a height map on the BEV features, trained on the GT lanes' z).
-        value: metres, the constant (and the head's output offset: it predicts z - value).
-        weight: of the head's L1 loss.
-    """
-
-    mode: Literal["constant", "head"] = "constant"
-    value: float = 0.0
-    weight: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.mode not in ("constant", "head"):
-            raise ValueError(f"HeightSettings: mode must be 'constant' or 'head', got {self.mode!r}")
-
-
-def _settings(cls: type, value: Any) -> Any:
-    return value if isinstance(value, cls) else cls(**(value or {}))
 
 
 class FinetuneModule(LaneModule):
@@ -168,10 +110,10 @@ class FinetuneModule(LaneModule):
         point_heads: PointHeadsConfig | None = None,
         bev: BEVGrid = PAPER_BEV,
         tokenizer: dict[str, Any] | None = None,
-        bev_encoder: BEVEncoderSettings = BEVEncoderSettings(),  # noqa: B008 - frozen dataclasses
-        adapter: AdapterSettings = AdapterSettings(),  # noqa: B008
-        lora: LoraSettings = LoraSettings(),  # noqa: B008
-        height: HeightSettings = HeightSettings(),  # noqa: B008
+        bev_encoder: BEVEncoderConfig = BEVEncoderConfig(),  # noqa: B008 - frozen dataclasses
+        adapter: FlowAdapterConfig = FlowAdapterConfig(),  # noqa: B008 - its width is the pre-trained model's
+        lora: LoraConfig = LoraConfig(),  # noqa: B008
+        height: HeightConfig = HeightConfig(),  # noqa: B008
         flow_weight: float = 1.0,
         align_weight: float = 1.0,
         lane_weight: float = 1.0,
@@ -186,26 +128,15 @@ class FinetuneModule(LaneModule):
         decode_distinct_radius: int | None = None,
     ) -> None:
         super().__init__()
-        if scheme not in SCHEMES:
-            raise ValueError(f"FinetuneModule: scheme must be one of {SCHEMES}, got {scheme!r}")
-        for name, w in (("flow_weight", flow_weight), ("align_weight", align_weight), ("lane_weight", lane_weight)):
-            if not (w >= 0 and np.isfinite(w)):
-                raise ValueError(f"FinetuneModule: {name} must be a finite number >= 0, got {w}")
-        if scheme == "scratch" and lane_weight == 0:
-            raise ValueError(
-                "FinetuneModule: scheme 'scratch' has no pre-trained flow target, so L_lane alone trains: lane_weight "
-                "must be > 0"
-            )
-        if flow_weight == align_weight == lane_weight == 0:
-            raise ValueError("FinetuneModule: flow_weight, align_weight and lane_weight are all 0: nothing trains")
+        _check_scheme(scheme, flow_weight, align_weight, lane_weight)
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
-        self.bev = BEVGrid.coerce(bev)
-        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+        self.setup_scene(bev, tokenizer)
+        adapter = adapter if isinstance(adapter, FlowAdapterConfig) else FlowAdapterConfig(**(adapter or {}))
         self.settings = {
-            "bev_encoder": _settings(BEVEncoderSettings, bev_encoder),
-            "adapter": _settings(AdapterSettings, adapter),
-            "lora": _settings(LoraSettings, lora),
-            "height": _settings(HeightSettings, height),
+            "bev_encoder": BEVEncoderConfig.coerce(bev_encoder),
+            "adapter": adapter,
+            "lora": lora if isinstance(lora, LoraConfig) else LoraConfig(**(lora or {})),
+            "height": HeightConfig.coerce(height),
         }
         state = None
         self.pretrained_from: str | None = None  # the PretrainModule file the starting weights came from
@@ -215,39 +146,26 @@ class FinetuneModule(LaneModule):
             self.pretrained_from = str(pretrained)
         else:  # scratch, or the architecture of a fine-tuning checkpoint that is about to be loaded
             preset = preset or "topogpt-tiny"
-            cfg = self._config(preset, overrides_dict(config))
+            cfg = self.resolve_config(preset, overrides_dict(config), strict=False)
             heads = None if point_heads is None else PointHeadsConfig(**_plain_heads(point_heads))
         self.model_config, self.point_heads_config = cfg, heads
-        self.hparams.update(
-            preset=preset,
-            config={k: v for k, v in cfg.to_dict().items() if k not in DATA_FIELDS},
-            point_heads=None if heads is None else asdict(heads),
-            bev=asdict(self.bev),
-            tokenizer=self.tokenizer.options(),
-            **{k: asdict(v) for k, v in self.settings.items()},
-        )
+        self.settings["adapter"] = self.settings["adapter"].with_width(cfg.n_embd)
+        settings = {k: asdict(v) for k, v in self.settings.items()}
+        settings["adapter"].pop("width")  # the pre-trained model's, not a setting
+        self.record_architecture(cfg, heads, preset=preset, **settings)
         self.encoder = SceneEncoder(cfg)
         self.alst = build_alst(cfg, heads, self.bev)
         if state is not None:
             self.encoder.load_state_dict(_prefixed(state, "encoder."))
             if scheme != "scratch":
                 self.alst.load_state_dict(_prefixed(state, "alst."))
-        self.encoder.requires_grad_(False)
-        if scheme == "freeze":
-            self.alst.requires_grad_(False)
-        elif scheme == "lora":
-            add_lora(self.alst, self.settings["lora"])
-        if lane_weight == 0 and scheme != "freeze":  # "L_align only": no loss reaches ALST, so nothing of it trains
-            log.info("FinetuneModule: lane_weight 0 (L_align only): ALST (and its LoRA) frozen, nothing reaches it")
-            self.alst.requires_grad_(False)
+        self._choose_trainable(scheme, lane_weight)
         self.has_target = scheme != "scratch"
         if not self.has_target and (flow_weight > 0 or align_weight > 0):
             log.info("FinetuneModule: scheme 'scratch' has no pre-trained flow target: L_flow and L_align are off")
         b = self.settings["bev_encoder"]
         self.bev_encoder = BEVEncoder(self.bev, cfg.scene_grid, cfg.n_embd, **asdict(b))
-        self.adapter = FlowAdapter(
-            FlowAdapterConfig(width=cfg.n_embd, **asdict(self.settings["adapter"])), cfg.scene_grid
-        )
+        self.adapter = FlowAdapter(self.settings["adapter"], cfg.scene_grid)
         h = self.settings["height"]
         self.height_head = HeightHead(self.bev, b.channels, h.value) if h.mode == "head" else None
         self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
@@ -257,35 +175,27 @@ class FinetuneModule(LaneModule):
         self._eval: list[dict[str, Any]] = []
         self.last_eval: dict[str, Any] = {}
 
-    # ------------------------------------------------------------------ handoff
-    def _config(self, preset: str, given: dict[str, Any]) -> ModelConfig:
-        data = {"vocab_size": self.tokenizer.vocab_size, "block_size": self.tokenizer.max_length}
-        data["raster_size"] = self.bev.raster_size
-        for k in DATA_FIELDS:
-            given.pop(k, None)
-        return ModelConfig.from_name(preset, **{**given, **data})
+    def _choose_trainable(self, scheme: str, lane_weight: float) -> None:
+        """The scene encoder frozen; ALST frozen (`freeze`), LoRA'd (`lora`) or trained; all of ALST frozen when no
+        loss reaches it."""
+        self.encoder.requires_grad_(False)
+        if scheme == "freeze":
+            self.alst.requires_grad_(False)
+        elif scheme == "lora":
+            add_lora(self.alst, self.settings["lora"])
+        if lane_weight == 0 and scheme != "freeze":  # "L_align only": no loss reaches ALST, so nothing of it trains
+            log.info("FinetuneModule: lane_weight 0 (L_align only): ALST (and its LoRA) frozen, nothing reaches it")
+            self.alst.requires_grad_(False)
 
+    # ------------------------------------------------------------------ handoff
     def _from_checkpoint(
         self, path: str, preset: str | None, config: Any, point_heads: Any
     ) -> tuple[dict[str, torch.Tensor], ModelConfig, PointHeadsConfig | None, str]:
         """Read a PretrainModule checkpoint and check it against this run (module docstring): its weights, resolved
         model config, point-heads settings and preset name."""
         where = f"--model.init_args.pretrained {path}"
-        ckpt = load_checkpoint(path, mmap=False)
-        if is_legacy(ckpt):
-            upgrade_checkpoint(ckpt, where=where)
-        if is_finetune_checkpoint(ckpt):
-            raise CheckpointError(
-                f"{where}: a FinetuneModule checkpoint, not a PretrainModule one: resume or predict with it through "
-                "--ckpt_path (it holds every weight); `pretrained` names the pre-training run's checkpoint"
-            )
-        hp, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
-        missing = [k for k in ("config", "bev", "tokenizer") if not isinstance(hp, dict) or k not in hp]
-        if missing or not isinstance(state, dict) or not any(k.startswith("alst.") for k in state):
-            raise CheckpointError(
-                f"{where}: not a PretrainModule checkpoint (hyper-parameters lack {missing or 'nothing'}; "
-                f"weights {'have no alst.*' if isinstance(state, dict) else 'missing'})"
-            )
+        ckpt = read_checkpoint(path, kind="pretrain", where=where, mmap=False)
+        hp, state = ckpt["hyper_parameters"], ckpt["state_dict"]
         diffs = field_mismatches("bev", hp["bev"], asdict(self.bev))
         diffs += field_mismatches("tokenizer", hp["tokenizer"], self.tokenizer.options())
         given = overrides_dict(config)
@@ -303,7 +213,8 @@ class FinetuneModule(LaneModule):
                 "with the pre-training run's data settings (bev, tokenizer) and leave the model fields unset."
             )
         name = str(hp.get("preset") or "topogpt-tiny")
-        return state, self._config(name, dict(hp["config"])), None if ph is None else PointHeadsConfig(**ph), name
+        cfg = self.resolve_config(name, dict(hp["config"]), strict=False)
+        return state, cfg, None if ph is None else PointHeadsConfig(**ph), name
 
     def train(self, mode: bool = True) -> FinetuneModule:
         """The frozen scene encoder stays in eval mode."""
@@ -390,54 +301,19 @@ class FinetuneModule(LaneModule):
                 loss = loss + h.flow_weight * out["flow"]
         tokens = batch["tokens"]
         if h.lane_weight > 0 or not train:
-            target = tokens[:, 1:]
-            valid = target != self.tokenizer.pad_id
-            if "token_mask" in batch:
-                valid &= batch["token_mask"][:, 1:].bool()
+            target, valid = self.scored_positions(batch)
             logits = self.alst(x_bev, tokens[:, :-1], self.model_config.scene_grid, select=valid)  # (S, V)
             out["lane"] = token_loss(logits, target[valid], self.bev)
             out["logits"], out["valid"] = logits, valid
             if h.lane_weight > 0:
                 loss = loss + h.lane_weight * out["lane"]
         if self.height_head is not None:
-            z = self.height_loss(bev, batch.get("graph"), train)
+            z = height_loss(self.height_head, bev, batch.get("graph"), train)
             if z is not None:
                 out["height"] = z
                 loss = loss + self.settings["height"].weight * z
         out["loss"] = loss
         return out
-
-    def height_loss(
-        self, bev: torch.Tensor, graphs: list[LaneGraph] | None, train: bool = False
-    ) -> torch.Tensor | None:
-        """L1 of the height map against the GT lanes' z at their points.
-
-        In training a batch must carry lane graphs with z (else the head could never learn: an error says so); a batch
-        whose frames hold no lane points gives a zero loss that still reaches the head (DDP needs every gradient).
-        Outside training, None when no frame has z.
-        """
-        with_z = [g for g in graphs or () if g.z is not None]
-        if not with_z:
-            if not train:
-                return None
-            lacking = "no lane graphs" if not graphs else "no graph with z"
-            raise ValueError(
-                f"FinetuneModule: height.mode 'head' trains on the GT lanes' z, but the training batch has {lacking} "
-                "(OpenLaneV2DataModule frames have z; map-only DataModules with rendered cameras do not: use "
-                "height.mode constant there)"
-            )
-        pts = [
-            np.concatenate([g.lanes.reshape(-1, 2), g.z.reshape(-1, 1)], 1) if g.z is not None else None for g in graphs
-        ]
-        n = max(1, max((len(p) for p in pts if p is not None), default=0))
-        arr = np.zeros((len(pts), n, 3), np.float32)
-        mask = np.zeros((len(pts), n), np.float32)
-        for i, p in enumerate(pts):
-            if p is not None:
-                arr[i, : len(p)], mask[i, : len(p)] = p, 1.0
-        arr_t, mask_t = torch.from_numpy(arr).to(bev.device), torch.from_numpy(mask).to(bev.device)
-        z = self.height_head(bev, arr_t[..., :2])  # (B, P)
-        return ((z - arr_t[..., 2]).abs() * mask_t).sum() / mask_t.sum().clamp(min=1.0)
 
     # ------------------------------------------------------------------ steps
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
@@ -453,7 +329,7 @@ class FinetuneModule(LaneModule):
         out = self.losses(batch)
         b = batch["tokens"].shape[0]
         logits, valid = out["logits"], out["valid"]
-        acc = (logits.argmax(-1) == batch["tokens"][:, 1:][valid]).sum().float() / valid.sum().clamp(min=1)
+        acc = self.token_accuracy(logits, batch["tokens"][:, 1:], valid)
         self.log("val/loss", out["lane"], prog_bar=True, batch_size=b, sync_dist=True)
         self.log("val/token_acc", acc, batch_size=b, sync_dist=True)
         for key in ("align", "cosine", "flow", "height"):
@@ -477,38 +353,39 @@ class FinetuneModule(LaneModule):
     @torch.no_grad()
     def predict_graphs(self, batch: dict[str, Any], names: list[str] | None = None) -> list[LaneGraph]:
         """Camera fields of B frames -> B LaneGraphs (scores = lane confidence, z per `height`), in chunks."""
-        b = batch["images"].shape[0]
-        bs = max(1, self.hparams.eval_batch_size)
-        was_training = self.training
-        self.eval()
-        out: list[LaneGraph] = []
-        try:
-            for s in range(0, b, bs):
-                chunk = {k: v[s : s + bs].to(self.device) for k, v in batch.items() if torch.is_tensor(v)}
-                x0, bev = self.bev_tokens(chunk)
-                prefix = self.adapter(x0)
-                res = generate(
-                    self.alst, prefix, self.model_config.scene_grid, self.tokenizer, constraints=self.decode_constraints
-                )
-                for j, g in enumerate(res.graphs):
-                    out.append(self._lift(g, bev[j : j + 1], None if names is None else names[s + j]))
-        finally:
-            self.train(was_training)
-        return out
+        value = self.settings["height"].value
 
-    def _lift(self, g: LaneGraph, bev: torch.Tensor, name: str | None) -> LaneGraph:
-        """A decoded graph with z (constant or from the height map) and its frame's name."""
-        if self.height_head is None or g.num_lanes == 0:
-            z = np.full(g.lanes.shape[:2], self.settings["height"].value, np.float32)
-        else:
-            xy = torch.from_numpy(g.lanes.reshape(1, -1, 2)).to(bev.device)
-            z = self.height_head(bev, xy)[0].float().cpu().numpy().reshape(g.lanes.shape[:2])
-        return g.replace(z=z, name=name if name is not None else g.name)
+        def decode(s: int, e: int) -> list[LaneGraph]:
+            chunk = {k: v[s:e].to(self.device) for k, v in batch.items() if torch.is_tensor(v)}
+            x0, bev = self.bev_tokens(chunk)
+            res = generate(
+                self.alst, self.adapter(x0), self.model_config.scene_grid, self.tokenizer,
+                constraints=self.decode_constraints,
+            )  # fmt: skip
+            lifted = [lift_lanes(g, self.height_head, value, bev[j : j + 1]) for j, g in enumerate(res.graphs)]
+            return [g if names is None else g.replace(name=names[s + j]) for j, g in enumerate(lifted)]
+
+        return self.in_chunks(batch["images"].shape[0], decode)
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> list[LaneGraph]:
         """Predicted LaneGraphs of the batch's frames, named after them (`scene_id`)."""
         self._check_batch(batch, target=False)
         return self.predict_graphs(batch, batch.get("scene_id"))
+
+
+def _check_scheme(scheme: str, flow_weight: float, align_weight: float, lane_weight: float) -> None:
+    if scheme not in SCHEMES:
+        raise ValueError(f"FinetuneModule: scheme must be one of {SCHEMES}, got {scheme!r}")
+    for name, w in (("flow_weight", flow_weight), ("align_weight", align_weight), ("lane_weight", lane_weight)):
+        if not (w >= 0 and np.isfinite(w)):
+            raise ValueError(f"FinetuneModule: {name} must be a finite number >= 0, got {w}")
+    if scheme == "scratch" and lane_weight == 0:
+        raise ValueError(
+            "FinetuneModule: scheme 'scratch' has no pre-trained flow target, so L_lane alone trains: lane_weight "
+            "must be > 0"
+        )
+    if flow_weight == align_weight == lane_weight == 0:
+        raise ValueError("FinetuneModule: flow_weight, align_weight and lane_weight are all 0: nothing trains")
 
 
 def _prefixed(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:

@@ -21,35 +21,31 @@ against their graphs with the paper's lane-level metrics
 (`topogpt.viz`) goes to the logger when it supports images (W&B, TensorBoard) and to
 ``<log_dir>/samples/epoch_XXXX.png`` in every case.
 
-Checkpoints of earlier versions load through `topogpt.lightning.legacy` (a documented key mapping).
+Checkpoints of earlier versions load through `topogpt.checkpoints` (a documented key mapping).
 """
 
 from __future__ import annotations
 
-import io
 import math
 import os
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 
-from topogpt.checkpoints import load_checkpoint
-from topogpt.config import DATA_FIELDS, ModelConfig, ModelOverrides, overrides_dict
+from topogpt.checkpoints import as_buffer, is_legacy, load_checkpoint, upgrade_checkpoint
+from topogpt.config import ModelOverrides, overrides_dict
+from topogpt.data.batches.pipeline import condition_of
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.batches.pipeline import condition_of
-from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
-from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
 from topogpt.lightning.schedule import WarmupCosineLR
 from topogpt.losses import EndpointLoss, token_loss
 from topogpt.metrics import LaneLevelMetrics
 from topogpt.models import SceneEncoder, build_alst
-from topogpt.models.point_heads import PointHeadsConfig
+from topogpt.models.point_heads import EndpointHead, PointHeadsConfig
 
 
 class PretrainModule(LaneModule):
@@ -108,9 +104,8 @@ class PretrainModule(LaneModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
-        self.bev = BEVGrid.coerce(bev)
-        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
-        self.model_config = self._resolve_config(preset, config)
+        self.setup_scene(bev, tokenizer)
+        self.model_config = self.resolve_config(preset, overrides_dict(config))
         if point_heads is not None and not isinstance(point_heads, PointHeadsConfig):
             point_heads = PointHeadsConfig(**point_heads)
         if point_label_sigma < 0:
@@ -119,19 +114,13 @@ class PretrainModule(LaneModule):
             raise ValueError(f"PretrainModule: endpoint_loss_weight must be >= 0, got {endpoint_loss_weight}")
         if endpoint_loss_weight > 0 and point_heads is None:
             raise ValueError("PretrainModule: endpoint_loss_weight > 0 needs point_heads (the pointer cells)")
-        # plain data in hparams.yaml and checkpoints
-        self.hparams.update(
-            config={k: v for k, v in self.model_config.to_dict().items() if k not in DATA_FIELDS},
-            point_heads=None if point_heads is None else asdict(point_heads),
-            bev=asdict(self.bev),
-            tokenizer=self.tokenizer.options(),
-        )
+        self.record_architecture(self.model_config, point_heads)
         self.encoder = SceneEncoder(self.model_config)
         self.alst = build_alst(self.model_config, point_heads, self.bev)
+        # the auxiliary loss's layer is the model's (`EndpointHead`); the loss only reads it
+        self.endpoint_head = EndpointHead(point_heads.pointer_dim) if endpoint_loss_weight > 0 else None
         self.endpoint_loss = (
-            EndpointLoss(point_heads.pointer_dim, self.tokenizer, point_label_sigma)
-            if endpoint_loss_weight > 0
-            else None
+            None if self.endpoint_head is None else EndpointLoss(self.endpoint_head, self.tokenizer, point_label_sigma)
         )
         self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
@@ -139,30 +128,14 @@ class PretrainModule(LaneModule):
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []
         self.last_eval: dict[str, Any] = {}
 
-    def _resolve_config(self, preset: str, overrides: Any) -> ModelConfig:
-        """The preset with its overrides and the data's fields (vocabulary, sequence length, raster size)."""
-        data = {"vocab_size": self.tokenizer.vocab_size, "block_size": self.tokenizer.max_length}
-        data["raster_size"] = self.bev.raster_size
-        given = overrides_dict(overrides)
-        for k in DATA_FIELDS:
-            if k in given and tuple(np.atleast_1d(given[k])) != tuple(np.atleast_1d(data[k])):
-                raise ValueError(
-                    f"PretrainModule: model config {k}={given[k]} but the BEV grid and tokenizer give {data[k]} "
-                    "(set bev / tokenizer instead: the model follows them)"
-                )
-        return ModelConfig.from_name(preset, **{**given, **data})
-
     # ------------------------------------------------------------------ checkpoints of earlier versions
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path, *args: Any, **kwargs: Any):  # noqa: D102
-        # A local checkpoint from before the BEV grid is upgraded in memory first (`topogpt.lightning.legacy`).
+        # A local checkpoint from before the BEV grid is upgraded in memory first (`topogpt.checkpoints`).
         if isinstance(checkpoint_path, (str, os.PathLike)) and os.path.isfile(checkpoint_path):
             peek = load_checkpoint(checkpoint_path)  # weights_only + mmap: no weights read, no code run; errors name it
             if isinstance(peek, dict) and is_legacy(peek):
-                buf = io.BytesIO()
-                torch.save(upgrade_checkpoint(peek, where=str(checkpoint_path)), buf)
-                buf.seek(0)
-                checkpoint_path = buf
+                checkpoint_path = as_buffer(upgrade_checkpoint(peek, where=str(checkpoint_path)))
         return super().load_from_checkpoint(checkpoint_path, *args, **kwargs)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -211,10 +184,7 @@ class PretrainModule(LaneModule):
         """
         self._check_batch(batch)
         tokens = batch["tokens"]
-        target = tokens[:, 1:]
-        valid = target != self.tokenizer.pad_id
-        if "token_mask" in batch:
-            valid &= batch["token_mask"][:, 1:].bool()
+        target, valid = self.scored_positions(batch)
         null = batch.get("null_condition")
         prefix, grid = self.encoder(condition_of(batch), null)  # (B, 2, Y, X) -> (B, N, D)
         context = self.alst.condition(prefix, grid)  # computed once for the logits and the endpoint loss
@@ -238,7 +208,7 @@ class PretrainModule(LaneModule):
         out = self.losses(batch)
         loss, logits, valid = out["loss"], out["logits"], out["valid"]
         b = batch["tokens"].shape[0]
-        acc = (logits.argmax(-1) == batch["tokens"][:, 1:][valid]).sum().float() / valid.sum().clamp(min=1)
+        acc = self.token_accuracy(logits, batch["tokens"][:, 1:], valid)
         self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
         self.log("val/token_acc", acc, prog_bar=True, batch_size=b, sync_dist=True)
         if self.eval_epoch() and dataloader_idx == 0 and "graph" in batch:
@@ -268,28 +238,16 @@ class PretrainModule(LaneModule):
         generator: torch.Generator | None = None,
     ) -> list[LaneGraph]:
         """(B, 2, Y, X) rasters -> B generated LaneGraphs (scores = lane confidence), in chunks."""
-        out: list[LaneGraph] = []
-        bs = max(1, self.hparams.eval_batch_size)
-        was_training = self.training
-        self.eval()
-        try:
-            for s in range(0, raster.shape[0], bs):
-                nc = None if null_condition is None else null_condition[s : s + bs]
-                prefix, grid = self.encoder(raster[s : s + bs].to(self.device), nc)
-                res = generate(
-                    self.alst,
-                    prefix,
-                    grid,
-                    self.tokenizer,
-                    temperature=temperature,
-                    top_k=top_k,
-                    generator=generator,
-                    constraints=self.decode_constraints,
-                )
-                out.extend(res.graphs)
-        finally:
-            self.train(was_training)
-        return out
+
+        def decode(s: int, e: int) -> list[LaneGraph]:
+            nc = None if null_condition is None else null_condition[s:e]
+            prefix, grid = self.encoder(raster[s:e].to(self.device), nc)
+            return generate(
+                self.alst, prefix, grid, self.tokenizer, temperature=temperature, top_k=top_k, generator=generator,
+                constraints=self.decode_constraints,
+            ).graphs  # fmt: skip
+
+        return self.in_chunks(raster.shape[0], decode)
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> list[LaneGraph]:
         """Generated LaneGraphs for the batch's rasters (honours `null_condition`)."""

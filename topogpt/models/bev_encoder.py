@@ -2,9 +2,9 @@
 
 Three stages, each a module of its own:
 
-- `ImageBackbone`: a torchvision ResNet (18 / 34 / 50) cut after layer3, with Simple-BEV's `Encoder_res50`
-  fusion (layer3 upsampled x2 onto layer2, two 3x3 conv + InstanceNorm + ReLU, a 1x1 conv to C): a stride-8
-  feature map per view.
+- `ImageBackbone` (`topogpt.models.backbone`): a torchvision ResNet (18 / 34 / 50) cut after layer3, with Simple-BEV's
+  `Encoder_res50` fusion (layer3 upsampled x2 onto layer2, two 3x3 conv + InstanceNorm + ReLU, a 1x1 conv to C):
+  a stride-8 feature map per view.
 - `BEVLift`: Simple-BEV's parameter-free bilinear lifting (`utils/vox.py::unproject_image_to_mem`), but with the
   voxel grid built directly in the EGO frame (x forward, y left, z up, metres) on the `BEVGrid` box, so the BEV
   map, the GT raster and the token grid share one convention (Simple-BEV attaches its grid to a reference camera;
@@ -23,24 +23,18 @@ Simple-BEV's `scale_intrinsics` uses u * Wf / W, a shift of about half a feature
 from __future__ import annotations
 
 import os
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import torchvision
 from torch.utils.checkpoint import checkpoint as activation_checkpoint
-from torchvision.models import WeightsEnum, get_model_weights, get_weight
 
 from topogpt.data.scene.bev import BEVGrid
+from topogpt.models.backbone import ImageBackbone, resolve_weights  # noqa: F401 - re-exported: the encoder's first stage
 from topogpt.models.scene_encoder import _groups
 
-#: (layer2, layer3) output channels per supported ResNet depth.
-RESNET_CHANNELS: dict[int, tuple[int, int]] = {18: (128, 256), 34: (128, 256), 50: (512, 1024)}
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-_WEIGHT_FILE_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin")
-_KEPT = ("conv1.", "bn1.", "layer1.", "layer2.", "layer3.")  # the torchvision ResNet parts ImageBackbone keeps
 _EPS = 1e-6  # camera-frame depth threshold and the clamp of the projection's denominator (Simple-BEV)
 
 
@@ -80,159 +74,6 @@ def sample_features(features: torch.Tensor, pixels: torch.Tensor, valid: torch.T
     if valid is not None:
         out = out.masked_fill(~valid[:, None].bool(), 0.0)
     return out
-
-
-# ------------------------------------------------------------------------------------------- backbone
-def resolve_weights(depth: int, weights: str | os.PathLike | None) -> WeightsEnum | Path | None:
-    """What `ImageBackbone(weights=...)` loads, resolved without downloading or reading anything.
-
-    Args:
-        depth: ResNet depth (18, 34 or 50).
-        weights: None (random init); a torchvision weights name, short ("IMAGENET1K_V1", "DEFAULT") or full
-            ("ResNet50_Weights.IMAGENET1K_V2"); "none" / "null" (a command line's None); or the path of a local
-            state_dict file of the torchvision ResNet
-            (a path-like, a string with a path separator, a .pth/.pt/.ckpt/.bin name, or an existing file).
-
-    Returns:
-        None, the torchvision `WeightsEnum` member, or the file's `Path`.
-    """
-    if depth not in RESNET_CHANNELS:
-        raise ValueError(f"ImageBackbone: depth must be one of {sorted(RESNET_CHANNELS)}, got {depth}")
-    if weights is None or (isinstance(weights, str) and weights.strip().lower() in ("", "none", "null")):
-        return None  # "null" / "None" on a command line arrives as a string for a `str | None` option
-    name = os.fspath(weights)
-    path = Path(name).expanduser()
-    if (
-        isinstance(weights, os.PathLike)
-        or "/" in name
-        or os.sep in name
-        or path.suffix.lower() in _WEIGHT_FILE_SUFFIXES
-        or path.is_file()
-    ):
-        return path
-    enum = get_model_weights(f"resnet{depth}")
-    try:
-        member = get_weight(name) if "." in name else enum[name]
-    except (KeyError, ValueError, AttributeError):
-        member = None
-    if member is None or type(member) is not enum:
-        raise ValueError(
-            f"ImageBackbone: weights {name!r} are not resnet{depth} weights (choose from "
-            f"{[f'{enum.__name__}.{m}' for m in enum.__members__]}, a short name, or a local .pth file)"
-        )
-    return member
-
-
-def _load_state_dict(net: nn.Module, path: Path) -> None:
-    """Load a torchvision ResNet state_dict file into `net`; layer4 / fc may be absent (ImageBackbone drops them)."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle / zip errors of every kind: say which file
-        raise ValueError(f"ImageBackbone: cannot read weights file {str(path)!r}: {e}") from e
-    if not isinstance(state, dict):
-        raise ValueError(f"ImageBackbone: weights file {str(path)!r} holds a {type(state).__name__}, not a state_dict")
-    try:
-        missing, unexpected = net.load_state_dict(state, strict=False)
-    except RuntimeError as e:  # shape mismatches
-        raise ValueError(f"ImageBackbone: weights file {str(path)!r} does not fit the ResNet: {e}") from e
-    missing = [k for k in missing if k.startswith(_KEPT)]
-    if missing or unexpected:
-        raise ValueError(
-            f"ImageBackbone: weights file {str(path)!r} is not a state_dict of this torchvision ResNet: "
-            f"missing keys {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-            f"unexpected keys {list(unexpected)[:5]}{'...' if len(unexpected) > 5 else ''}"
-        )
-
-
-class ImageBackbone(nn.Module):
-    """torchvision ResNet + Simple-BEV `Encoder_res50` fusion: (N, 3, Hi, Wi) images -> (N, C, Hi/8, Wi/8).
-
-    layer2 (stride 8) and layer3 (stride 16, bilinearly upsampled to layer2's size) are concatenated, fused by two
-    3x3 conv + InstanceNorm + ReLU (to layer3's channels / 2: 512 for ResNet-50, as Simple-BEV) and mapped to
-    `out_channels` by a 1x1 conv. layer4 and fc are dropped. Output size: ceil(Hi / 8) x ceil(Wi / 8).
-
-    Args:
-        depth: ResNet depth, 18, 34 or 50.
-        weights: see `resolve_weights` (None: random init; a torchvision name downloads once, when online).
-        out_channels: C.
-        frozen_bn: keep the ResNet's BatchNorm layers in eval mode (running statistics frozen) also in training,
-            as small per-GPU batches would ruin them; their affine parameters still train.
-        checkpoint: activation checkpointing of layer1..layer3 in training (recomputed in backward; with
-            `frozen_bn=False` the recomputation updates BatchNorm's running statistics twice).
-    """
-
-    def __init__(
-        self,
-        depth: int = 50,
-        weights: str | os.PathLike | None = None,
-        out_channels: int = 128,
-        frozen_bn: bool = True,
-        checkpoint: bool = False,
-    ) -> None:
-        super().__init__()
-        resolved = resolve_weights(depth, weights)
-        if isinstance(resolved, Path) and not resolved.is_file():
-            raise FileNotFoundError(f"ImageBackbone: weights file {str(resolved)!r} does not exist")
-        net = getattr(torchvision.models, f"resnet{depth}")(
-            weights=resolved if isinstance(resolved, WeightsEnum) else None
-        )
-        if isinstance(resolved, Path):
-            _load_state_dict(net, resolved)
-        self.depth, self.frozen_bn, self.checkpoint = depth, frozen_bn, checkpoint
-        self.conv1, self.bn1, self.relu, self.maxpool = net.conv1, net.bn1, net.relu, net.maxpool
-        self.layer1, self.layer2, self.layer3 = net.layer1, net.layer2, net.layer3
-        c2, c3 = RESNET_CHANNELS[depth]
-        mid = c3 // 2
-        self.fuse = nn.Sequential(
-            nn.Conv2d(c2 + c3, mid, 3, padding=1, bias=False),
-            nn.InstanceNorm2d(mid),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(mid, mid, 3, padding=1, bias=False),
-            nn.InstanceNorm2d(mid),
-            nn.ReLU(inplace=True),
-        )
-        self.head = nn.Conv2d(mid, out_channels, 1)
-        self.out_channels = out_channels
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        if frozen_bn:
-            self.train(self.training)
-
-    def train(self, mode: bool = True) -> ImageBackbone:
-        super().train(mode)
-        if self.frozen_bn:
-            for m in self.modules():
-                if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                    m.eval()
-        return self
-
-    def _layer(self, layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        if self.checkpoint and self.training and torch.is_grad_enabled():
-            return activation_checkpoint(layer, x, use_reentrant=False)
-        return layer(x)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """Encode views.
-
-        Args:
-            images: (N, 3, Hi, Wi) float RGB in [0, 1] (or uint8, divided by 255 here); ImageNet mean / std are
-                applied here. N = B * S.
-
-        Returns:
-            (N, C, ceil(Hi / 8), ceil(Wi / 8)) features.
-        """
-        # N views, C channels, Hi/Wi image pixels
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"ImageBackbone: images must be (N, 3, Hi, Wi), got {tuple(images.shape)}")
-        x = images.float() / 255.0 if images.dtype == torch.uint8 else images
-        x = (x - self.mean) / self.std
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (N, 3, Hi, Wi) -> (N, 64, Hi/4, Wi/4)
-        x = self._layer(self.layer1, x)  # (N, 64, Hi/4, Wi/4) -> (N, C1, Hi/4, Wi/4)
-        x2 = self._layer(self.layer2, x)  # -> (N, C2, Hi/8, Wi/8)
-        x3 = self._layer(self.layer3, x2)  # -> (N, C3, Hi/16, Wi/16)
-        x3 = F.interpolate(x3, size=x2.shape[-2:], mode="bilinear", align_corners=False)  # -> (N, C3, Hi/8, Wi/8)
-        x = self.fuse(torch.cat([x2, x3], dim=1))  # (N, C2 + C3, Hi/8, Wi/8) -> (N, C3/2, Hi/8, Wi/8)
-        return self.head(x)  # (N, C3/2, Hi/8, Wi/8) -> (N, C, Hi/8, Wi/8)
 
 
 # ------------------------------------------------------------------------------------------- lifting
@@ -379,6 +220,40 @@ class BEVLift(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------- encoder
+@dataclass(frozen=True)
+class BEVEncoderConfig:
+    """`BEVEncoder` settings of a fine-tuning run (the token grid and width follow the pre-trained model).
+
+    Args:
+        depth: ResNet depth (50: the paper's; 18 for CPU runs).
+        weights: None (random init), a torchvision weights name ("IMAGENET1K_V1"; downloaded once where there is
+            internet) or a local state-dict file. "None" / "null" (how a command line's null can arrive in a
+            nested field) mean None.
+        channels: C of the fused image features and of the BEV map.
+        cells: (Y, X) BEV cells of the lift; None = half the raster's resolution.
+        z_range: metres of the voxel grid's height in the ego frame.
+        z_bins: voxel layers (folded into channels).
+        checkpoint: activation checkpointing in the backbone and the lift (memory at the paper's sizes).
+    """
+
+    depth: int = 50
+    weights: str | None = None
+    channels: int = 128
+    cells: tuple[int, int] | None = None
+    z_range: tuple[float, float] = (-3.0, 2.0)
+    z_bins: int = 8
+    checkpoint: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.weights, str) and self.weights.strip().lower() in ("", "none", "null"):
+            object.__setattr__(self, "weights", None)
+
+    @classmethod
+    def coerce(cls, value: BEVEncoderConfig | dict[str, Any] | None) -> BEVEncoderConfig:
+        """A config from itself, a dict of its fields or None (the defaults)."""
+        return value if isinstance(value, cls) else cls(**(value or {}))
+
+
 class BEVEncoder(nn.Module):
     """Multi-view images -> (B, N, D) scene tokens (and the (B, C, Y, X) BEV map, e.g. for a height head).
 
@@ -481,32 +356,3 @@ class BEVEncoder(nn.Module):
         t = t.flatten(2).transpose(1, 2)  # (B, C, rows, cols) -> (B, N, C)
         tokens = self.norm(self.proj(t))  # (B, N, C) -> (B, N, D)
         return {"tokens": tokens, "bev": bev, "count": count}
-
-
-class HeightHead(nn.Module):
-    """Lane heights from the BEV map: a 1x1 conv to a (B, 1, Y, X) height map (metres, ego frame, around
-    `offset`), sampled bilinearly at ego points. Zero-initialised: it starts at z = offset everywhere.
-
-    Args:
-        bev: the box the BEV map covers (cell (r, c) centred at x_lo + (c + 0.5) dx, y_lo + (r + 0.5) dy).
-        channels: C of the BEV map.
-        offset: metres, the starting height (the road in the ego frame).
-    """
-
-    def __init__(self, bev: BEVGrid, channels: int, offset: float = 0.0) -> None:
-        super().__init__()
-        self.bev, self.offset = BEVGrid.coerce(bev), float(offset)
-        self.conv = nn.Conv2d(channels, 1, 1)
-        nn.init.zeros_(self.conv.weight)
-        nn.init.zeros_(self.conv.bias)
-
-    def forward(self, bev: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
-        """(B, C, Y, X) BEV map, (B, P, 2) ego points (metres) -> (B, P) heights."""
-        zmap = self.conv(bev.to(self.conv.weight.dtype))  # (B, C, Y, X) -> (B, 1, Y, X)
-        (x0, x1), (y0, y1) = self.bev.x_range, self.bev.y_range
-        ny, nx = zmap.shape[-2:]
-        xy = xy.float()
-        u = (xy[..., 0] - x0) / (x1 - x0) * nx - 0.5
-        v = (xy[..., 1] - y0) / (y1 - y0) * ny - 0.5
-        z = sample_features(zmap.float(), torch.stack([u, v], dim=-1))  # (B, 1, P)
-        return z[:, 0] + self.offset

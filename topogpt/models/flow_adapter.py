@@ -23,7 +23,7 @@ X_bev itself, a direct regression with no path and no L_flow (`direct`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -120,8 +120,9 @@ def _check_grid(grid: tuple[int, int]) -> tuple[int, int]:
 class FlowAdapterConfig:
     """Settings of `FlowAdapter` (the token grid comes from the scene encoder, not from here)."""
 
-    width: int
-    """Token width D; must equal the scene tokens' width (the ALST width), a multiple of 4 and of `heads`."""
+    width: int | None = None
+    """Token width D; must equal the scene tokens' width (the ALST width), a multiple of 4 and of `heads`. None: not
+    chosen yet (a fine-tuning run sets the pre-trained model's, `with_width`); `FlowAdapter` needs it set."""
     depth: int = 2
     """Number of adaLN-Zero DiT blocks."""
     heads: int = 4
@@ -138,15 +139,16 @@ class FlowAdapterConfig:
 
     def __post_init__(self) -> None:
         name = "FlowAdapterConfig"
-        if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 4 or self.width % 4:
-            raise ValueError(f"{name}: width must be a positive multiple of 4 (2-D sin-cos), got {self.width!r}")
+        w = self.width
+        if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 4 or w % 4):
+            raise ValueError(f"{name}: width must be a positive multiple of 4 (2-D sin-cos), got {w!r}")
         if isinstance(self.heads, bool) or not isinstance(self.heads, int) or self.heads < 1:
             raise ValueError(f"{name}: heads must be a positive int, got {self.heads!r}")
-        if self.width % self.heads:
+        if w is not None and w % self.heads:
             raise ValueError(f"{name}: width ({self.width}) must be divisible by heads ({self.heads})")
         if isinstance(self.depth, bool) or not isinstance(self.depth, int) or self.depth < 1:
             raise ValueError(f"{name}: depth must be a positive int, got {self.depth!r}")
-        if not self.mlp_ratio > 0 or int(self.width * self.mlp_ratio) < 1:
+        if not self.mlp_ratio > 0 or int((w or 4) * self.mlp_ratio) < 1:
             raise ValueError(f"{name}: mlp_ratio must be > 0 (and width * mlp_ratio >= 1), got {self.mlp_ratio!r}")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
             raise ValueError(f"{name}: steps must be an int >= 0 (0 = no flow: the DiT maps), got {self.steps!r}")
@@ -154,6 +156,12 @@ class FlowAdapterConfig:
             raise ValueError(f"{name}: time_sampling must be 'logit_normal' or 'uniform', got {self.time_sampling!r}")
         if not isinstance(self.checkpoint, bool):
             raise ValueError(f"{name}: checkpoint must be a bool, got {self.checkpoint!r}")
+
+    def with_width(self, width: int) -> FlowAdapterConfig:
+        """This config at token width `width` (the pre-trained ALST's D); a different width already set is refused."""
+        if self.width is not None and self.width != width:
+            raise ValueError(f"FlowAdapterConfig: width {self.width}, but the pre-trained tokens are {width} wide")
+        return replace(self, width=int(width))
 
     @property
     def head_size(self) -> int:
@@ -247,6 +255,8 @@ class FlowAdapter(nn.Module):
 
     def __init__(self, config: FlowAdapterConfig, grid: tuple[int, int]) -> None:
         super().__init__()
+        if config.width is None:
+            raise ValueError("FlowAdapter: config.width is None: set the token width (FlowAdapterConfig.with_width)")
         self.config = config
         self.grid = _check_grid(grid)
         d = config.width

@@ -1,7 +1,7 @@
 """LoRA on ALST through `peft` (TopoGPT fine-tuning): W' = W + (alpha / r) B A on the chosen linears, B zero at
 start, so the adapted model begins exactly equal to the pre-trained one.
 
-    alst = add_lora(alst, LoraSettings(rank=16, alpha=32))   # the base frozen, only lora_A / lora_B train
+    alst = add_lora(alst, LoraConfig(rank=16, alpha=32))   # the base frozen, only lora_A / lora_B train
 
 Targets are matched by `peft` as exact names or dotted suffixes of module names: the defaults are every block's
 attention (`attn.qkv`, the fused Q/K/V projection, one LoRA pair for all three, and `attn.proj`) and SwiGLU MLP
@@ -21,7 +21,7 @@ LORA_TARGETS = ("attn.qkv", "attn.proj", "mlp.fc_1", "mlp.fc_2", "mlp.proj")
 
 
 @dataclass(frozen=True)
-class LoraSettings:
+class LoraConfig:
     """LoRA of the fine-tuning scheme `lora`.
 
     Args:
@@ -39,15 +39,15 @@ class LoraSettings:
     def __post_init__(self) -> None:
         if self.rank < 1 or not self.alpha > 0 or not 0.0 <= self.dropout < 1.0:
             raise ValueError(
-                f"LoraSettings: need rank >= 1, alpha > 0, 0 <= dropout < 1; got rank={self.rank}, "
+                f"LoraConfig: need rank >= 1, alpha > 0, 0 <= dropout < 1; got rank={self.rank}, "
                 f"alpha={self.alpha}, dropout={self.dropout}"
             )
         object.__setattr__(self, "target_modules", tuple(self.target_modules))
         if not self.target_modules:
-            raise ValueError("LoraSettings: target_modules is empty")
+            raise ValueError("LoraConfig: target_modules is empty")
 
 
-def add_lora(model: nn.Module, settings: LoraSettings) -> nn.Module:
+def add_lora(model: nn.Module, settings: LoraConfig) -> nn.Module:
     """Inject LoRA into `model` in place (and return it): every parameter but the adapters' is frozen.
 
     Raises:
@@ -59,7 +59,7 @@ def add_lora(model: nn.Module, settings: LoraSettings) -> nn.Module:
     for t in settings.target_modules:
         if not any(n == t or n.endswith("." + t) for n in linears):
             raise ValueError(
-                f"LoraSettings.target_modules: {t!r} names no linear layer of {type(model).__name__}; "
+                f"LoraConfig.target_modules: {t!r} names no linear layer of {type(model).__name__}; "
                 f"its linears end in {sorted({'.'.join(n.split('.')[-2:]) for n in linears})}"
             )
     config = LoraConfig(

@@ -87,6 +87,14 @@ class PointerHead(nn.Module):
         return self.embed(picked)
 
 
+class EndpointHead(nn.Linear):
+    """Start / end logits of every pointer cell: (B, C, dp) -> (B, C, 2), the layer the auxiliary endpoint loss
+    trains (`topogpt.losses.EndpointLoss`)."""
+
+    def __init__(self, pointer_dim: int) -> None:
+        super().__init__(pointer_dim, 2)
+
+
 class ALSTWithPointHeads(ALST):
     """The paper's ALST plus per-axis and pointer terms on the point tokens (see the module docstring).
 

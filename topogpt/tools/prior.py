@@ -62,7 +62,6 @@ whose pickle would run code is refused with an error naming it.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 from collections.abc import Sequence
@@ -74,10 +73,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from topogpt.checkpoints import load_checkpoint
+from topogpt.checkpoints import as_buffer, load_checkpoint, read_checkpoint
 from topogpt.data.batches.dataset import LaneGraphDataset
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.merge import merge_graph
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.raster import Rasterizer
 from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
@@ -88,39 +87,18 @@ from topogpt.viz import draw_lane_graph
 def load_prior(ckpt: str, device: str = "cpu"):
     """A `PretrainModule` from a checkpoint, in eval mode; a file that is not one gets a clear error.
 
-    The file is read once, by `topogpt.checkpoints.load_checkpoint` (weights_only=True: a pickle that would run
-    code is refused, naming the file and the global), checked (`_check_prior_checkpoint`), upgraded in
-    memory when it predates the BEV grid (`topogpt.lightning.legacy`) and handed to Lightning as those bytes with
-    `weights_only=True` given (Lightning's default None is a full unpickling under TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1):
-    what is built is what was checked, and the file is opened once.
+    The file is read once, by `topogpt.checkpoints.read_checkpoint` (weights_only=True: a pickle that would run
+    code is refused, naming the file and the global; upgraded in memory when it predates the BEV grid; checked to be
+    a PretrainModule checkpoint) and handed to Lightning as those bytes with `weights_only=True` given (Lightning's
+    default None is a full unpickling under TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1): what is built is what was checked,
+    and the file is opened once.
     """
-    from topogpt.lightning.legacy import is_legacy, upgrade_checkpoint
     from topogpt.lightning.pretrain import PretrainModule
 
     if not Path(ckpt).is_file():
         raise FileNotFoundError(f"prior: checkpoint not found: {ckpt}")
-    raw = load_checkpoint(ckpt, mmap=False)
-    _check_prior_checkpoint(ckpt, raw)
-    if is_legacy(raw):
-        upgrade_checkpoint(raw, where=str(ckpt))
-    buf = io.BytesIO()
-    torch.save(raw, buf)
-    del raw
-    buf.seek(0)
+    buf = as_buffer(read_checkpoint(ckpt, kind="pretrain", where=f"prior: {ckpt}", mmap=False))
     return PretrainModule.load_from_checkpoint(buf, map_location=device, weights_only=True).eval()
-
-
-def _check_prior_checkpoint(ckpt: str, raw: Any) -> None:
-    """Raise a ValueError naming what the loaded `raw` of `ckpt` lacks to be a PretrainModule checkpoint."""
-    fields = ("state_dict", "hyper_parameters", "pytorch-lightning_version")
-    missing = [k for k in fields if k not in raw] if isinstance(raw, dict) else list(fields)
-    if missing:
-        raise ValueError(f"prior: {ckpt} is not a Lightning checkpoint (missing field(s) {missing})")
-    hp, state = raw["hyper_parameters"], raw["state_dict"]
-    if not isinstance(hp, dict) or "config" not in hp or not any(str(k).startswith("alst.") for k in state):
-        raise ValueError(
-            f"prior: {ckpt} is not a PretrainModule checkpoint (hyper_parameters.config or the alst.* weights missing)"
-        )
 
 
 def checkpoint_data_dir(ckpt: str, default: str = "data/carla") -> str:

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 import torch
 
+from topogpt import checkpoints as legacy
+from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.data.scene.examples import example_graphs
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.generate import generate
-from topogpt.lightning import PretrainModule, legacy
+from topogpt.lightning import PretrainModule
 from topogpt.lightning.base import param_groups
 from topogpt.models import ALSTWithPointHeads
 

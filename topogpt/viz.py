@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.cameras.rig import CameraRig
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.raster import occupancy
 

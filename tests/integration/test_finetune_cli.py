@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from topogpt.cli import cli_main
-from topogpt.data.scene.bev import PAPER_BEV
-from topogpt.data.openlanev2.export import ExportConfig, export
 from topogpt.data.cameras.render import RenderConfig
+from topogpt.data.openlanev2.export import ExportConfig, export
+from topogpt.data.scene.bev import PAPER_BEV
 
 ROOT = Path(__file__).resolve().parents[2]
 PRE = [str(ROOT / "configs/pretrain/base.yaml"), str(ROOT / "configs/debug/tiny.yaml")]
@@ -168,7 +168,7 @@ def test_predict_writes_a_submission_that_evaluate_and_the_devkit_score_alike(
         devkit_missing(why)
     # the predicted submission, and the GT written back through the same writer (a non-trivial score)
     from topogpt.data.openlanev2.datamodule import OpenLaneV2Index
-    from topogpt.submission import submission, write_submission
+    from topogpt.data.openlanev2.format import submission, write_submission
 
     index = OpenLaneV2Index.read(olv2_b, "B", "val")
     gt_sub = write_submission(tmp_path / "gt_sub.pkl", submission([index.graph(i) for i in range(len(index))]))

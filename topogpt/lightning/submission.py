@@ -1,4 +1,4 @@
-"""`SubmissionWriter`: `python cli.py predict` -> one OpenLane-V2 submission file (`topogpt.submission`).
+"""`SubmissionWriter`: `python cli.py predict` -> one OpenLane-V2 submission file (`topogpt.data.openlanev2.format`).
 
     python cli.py predict --config configs/finetune/base.yaml --config configs/finetune/carla_tiny.yaml \
         --config configs/finetune/predict_carla_A.yaml --ckpt_path <fine-tuning run>/checkpoints/last.ckpt
@@ -17,7 +17,7 @@ import lightning as L
 import torch.distributed as dist
 from lightning.pytorch.callbacks import BasePredictionWriter
 
-from topogpt.submission import submission, write_submission
+from topogpt.data.openlanev2.format import submission, write_submission
 
 log = logging.getLogger(__name__)
 

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.data.scene.bev import LANE_TOKENS, NUM_SPECIAL
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.tools.prior import load_prior, prior_scenes
 
 

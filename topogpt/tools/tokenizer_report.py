@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.batches.dataset import LaneGraphDataset, prepared_scene_range
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.geometry import evaluate_bezier, frechet_distance
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.tokenizer import LaneTokenizer

@@ -28,11 +28,11 @@ import torch
 from litdata import StreamingDataLoader
 
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.batches.dataset import LaneGraphDataset, prepared_scene_config
 from topogpt.data.batches.mixture import MixtureDataset
 from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
 from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, graph_and_bounds
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)

@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.cameras.sensors import CameraRenderer, move_rigs
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.raster import Rasterizer
-from topogpt.data.cameras.sensors import CameraRenderer, move_rigs
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
 

@@ -42,10 +42,11 @@ import torch
 from scipy.spatial import cKDTree
 
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
-from topogpt.data.cameras.rig import front_crop_rows
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.cameras.rig import front_crop_rows
+from topogpt.data.openlanev2.format import OpenLaneV2Error, load_pickle, parse_annotation
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
 log = logging.getLogger(__name__)
@@ -64,14 +65,10 @@ MAP_CHANGE_LOGS = {
 }  # fmt: skip
 
 
-class OpenLaneV2Error(ValueError):
-    """Malformed OpenLane-V2 input; the message names the file and the field."""
-
-
 def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     try:
         arr = np.asarray(value, np.float64)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise OpenLaneV2Error(f"{where}: not a number array ({e})") from None
     if arr.shape != shape:
         raise OpenLaneV2Error(f"{where}: shape {arr.shape}, expected {shape}")
@@ -123,12 +120,10 @@ class OpenLaneV2Index:
         root = Path(root)
         pkl = root / f"data_dict_subset_{subset}_{split}.pkl"
         if pkl.exists():
-            from topogpt.evaluate import load_pickle  # the devkit pickle through the restricted unpickler
-
-            frames = load_pickle(pkl)
+            frames = load_pickle(pkl)  # the devkit pickle through the restricted unpickler
             if not isinstance(frames, dict):
                 raise OpenLaneV2Error(f"{pkl}: expected a dict of frames, got {type(frames).__name__}")
-            items = [(str(pkl), k, v) for k, v in frames.items()]
+            items = [(f"{pkl}: frame {k!r}", k, v) for k, v in frames.items()]  # every message names the frame
         else:
             files = sorted((root / split).glob("*/info/*.json"))
             files = [f for f in files if not f.name.endswith("-ls.json")]
@@ -181,33 +176,14 @@ class OpenLaneV2Index:
             ann = frame.get("annotation")
             if ann is not None:
                 annotated[i] = True
-                lanes = ann.get("lane_centerline") or []
-                for j, lane in enumerate(lanes):
-                    p = np.asarray(lane.get("points"), np.float64) if isinstance(lane, dict) else np.zeros(0)
-                    if p.ndim != 2 or p.shape[1] not in (2, 3) or len(p) < 2 or not np.isfinite(p).all():
-                        raise OpenLaneV2Error(
-                            f"{where}: annotation.lane_centerline[{j}].points: need (N >= 2, 3) finite"
-                        )
-                    if p.shape[1] == 2:
-                        p = np.concatenate([p, np.zeros((len(p), 1))], axis=1)
-                    pts.append(p.astype(np.float32))
-                    lane_n.append(len(p))
-                m = len(lanes)
-                topo = np.asarray(ann.get("topology_lclc", np.zeros((m, m))), np.float64)
-                if topo.size == 0 and m == 0:
-                    topo = topo.reshape(0, 0)
-                if topo.shape != (m, m):
-                    raise OpenLaneV2Error(
-                        f"{where}: annotation.topology_lclc: shape {topo.shape}, expected ({m}, {m}) for {m} lanes"
-                    )
+                lanes, topo = parse_annotation(ann, where, strict=False)
+                pts += lanes
+                lane_n += [len(q) for q in lanes]
                 e = np.argwhere(topo > 0.5)
                 e = e[e[:, 0] != e[:, 1]]
                 edges.append(e.astype(np.int32))
-                frame_e.append(frame_e[-1] + len(e))
-                frame_l.append(frame_l[-1] + m)
-            else:
-                frame_l.append(frame_l[-1])
-                frame_e.append(frame_e[-1])
+            frame_e.append(frame_e[-1] + (len(edges[-1]) if ann is not None else 0))
+            frame_l.append(frame_l[-1] + (len(lanes) if ann is not None else 0))
         bad = ~np.all(np.abs(np.einsum("fsji,fsjk->fsik", c2e[..., :3, :3], c2e[..., :3, :3]) - np.eye(3)) < 1e-4,
                       axis=(2, 3))  # fmt: skip
         if bad.any():

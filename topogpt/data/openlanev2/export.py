@@ -36,12 +36,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.cameras.rig import GROUND_Z, camera_rig
 from topogpt.data.batches.dataset import LaneGraphDataset
-from topogpt.data.scene.geometry import resample_lanes
 from topogpt.data.cameras.render import RenderConfig, RoadScene, infer_marks, render_frame
+from topogpt.data.cameras.rig import GROUND_Z, camera_rig
 from topogpt.data.cameras.sensors import graph_and_bounds
 from topogpt.data.maps.shards import atomic_pickle
+from topogpt.data.scene.geometry import resample_lanes
 
 log = logging.getLogger(__name__)
 

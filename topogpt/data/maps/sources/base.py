@@ -177,78 +177,9 @@ class GlobalMap:
         where = where or name
         skips = dict(skips or {})
         ids = [int(i) for i in ids]
-        if len(set(ids)) != len(ids):
-            seen: set[int] = set()
-            dup = next(i for i in ids if i in seen or seen.add(i))  # type: ignore[func-returns-value]
-            raise ValueError(f"{where}: lane id {dup} appears more than once")
-        if len(centerlines) != len(ids):
-            raise ValueError(f"{where}: {len(centerlines)} centerlines for {len(ids)} lane ids")
-
-        def per_lane(x, i):
-            return x.get(ids[i], ()) if isinstance(x, Mapping) else x[i]
-
-        keep = []
-        polys = []
-        dropped: dict[int, list[int]] = {}  # id of a dropped lane -> its successor ids (bridged over)
-        for i, p in enumerate(centerlines):
-            p = np.asarray(p, dtype=np.float64)
-            if p.ndim != 2 or p.shape[-1] < 2:
-                raise ValueError(f"{where}: lane {ids[i]}: centerline must be (K, 2|3), got shape {p.shape}")
-            p = p[:, :2]
-            reason = None
-            if len(p) < 2:
-                reason = "short_polylines"
-            elif not np.isfinite(p).all():
-                reason = "nonfinite_polylines"
-            elif np.linalg.norm(np.diff(p, axis=0), axis=-1).sum() < 1e-3:
-                reason = "zero_length_lanes"
-            if reason is not None:
-                _count(skips, reason)
-                log.warning("%s: lane %d skipped (%s, %d point(s))", where, ids[i], reason, len(p))
-                dropped[ids[i]] = [int(s) for s in per_lane(successors, i)]
-                continue
-            keep.append(i)
-            polys.append(np.ascontiguousarray(p))
-        index = {ids[i]: j for j, i in enumerate(keep)}
-
-        def resolve(sid: int) -> list[int]:
-            # A successor that was dropped (degenerate) is bridged: its own successors are used instead.
-            out, todo, seen = [], [sid], set()
-            while todo:
-                s = todo.pop()
-                if s in seen:
-                    continue
-                seen.add(s)
-                if s in index:
-                    out.append(index[s])
-                elif s in dropped:
-                    _count(skips, "bridged_dropped_lanes")
-                    todo.extend(dropped[s])
-                else:
-                    _count(skips, "dangling_successors")
-                    log.debug("%s: successor id %s names no lane", where, s)
-            return out
-
-        pairs: list[tuple[int, int]] = []
-        for j, i in enumerate(keep):
-            for s in per_lane(successors, i):
-                pairs.extend((j, t) for t in resolve(int(s)))
-            if predecessors is not None:
-                for s in per_lane(predecessors, i):
-                    t = index.get(int(s))
-                    if t is None:
-                        _count(skips, "dangling_predecessors")
-                    else:
-                        pairs.append((t, j))
-        e = np.array(pairs, dtype=np.int64).reshape(-1, 2)
-        if len(e):
-            loops = e[:, 0] == e[:, 1]
-            _count(skips, "self_loop_successors", int(loops.sum()))
-            e = e[~loops]
-            uniq, first = np.unique(e, axis=0, return_index=True)
-            if predecessors is None:
-                _count(skips, "duplicate_successors", len(e) - len(uniq))
-            e = e[np.sort(first)]
+        _check_ids(ids, centerlines, where)
+        keep, polys, dropped = _keep_lanes(ids, centerlines, successors, skips, where)
+        e = _resolve_edges(ids, keep, dropped, successors, predecessors, skips, where)
 
         def pick(x, fn=lambda v: v):
             return None if x is None else [fn(x[i]) for i in keep]
@@ -272,3 +203,100 @@ class GlobalMap:
             pose_logs=None if pose_logs is None else list(pose_logs),
             skips=skips,
         )
+
+
+def _per_lane(x, ids: list[int], i: int):
+    """Lane i's entry of `x`: a mapping id -> value or a list aligned with `ids`."""
+    return x.get(ids[i], ()) if isinstance(x, Mapping) else x[i]
+
+
+def _check_ids(ids: list[int], centerlines: Sequence[np.ndarray], where: str) -> None:
+    """Raise on a repeated lane id, or a centerline count other than the id count."""
+    if len(set(ids)) != len(ids):
+        seen: set[int] = set()
+        dup = next(i for i in ids if i in seen or seen.add(i))  # type: ignore[func-returns-value]
+        raise ValueError(f"{where}: lane id {dup} appears more than once")
+    if len(centerlines) != len(ids):
+        raise ValueError(f"{where}: {len(centerlines)} centerlines for {len(ids)} lane ids")
+
+
+def _keep_lanes(
+    ids: list[int], centerlines: Sequence[np.ndarray], successors, skips: dict[str, int], where: str
+) -> tuple[list[int], list[np.ndarray], dict[int, list[int]]]:
+    """(indices of the lanes kept, their (K, 2) polylines, dropped lane id -> its successor ids); drops counted."""
+    keep = []
+    polys = []
+    dropped: dict[int, list[int]] = {}  # id of a dropped lane -> its successor ids (bridged over)
+    for i, p in enumerate(centerlines):
+        p = np.asarray(p, dtype=np.float64)
+        if p.ndim != 2 or p.shape[-1] < 2:
+            raise ValueError(f"{where}: lane {ids[i]}: centerline must be (K, 2|3), got shape {p.shape}")
+        p = p[:, :2]
+        reason = None
+        if len(p) < 2:
+            reason = "short_polylines"
+        elif not np.isfinite(p).all():
+            reason = "nonfinite_polylines"
+        elif np.linalg.norm(np.diff(p, axis=0), axis=-1).sum() < 1e-3:
+            reason = "zero_length_lanes"
+        if reason is not None:
+            _count(skips, reason)
+            log.warning("%s: lane %d skipped (%s, %d point(s))", where, ids[i], reason, len(p))
+            dropped[ids[i]] = [int(s) for s in _per_lane(successors, ids, i)]
+            continue
+        keep.append(i)
+        polys.append(np.ascontiguousarray(p))
+    return keep, polys, dropped
+
+
+def _resolve_edges(
+    ids: list[int],
+    keep: list[int],
+    dropped: dict[int, list[int]],
+    successors,
+    predecessors,
+    skips: dict[str, int],
+    where: str,
+) -> np.ndarray:
+    """(E, 2) unique (predecessor, successor) indices into the kept lanes; bad links counted."""
+    index = {ids[i]: j for j, i in enumerate(keep)}
+
+    def resolve(sid: int) -> list[int]:
+        # A successor that was dropped (degenerate) is bridged: its own successors are used instead.
+        out, todo, seen = [], [sid], set()
+        while todo:
+            s = todo.pop()
+            if s in seen:
+                continue
+            seen.add(s)
+            if s in index:
+                out.append(index[s])
+            elif s in dropped:
+                _count(skips, "bridged_dropped_lanes")
+                todo.extend(dropped[s])
+            else:
+                _count(skips, "dangling_successors")
+                log.debug("%s: successor id %s names no lane", where, s)
+        return out
+
+    pairs: list[tuple[int, int]] = []
+    for j, i in enumerate(keep):
+        for s in _per_lane(successors, ids, i):
+            pairs.extend((j, t) for t in resolve(int(s)))
+        if predecessors is not None:
+            for s in _per_lane(predecessors, ids, i):
+                t = index.get(int(s))
+                if t is None:
+                    _count(skips, "dangling_predecessors")
+                else:
+                    pairs.append((t, j))
+    e = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    if len(e):
+        loops = e[:, 0] == e[:, 1]
+        _count(skips, "self_loop_successors", int(loops.sum()))
+        e = e[~loops]
+        uniq, first = np.unique(e, axis=0, return_index=True)
+        if predecessors is None:
+            _count(skips, "duplicate_successors", len(e) - len(uniq))
+        e = e[np.sort(first)]
+    return e

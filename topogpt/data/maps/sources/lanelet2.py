@@ -2,7 +2,7 @@
 
 Reading a map takes four steps:
 
-1. **Parse and check the OSM XML** (one expat pass, before lanelet2 sees the file): every node has a
+1. **Parse and check the OSM XML** (lanelet2_osm.py; one expat pass, before lanelet2 sees the file): every node has a
    numeric id, lat and lon; every `nd` of a way names a node of the file; every lanelet relation has
    exactly one `left` and one `right` way member (and at most one `centerline`); every member of a
    relation (bounds, centerline, regulatory elements, their parameters) names an element of the
@@ -48,13 +48,12 @@ import math
 import os
 import re
 import tempfile
-import xml.parsers.expat
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap, _count
+from topogpt.data.maps.sources.lanelet2_osm import OsmFile, check_references, parse_osm
 
 log = logging.getLogger(__name__)
 
@@ -64,168 +63,6 @@ FAR_FROM_ORIGIN_M = 50_000.0
 INVERTED_ID_OFFSET = 1 << 62
 _WGS84_A = 6378137.0
 _WGS84_E2 = 6.69437999014e-3
-
-
-# ---------------------------------------------------------------------------- OSM parse + checks
-@dataclass
-class OsmFile:
-    """What the reader needs of an OSM file: nodes, ways (their node refs), relations."""
-
-    node_ids: np.ndarray  # (P,) int64, file order
-    lat: np.ndarray  # (P,) float64
-    lon: np.ndarray  # (P,) float64
-    way_ids: np.ndarray  # (W,) int64
-    way_refs: np.ndarray  # (sum, ) int64 node ids of all ways, concatenated
-    way_offsets: np.ndarray  # (W + 1,) int64
-    relations: dict[int, tuple[dict[str, str], list[tuple[str, int, str]]]] = field(default_factory=dict)
-
-    def way_nodes(self, k: int) -> np.ndarray:
-        return self.way_refs[self.way_offsets[k] : self.way_offsets[k + 1]]
-
-
-def _int(path: Path, what: str, v: str | None) -> int:
-    try:
-        return int(v)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{path}: {what}: not an integer id ({v!r})") from None
-
-
-def parse_osm(path: Path, data: bytes) -> OsmFile:
-    """Parse OSM XML bytes (one expat pass). Raises ValueError on malformed XML or ids."""
-    nid: list[str] = []
-    nlat: list[str | None] = []
-    nlon: list[str | None] = []
-    wids: list[str] = []
-    refs: list[str] = []
-    offs: list[int] = []
-    rels: dict[int, tuple[dict[str, str], list[tuple[str, int, str]]]] = {}
-    rel: list = [None]  # (tags, members) of the relation being read; None inside a node or way
-
-    # Children come right after their parent's start tag, so the last node / way / relation started
-    # owns a `tag`, `nd` or `member`: no end handler needed. Branches ordered by frequency.
-    def start(name, attrs):
-        if name == "node":
-            nid.append(attrs.get("id"))
-            nlat.append(attrs.get("lat"))
-            nlon.append(attrs.get("lon"))
-            rel[0] = None
-        elif name == "tag":
-            if rel[0] is not None:
-                rel[0][0][attrs.get("k", "")] = attrs.get("v", "")
-        elif name == "nd":
-            refs.append(attrs.get("ref"))
-        elif name == "way":
-            wids.append(attrs.get("id"))
-            offs.append(len(refs))
-            rel[0] = None
-        elif name == "relation":
-            rid = _int(path, "relation", attrs.get("id"))
-            rel[0] = rels[rid] = ({}, [])
-            rel_ids.append(rid)
-        elif name == "member" and rel[0] is not None:
-            role = attrs.get("role", "")
-            ref = _int(path, f"relation {rel_ids[-1]}: member {role!r}", attrs.get("ref"))
-            rel[0][1].append((attrs.get("type", ""), ref, role))
-
-    rel_ids: list[int] = []
-    p = xml.parsers.expat.ParserCreate()
-    p.StartElementHandler = start
-    try:
-        p.Parse(data, True)
-    except xml.parsers.expat.ExpatError as e:
-        raise ValueError(f"{path}: not valid OSM XML ({e})") from e
-
-    def ints(vals: list, what: str) -> np.ndarray:
-        try:
-            return np.array(vals, dtype=np.int64)
-        except (TypeError, ValueError):
-            bad = next(i for i, v in enumerate(vals) if not _is_int(v))
-            raise ValueError(f"{path}: {what} #{bad + 1}: not an integer id ({vals[bad]!r})") from None
-
-    node_ids = ints(nid, "node")
-    lat = _floats(path, node_ids, nlat, "lat", 90.0)
-    lon = _floats(path, node_ids, nlon, "lon", 180.0)
-    way_ids = ints(wids, "way")
-    offs.append(len(refs))
-    try:
-        way_refs = np.array(refs, dtype=np.int64)
-    except (TypeError, ValueError):
-        bad = next(i for i, v in enumerate(refs) if not _is_int(v))
-        k = int(np.searchsorted(np.array(offs), bad, side="right")) - 1
-        raise ValueError(f"{path}: way {wids[k]}: nd ref {refs[bad]!r} is not an integer id") from None
-    return OsmFile(node_ids, lat, lon, way_ids, way_refs, np.array(offs, dtype=np.int64), rels)
-
-
-def _is_int(v) -> bool:
-    try:
-        int(v)
-    except (TypeError, ValueError):
-        return False
-    return True
-
-
-def _floats(path: Path, ids: np.ndarray, vals: list, name: str, limit: float) -> np.ndarray:
-    try:
-        out = np.array(vals, dtype=np.float64)
-    except (TypeError, ValueError):
-        out = None
-    if out is None or not (np.isfinite(out).all() and (np.abs(out) <= limit).all()):
-        for i, v in enumerate(vals):
-            try:
-                f = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{path}: node {ids[i]}: field {name!r} is not a number ({v!r})") from None
-            if not (math.isfinite(f) and abs(f) <= limit):
-                raise ValueError(f"{path}: node {ids[i]}: field {name!r} = {v} is outside [-{limit:g}, {limit:g}]")
-    return out  # type: ignore[return-value]
-
-
-def check_references(path: Path, osm: OsmFile) -> None:
-    """Raise ValueError when a way or relation refers to an element the file does not have.
-
-    Lanelets must have exactly one left and one right way member and at most one centerline.
-    """
-    nodes = np.sort(osm.node_ids)
-    ways = set(osm.way_ids.tolist())
-    users: dict[int, int] = {}  # way id -> a lanelet using it (for the messages)
-    for rid, (tags, members) in osm.relations.items():
-        if tags.get("type") == "lanelet":
-            for t, ref, role in members:
-                if t == "way" and role in ("left", "right", "centerline"):
-                    users.setdefault(ref, rid)
-    if len(osm.way_refs):
-        pos = np.searchsorted(nodes, osm.way_refs).clip(0, max(len(nodes) - 1, 0))
-        missing = nodes[pos] != osm.way_refs if len(nodes) else np.ones(len(osm.way_refs), bool)
-        if missing.any():
-            i = int(np.flatnonzero(missing)[0])
-            k = int(np.searchsorted(osm.way_offsets, i, side="right")) - 1
-            w = int(osm.way_ids[k])
-            by = f" (a bound of lanelet {users[w]})" if w in users else ""
-            raise ValueError(f"{path}: way {w}{by} points at missing node {int(osm.way_refs[i])}")
-    node_set = None
-    for rid, (tags, members) in osm.relations.items():
-        is_ll = tags.get("type") == "lanelet"
-        what = f"lanelet {rid}" if is_ll else f"relation {rid} (type {tags.get('type', '?')!r})"
-        if is_ll:
-            for role, most in (("left", 1), ("right", 1), ("centerline", 1)):
-                got = [m for m in members if m[2] == role]
-                if len(got) > most or (role != "centerline" and not got):
-                    raise ValueError(f"{path}: {what} has {len(got)} '{role}' members, expected exactly one")
-                if got and got[0][0] != "way":
-                    raise ValueError(f"{path}: {what}: '{role}' member {got[0][1]} is a {got[0][0]}, not a way")
-        for t, ref, role in members:
-            if t == "way":
-                ok = ref in ways
-            elif t == "relation":
-                ok = ref in osm.relations
-            elif t == "node":
-                if node_set is None:
-                    node_set = set(osm.node_ids.tolist())
-                ok = ref in node_set
-            else:
-                raise ValueError(f"{path}: {what}: member {ref} (role {role!r}) has unknown type {t!r}")
-            if not ok:
-                raise ValueError(f"{path}: {what}: member '{role}' points at missing {t} {ref}")
 
 
 # ---------------------------------------------------------------------------- origin
@@ -432,7 +269,7 @@ def read_lanelet2(
     from lanelet2.io import Origin
     from lanelet2.projection import UtmProjector
 
-    path = Path(path)
+    path = Path(path)  # step 1: parse and check the OSM file
     if not path.exists():
         raise FileNotFoundError(f"Lanelet2 map not found: {path}")
     name = name or path.stem
@@ -445,10 +282,33 @@ def read_lanelet2(
     lanelet_ids = sorted(r for r, (t, _) in osm.relations.items() if t.get("type") == "lanelet")
     if not lanelet_ids:
         raise ValueError(f"{path}: no lanelets in the map")
-    origin = resolve_origin(path, origin, meta)
+    origin = resolve_origin(path, origin, meta)  # step 2: origin and handedness
     projector = UtmProjector(Origin(*origin))
     check_origin(path, osm, origin, projector)
     rules = _make_rules(path, location, participant)
+
+    lmap, skips = _load_map(path, data, osm, origin, projector, left_handed)
+    graph = lanelet2.routing.RoutingGraph(lmap, rules)
+    lanes = _lanes(path, lmap, graph, rules, osm, lanelet_ids, participant, skips)
+    return GlobalMap.build(
+        name,
+        "lanelet2",
+        lanes["ids"],
+        lanes["centers"],
+        lanes["succ"],
+        left=lanes["lefts"],
+        right=lanes["rights"],
+        left_marks=lanes["lmarks"],
+        right_marks=lanes["rmarks"],
+        is_intersection=lanes["inter"],
+        skips=skips,
+        where=str(path),
+    )
+
+
+def _load_map(path: Path, data: bytes, osm: OsmFile, origin, projector, left_handed: bool):
+    """(lanelet2 LaneletMap, skips) of the file (step 3), mirrored first when `left_handed`."""
+    import lanelet2
 
     load_path, tmp = str(path), None
     if left_handed:
@@ -467,8 +327,11 @@ def read_lanelet2(
     if errors:
         skips["lanelet2_parse_errors"] = len(errors)
         log.warning("%s: lanelet2 reported %d parse error(s), e.g. %s", path, len(errors), errors[0])
-    graph = lanelet2.routing.RoutingGraph(lmap, rules)
+    return lmap, skips
 
+
+def _way_points(lmap, osm: OsmFile):
+    """`way_xy(way_id, inverted)`: (L, 2) lanelet2's projected points of a way's nodes (reversed if inverted)."""
     # lanelet2's projected points, indexed by node id; way node lists from the parse.
     pts = [(p.id, p.x, p.y) for p in lmap.pointLayer]
     pid = np.array([p[0] for p in pts], dtype=np.int64)
@@ -481,6 +344,12 @@ def read_lanelet2(
         xy = pxy[np.searchsorted(pid, refs)]
         return xy[::-1].copy() if inverted else xy
 
+    return way_xy
+
+
+def _lanes(path: Path, lmap, graph, rules, osm: OsmFile, lanelet_ids: list[int], participant: str, skips) -> dict:
+    """The lanes of the lanelets `participant` may use (step 4), as lists for `GlobalMap.build`; skips counted."""
+    way_xy = _way_points(lmap, osm)
     all_positive = lanelet_ids[0] > 0
     centre_way = {
         r: next((ref for t, ref, role in osm.relations[r][1] if role == "centerline"), None) for r in lanelet_ids
@@ -526,6 +395,15 @@ def read_lanelet2(
             lmarks.append(_line_type(lb))
             rmarks.append(_line_type(rb))
             inter.append(is_inter)
+    _report_lanes(path, skips, n_reversed, n_dup, skip_reason, participant, skipped_subtypes)
+    if not ids:
+        raise ValueError(f"{path}: no lanelet of the map may be used by participant {participant!r}")
+    return {"ids": ids, "centers": centers, "succ": succ, "lefts": lefts, "rights": rights,
+            "lmarks": lmarks, "rmarks": rmarks, "inter": inter}  # fmt: skip
+
+
+def _report_lanes(path, skips, n_reversed: int, n_dup: int, skip_reason: str, participant: str, subtypes) -> None:
+    """Count and log what `_lanes` turned round, kept once or skipped."""
     if n_reversed:
         skips["reversed_centerlines"] = n_reversed
         log.warning("%s: %d stored centerline(s) ran against their lanelet's bounds; turned round", path, n_reversed)
@@ -538,24 +416,8 @@ def read_lanelet2(
             path,
             skips[skip_reason],
             participant,
-            ", ".join(f"{k} {v}" for k, v in sorted(skipped_subtypes.items())),
+            ", ".join(f"{k} {v}" for k, v in sorted(subtypes.items())),
         )
-    if not ids:
-        raise ValueError(f"{path}: no lanelet of the map may be used by participant {participant!r}")
-    return GlobalMap.build(
-        name,
-        "lanelet2",
-        ids,
-        centers,
-        succ,
-        left=lefts,
-        right=rights,
-        left_marks=lmarks,
-        right_marks=rmarks,
-        is_intersection=inter,
-        skips=skips,
-        where=str(path),
-    )
 
 
 def _attr(ll, key: str) -> str:

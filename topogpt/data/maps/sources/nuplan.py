@@ -234,11 +234,36 @@ def read_nuplan(
         raise FileNotFoundError(f"nuPlan map not found: {path}")
     if name is None:  # .../maps/us-nv-las-vegas-strip/9.15.1915/map.gpkg -> us-nv-las-vegas-strip
         name = path.parent.parent.name if path.stem == "map" and path.parent.parent.name else path.stem
+    lanes, conns, paths, brows = _read_layers(path)
+    skips: dict[str, int] = {}
+    bounds = _boundaries(path, brows, skips)
+    center = _baseline_paths(path, paths, skips)
+    cols = _lane_columns(path, lanes, conns, center, bounds, bool(brows), skips)
+    base = GlobalMap.build(
+        name,
+        "nuplan",
+        cols["ids"],
+        cols["centers"],
+        cols["succ"],
+        left=cols["lefts"],
+        right=cols["rights"],
+        left_marks=cols["lmarks"],
+        right_marks=cols["rmarks"],
+        is_intersection=cols["inter"],
+        skips=skips,
+        where=str(path),
+    )
+    if not logs:
+        return base
+    return _per_log(base, logs)
+
+
+def _read_layers(path: Path) -> tuple[list, list, list, list]:
+    """The rows of the layers read (lanes_polygons, lane_connectors, baseline_paths, boundaries), checked."""
     try:
         db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     except sqlite3.Error as e:
         raise ValueError(f"{path}: not an SQLite / GeoPackage file ({e})") from e
-    skips: dict[str, int] = {}
     try:
         tables = _tables(db, path)
         _need(db, path, "baseline_paths", ("fid", "lane_fid", "lane_connector_fid"), tables)
@@ -265,7 +290,11 @@ def read_nuplan(
             brows = _query(db, path, "layer 'boundaries'", q, table="boundaries")
     finally:
         db.close()
+    return lanes, conns, paths, brows
 
+
+def _boundaries(path: Path, brows: list, skips: dict[str, int]) -> dict[int, tuple[np.ndarray, str]]:
+    """Boundary fid -> ((L, 2) points, mark type); a non-finite boundary becomes empty (counted)."""
     bounds: dict[int, tuple[np.ndarray, str]] = {}
     nonfinite_bounds = 0
     for fid, btype, blob in brows:
@@ -276,7 +305,11 @@ def read_nuplan(
             xy = np.zeros((0, 2))
         bounds[_int(fid, where, "fid")] = (xy, UNKNOWN_MARK if btype is None else str(btype))
     _count(skips, "nonfinite_boundaries", nonfinite_bounds, str(path))
+    return bounds
 
+
+def _baseline_paths(path: Path, paths: list, skips: dict[str, int]) -> dict[int, np.ndarray]:
+    """Lane id (connectors: CONNECTOR_ID_OFFSET + fid) -> (K, 2) centerline; the first of repeated ones kept."""
     center: dict[int, np.ndarray] = {}
     duplicate_paths = 0
     for fid, lane_fid, conn_fid, blob in paths:
@@ -292,7 +325,11 @@ def read_nuplan(
             continue
         center[key] = xy
     _count(skips, "duplicate_baseline_paths", duplicate_paths, str(path))
+    return center
 
+
+def _lane_columns(path: Path, lanes: list, conns: list, center: dict, bounds: dict, has_bounds: bool, skips) -> dict:
+    """Connectors, then lanes, as the lists `GlobalMap.build` takes (ids, centers, succ, lefts, ...); counted."""
     ids, centers, succ, lefts, rights, lmarks, rmarks, inter = [], [], [], [], [], [], [], []
     lane_rows = []
     for fid, lane_fid, lbf, rbf in lanes:
@@ -332,7 +369,7 @@ def read_nuplan(
         ids.append(lid)
         centers.append(center.get(lid, np.zeros((0, 2))))
         succ.append(out_of.get(lid, []))
-        if brows:
+        if has_bounds:
             missing_bounds += sum(b is not None and b not in bounds for b in (lbf, rbf))
         lb_, lm = bounds.get(lbf, none) if lbf is not None else none
         rb_, rm = bounds.get(rbf, none) if rbf is not None else none
@@ -348,22 +385,12 @@ def read_nuplan(
         skips["lanes_without_baseline_path"] = no_center
     if not ids:
         raise ValueError(f"{path}: no lanes or lane connectors")
-    base = GlobalMap.build(
-        name,
-        "nuplan",
-        ids,
-        centers,
-        succ,
-        left=lefts,
-        right=rights,
-        left_marks=lmarks,
-        right_marks=rmarks,
-        is_intersection=inter,
-        skips=skips,
-        where=str(path),
-    )
-    if not logs:
-        return base
+    return {"ids": ids, "centers": centers, "succ": succ, "lefts": lefts, "rights": rights,
+            "lmarks": lmarks, "rmarks": rmarks, "inter": inter}  # fmt: skip
+
+
+def _per_log(base: GlobalMap, logs: list[str | Path]) -> list[GlobalMap]:
+    """One GlobalMap per log database: the map of `base` with that log's ego poses (named by the log)."""
     maps = []
     for lg in sorted(map(Path, logs)):
         poses, bad = _ego_poses(lg)

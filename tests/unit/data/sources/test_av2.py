@@ -244,6 +244,28 @@ def test_droppable_items_are_counted_and_logged(tmp_path, caplog, case):
         assert "log_map_archive_skip.json" in caplog.text  # logged, naming the file
 
 
+@pytest.mark.parametrize("literal", ["1e400", "1" + "0" * 400, "-" + "9" * 400])
+def test_a_coordinate_too_large_for_a_float_is_counted_and_named(tmp_path, caplog, literal):
+    """1e400 reads as inf; an integer of 400 digits as a Python int that no float holds (it was an OverflowError
+    without a file or field): both drop the lane as non-finite, counted, and the integer is logged with its field."""
+    segs = fixture_segments()
+    segs[2]["left_lane_boundary"][1]["x"] = 12345.5
+    p = write_av2(tmp_path / "log_map_archive_big.json", segs)
+    p.write_text(p.read_text().replace('"x": 12345.5', f'"x": {literal}'))
+    with caplog.at_level(logging.WARNING, logger="topogpt.data.maps.sources"):
+        m = read_av2(p)
+    assert m.skips == {**ONE_DROPPED, "nonfinite_polylines": 1} and sorted(m.ids.tolist()) == [10, 11, 13]
+    if not literal.startswith("1e"):
+        assert f"{p}: lane_segments[12].left_lane_boundary[1].x: an integer too large for a float" in caplog.text
+
+
+def test_an_integer_python_refuses_to_read_names_the_file(tmp_path):
+    p = write_av2(tmp_path / "log_map_archive_huge.json", fixture_segments())
+    p.write_text(p.read_text().replace('"id": 10', '"id": ' + "1" * 5000, 1))
+    with pytest.raises(ValueError, match=r"log_map_archive_huge\.json: JSON that cannot be read \(Exceeds the limit"):
+        read_av2(p)
+
+
 def test_optional_fields_default(tmp_path):
     segs = fixture_segments()
     for f in ("lane_type", "is_intersection", "left_lane_mark_type", "predecessors", "left_neighbor_id"):

@@ -24,7 +24,8 @@ wrong JSON type (an id that is not an integer, a boundary that is not a list of 
 boolean, ...) or a file that is not UTF-8 JSON raises a ValueError naming the file, the lane segment
 and the field. Data holes that the map survives are counted in `GlobalMap.skips` and logged: a
 boundary with a NaN / inf point or under 2 points drops its lane (`nonfinite_polylines`,
-`short_polylines`, in `GlobalMap.build`), a successor / predecessor id that names no lane of the map
+`short_polylines`, in `GlobalMap.build`; a coordinate too large for a float, 1e400 or an integer of 400 digits,
+is inf, the latter logged with its field), a successor / predecessor id that names no lane of the map
 (`dangling_successors` / `dangling_predecessors`: archives end at the log's surroundings), a neighbour
 id that is not an integer (`bad_neighbor_ids`: the reader does not use neighbours).
 
@@ -49,14 +50,15 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from topogpt.data.scene.geometry import resample_polylines
 from topogpt.data.maps.sources.base import UNKNOWN_MARK, GlobalMap, _count
+from topogpt.data.scene.geometry import resample_polylines
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +111,24 @@ def _xy(points: Any, where: str) -> np.ndarray:
                 raise ValueError(f"{where}[{k}]: missing field {c!r}")
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise ValueError(f"{where}[{k}].{c}: must be a number, got {_kind(v)} {v!r}")
-    return np.array([(p["x"], p["y"]) for p in points], dtype=np.float64).reshape(-1, 2)
+    try:
+        return np.array([(p["x"], p["y"]) for p in points], dtype=np.float64).reshape(-1, 2)
+    except OverflowError:  # an integer beyond float64 (json reads 1e400 as inf, but 1000...0 as an int)
+        return _overflowing_xy(points, where)
+
+
+def _overflowing_xy(points: list[dict], where: str) -> np.ndarray:
+    """`_xy` where some x / y is an integer too large for a float: each such value becomes +-inf, logged with its
+    field, so the lane is dropped and counted (`nonfinite_polylines`) as one with a 1e400 (inf) point is."""
+    out = np.empty((len(points), 2), dtype=np.float64)
+    for k, p in enumerate(points):
+        for j, c in enumerate(("x", "y")):
+            try:
+                out[k, j] = float(p[c])
+            except OverflowError:
+                out[k, j] = math.inf if p[c] > 0 else -math.inf
+                log.warning("%s[%d].%s: an integer too large for a float (over 1.8e308); taken as inf", where, k, c)
+    return out
 
 
 def _opt(seg: dict, field: str, types: type | tuple[type, ...], default: Any, where: str) -> Any:
@@ -140,6 +159,8 @@ def _load_segments(path: Path) -> list[tuple[str, Any]]:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+    except ValueError as e:  # e.g. an integer of over 4300 digits, which Python refuses to read
+        raise ValueError(f"{path}: JSON that cannot be read ({e})") from e
     if not isinstance(data, dict) or "lane_segments" not in data:
         raise ValueError(f"{path}: no 'lane_segments' field (not an AV2 map archive?)")
     segs = data["lane_segments"]

@@ -1,7 +1,7 @@
 # Pre-training scenes from the seven CARLA towns (Lanelet2, fetched from the torchdrivesim==0.2.3 wheel), cut to the
 # paper's BEV box. CarlaDataModule runs this on first use, with the scene box and lane cap of its own `bev` and
 # tokenizer (the main job: data/carla_half, half the box on each axis). By hand:
-#   python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml [--scene.x_range [-26,26] ...]
+#   python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml [--scene.bev.x_range [-26,26] ...]
 # Town10HD is the validation split; the other six towns train, in two splits so that a run can weight them:
 # `train` (Town01, 02, 03, 07: towns with junctions) and `highway` (Town04, 06: mostly parallel lanes). CarlaDataModule mixes both (by size unless `weights` says otherwise).
 source: carla

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.merge import endpoint_gaps, merge_graph, merge_lanes, non_branching_joints
 from topogpt.data.maps.sources.base import GlobalMap
 from topogpt.data.maps.sources.carla import TOWNS, fetch_carla_maps
 from topogpt.data.maps.sources.lanelet2 import read_lanelet2
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 def seg(a, b, n=3):

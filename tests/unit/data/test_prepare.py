@@ -150,11 +150,11 @@ def test_kill_9_then_resume_gives_the_same_scenes(reference, tmp_path):
     )
     units = out / ".work" / "scenes"
     deadline = time.time() + 60
-    while time.time() < deadline and len(list(units.glob("*.pkl"))) < 3:
+    while time.time() < deadline and len(list(units.glob("*.npz"))) < 3:
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done = len(list(units.glob("*.pkl")))
+    done = len(list(units.glob("*.npz")))
     assert done >= 3 and not (out / "stats.json").exists()  # killed midway
     subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     for split in ("train", "validation"):
@@ -221,10 +221,10 @@ def test_origin_is_passed_to_the_reader(tmp_path, monkeypatch):
     osm = _chain_osm(tmp_path, (49.0, 8.4))
     stats = prepare(_l2_cfg(tmp_path, osm, origin=[49.0, 8.4]))
     assert [json.loads(x) for x in calls.read_text().splitlines()] == [{"source": "lanelet2", "origin": [49.0, 8.4]}]
-    maps = list((tmp_path / "out" / ".work" / "maps").glob("*.pkl"))
-    from topogpt.data.maps.shards import load_pickle
+    maps = list((tmp_path / "out" / ".work" / "maps").glob("*.npz"))
+    from topogpt.data.maps.cache import load_map_unit
 
-    (entry,) = load_pickle(maps[0])["entries"]
+    (entry,) = load_map_unit(maps[0])
     flat, _ = entry["map"].flat()  # the map's own metres (x 0..30, y within 6 m), as written around that origin
     assert np.abs(flat).max() < 31 and stats["scenes"] > 0
     # without an origin the reader gets no keyword (its default: metadata.json, else (0, 0))

@@ -157,7 +157,7 @@ def test_a_run_resumes_once_the_bad_file_is_removed(tmp_path):
     out = tmp_path / "out"
     with pytest.raises(PrepareError, match="b_bad.osm"):
         prepare(cfg(source, [good, bad], out, 1))
-    (unit,) = (out / ".work" / "maps").glob("a_good-*.pkl")  # the good file was done before the bad one
+    (unit,) = (out / ".work" / "maps").glob("a_good-*.npz")  # the good file was done before the bad one
     before = unit.stat().st_mtime_ns
     stats = prepare(cfg(source, [good], out, 1))
     assert unit.stat().st_mtime_ns == before  # kept, not redone

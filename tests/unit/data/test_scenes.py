@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.merge import merge_lanes
 from topogpt.data.maps.scenes import (
     RetrievalConfig,
@@ -15,6 +14,7 @@ from topogpt.data.maps.scenes import (
 from topogpt.data.maps.sources.base import GlobalMap
 from topogpt.data.maps.sources.carla import fetch_carla_maps
 from topogpt.data.maps.sources.lanelet2 import read_lanelet2
+from topogpt.data.scene.lane_graph import LaneGraph
 
 X, Y = (-52.0, 52.0), (-32.0, 32.0)
 

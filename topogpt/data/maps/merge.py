@@ -20,8 +20,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.sources.base import GlobalMap
+from topogpt.data.scene.lane_graph import LaneGraph
 
 log = logging.getLogger(__name__)
 

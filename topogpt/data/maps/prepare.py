@@ -6,11 +6,18 @@ Work is split into units that are written atomically under `<output_dir>/.work/`
 rerun finds them, so a run killed at any point (even kill -9) resumes and ends with exactly the
 scenes of an uninterrupted run:
 
-1. map units, one per input file: read, merge (merge.py), poses (scenes.py) -> `maps/<key>.pkl`;
-2. scene units, `poses_per_unit` consecutive poses of one map file -> `scenes/<key>_<chunk>.pkl`
+1. map units, one per input file: read, merge (merge.py), poses (scenes.py) -> `maps/<key>.npz`;
+2. scene units, `poses_per_unit` consecutive poses of one map file -> `scenes/<key>_<chunk>.npz`
    (+ a `.json` summary that stats.json is made from);
 3. shards per split, `<output_dir>/<split>/` (litdata), rebuilt from the scene units unless the
    split's `.complete` marker is there; then `<output_dir>/stats.json`.
+
+Units are numpy `.npz` files read without unpickling (cache.py), since a data folder is user input; units in
+the pickle format of before (`*.pkl`) are never read: they are logged and made again.
+
+Scenes are cut to the box of `scene.bev` (a BEVGrid): a DataModule passes its own grid (`main(args, bev=...)`);
+by hand `--scene.bev.x_range [-26,26] --scene.bev.y_range [-16,16]`. stats.json records it as `config.scene`
+`x_range` / `y_range`, which LaneGraphDataset compares with the grid a split is read for.
 
 Splits are by map / log name, never by scene: `splits` maps split names to map names (fnmatch
 patterns, or `share:F` for a stable share F of the names by hash, never empty while there are two names);
@@ -34,25 +41,25 @@ import glob
 import hashlib
 import json
 import logging
-import multiprocessing as mp
-import multiprocessing.connection
 import os
 import shutil
-import signal
+import sys
 import time
-import traceback
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from topogpt.data.maps.cache import SUFFIX, legacy_units, load_map_unit, save_map_unit, save_scene_unit
 from topogpt.data.maps.merge import merge_lanes
 from topogpt.data.maps.scenes import RetrievalConfig, SceneCutter
-from topogpt.data.maps.shards import assign_splits, atomic_pickle, load_pickle, scene_record, write_shards
+from topogpt.data.maps.shards import assign_splits, scene_record, write_shards
 from topogpt.data.maps.sources import read_map
+from topogpt.data.maps.stats import gather_units, run_stats
+from topogpt.data.maps.workers import run_units
+from topogpt.data.scene.bev import BEVGrid
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +137,7 @@ def pose_source(gmap) -> str:
 
 
 def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
-    """Read one input file, merge its map(s) and choose their scene poses -> `maps/<key>.pkl`.
+    """Read one input file, merge its map(s) and choose their scene poses -> `maps/<key>.npz` (cache.py).
 
     The summary of each map (stats.json's `maps`) has the reader's counts and the skips (`prepare` adds
     `pose_source` and the split).
@@ -138,7 +145,7 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
     reader, path, out, scene_kw, read_kw = args
     if os.path.exists(out):
         return out
-    scene_cfg = RetrievalConfig(**scene_kw)
+    scene_cfg = RetrievalConfig.from_dict(scene_kw)
     entries = []
     for raw in read_map(reader, path, **read_kw):
         merged = merge_lanes(raw)
@@ -162,7 +169,7 @@ def _map_unit(args: tuple[str, str, str, dict, dict]) -> str:
                 },
             }
         )
-    atomic_pickle({"path": path, "entries": entries}, out)
+    save_map_unit(out, path, entries)
     return out
 
 
@@ -182,7 +189,7 @@ def _scene_unit(args: tuple[str, int, int, str, dict]) -> str:
     file_id = (map_file, os.stat(map_file).st_mtime_ns)  # a rewritten map file is not the cached one
     if (file_id, "entries") not in _CACHE:
         _CACHE.clear()  # one map file per worker at a time: units arrive grouped by file
-        _CACHE[(file_id, "entries")] = load_pickle(map_file)["entries"]
+        _CACHE[(file_id, "entries")] = load_map_unit(map_file)
     entries = _CACHE[(file_id, "entries")]
     first = np.concatenate([[0], np.cumsum([len(e["poses"]) for e in entries])])
     records: list[dict[str, Any]] = []
@@ -193,7 +200,7 @@ def _scene_unit(args: tuple[str, int, int, str, dict]) -> str:
         entry = entries[mi]
         key = (file_id, int(mi), json.dumps(scene_kw, sort_keys=True))
         if key not in _CACHE:
-            _CACHE[key] = (entry, SceneCutter(entry["map"], RetrievalConfig(**scene_kw)))
+            _CACHE[key] = (entry, SceneCutter(entry["map"], RetrievalConfig.from_dict(scene_kw)))
         _, cutter = _CACHE[key]
         gmap = entry["map"]
         a, b = max(start - first[mi], 0), min(stop - first[mi], len(entry["poses"]))
@@ -220,7 +227,7 @@ def _scene_unit(args: tuple[str, int, int, str, dict]) -> str:
     with open(tmp, "w") as f:
         json.dump(summary, f)
     os.replace(tmp, f"{out}.json")
-    atomic_pickle({"records": records}, out)
+    save_scene_unit(out, records)
     return out
 
 
@@ -228,149 +235,38 @@ class PrepareError(RuntimeError):
     """A work unit of prepare failed: the message names the unit (its input file) and how it failed."""
 
 
-class WorkerTraceback(Exception):
-    """The traceback of an exception raised in a worker process (the `__cause__` of a PrepareError)."""
-
-    def __str__(self) -> str:
-        return "\n" + str(self.args[0])
-
-
-def _how_it_ended(code: int | None) -> str:
-    if code is None:
-        return "ended without an exit code"
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        return f"was killed by {name} (exit code {code})"
-    return f"exited with code {code}"
-
-
-def _worker_loop(fn, conn) -> None:
-    """A worker process: run `fn` on each (index, task) received, send (index, ok, result or message, traceback)."""
-    while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            return
-        if msg is None:
-            return
-        i, task = msg
-        try:
-            res = fn(task)
-        except Exception as e:  # sent back as text: any exception, picklable or not
-            conn.send((i, False, f"{type(e).__name__}: {e}", traceback.format_exc()))
-        else:
-            conn.send((i, True, res, None))
-
-
 def _run(fn, tasks: list, workers: int, desc: str, labels: list[str], *, in_process: bool = True) -> list:
-    """`fn` over `tasks`, results in task order, with a progress bar.
-
-    `labels[i]` says what task i works on (e.g. "map file X"); it is named in the PrepareError raised
-    when the task raises or its worker dies. With `workers` <= 1 and `in_process`, tasks run in this
-    process; otherwise in forked worker processes that get one task at a time, so the task a dead
-    worker held is known (a dead worker ends the run within seconds, never a hang).
-    """
-    if not tasks:
-        return []
-    if workers <= 1 and in_process:
-        out = []
-        for t, label in zip(tqdm(tasks, desc=desc, unit="unit"), labels, strict=True):
-            try:
-                out.append(fn(t))
-            except Exception as e:
-                raise PrepareError(f"prepare: {label} failed: {type(e).__name__}: {e}") from e
-        return out
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    procs, conns = [], []
-    results: list[Any] = [None] * len(tasks)
-    busy: dict[int, int] = {}  # worker -> index of the task it holds
-    nxt = 0
-    bar = tqdm(total=len(tasks), desc=desc, unit="unit")
-    try:
-        for _ in range(max(1, min(workers, len(tasks)))):
-            parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker_loop, args=(fn, child), daemon=True)
-            p.start()
-            child.close()
-            procs.append(p)
-            conns.append(parent)
-
-        def died(w: int, label: str) -> PrepareError:
-            procs[w].join(5)
-            return PrepareError(
-                f"prepare: the worker process {label} {_how_it_ended(procs[w].exitcode)}; a reader crashing "
-                "in native code (e.g. lanelet2 on a map whose references are broken) ends like this: fix or "
-                "remove that file and rerun (finished units are kept)"
-            )
-
-        def feed(w: int) -> None:
-            nonlocal nxt
-            if nxt < len(tasks):
-                try:
-                    conns[w].send((nxt, tasks[nxt]))
-                except OSError:  # the worker ended between two tasks
-                    raise died(w, "(between two units)") from None
-                busy[w] = nxt
-                nxt += 1
-
-        for w in range(len(procs)):
-            feed(w)
-        while busy:
-            ready = set(mp.connection.wait([conns[w] for w in busy] + [procs[w].sentinel for w in busy]))
-            for w in list(busy):
-                i = busy[w]
-                if conns[w] in ready or conns[w].poll():
-                    try:
-                        _, ok, value, tb = conns[w].recv()
-                    except EOFError:
-                        raise died(w, labels[i]) from None
-                    if not ok:
-                        raise PrepareError(f"prepare: {labels[i]} failed: {value}") from WorkerTraceback(tb)
-                    results[i] = value
-                    del busy[w]
-                    bar.update(1)
-                    feed(w)
-                elif procs[w].sentinel in ready:
-                    raise died(w, labels[i])
-        for c in conns:
-            c.send(None)
-        for p in procs:
-            p.join(5)
-    finally:
-        bar.close()
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-                p.join(5)
-                if p.is_alive():
-                    p.kill()
-                    p.join()
-        for c in conns:
-            c.close()
-    return results
+    """`fn` over `tasks` in order (workers.py `run_units`); a failure raises a PrepareError naming `labels[i]`."""
+    return run_units(fn, tasks, workers, desc, labels, in_process=in_process, error=PrepareError)
 
 
-# ---------------------------------------------------------------------------------------------- main
-def prepare(cfg: PrepareConfig) -> dict[str, Any]:
-    """Run (or resume) a prepare; returns the stats also written to `<output_dir>/stats.json`."""
-    out = Path(cfg.output_dir)
+# ---------------------------------------------------------------------------------------------- check
+def _work_dir(cfg: PrepareConfig, out: Path) -> Path:
+    """`<output_dir>/.work` with its `maps/` and `scenes/` (after `overwrite` removed the old output)."""
     if cfg.overwrite and out.exists():
         shutil.rmtree(out)
     work = out / ".work"
     (work / "maps").mkdir(parents=True, exist_ok=True)
     (work / "scenes").mkdir(parents=True, exist_ok=True)
-    scene_kw = asdict(cfg.scene)
-    t_start = time.perf_counter()
+    old = legacy_units(work)
+    if old:  # a pickle can run code when loaded: never read, the units are made again
+        log.warning(
+            "prepare: %d work unit(s) in the old pickle format under %s are not read (e.g. %s); they are made "
+            "again as .npz (the old files can be deleted)",
+            len(old),
+            work,
+            old[0].name,
+        )
+    return work
 
-    files = input_files(cfg)
+
+def _check_fingerprint(cfg: PrepareConfig, out: Path, work: Path, files: list[tuple[str, str]]) -> None:
+    """Refuse work of other settings in `out`; record this run's settings (`.work/fingerprint.json`)."""
     # Work units are only valid for the settings that made them: refuse to mix runs.
     # The split assignment is in it too: a finished split is never rewritten, so a rerun with other splits
     # would keep the old split folders beside the new ones (scenes in two splits).
     fingerprint = {"source": cfg.source, "files": [p for _, p in files], "log_paths": cfg.log_paths,
-                   "scene": scene_kw, "poses_per_unit": cfg.poses_per_unit,
+                   "scene": cfg.scene.to_dict(), "poses_per_unit": cfg.poses_per_unit,
                    "splits": cfg.splits, "default_split": cfg.default_split}  # fmt: skip
     if cfg.origin is not None:  # only when set: work from before the field existed still matches
         fingerprint["origin"] = [float(v) for v in cfg.origin]
@@ -391,6 +287,10 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
             )
     else:
         fp_file.write_text(json.dumps(fp, indent=1))
+
+
+def _read_kwargs(cfg: PrepareConfig) -> dict[str, Any]:
+    """The reader's keyword arguments: nuPlan `logs` (from `log_paths`), Lanelet2 / CARLA `origin`; checked."""
     read_kw: dict[str, Any] = {}
     if cfg.log_paths:
         if cfg.source != "nuplan":
@@ -405,17 +305,19 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         if len(cfg.origin) != 2 or not all(np.isfinite(cfg.origin)):
             raise ValueError(f"prepare: origin must be (lat, lon), got {cfg.origin!r}")
         read_kw["origin"] = tuple(float(v) for v in cfg.origin)
-    map_tasks = [
-        (reader, path, str(work / "maps" / f"{file_key(path)}.pkl"), scene_kw, read_kw) for reader, path in files
-    ]
-    # Map files are read in worker processes even with num_workers 1: a reader that dies in native code
-    # then ends in an error naming the file instead of taking prepare down with it.
-    map_labels = [f"reading map file {path} ({reader})" for reader, path in files]
-    map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps", map_labels, in_process=False)
+    return read_kw
 
-    # Scene units: `poses_per_unit` consecutive poses of one map file (a Waymo file holds many maps).
+
+# ---------------------------------------------------------------------------------------------- build
+def _scene_tasks(
+    cfg: PrepareConfig, work: Path, map_files: list[str], files: list[tuple[str, str]], scene_kw: dict
+) -> tuple[list[tuple], list[dict], dict[str, str], dict[str, str]]:
+    """(scene tasks, map summaries, map name -> split, map unit -> input file) of the map units.
+
+    Scene units: `poses_per_unit` consecutive poses of one map file (a Waymo file holds many maps).
+    """
     scene_tasks, summaries = [], []
-    map_entries = [(mf, load_pickle(mf)["entries"]) for mf in map_files]
+    map_entries = [(mf, load_map_unit(mf)) for mf in map_files]
     source_of = {mf: path for mf, (_, path) in zip(map_files, files, strict=True)}
     assignment = assign_splits([e["map"].name for _, es in map_entries for e in es], cfg.splits, cfg.default_split)
     for mf, entries in map_entries:
@@ -424,42 +326,13 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
             summaries.append({**summary, "split": assignment[entry["map"].name]})
         n = sum(len(e["poses"]) for e in entries)
         for ci, start in enumerate(range(0, n, cfg.poses_per_unit)):
-            unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}.pkl")
+            unit = str(work / "scenes" / f"{Path(mf).stem}_{ci:06d}{SUFFIX}")
             scene_tasks.append((mf, start, min(start + cfg.poses_per_unit, n), unit, scene_kw))
-    todo = [t for t in scene_tasks if not os.path.exists(t[3])]
-    log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
-    scene_labels = [
-        f"cutting scenes {t[1]}-{t[2]} of map file {source_of[t[0]]} (unit {Path(t[3]).name})" for t in todo
-    ]
-    _run(_scene_unit, todo, cfg.num_workers, "scenes", scene_labels)
+    return scene_tasks, summaries, assignment, source_of
 
-    # Stats from the units' summaries (done before or now), then shards per split.
-    units_of_split: dict[str, list[str]] = {}
-    lanes_hist: dict[str, Counter] = {}
-    per_map: Counter = Counter()
-    skips: Counter = Counter()
-    scene_seconds, n_scenes_total = 0.0, 0
-    for t in scene_tasks:
-        unit = t[3]
-        with open(f"{unit}.json") as f:
-            u = json.load(f)
-        skips.update(u["skips"])
-        scene_seconds += u["seconds"]
-        n_scenes_total += u["scenes"]
-        for m, c in u["lanes_per_scene"].items():
-            split = assignment[m]
-            if c:
-                units_of_split.setdefault(split, [])
-                if not units_of_split[split] or units_of_split[split][-1] != unit:
-                    units_of_split[split].append(unit)
-            h = lanes_hist.setdefault(split, Counter())
-            for k, v in c.items():
-                h[int(k)] += v
-                per_map[m] += v
-    for s in summaries:
-        skips.update({f"map_{k}": v for k, v in s["map_skips"].items()})
-        s["scenes"] = int(per_map[s["map"]])
 
+def _write_splits(cfg: PrepareConfig, out: Path, units_of_split: dict[str, list[str]], assignment: dict) -> None:
+    """Shards per split from its units, unless the split's `.complete` marker is there."""
     for split, units in sorted(units_of_split.items()):
         dest = out / split
         marker = dest / ".complete"
@@ -471,62 +344,89 @@ def prepare(cfg: PrepareConfig) -> dict[str, Any]:
         write_shards(inputs, dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
         marker.write_text(json.dumps({"units": len(units)}))
 
-    def hist(c: Counter) -> dict[str, int]:
-        return {str(k): int(c[k]) for k in sorted(c)}
 
-    def describe(c: Counter) -> dict[str, float]:
-        if not c:
-            return {}
-        v = np.repeat(np.array(list(c.keys())), np.array(list(c.values())))
-        return {
-            "mean": round(float(v.mean()), 2),
-            **{f"p{q}": float(np.percentile(v, q)) for q in (5, 50, 95)},
-            "max": int(v.max()),
-        }
+# ---------------------------------------------------------------------------------------------- main
+def prepare(cfg: PrepareConfig) -> dict[str, Any]:
+    """Run (or resume) a prepare; returns the stats also written to `<output_dir>/stats.json`.
 
-    all_hist = sum(lanes_hist.values(), Counter())
-    stats = {
-        "source": cfg.source,
-        "scenes": n_scenes_total,
-        "splits": {
-            s: {
-                "scenes": int(sum(lanes_hist.get(s, Counter()).values())),
-                "lanes_per_scene": hist(lanes_hist.get(s, Counter())),
-            }
-            for s in sorted(set(units_of_split) | {cfg.default_split})
-        },
-        "lanes_per_scene": hist(all_hist),
-        "lanes_per_scene_summary": describe(all_hist),
-        "skips": dict(sorted(skips.items())),
-        "pose_sources": dict(sorted(Counter(s["pose_source"] for s in summaries).items())),
-        "maps": summaries,
-        "scene_cpu_seconds": round(scene_seconds, 3),
-        "scenes_per_second_per_core": round(n_scenes_total / scene_seconds, 1) if scene_seconds > 0 else None,
-        "wall_seconds_this_run": round(time.perf_counter() - t_start, 2),
-        "config": asdict(cfg),
-    }
+    The scenes are cut to the box of `cfg.scene.bev` (a BEVGrid; `main(..., bev=)` sets it from a DataModule's).
+    """
+    out = Path(cfg.output_dir)
+    work = _work_dir(cfg, out)
+    scene_kw = cfg.scene.to_dict()
+    t_start = time.perf_counter()
+
+    files = input_files(cfg)
+    _check_fingerprint(cfg, out, work, files)
+    read_kw = _read_kwargs(cfg)
+    map_tasks = [
+        (reader, path, str(work / "maps" / f"{file_key(path)}{SUFFIX}"), scene_kw, read_kw) for reader, path in files
+    ]
+    # Map files are read in worker processes even with num_workers 1: a reader that dies in native code
+    # then ends in an error naming the file instead of taking prepare down with it.
+    map_labels = [f"reading map file {path} ({reader})" for reader, path in files]
+    map_files = _run(_map_unit, map_tasks, cfg.num_workers, "maps", map_labels, in_process=False)
+
+    scene_tasks, summaries, assignment, source_of = _scene_tasks(cfg, work, map_files, files, scene_kw)
+    todo = [t for t in scene_tasks if not os.path.exists(t[3])]
+    log.info("%d scene units, %d to do", len(scene_tasks), len(todo))
+    scene_labels = [
+        f"cutting scenes {t[1]}-{t[2]} of map file {source_of[t[0]]} (unit {Path(t[3]).name})" for t in todo
+    ]
+    _run(_scene_unit, todo, cfg.num_workers, "scenes", scene_labels)
+
+    # Stats from the units' summaries (done before or now), then shards per split.
+    totals = gather_units([t[3] for t in scene_tasks], assignment, summaries)
+    _write_splits(cfg, out, totals["units_of_split"], assignment)
+    stats = run_stats(cfg, totals, summaries, time.perf_counter() - t_start)
     tmp = out / ".stats.json.tmp"
     tmp.write_text(json.dumps(stats, indent=1))
     os.replace(tmp, out / "stats.json")
     return stats
 
 
-def parse_config(args: list[str] | None = None) -> PrepareConfig:
-    """PrepareConfig from command-line arguments (`--config file.yaml`, then dotted overrides)."""
+#: Flags of before the box became `scene.bev` (a BEVGrid), still understood.
+_RENAMED_FLAGS = {"--scene.x_range": "--scene.bev.x_range", "--scene.y_range": "--scene.bev.y_range"}
+
+
+def _renamed(args: list[str]) -> list[str]:
+    """`args` with the flags of `_RENAMED_FLAGS` under their new names (`--flag value` and `--flag=value`)."""
+    out = []
+    for a in args:
+        flag, eq, value = a.partition("=")
+        if flag in _RENAMED_FLAGS:
+            log.info("prepare: %s is now %s", flag, _RENAMED_FLAGS[flag])
+            a = _RENAMED_FLAGS[flag] + eq + value
+        out.append(a)
+    return out
+
+
+def parse_config(args: list[str] | None = None, *, bev: BEVGrid | None = None) -> PrepareConfig:
+    """PrepareConfig from command-line arguments (`--config file.yaml`, then dotted overrides).
+
+    Args:
+        args: the arguments (default: sys.argv[1:]).
+        bev: the BEV grid to cut the scenes to (a DataModule's), instead of the config's `scene.bev`.
+    """
     from jsonargparse import ActionConfigFile, ArgumentParser
 
     parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", action=ActionConfigFile)
     parser.add_class_arguments(PrepareConfig, nested_key=None, as_group=False)
-    d = parser.parse_args(args).as_dict()
+    d = parser.parse_args(_renamed(sys.argv[1:] if args is None else list(args))).as_dict()
     d.pop("config", None)
     d["scene"] = RetrievalConfig(**(d.get("scene") or {}))
+    if bev is not None:
+        d["scene"] = replace(d["scene"], bev=BEVGrid.coerce(bev))
     return PrepareConfig(**d)
 
 
-def main(args: list[str] | None = None) -> dict[str, Any]:
-    """Command line (jsonargparse): `python -m topogpt.data.maps.prepare --config configs/prepare/<source>.yaml`."""
-    cfg = parse_config(args)
+def main(args: list[str] | None = None, *, bev: BEVGrid | None = None) -> dict[str, Any]:
+    """Command line (jsonargparse): `python -m topogpt.data.maps.prepare --config configs/prepare/<source>.yaml`.
+
+    `bev`: a DataModule's BEV grid, the box the scenes are cut to (the config's `scene.bev` otherwise).
+    """
+    cfg = parse_config(args, bev=bev)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stats = prepare(cfg)
     print(json.dumps({k: stats[k] for k in ("scenes", "lanes_per_scene_summary", "scenes_per_second_per_core")}))

@@ -19,15 +19,16 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from topogpt.data.scene.bev import PAPER_BEV
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.sources.base import GlobalMap
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
 
 log = logging.getLogger(__name__)
 
@@ -36,9 +37,9 @@ log = logging.getLogger(__name__)
 class RetrievalConfig:
     """How scenes are cut (defaults: the paper's BEV box, K = 20, 120 lanes)."""
 
-    #: The BEV box scenes are cut to, metres (a DataModule prepares with its own `BEVGrid`'s box).
-    x_range: tuple[float, float] = PAPER_BEV.x_range
-    y_range: tuple[float, float] = PAPER_BEV.y_range
+    #: The BEV grid whose box (x_range, y_range, metres) scenes are cut to; a DataModule prepares with its own.
+    #: Only the box counts here: raster size and point bins do not change a scene.
+    bev: BEVGrid = PAPER_BEV
     k: int = 20
     #: Lanelet2 (no logs): a pose every this many metres along every merged centerline.
     pose_spacing: float = 20.0
@@ -57,6 +58,33 @@ class RetrievalConfig:
     min_lanes: int = 1
     #: Also store the left/right lane boundaries (with mark types) of sources that have them.
     with_boundaries: bool = False
+
+    def __post_init__(self) -> None:
+        self.bev = BEVGrid.coerce(self.bev)  # a dict from YAML / JSON too
+
+    @property
+    def x_range(self) -> tuple[float, float]:
+        """The box's x range, metres (`bev.x_range`)."""
+        return self.bev.x_range
+
+    @property
+    def y_range(self) -> tuple[float, float]:
+        """The box's y range, metres (`bev.y_range`)."""
+        return self.bev.y_range
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as JSON (stats.json `config.scene`, prepare's fingerprint and work units): the box as
+        `x_range` / `y_range`, the keys a prepared dataset has always been described by, then the other fields."""
+        d = asdict(self)
+        d.pop("bev")
+        return {"x_range": list(self.bev.x_range), "y_range": list(self.bev.y_range), **d}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RetrievalConfig:
+        """The config of `to_dict` (the box becomes a BEVGrid with the default raster and bins)."""
+        d = dict(d)
+        box = BEVGrid(x_range=d.pop("x_range", PAPER_BEV.x_range), y_range=d.pop("y_range", PAPER_BEV.y_range))
+        return cls(bev=box, **d)
 
 
 def _count(skips: dict[str, int], reason: str, n: int = 1) -> None:
@@ -204,7 +232,7 @@ class SceneCutter:
         self.margin = float(seglen.max() if len(seglen) else 0.0) + 1e-3
         lines = shapely.linestrings(self.flat, indices=self.lane_of_point) if gmap.num_lanes else []
         self.tree = shapely.STRtree(lines)
-        (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
+        (x0, x1), (y0, y1) = cfg.bev.x_range, cfg.bev.y_range
         self.radius = float(np.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))) + 1e-3
         self.edges = gmap.edges[gmap.edges[:, 0] != gmap.edges[:, 1]] if len(gmap.edges) else gmap.edges
         self.skips: dict[str, int] = {}
@@ -234,7 +262,7 @@ class SceneCutter:
     def cut(self, pose: np.ndarray, lanes: np.ndarray, name: str = "") -> LaneGraph | None:
         """The scene at `pose` (x, y, heading) from candidate lane indices; None (counted) when skipped."""
         cfg = self.cfg
-        (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
+        (x0, x1), (y0, y1) = cfg.bev.x_range, cfg.bev.y_range
         off = self.offsets
         counts = off[lanes + 1] - off[lanes]
         # Flat index of every point of the candidate lanes.
@@ -276,7 +304,7 @@ class SceneCutter:
             e = e[(e >= 0).all(axis=1)]
             e = e[~trimmed_end[e[:, 0]] & ~trimmed_start[e[:, 1]]]
         g = LaneGraph._raw(pts, np.ascontiguousarray(e), None, self.map.ids[sel], None, name, {})
-        g = g.crop(cfg.x_range, cfg.y_range, k=cfg.k, min_length=cfg.min_piece_length)
+        g = g.crop(cfg.bev.x_range, cfg.bev.y_range, k=cfg.k, min_length=cfg.min_piece_length)
         for reason, n in g.skips.items():
             _count(self.skips, reason, n)
         g.skips = {}
@@ -288,7 +316,7 @@ class SceneCutter:
             _count(self.skips, "empty_scene")
             return None
         g.lanes = np.ascontiguousarray(g.lanes, dtype=np.float32)
-        bad = validate_scene(g, cfg.x_range, cfg.y_range)
+        bad = validate_scene(g, cfg.bev.x_range, cfg.bev.y_range)
         if bad is not None:
             _count(self.skips, f"invalid_scene_{bad}")
             log.warning("%s: scene %s skipped: %s", self.map.name, name, bad)
@@ -315,7 +343,7 @@ class SceneCutter:
         uniq = np.unique(np.asarray(lane_ids, dtype=np.int64))
         idx = np.array([self._index_of_id[int(i)] for i in uniq], dtype=np.int64)
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        (x0, x1), (y0, y1) = self.cfg.x_range, self.cfg.y_range
+        (x0, x1), (y0, y1) = self.cfg.bev.x_range, self.cfg.bev.y_range
 
         def to_ego(xy: np.ndarray) -> np.ndarray:
             dx, dy = xy[:, 0] - pose[0], xy[:, 1] - pose[1]

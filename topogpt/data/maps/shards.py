@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from topogpt.data.maps.cache import load_scene_unit
 from topogpt.data.scene.lane_graph import LaneGraph
 
 RECORD_KEYS = ("lanes", "edges", "ids", "pose", "source", "map", "pose_id", "scene_id")
@@ -77,7 +78,11 @@ def record_boundaries(rec: dict[str, Any], side: str = "left") -> list[tuple[int
 
 
 def atomic_pickle(obj: Any, path: str | Path) -> None:
-    """Write a pickle so that the file exists only when complete (tmp + fsync + rename)."""
+    """Write a pickle so that the file exists only when complete (tmp + fsync + rename).
+
+    For files other tools read as pickles (the OpenLane-V2 devkit's); prepare's own work units are never pickles
+    (cache.py), and nothing here loads one.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -86,11 +91,6 @@ def atomic_pickle(obj: Any, path: str | Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-
-
-def load_pickle(path: str | Path) -> Any:
-    with open(path, "rb") as f:
-        return pickle.load(f)
 
 
 SHARE_PREFIX = "share:"
@@ -150,10 +150,10 @@ def assign_splits(names: list[str], splits: dict[str, list[str]], default: str) 
 def unit_records(item: tuple[str, str, dict[str, str]]):
     """litdata `optimize` fn: yield the records of one finished work unit that belong to one split.
 
-    `item` = (unit pickle, split, map / log name -> split (`assign_splits`)).
+    `item` = (scene unit `.npz` (cache.py), split, map / log name -> split (`assign_splits`)).
     """
     path, split, assignment = item
-    for rec in load_pickle(path)["records"]:
+    for rec in load_scene_unit(path):
         if assignment[rec["map"]] == split:
             yield rec
 

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from topogpt.data.batches.dataset import LaneGraphDataset, ShardError, collate_graphs
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.maps.prepare import PrepareConfig, prepare
 from topogpt.data.maps.scenes import RetrievalConfig
 from topogpt.data.maps.shards import record_boundaries
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 @pytest.fixture(scope="module")

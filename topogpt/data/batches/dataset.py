@@ -15,6 +15,12 @@ crashed download" some steps into training; a read that still fails names its ch
 prepare the dataset again (`python -m topogpt.data.maps.prepare ... --overwrite true`). A chunk of the right size
 whose contents are damaged is named by litdata when the split is iterated, and gets the same advice.
 
+Reading a split never runs code from it: litdata deserialises every field with the serializer that `index.json`
+declares (`config.data_format`), `pickle` included, and its pytree spec (`config.data_spec`) can name a module to
+import. A split is read only when it declares the serializers of our own shards (`SHARD_SERIALIZERS`: numpy
+arrays, strings, integers) and the flat record dict of shards.py; anything else is a `ShardError` naming index.json
+and the field, raised before a chunk is opened (for a remote split, once litdata has fetched its index.json).
+
 Distributed: litdata gives every rank (torch.distributed or the WORLD_SIZE / GLOBAL_RANK environment)
 and every DataLoader worker its own chunks, so ranks read disjoint scenes. litdata forces
 `drop_last=True` under DDP to keep ranks in step; pass `drop_last=False` to read every scene
@@ -31,9 +37,9 @@ from typing import Any
 
 from litdata import StreamingDataset
 
+from topogpt.data.maps.shards import record_to_graph
 from topogpt.data.scene.bev import BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.maps.shards import record_to_graph
 
 
 def prepared_scene_config(data_dir: str | Path) -> dict[str, Any] | None:
@@ -73,7 +79,7 @@ def check_scene_range(data_dir: str | Path, bev: BEVGrid, who: str) -> None:
             f"{who}: {Path(data_dir) / 'stats.json'} config.scene x_range={list(have[0])} y_range={list(have[1])}, "
             f"but the BEV grid is x_range={list(bev.x_range)} y_range={list(bev.y_range)}; set the bev box to the "
             "prepared one, or prepare a data_dir with this box (python -m topogpt.data.maps.prepare --config ... "
-            "--scene.x_range ... --scene.y_range ...)"
+            "--scene.bev.x_range ... --scene.bev.y_range ...)"
         )
 
 
@@ -121,6 +127,72 @@ def check_chunks(input_dir: str | Path) -> None:
             )
 
 
+#: The litdata serializers our shard writer uses (shards.py records hold numpy arrays, strings and integers), as
+#: index.json's `config.data_format` names them; `no_header_numpy:<i>` also names a dtype, which must be numeric.
+SHARD_SERIALIZERS = ("numpy", "no_header_numpy", "str", "int")
+_LEAF_SPEC = {"type": None, "context": None, "children_spec": []}
+
+
+def _refuse(index: Path, field: str, what: str) -> ShardError:
+    return ShardError(
+        f"{index}: {field} {what}; refused: litdata would deserialise the split with it, and a split written by "
+        f"topogpt.data.maps.prepare declares only the serializers {list(SHARD_SERIALIZERS)} of a flat record "
+        "dict (a 'pickle' one runs whatever code its chunks hold). Read only splits you prepared yourself"
+    )
+
+
+def _check_data_format(index: Path, fmts: Any) -> None:
+    if not isinstance(fmts, list):
+        raise _refuse(index, "config.data_format", f"is {type(fmts).__name__} {fmts!r}, not a list of serializers")
+    for i, fmt in enumerate(fmts):
+        name, _, sub = fmt.partition(":") if isinstance(fmt, str) else (None, "", "")
+        if name not in SHARD_SERIALIZERS:
+            raise _refuse(index, f"config.data_format[{i}]", f"is {fmt!r}, not a serializer of our shards")
+        if name == "no_header_numpy":
+            from litdata.constants import _NUMPY_DTYPES_MAPPING
+
+            dtype = _NUMPY_DTYPES_MAPPING.get(int(sub)) if sub.isdigit() else None
+            if dtype is None or dtype.kind not in "biuf":
+                raise _refuse(index, f"config.data_format[{i}]", f"is {fmt!r}, not a numeric array")
+
+
+def _check_data_spec(index: Path, spec: Any, n_fields: int) -> None:
+    try:
+        protocol, root = json.loads(spec)
+        flat = (
+            protocol == 1
+            and root["type"] == "builtins.dict"
+            and all(isinstance(k, str) for k in json.loads(root["context"]))
+            and root["children_spec"] == [_LEAF_SPEC] * n_fields
+        )
+    except (TypeError, ValueError, KeyError):
+        flat = False
+    if not flat:
+        raise _refuse(index, "config.data_spec", f"is {str(spec)[:120]!r}, not the spec of a flat dict of fields")
+
+
+def check_serializers(index: str | Path) -> None:
+    """Refuse a split whose `index.json` declares what our shard writer never writes (see the module docstring).
+
+    Checks `config.data_format` (each a serializer of `SHARD_SERIALIZERS`), `config.data_spec` (a flat dict, one
+    leaf per field) and `config.item_loader` (litdata's PyTreeLoader).
+
+    Raises:
+        ShardError: naming index.json and the field, e.g. `config.data_format[2] is 'pickle'`.
+    """
+    index = Path(index)
+    try:
+        config = json.loads(index.read_text())["config"]
+        fmts, spec = config["data_format"], config["data_spec"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ShardError(f"{index}: not a readable litdata index ({type(e).__name__}: {e})") from e
+    _check_data_format(index, fmts)
+    if spec is not None:
+        _check_data_spec(index, spec, len(fmts))
+    if config.get("item_loader", "PyTreeLoader") != "PyTreeLoader":
+        raise _refuse(index, "config.item_loader", f"is {config.get('item_loader')!r}, not PyTreeLoader")
+
+
 class LaneGraphDataset(StreamingDataset):
     """Scenes of one prepared split (a litdata directory written by `topogpt.data.maps.prepare`).
 
@@ -131,6 +203,9 @@ class LaneGraphDataset(StreamingDataset):
         validate: re-run LaneGraph's checks on every graph (slower; shards are validated when written).
         bev: the BEV grid the scenes will be read for; the dataset must have been cut to its box (see above).
         shuffle, seed, drop_last, **kwargs: passed on to litdata's StreamingDataset.
+
+    Raises:
+        ShardError: damaged chunks, or an index.json declaring serializers our shards never use (see above).
     """
 
     def __init__(
@@ -149,7 +224,12 @@ class LaneGraphDataset(StreamingDataset):
         if bev is not None:
             check_scene_range(Path(input_dir).parent, bev, type(self).__name__)
         check_chunks(input_dir)
+        remote = "://" in str(input_dir)
+        if not remote and (Path(input_dir) / "index.json").is_file():
+            check_serializers(Path(input_dir) / "index.json")
         super().__init__(input_dir=str(input_dir), shuffle=shuffle, seed=seed, drop_last=drop_last, **kwargs)
+        if remote and self.input_dir.path and (Path(self.input_dir.path) / "index.json").is_file():
+            check_serializers(Path(self.input_dir.path) / "index.json")  # litdata's local copy, nothing read yet
         self.as_graph = as_graph
         self.graph_transform = transform
         self.validate = validate

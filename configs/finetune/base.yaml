@@ -16,21 +16,7 @@ trainer:
       init_args:
         save_dir: runs
         name: csv
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        monitor: val/loss
-        mode: min
-        save_last: true
-        save_top_k: 1
-        filename: "{epoch}-{step}"
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: step
-    - class_path: lightning.pytorch.callbacks.RichProgressBar
-    - class_path: topogpt.lightning.memory.ReleaseHostMemory
-      init_args:
-        every_n_steps: 100
+  callbacks: ../trainer/callbacks/base.yaml  # checkpoints (best val/loss, last), LR, progress, memory
 model:
   class_path: topogpt.lightning.finetune.FinetuneModule
   init_args:

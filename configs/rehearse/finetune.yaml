@@ -6,18 +6,7 @@
 #     --config configs/trainer/gpu.yaml --config configs/rehearse/finetune.yaml \
 #     --model.init_args.pretrained <a rehearsed pre-training run>/checkpoints/last.ckpt
 # Images keep the data's scale: rehearse on a small export (python -m topogpt.data.openlanev2.export ... --limit 16).
-trainer:
-  accelerator: cpu
-  devices: 1
-  strategy: auto
-  precision: 32-true
-  max_steps: 2
-  limit_train_batches: 2
-  val_check_interval: 1.0
-  check_val_every_n_epoch: 1
-  limit_val_batches: 1
-  num_sanity_val_steps: 0
-  log_every_n_steps: 1
+trainer: trainer.yaml  # one CPU process in fp32, two steps, one validation batch
 model:
   init_args:
     bev_encoder:

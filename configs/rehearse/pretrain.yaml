@@ -5,18 +5,7 @@
 #     --config configs/pretrain/S.yaml --config configs/trainer/gpu.yaml --config configs/rehearse/pretrain.yaml
 # Two training steps, one validation batch (with its greedy decodes), a checkpoint: a minute at most. The test tier
 # tests/rehearsal runs every shipped run file and every sweep point this way (docs/design.md, "Rehearsals").
-trainer:
-  accelerator: cpu
-  devices: 1
-  strategy: auto
-  precision: 32-true
-  max_steps: 2
-  limit_train_batches: 2
-  val_check_interval: 1.0
-  check_val_every_n_epoch: 1
-  limit_val_batches: 1
-  num_sanity_val_steps: 0
-  log_every_n_steps: 1
+trainer: trainer.yaml  # one CPU process in fp32, two steps, one validation batch
 model:
   init_args:
     config:

@@ -11,6 +11,7 @@
 # Tables 4-6: configs/sweeps/openlanev2_A_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
 # configs/rehearse/finetune.yaml (tests/rehearsal runs this file that way).
 model:
+  class_path: topogpt.lightning.finetune.FinetuneModule  # base.yaml's, restated: openlanev2_B.yaml includes this file
   init_args:
     scheme: lora
     bev_encoder:

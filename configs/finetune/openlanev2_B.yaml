@@ -10,47 +10,10 @@
 #   python -m topogpt.evaluate --gt data/OpenLane-V2/data_dict_subset_B_val.pkl --pred runs/submission.pkl
 # Tables 4-6: configs/sweeps/openlanev2_B_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
 # configs/rehearse/finetune.yaml (tests/rehearsal runs this file that way).
-model:
-  init_args:
-    scheme: lora
-    bev_encoder:
-      depth: 50
-      weights: IMAGENET1K_V1  # torchvision's; or a local state-dict file where there is no internet
-      channels: 128
-      z_range: [-3.0, 2.0]
-      z_bins: 8
-      checkpoint: true
-    adapter:
-      depth: 4
-      heads: 8
-      steps: 6
-    lora:
-      rank: 16
-      alpha: 32.0
-    height:
-      mode: constant  # subset B: z = 0 (the ego frame on the road; OpenLane-V2 B lanes lie on it)
-      value: 0.0
-    optimizer:
-      class_path: torch.optim.AdamW
-      init_args:
-        lr: 0.0002
-        weight_decay: 0.01
-    scheduler:
-      class_path: topogpt.lightning.schedule.WarmupCosineLR
-      init_args:
-        warmup_steps: 500
-    num_eval_samples: 256
-    eval_batch_size: 32
-data:
-  class_path: topogpt.data.openlanev2.datamodule.OpenLaneV2DataModule
-  init_args:
-    root: data/OpenLane-V2
-    subset: B
-    image_scale: 0.5  # TopoNet's
-    degradation: null  # a pre-training setting: fine-tuning reads the GT raster, never the degraded condition
-    batch_size: 8
-    num_workers: 8
-trainer:
-  max_epochs: 24
-  precision: bf16-mixed
-  check_val_every_n_epoch: 2
+# It is subset A's run (configs/finetune/openlanev2_A.yaml, included by `config:` first) with three settings changed,
+# written as dotted keys: they apply on top of A's values, where a nested `model:` / `data:` block here would start
+# again from base.yaml's.
+config: openlanev2_A.yaml
+model.init_args.height.mode: constant  # subset B: z = 0 (the ego frame on the road; OpenLane-V2 B lanes lie on it)
+model.init_args.height.value: 0.0
+data.init_args.subset: B

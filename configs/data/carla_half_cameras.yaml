@@ -6,10 +6,7 @@
 class_path: topogpt.data.batches.datamodule.CarlaDataModule
 init_args:
   data_dir: data/carla_half
-  bev:
-    x_range: [-26.0, 26.0]
-    y_range: [-16.0, 16.0]
-    raster_size: [80, 128]
+  bev: bev/carla_half.yaml  # the half box
   tokenizer:
     max_lanes: 60
     point_order: ends_first

@@ -15,10 +15,7 @@ data:
     image_scale: 0.125
     batch_size: 16
     num_workers: 1
-    bev:
-      x_range: [-26.0, 26.0]
-      y_range: [-16.0, 16.0]
-      raster_size: [80, 128]
+    bev: ../data/bev/carla_half.yaml  # the main job's half box
     tokenizer:
       max_lanes: 60
       point_order: ends_first

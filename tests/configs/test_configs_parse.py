@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from jsonargparse import strip_meta
 
 from topogpt.cli import TopoGPTCLI, cli_main
 
@@ -135,8 +136,8 @@ def test_the_finetuning_data_has_the_pretraining_box_and_tokenizer():
     pre = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml").data.init_args
     ft = _parse(FT_BASE, FT_TINY).data.init_args
     pred = _parse(FT_BASE, FT_TINY, CONFIGS / "finetune" / "predict_carla_A.yaml").data.init_args
-    for other in (ft, pred):
-        assert other.bev == pre.bev and other.tokenizer == pre.tokenizer
+    for other in (ft, pred):  # the values: each names configs/data/bev/carla_half.yaml from its own folder
+        assert strip_meta(other.bev) == strip_meta(pre.bev) and other.tokenizer == pre.tokenizer
     assert ft.data_dir == pre.data_dir and ft.degradation is None and ft.sensors.rig == "openlanev2_A"
 
 

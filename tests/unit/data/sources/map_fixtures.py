@@ -37,71 +37,84 @@ def write_lanelet2_osm(
     ('yes' by default; None writes no tag), `reverse` (roles among 'left', 'right', 'center' whose
     way is stored against the travel direction), `tags` (extra lanelet tags).
     """
-    from lanelet2.core import BasicPoint3d
-    from lanelet2.io import Origin
-    from lanelet2.projection import UtmProjector
-
-    proj = UtmProjector(Origin(*origin))
-    nodes: dict[tuple[int, int], int] = {}
-    written: dict[tuple[int, ...], int] = {}  # node ids of a shared-able way (both orders) -> way id
-    node_xml, way_xml, rel_xml = [], [], []
-    next_id = [100000]
-
-    def nid(p) -> int:
-        x, y = float(p[0]), float(p[1]) * (-1.0 if left_handed else 1.0)
-        key = (round(x * 1000), round(y * 1000))
-        if key not in nodes:
-            nodes[key] = next_id[0]
-            next_id[0] += 1
-            gps = proj.reverse(BasicPoint3d(x, y, 0.0))
-            node_xml.append(
-                f'  <node id="{nodes[key]}" visible="true" version="1" '
-                f'lat="{_xml_num(gps.lat)}" lon="{_xml_num(gps.lon)}">'
-                f'<tag k="ele" v="0"/></node>'
-            )
-        return nodes[key]
-
-    def way(points, tags, reverse: bool = False, share: bool = False) -> int:
-        refs = [nid(p) for p in np.asarray(points, dtype=np.float64)]
-        if reverse:
-            refs = refs[::-1]
-        if share and tuple(refs) in written:
-            return written[tuple(refs)]
-        wid = next_id[0]
-        next_id[0] += 1
-        if share:
-            written[tuple(refs)] = written[tuple(refs[::-1])] = wid
-        body = "".join(f'<nd ref="{r}"/>' for r in refs) + "".join(f'<tag k="{k}" v="{v}"/>' for k, v in tags.items())
-        way_xml.append(f'  <way id="{wid}" visible="true" version="1">{body}</way>')
-        return wid
-
-    line_tags = {"type": "line_thin", "subtype": "solid"} if mark else {}
-    for ll in lanelets:
-        rev = set(ll.get("reverse", ()))
-        left = way(ll["left"], line_tags, "left" in rev, share_ways)
-        right = way(ll["right"], {"type": "line_thin", "subtype": "dashed"} if mark else {}, "right" in rev, share_ways)
-        members = f'<member type="way" ref="{left}" role="left"/><member type="way" ref="{right}" role="right"/>'
-        if centerline:
-            c = ll.get("center")
-            if c is None:
-                c = (np.asarray(ll["left"], float) + np.asarray(ll["right"], float)) / 2
-            members += f'<member type="way" ref="{way(c, {}, "center" in rev)}" role="centerline"/>'
-        tags = f'<tag k="type" v="lanelet"/><tag k="subtype" v="{ll.get("subtype", "road")}"/>'
-        if ll.get("one_way", "yes") is not None:
-            tags += f'<tag k="one_way" v="{ll.get("one_way", "yes")}"/>'
-        tags += f'<tag k="is_intersection" v="{"yes" if ll.get("intersection") else "no"}"/>'
-        tags += "".join(f'<tag k="{k}" v="{v}"/>' for k, v in ll.get("tags", {}).items())
-        rel_xml.append(f'  <relation id="{ll["id"]}" visible="true" version="1">{members}{tags}</relation>')
+    w = _OsmWriter(origin, left_handed)
+    rel_xml = [_lanelet_relation(w, ll, mark=mark, centerline=centerline, share_ways=share_ways) for ll in lanelets]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         '<?xml version="1.0"?>\n<osm version="0.6" generator="lanelet2">\n'
-        + "\n".join(node_xml + way_xml + rel_xml)
+        + "\n".join(w.node_xml + w.way_xml + rel_xml)
         + "\n</osm>\n"
     )
     if metadata is not False:
         meta = {"name": path.stem, "left_handed_coordinates": left_handed, **(metadata or {})}
         (path.parent / "metadata.json").write_text(json.dumps({k: v for k, v in meta.items() if v is not None}))
     return path
+
+
+class _OsmWriter:
+    """The nodes and ways of an OSM file being written: points equal to 1 mm share a node."""
+
+    def __init__(self, origin: tuple[float, float], left_handed: bool) -> None:
+        from lanelet2.io import Origin
+        from lanelet2.projection import UtmProjector
+
+        self.proj = UtmProjector(Origin(*origin))
+        self.left_handed = left_handed
+        self.nodes: dict[tuple[int, int], int] = {}
+        self.written: dict[tuple[int, ...], int] = {}  # node ids of a shared-able way (both orders) -> way id
+        self.node_xml: list[str] = []
+        self.way_xml: list[str] = []
+        self.next_id = 100000
+
+    def nid(self, p) -> int:
+        from lanelet2.core import BasicPoint3d
+
+        x, y = float(p[0]), float(p[1]) * (-1.0 if self.left_handed else 1.0)
+        key = (round(x * 1000), round(y * 1000))
+        if key not in self.nodes:
+            self.nodes[key] = self.next_id
+            self.next_id += 1
+            gps = self.proj.reverse(BasicPoint3d(x, y, 0.0))
+            self.node_xml.append(
+                f'  <node id="{self.nodes[key]}" visible="true" version="1" '
+                f'lat="{_xml_num(gps.lat)}" lon="{_xml_num(gps.lon)}">'
+                f'<tag k="ele" v="0"/></node>'
+            )
+        return self.nodes[key]
+
+    def way(self, points, tags, reverse: bool = False, share: bool = False) -> int:
+        refs = [self.nid(p) for p in np.asarray(points, dtype=np.float64)]
+        if reverse:
+            refs = refs[::-1]
+        if share and tuple(refs) in self.written:
+            return self.written[tuple(refs)]
+        wid = self.next_id
+        self.next_id += 1
+        if share:
+            self.written[tuple(refs)] = self.written[tuple(refs[::-1])] = wid
+        body = "".join(f'<nd ref="{r}"/>' for r in refs) + "".join(f'<tag k="{k}" v="{v}"/>' for k, v in tags.items())
+        self.way_xml.append(f'  <way id="{wid}" visible="true" version="1">{body}</way>')
+        return wid
+
+
+def _lanelet_relation(w: _OsmWriter, ll: dict, *, mark: str | None, centerline: bool, share_ways: bool) -> str:
+    """The `<relation>` of one lanelet dict (`write_lanelet2_osm`), its ways written into `w`."""
+    line_tags = {"type": "line_thin", "subtype": "solid"} if mark else {}
+    rev = set(ll.get("reverse", ()))
+    left = w.way(ll["left"], line_tags, "left" in rev, share_ways)
+    right = w.way(ll["right"], {"type": "line_thin", "subtype": "dashed"} if mark else {}, "right" in rev, share_ways)
+    members = f'<member type="way" ref="{left}" role="left"/><member type="way" ref="{right}" role="right"/>'
+    if centerline:
+        c = ll.get("center")
+        if c is None:
+            c = (np.asarray(ll["left"], float) + np.asarray(ll["right"], float)) / 2
+        members += f'<member type="way" ref="{w.way(c, {}, "center" in rev)}" role="centerline"/>'
+    tags = f'<tag k="type" v="lanelet"/><tag k="subtype" v="{ll.get("subtype", "road")}"/>'
+    if ll.get("one_way", "yes") is not None:
+        tags += f'<tag k="one_way" v="{ll.get("one_way", "yes")}"/>'
+    tags += f'<tag k="is_intersection" v="{"yes" if ll.get("intersection") else "no"}"/>'
+    tags += "".join(f'<tag k="{k}" v="{v}"/>' for k, v in ll.get("tags", {}).items())
+    return f'  <relation id="{ll["id"]}" visible="true" version="1">{members}{tags}</relation>'
 
 
 #: Georeferenced origin of `ordinary_map` (near Karlsruhe, as the Lanelet2 project's sample map).

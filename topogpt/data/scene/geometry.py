@@ -1,5 +1,9 @@
 """Vectorised lane geometry: arc-length resampling, cubic Bezier fit/evaluation, Frechet and Chamfer distances.
 
+The one owner of these: the scene ops (LaneGraph), the renderer and the metrics call the resampler
+(`resample_polylines`, with `resample_lanes` and `resample_flat` on top) and the Frechet distance
+(`discrete_frechet`, with `frechet_distance` on top) from here.
+
 Everything works on whole batches at once: (M, K, 2) arrays of M polylines with K points each, or a
 flat point array plus offsets for polylines of different lengths. No Python loop runs over lanes or
 points; the only loops are over the anti-diagonals of the Frechet recursion (K1 + K2 - 1 steps, each
@@ -45,7 +49,15 @@ def cumulative_length(lanes: np.ndarray) -> np.ndarray:
     return out
 
 
-def resample_lanes(lanes: np.ndarray, k: int) -> np.ndarray:
+#: How a resampler sums arc length (in the x-y plane) along flat polylines. All three give the same lengths up to
+#: rounding; each caller keeps the arithmetic it always had, so that its outputs stay the same bits (issue 28):
+#: "hypot": np.hypot segment lengths, one running sum over all polylines (LaneGraph, the shards, the export);
+#: "norm": np.linalg.norm segment lengths, one running sum (the renderer's boundary samples, `resample_flat`);
+#: "norm_per_line": np.linalg.norm segment lengths, a running sum that restarts on every polyline (the metrics).
+ArcSum = Literal["hypot", "norm", "norm_per_line"]
+
+
+def resample_lanes(lanes: np.ndarray, k: int, arc: ArcSum = "hypot") -> np.ndarray:
     """Resample M polylines of K0 points to k points spaced uniformly in arc length.
 
     Endpoints are kept exactly. A zero-length polyline comes back as k copies of its first point.
@@ -53,6 +65,7 @@ def resample_lanes(lanes: np.ndarray, k: int) -> np.ndarray:
     Args:
         lanes: (M, K0, C) polylines, K0 >= 2.
         k: points per lane wanted, >= 2.
+        arc: how arc length is summed (`ArcSum`).
 
     Returns:
         (M, k, C) array of the input dtype.
@@ -62,17 +75,21 @@ def resample_lanes(lanes: np.ndarray, k: int) -> np.ndarray:
         raise ValueError(f"resample_lanes: expected (M, K>=2, C) lanes, got shape {lanes.shape}")
     m, k0, c = lanes.shape
     offsets = np.arange(m + 1, dtype=np.int64) * k0
-    return resample_polylines(lanes.reshape(m * k0, c), offsets, k).astype(lanes.dtype, copy=False)
+    return resample_polylines(lanes.reshape(m * k0, c), offsets, k, arc).astype(lanes.dtype, copy=False)
 
 
-def resample_polylines(points: np.ndarray, offsets: np.ndarray, k: int) -> np.ndarray:
+def resample_polylines(points: np.ndarray, offsets: np.ndarray, k: int, arc: ArcSum = "hypot") -> np.ndarray:
     """Resample polylines of different lengths, stored flat, to k points each (uniform arc length).
+
+    The one resampler of the project: `resample_lanes`, `resample_flat`, LaneGraph and the metrics all
+    come here. Arc length runs in the x-y plane; further coordinates (z) are interpolated alike.
 
     Args:
         points: (sum K_i, C) all polylines' points, one after another.
         offsets: (M + 1,) start index of each polyline in `points`, last entry = len(points);
             every polyline needs at least 2 points.
         k: points per output lane, >= 2.
+        arc: how arc length is summed (`ArcSum`).
 
     Returns:
         (M, k, C) float64 resampled lanes, endpoints exact.
@@ -84,30 +101,101 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, k: int) -> np.nd
     m = len(offsets) - 1
     if m == 0:
         return np.zeros((0, k, points.shape[-1]), dtype=np.float64)
+    cum = arc_lengths(points, offsets, arc)  # (N,)
+    first, last = offsets[:-1], offsets[1:] - 1
+    start = cum[first]  # (M,)
+    length = cum[last] - start  # (M,)
+    target = start[:, None] + length[:, None] * unit_steps(k)[None, :]  # (M, k)
+    j, w = _locate(cum, offsets, np.repeat(np.arange(m), k), target.ravel())  # (M k,) each
+    w = w[:, None]
+    out = (points[j] * (1.0 - w) + points[j + 1] * w).reshape(m, k, -1)  # (M k, C) -> (M, k, C)
+    out[:, 0] = points[first]
+    out[:, -1] = points[last]
+    return out
+
+
+def resample_flat(points: np.ndarray, counts: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polylines given flat ((P, 2) points, (n,) point counts >= 2) resampled every `step` metres of arc,
+    both ends kept, all at once. Returns (points (Q, 2), (n,) new counts).
+
+    Polyline i gets max(2, ceil(L_i / step) + 1) points at arc lengths L_i j / (n_i - 1), written
+    p + f (q - p) and its ends not overwritten: the renderer's arithmetic, kept bit for bit ("norm" arc).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    counts = np.asarray(counts, np.int64)
+    n = len(counts)
+    if n == 0:
+        return np.zeros((0, points.shape[-1])), np.zeros(0, np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    arc = arc_lengths(points, offsets, "norm")
+    first, last = offsets[:-1], offsets[1:] - 1
+    start, total = arc[first], arc[last] - arc[first]
+    new = np.maximum(2, np.ceil(total / step).astype(np.int64) + 1)
+    owner = np.repeat(np.arange(n), new)
+    j = np.arange(new.sum()) - np.repeat(np.cumsum(new) - new, new)
+    target = start[owner] + total[owner] * j / (new[owner] - 1)
+    k, f = _locate(arc, offsets, owner, target)
+    out = points[k] + f[:, None] * (points[k + 1] - points[k])
+    return out, new
+
+
+def arc_lengths(points: np.ndarray, offsets: np.ndarray, arc: ArcSum = "hypot") -> np.ndarray:
+    """Running arc length in the x-y plane at every point of flat polylines.
+
+    Args:
+        points: (N, C) the polylines' points, one polyline after another.
+        offsets: (M + 1,) start of each polyline in `points`, last entry N; at least 2 points each.
+        arc: how the lengths are summed (`ArcSum`).
+
+    Returns:
+        (N,) float64: 0 at the first point, then the length up to each point, over all polylines so far
+        ("hypot", "norm"; a step from one polyline to the next counts 0) or along its own ("norm_per_line").
+    """
     counts = np.diff(offsets)
     if (counts < 2).any():
         raise ValueError(f"resample: every polyline needs >= 2 points, got counts {counts[counts < 2][:5]}")
-    # Global cumulative length over the flat array; segments crossing two polylines are zeroed.
     step = np.diff(points[:, :2], axis=0)
-    seg = np.hypot(step[:, 0], step[:, 1])  # (N-1,) arc length runs in the x-y plane
+    seg = np.hypot(step[:, 0], step[:, 1]) if arc == "hypot" else np.linalg.norm(step, axis=-1)  # (N-1,)
     seg[offsets[1:-1] - 1] = 0.0
-    cum = np.concatenate([[0.0], np.cumsum(seg)])  # (N,)
-    start = cum[offsets[:-1]]  # (M,)
-    length = cum[offsets[1:] - 1] - start  # (M,)
-    frac = unit_steps(k)  # (k,)
-    target = start[:, None] + length[:, None] * frac[None, :]  # (M, k)
-    # Segment index j within the flat array such that cum[j] <= target < cum[j+1], kept inside its lane.
-    j = np.searchsorted(cum, target, side="right") - 1  # (M, k)
-    j = np.clip(j, offsets[:-1, None], offsets[1:, None] - 2)
-    c0, c1 = cum[j], cum[j + 1]
-    span = c1 - c0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(span > 0, (target - c0) / np.where(span > 0, span, 1.0), 0.0)
-    w = np.clip(w, 0.0, 1.0)[..., None]
-    out = points[j] * (1.0 - w) + points[j + 1] * w  # (M, k, C)
-    out[:, 0] = points[offsets[:-1]]
-    out[:, -1] = points[offsets[1:] - 1]
-    return out
+    inc = np.concatenate([[0.0], seg])  # (N,) length of the step that ends at each point
+    if arc != "norm_per_line":
+        return np.cumsum(inc)
+    line = np.repeat(np.arange(len(counts)), counts)  # (N,) polyline of each point
+    col = np.arange(len(points)) - offsets[line]
+    rows = np.zeros((len(counts), int(counts.max())))  # (M, K_max): each polyline's steps, summed in order
+    rows[line, col] = inc
+    return np.cumsum(rows, axis=1)[line, col]
+
+
+def _locate(cum: np.ndarray, offsets: np.ndarray, owner: np.ndarray, target: np.ndarray) -> tuple:
+    """Segment j (points j, j + 1) of flat polylines holding each target arc length, and the weight there.
+
+    Args:
+        cum: (N,) `arc_lengths` of the polylines.
+        offsets: (M + 1,) their offsets.
+        owner: (Q,) polyline of each target.
+        target: (Q,) arc lengths, on the scale of `cum`.
+
+    Returns:
+        (Q,) int64 j with cum[j] <= target < cum[j + 1] inside the owner's polyline (clipped to its first
+        and last segment), and (Q,) weights (target - cum[j]) / (cum[j + 1] - cum[j]) in [0, 1] (0 on a
+        zero-length segment).
+    """
+    line = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))  # (N,)
+    # (polyline, arc length) pairs searched at once: complex numbers order by real, then imaginary part,
+    # so j stays inside its polyline whether the running sum spans all polylines or restarts on each.
+    j = np.searchsorted(line + 1j * cum, owner + 1j * target, side="right") - 1
+    j = np.clip(j, offsets[:-1][owner], offsets[1:][owner] - 2)
+    span = cum[j + 1] - cum[j]
+    w = np.clip(np.divide(target - cum[j], span, out=np.zeros_like(target), where=span > 0), 0.0, 1.0)
+    return j, w
+
+
+def polyline_lengths(points: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(M,) x-y length of each flat polyline (`points` (N, C), `offsets` (M + 1,), polylines of >= 1 point)."""
+    seg = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=-1)
+    seg[offsets[1:-1] - 1] = 0.0
+    return np.add.reduceat(np.append(seg, 0.0), offsets[:-1]) if len(seg) else np.zeros(len(offsets) - 1)
 
 
 def bernstein(t: np.ndarray) -> np.ndarray:
@@ -261,34 +349,52 @@ def pairwise_point_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def frechet_distance(a: np.ndarray, b: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
     """Discrete Frechet distance (Eiter & Mannila 1994) between paired polylines; direction matters.
 
-    Vectorised over pairs; the recursion runs over the K1 + K2 - 1 anti-diagonals.
-
     Args:
         a: (P, K1, C) polylines.
         b: (P, K2, C) polylines.
         dist: optional precomputed (P, K1, K2) point distances.
 
     Returns:
-        (P,) distances.
+        (P,) distances, of the dtype of the point distances (`discrete_frechet` of them).
     """
     d = pairwise_point_distances(a, b) if dist is None else dist
-    p, k1, k2 = d.shape
-    if p == 0:
-        return np.zeros(0, dtype=d.dtype)
-    ca = np.full((p, k1, k2), np.inf, dtype=d.dtype)
-    ca[:, 0, 0] = d[:, 0, 0]
-    for s in range(1, k1 + k2 - 1):
-        i = np.arange(max(0, s - k2 + 1), min(k1, s + 1))
-        j = s - i
-        best = np.full((p, len(i)), np.inf, dtype=d.dtype)
-        up = i > 0
-        best[:, up] = ca[:, i[up] - 1, j[up]]
-        left = j > 0
-        best[:, left] = np.minimum(best[:, left], ca[:, i[left], j[left] - 1])
-        diag = up & left
-        best[:, diag] = np.minimum(best[:, diag], ca[:, i[diag] - 1, j[diag] - 1])
-        ca[:, i, j] = np.maximum(best, d[:, i, j])
-    return ca[:, -1, -1]
+    # the recursion only selects entries of d (min / max), so the float64 result casts back exactly
+    return discrete_frechet(d).astype(d.dtype, copy=False)
+
+
+def discrete_frechet(dist: np.ndarray) -> np.ndarray:
+    """Discrete Frechet distance (Eiter-Mannila) from point distances, vectorised over pairs.
+
+    The recursion ca[i, j] = max(min(ca[i-1, j], ca[i, j-1], ca[i-1, j-1]), d[i, j]) runs over the
+    K1 + K2 - 1 anti-diagonals, stored skewed (diagonal s holds entries i = 0..K1-1, j = s - i, inf
+    outside the table), so each step is three shifted slices; values are those of the plain recursion.
+
+    Args:
+        dist: (Q, K1, K2) point distances.
+
+    Returns:
+        (Q,) float64 distances.
+    """
+    q, k1, k2 = dist.shape
+    if q == 0:
+        return np.zeros(0)
+    n_diag = k1 + k2 - 1
+    i = np.arange(k1)
+    j = np.arange(n_diag)[:, None] - i[None, :]  # (S, K1)
+    ok = (j >= 0) & (j < k2)
+    skew = np.where(ok[None], dist[:, i[None, :], np.clip(j, 0, k2 - 1)], np.inf)  # (Q, S, K1), inf off-table
+    # Buffers hold a diagonal in columns 1..K1 and inf in column 0, so "index i - 1" is a view.
+    prev2 = np.full((q, k1 + 1), np.inf)  # diagonal s-2
+    prev = np.full((q, k1 + 1), np.inf)  # diagonal s-1
+    prev[:, 1] = dist[:, 0, 0]
+    cur = np.full((q, k1 + 1), np.inf)
+    for s in range(1, n_diag):
+        # min over (i-1, j) = prev[i-1], (i, j-1) = prev[i], (i-1, j-1) = prev2[i-1]; then max with d
+        np.minimum(prev[:, :-1], prev[:, 1:], out=cur[:, 1:])
+        np.minimum(cur[:, 1:], prev2[:, :-1], out=cur[:, 1:])
+        np.maximum(cur[:, 1:], skew[:, s], out=cur[:, 1:])  # off-table entries: max(., inf) = inf
+        prev2, prev, cur = prev, cur, prev2
+    return prev[:, k1].copy()
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:

@@ -2,7 +2,8 @@
 discrete Frechet, both relaxed by the GT lane's distance to the ego), for many frames at once.
 
 Definitions: docs/metrics.md, "Lane level", steps 1-3; the matching and the metrics on top:
-`topogpt.metrics.functional.lane_level`, which re-exports the public names. Speed without changing a
+`topogpt.metrics.functional.lane_level`, which re-exports the public names. The Frechet recursion is
+`topogpt.data.scene.geometry.discrete_frechet`, the project's one. Speed without changing a
 value: frames are batched (a few array operations per batch of frames, at most `PAIR_BUDGET` lane pairs),
 and point distances are computed only for lane pairs whose bounding boxes leave the Chamfer mask possible
 (the numbers are those of the devkit's `cdist`).
@@ -14,6 +15,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from topogpt.data.scene.geometry import discrete_frechet
 
 #: Distance thresholds of the matching, metres (devkit THRESHOLDS_FRECHET).
 THRESHOLDS: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -216,38 +219,3 @@ def _min_over(a: np.ndarray, axis: int) -> np.ndarray:
     for k in range(1, len(a)):
         np.minimum(out, a[k], out=out)
     return out
-
-
-def discrete_frechet(dist: np.ndarray) -> np.ndarray:
-    """Discrete Frechet distance (Eiter-Mannila) from point distances, vectorised over pairs.
-
-    The recursion ca[i, j] = max(min(ca[i-1, j], ca[i, j-1], ca[i-1, j-1]), d[i, j]) runs over the
-    K1 + K2 - 1 anti-diagonals, stored skewed (diagonal s holds entries i = 0..K1-1, j = s - i, inf
-    outside the table), so each step is three shifted slices; values are those of the plain recursion.
-
-    Args:
-        dist: (Q, K1, K2) point distances.
-
-    Returns:
-        (Q,) distances.
-    """
-    q, k1, k2 = dist.shape
-    if q == 0:
-        return np.zeros(0)
-    n_diag = k1 + k2 - 1
-    i = np.arange(k1)
-    j = np.arange(n_diag)[:, None] - i[None, :]  # (S, K1)
-    ok = (j >= 0) & (j < k2)
-    skew = np.where(ok[None], dist[:, i[None, :], np.clip(j, 0, k2 - 1)], np.inf)  # (Q, S, K1), inf off-table
-    # Buffers hold a diagonal in columns 1..K1 and inf in column 0, so "index i - 1" is a view.
-    prev2 = np.full((q, k1 + 1), np.inf)  # diagonal s-2
-    prev = np.full((q, k1 + 1), np.inf)  # diagonal s-1
-    prev[:, 1] = dist[:, 0, 0]
-    cur = np.full((q, k1 + 1), np.inf)
-    for s in range(1, n_diag):
-        # min over (i-1, j) = prev[i-1], (i, j-1) = prev[i], (i-1, j-1) = prev2[i-1]; then max with d
-        np.minimum(prev[:, :-1], prev[:, 1:], out=cur[:, 1:])
-        np.minimum(cur[:, 1:], prev2[:, :-1], out=cur[:, 1:])
-        np.maximum(cur[:, 1:], skew[:, s], out=cur[:, 1:])  # off-table entries: max(., inf) = inf
-        prev2, prev, cur = prev, cur, prev2
-    return prev[:, k1].copy()

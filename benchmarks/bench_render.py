@@ -17,8 +17,15 @@ import cv2
 import numpy as np
 from litdata import StreamingDataset
 
+from topogpt.data.cameras.render import (
+    RenderConfig,
+    RoadScene,
+    draw_texture,
+    place_vehicles,
+    render_frame,
+    vehicle_views,
+)
 from topogpt.data.cameras.rig import camera_rig
-from topogpt.data.cameras.render import RenderConfig, RoadScene, draw_texture, place_vehicles, render_frame, vehicle_views
 from topogpt.data.cameras.sensors import record_bounds
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from topogpt.data.cameras.rig import camera_rig
 from topogpt.data.cameras.render import (
     CENTRE,
     DASHED,
@@ -27,6 +26,7 @@ from topogpt.data.cameras.render import (
     to_texels,
     vehicle_views,
 )
+from topogpt.data.cameras.rig import camera_rig
 
 A = camera_rig("openlanev2_A", scale=1 / 8)
 B = camera_rig("openlanev2_B", scale=1 / 8)

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from topogpt.data.batches.augment import GlobalAugment
-from topogpt.data.scene.bev import PAPER_BEV
-from topogpt.data.cameras.rig import camera_rig
 from topogpt.data.batches.datamodule import LaneGraphDataModule
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.data.cameras.render import RenderConfig
+from topogpt.data.cameras.rig import camera_rig
 from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, move_rigs, rig_of
+from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
 PLAIN = RenderConfig(vehicles=(0, 0), brightness=0.0, exposure=0.0, white_balance=0.0, noise=0.0)

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from topogpt.data.scene.bev import BEVGrid
-from topogpt.data.cameras.rig import RIGS, CameraRig, camera_rig, front_crop_rows
-from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.cameras.render import RenderConfig, RoadScene, render_frame
+from topogpt.data.cameras.rig import RIGS, CameraRig, camera_rig, front_crop_rows
 from topogpt.data.maps.shards import record_boundaries, record_to_graph
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.lane_graph import LaneGraph
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class SensorConfig:
         pad_to: every view is padded (bottom / right) to a common size, a multiple of this.
         crop_front: cut subset A's portrait front camera to TopoNet's rows 356:1906 (of 2048), as the
             OpenLane-V2 image pipeline does, so rendered and real batches have one shape.
-        render: rendering options (`topogpt.data.cameras.render.RenderConfig`); its box is set to the DataModule's.
+        render: rendering options (`topogpt.data.cameras.render.RenderConfig`); its `bev` is set to the DataModule's.
     """
 
     rig: str = "openlanev2_A"
@@ -71,7 +71,7 @@ class CameraRenderer:
         if cfg.crop_front and rig.hw[0, 0] > rig.hw[0, 1]:  # subset A's portrait front camera
             rig = rig.cropped(0, *front_crop_rows(int(rig.hw[0, 0])))
         self.rig = rig
-        self.render_cfg = replace(cfg.render, x_range=tuple(bev.x_range), y_range=tuple(bev.y_range))
+        self.render_cfg = replace(cfg.render, bev=bev)
 
     @property
     def image_hw(self) -> tuple[int, int]:

@@ -16,7 +16,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from topogpt.data.scene.geometry import clip_polylines, resample_lanes, resample_polylines
+from topogpt.data.scene.crop import crop_graph
+from topogpt.data.scene.geometry import polyline_lengths, resample_lanes, resample_polylines
 
 log = logging.getLogger(__name__)
 
@@ -196,10 +197,7 @@ class LaneGraph:
         if kept:
             flat = np.concatenate(kept)
             offsets = np.concatenate([[0], np.cumsum([len(p) for p in kept])])
-            seg = np.linalg.norm(np.diff(flat[:, :2], axis=0), axis=-1)
-            seg[offsets[1:-1] - 1] = 0.0
-            length = np.add.reduceat(np.append(seg, 0.0), offsets[:-1]) if len(seg) else np.zeros(len(kept))
-            ok = length >= MIN_LANE_LENGTH
+            ok = polyline_lengths(flat, offsets) >= MIN_LANE_LENGTH
             if (~ok).any():
                 skips["zero_length_lanes"] = int((~ok).sum())
             res = resample_polylines(flat, offsets, k)[ok]
@@ -372,86 +370,7 @@ class LaneGraph:
         metres are dropped and counted in `skips['cropped_short_pieces']`.
         """
         k = self.num_points if k is None else k
-        m = self.num_lanes
-        if m == 0:
-            return self.resample(k)
-        (x0, x1), (y0, y1) = x_range, y_range
-        pts = self.lanes
-        inside = (pts[..., 0] >= x0) & (pts[..., 0] <= x1) & (pts[..., 1] >= y0) & (pts[..., 1] <= y1)  # (M, K)
-        full = inside.all(axis=1)
-        if full.all():
-            return self.resample(k)
-        part = np.flatnonzero(~full)
-        pieces, piece_lane = clip_polylines(
-            self.lanes[part], None if self.z is None else self.z[part], x_range, y_range, inside[part]
-        )
-        # pieces: list of flat points + offsets; piece_lane: index into `part` for every piece
-        flat, offsets = pieces
-        n_piece = len(offsets) - 1
-        if n_piece:
-            seg = np.linalg.norm(np.diff(flat[:, :2], axis=0), axis=-1)
-            seg[offsets[1:-1] - 1] = 0.0
-            plen = np.add.reduceat(np.append(seg, 0.0), offsets[:-1])
-            long_enough = plen >= max(min_length, MIN_LANE_LENGTH)
-            res = resample_polylines(flat, offsets, k)  # (P, k, C)
-            res[..., 0] = np.clip(res[..., 0], x0, x1)
-            res[..., 1] = np.clip(res[..., 1], y0, y1)
-        else:
-            long_enough = np.zeros(0, bool)
-            res = np.zeros((0, k, 2 if self.z is None else 3))
-        skips = dict(self.skips)
-        n_short = int((~long_enough).sum())
-        if n_short:
-            skips["cropped_short_pieces"] = skips.get("cropped_short_pieces", 0) + n_short
-        # Assemble: full lanes first (resampled if k differs), then pieces, then restore lane order.
-        full_idx = np.flatnonzero(full)
-        full_g = self.subset(full_idx).resample(k)
-        piece_src = part[piece_lane][long_enough]  # original lane index of each kept piece
-        res = res[long_enough]
-        # Which kept piece starts at its lane's original start / ends at its lane's original end.
-        lane_first_in = inside[:, 0]
-        lane_last_in = inside[:, -1]
-        order_src = np.concatenate([full_idx, piece_src])
-        n_full = len(full_idx)
-        # First / last piece of each lane among all pieces, before short ones were dropped.
-        first_piece = _mark_run_ends(piece_lane, first=True)[long_enough]
-        last_piece = _mark_run_ends(piece_lane, first=False)[long_enough]
-        is_first = np.concatenate([np.ones(n_full, bool), first_piece])
-        is_last = np.concatenate([np.ones(n_full, bool), last_piece])
-        starts_at_start = is_first & lane_first_in[order_src]
-        ends_at_end = is_last & lane_last_in[order_src]
-        lanes_out = np.concatenate([full_g.lanes, res[..., :2].astype(np.float32)])
-        z_out = None if self.z is None else np.concatenate([full_g.z, res[..., 2].astype(np.float32)])
-        # Stable order: by original lane index, pieces in travel order.
-        order = np.argsort(order_src, kind="stable")
-        order_src, starts_at_start, ends_at_end = order_src[order], starts_at_start[order], ends_at_end[order]
-        lanes_out = lanes_out[order]
-        z_out = None if z_out is None else z_out[order]
-        # Edge remap: pred -> its piece ending at the original end; succ -> its piece starting at the start.
-        end_piece = np.full(m, -1, np.int64)
-        start_piece = np.full(m, -1, np.int64)
-        pos = np.arange(len(order_src))
-        end_piece[order_src[ends_at_end]] = pos[ends_at_end]
-        start_piece[order_src[starts_at_start]] = pos[starts_at_start]
-        e = self.edges
-        if len(e):
-            e = np.stack([end_piece[e[:, 0]], start_piece[e[:, 1]]], axis=1)
-            lost = (e < 0).any(axis=1)
-            if lost.any():
-                skips["cropped_edges"] = skips.get("cropped_edges", 0) + int(lost.sum())
-            e = e[~lost]
-        gone = m - len(np.unique(order_src))
-        if gone:
-            skips["cropped_lanes"] = skips.get("cropped_lanes", 0) + gone
-        return LaneGraph._raw(
-            np.ascontiguousarray(lanes_out),
-            np.ascontiguousarray(e),
-            z_out,
-            None if self.ids is None else self.ids[order_src],
-            None if self.scores is None else self.scores[order_src],
-            self.name,
-            skips,
-        )
+        return crop_graph(self, x_range, y_range, k, max(min_length, MIN_LANE_LENGTH))
 
     # ------------------------------------------------------------------ batches of scenes
     @staticmethod
@@ -558,16 +477,3 @@ def spatial_order(
     if group is not None:
         stack.append(np.asarray(group)[None])
     return np.lexsort(np.concatenate(stack, axis=0)).astype(np.int64)
-
-
-def _mark_run_ends(run_key: np.ndarray, first: bool) -> np.ndarray:
-    """Mark the first (or last) element of each run of equal `run_key` (pieces arrive grouped by lane)."""
-    n = len(run_key)
-    if n == 0:
-        return np.zeros(0, bool)
-    mark = np.ones(n, bool)
-    if first:
-        mark[1:] = run_key[1:] != run_key[:-1]
-    else:
-        mark[:-1] = run_key[1:] != run_key[:-1]
-    return mark

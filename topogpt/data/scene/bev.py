@@ -1,7 +1,8 @@
 """The geometry of a scene, in one place: the BEV box, its raster, the point grid and the token layout.
 
 Everything that turns metres into pixels, bins or token ids takes a `BEVGrid` (the tokenizer, the raster,
-scene cropping and augmentation, drawing, the model's point heads, decoding constraints and the losses).
+scene cropping and augmentation, drawing, the renderer's ground texture (`RenderConfig.bev`), the point-level
+metrics (`PointLevelConfig.bev`), the model's point heads, decoding constraints and the losses).
 A DataModule builds one from its config and the CLI links the same settings to the model, so tokens,
 raster and model cannot disagree about the box.
 

@@ -1,16 +1,16 @@
 """Parameters of the point-level metrics: `PointLevelConfig` (every threshold, window and reference
-quirk, any field settable by name), the named `PRESETS` ("openlanev2": our defaults on the paper's BEV
-box `topogpt.data.scene.bev.PAPER_BEV`; "cgnet_reference": CGNet's evaluator code, which clamps no point;
-"cgnet_nuscenes": the same after the crop of CGNet's nuScenes data pipeline, lane points clamped into
-its 30 m x 60 m patch) and `resolve_config`, which picks a preset and replaces fields. Definitions:
-docs/metrics.md, "Point level".
+quirk, any field settable by name; the BEV box is a `topogpt.data.scene.bev.BEVGrid`), the named
+`PRESETS` ("openlanev2": our defaults on the paper's BEV box `PAPER_BEV`; "cgnet_reference": CGNet's
+evaluator code, which clamps no point; "cgnet_nuscenes": the same after the crop of CGNet's nuScenes
+data pipeline, lane points clamped into its 30 m x 60 m patch) and `resolve_config`, which picks a
+preset and replaces fields. Definitions: docs/metrics.md, "Point level".
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
-from topogpt.data.scene.bev import PAPER_BEV
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 
 
 @dataclass(frozen=True)
@@ -18,9 +18,8 @@ class PointLevelConfig:
     """Parameters of the point-level metrics; presets in `PRESETS`, any field settable by name.
 
     Attributes:
-        bev_x: BEV box x range (metres): the G-IoU raster (`iou_image` None), the default GEO window,
-            and the clamp.
-        bev_y: BEV box y range.
+        bev: the BEV box (`BEVGrid`, or its fields as a dict; its x_range / y_range, metres): the G-IoU
+            raster (`iou_image` None), the default GEO window, and the clamp.
         clamp: clamp every lane point into the BEV box before scoring (CGNet's evaluator clamps
             nothing; its nuScenes pipeline clamps GT points into the patch, preset "cgnet_nuscenes").
         iou_resolution: metres per pixel of the G-IoU raster.
@@ -60,8 +59,7 @@ class PointLevelConfig:
             takes that node.
     """
 
-    bev_x: tuple[float, float] = PAPER_BEV.x_range
-    bev_y: tuple[float, float] = PAPER_BEV.y_range
+    bev: BEVGrid = PAPER_BEV
     clamp: bool = True
     iou_resolution: float = 1.0
     iou_width: int = 1
@@ -86,15 +84,12 @@ class PointLevelConfig:
     apls_renaming: bool = False
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "bev", BEVGrid.coerce(self.bev))  # frozen; BEVGrid checks lo < hi
         for name in ("iou_resolution", "interp_dist", "match_radius", "prop_dist", "sda_threshold", "apls_snap"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PointLevelConfig: {name} must be > 0, got {getattr(self, name)}")
         if self.iou_width < 1 or self.topo_every < 1:
             raise ValueError("PointLevelConfig: iou_width and topo_every must be >= 1")
-        for name in ("bev_x", "bev_y"):
-            lo, hi = getattr(self, name)
-            if not lo < hi:
-                raise ValueError(f"PointLevelConfig: {name} must be (lo, hi) with lo < hi, got {(lo, hi)}")
 
 
 #: CGNet's evaluator (`GraphEvaluator(radius=5, interp_dist=2.5, prop_dist=80, gmode='direct')` on
@@ -102,8 +97,7 @@ class PointLevelConfig:
 #: x in [-15, 15), y in [-30, 30) m, its quirks. Checked per frame against CGNet's code:
 #: tests/unit/metrics/test_point_level_cgnet.py.
 _CGNET = PointLevelConfig(
-    bev_x=(-15.0, 15.0),
-    bev_y=(-30.0, 30.0),
+    bev=BEVGrid(x_range=(-15.0, 15.0), y_range=(-30.0, 30.0)),
     clamp=False,
     iou_image=(30, 60),
     iou_shift=False,

@@ -99,8 +99,8 @@ def _clip(graph: LaneGraph, cfg: PointLevelConfig) -> np.ndarray:
     """The lane points as float64 (their float32 values), clamped into the BEV box when `cfg.clamp`."""
     lanes = graph.lanes.astype(np.float64)
     if cfg.clamp:
-        lanes[..., 0] = np.clip(lanes[..., 0], *cfg.bev_x)
-        lanes[..., 1] = np.clip(lanes[..., 1], *cfg.bev_y)
+        lanes[..., 0] = np.clip(lanes[..., 0], *cfg.bev.x_range)
+        lanes[..., 1] = np.clip(lanes[..., 1], *cfg.bev.y_range)
     return lanes
 
 
@@ -199,15 +199,15 @@ def render_graph(graph: PointGraph, cfg: PointLevelConfig) -> np.ndarray:
         shape = cfg.iou_image
     else:
         shape = (
-            math.ceil((cfg.bev_y[1] - cfg.bev_y[0]) / cfg.iou_resolution),
-            math.ceil((cfg.bev_x[1] - cfg.bev_x[0]) / cfg.iou_resolution),
+            math.ceil((cfg.bev.y_range[1] - cfg.bev.y_range[0]) / cfg.iou_resolution),
+            math.ceil((cfg.bev.x_range[1] - cfg.bev.x_range[0]) / cfg.iou_resolution),
         )
     im = np.zeros(shape, np.uint8)
     if len(graph.edges) == 0:
         return im
     xy = graph.nodes
     if cfg.iou_shift:
-        xy = xy - np.array([cfg.bev_x[0], cfg.bev_y[0]])
+        xy = xy - np.array([cfg.bev.x_range[0], cfg.bev.y_range[0]])
     px = np.trunc(xy / cfg.iou_resolution).astype(np.int32)  # int() as CGNet: toward zero
     segs = px[graph.edges]  # (E, 2, 2)
     # One polylines call draws every 2-point segment exactly as cv2.line would.

@@ -63,8 +63,8 @@ def interpolate_graph(graph: PointGraph, cfg: PointLevelConfig) -> _InterpGraph:
     """CGNet `interpolateGraph`: every edge cut into max(1, int(len / step)) pieces inside the window
     (compiled: `grid_kernels.interpolate_pairs`)."""
     step = cfg.interp_dist * 10.0
-    wx = np.asarray(cfg.geo_window_x or cfg.bev_x, dtype=np.float64) * 10.0
-    wy = np.asarray(cfg.geo_window_y or cfg.bev_y, dtype=np.float64) * 10.0
+    wx = np.asarray(cfg.geo_window_x or cfg.bev.x_range, dtype=np.float64) * 10.0
+    wy = np.asarray(cfg.geo_window_y or cfg.bev.y_range, dtype=np.float64) * 10.0
     pairs = _neighbour_pairs(graph, cfg.cgnet_graphs).astype(np.float64)
     empty = _InterpGraph(np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(pairs) == 0:

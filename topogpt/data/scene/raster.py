@@ -3,8 +3,8 @@
 Every pixel that a lane segment passes holds the unit direction (dx, dy) of that segment, i.e.
 towards the lane's next point; background pixels are 0. Layout (2, Y, X) float32, channel order
 `RasterCh.DX, RasterCh.DY`; the box, the size and the pixel convention are the `BEVGrid`'s
-(`topogpt.data.scene.bev`: row index grows with y, ego left; column with x, forward). Where lanes overlap, the one drawn last
-(higher lane index, later segment) wins, exactly as sequential OpenCV drawing.
+(`topogpt.data.scene.bev`: row index grows with y, ego left; column with x, forward). Where lanes
+overlap, the one drawn last (higher lane index, later segment) wins, exactly as sequential OpenCV drawing.
 
 Two backends:
 - ``"numpy"`` (default): a digital line per segment, one pixel per major-axis step with the exact

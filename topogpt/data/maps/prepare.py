@@ -58,7 +58,7 @@ from topogpt.data.maps.scenes import RetrievalConfig, SceneCutter
 from topogpt.data.maps.shards import assign_splits, scene_record, write_shards
 from topogpt.data.maps.sources import read_map
 from topogpt.data.maps.stats import gather_units, run_stats
-from topogpt.data.maps.workers import run_units
+from topogpt.data.maps.workers import WorkerTraceback, run_units  # noqa: F401 - WorkerTraceback: still importable here
 from topogpt.data.scene.bev import BEVGrid
 
 log = logging.getLogger(__name__)

@@ -1,5 +1,6 @@
-"""The house rules of the package layout, checked on the source: one owner of the scene geometry, no import cycle,
-files that read in one sitting, and nothing that points outside the repository."""
+"""The house rules of the package layout, checked on the source: one owner of the scene geometry, no import cycle and
+no import upward, folders of a size, files and functions that read in one sitting, and nothing that points outside the
+repository."""
 
 import ast
 import re
@@ -67,9 +68,70 @@ def test_only_the_geometry_owner_and_the_tokenizer_define_special_ids_and_tokens
     assert "topogpt/data/scene/bev.py" in found
 
 
-def test_no_package_file_is_over_600_lines():
-    long = {str(p.relative_to(ROOT)): n for p in SOURCES if (n := len(p.read_text().splitlines())) > 600}
-    assert not long
+LAYERS = (
+    ("topogpt", "topogpt.types"),
+    ("topogpt.data", "topogpt.data.scene"),
+    ("topogpt.data.maps",),
+    ("topogpt.data.cameras",),
+    ("topogpt.data.batches",),
+    ("topogpt.data.openlanev2",),
+    ("topogpt.config", "topogpt.metrics", "topogpt.losses", "topogpt.generate", "topogpt.viz"),
+    ("topogpt.checkpoints", "topogpt.models"),
+    ("topogpt.lightning",),
+    ("topogpt.evaluate", "topogpt.cli"),
+    ("topogpt.tools",),
+)
+"""The package from the ground up: the pipeline's data stages, then what reads scenes (configs, metrics, losses,
+decoding, pictures), the models and checkpoints, the Lightning modules, the command lines and the tools. A module
+imports its own layer and those below it, never one above."""
+
+
+def layer_of(module: str) -> int:
+    best = max((p for layer in LAYERS for p in layer if module == p or module.startswith(p + ".")), key=len)
+    return next(i for i, layer in enumerate(LAYERS) if best in layer)
+
+
+def test_every_module_has_a_layer():
+    for m in MODULES:
+        layer_of(m)  # raises where none matches
+
+
+def test_no_module_imports_one_above_it():
+    up = sorted(
+        f"{m} (layer {layer_of(m)}) imports {n} (layer {layer_of(n)})"
+        for m, p in MODULES.items()
+        for n in imports_of(p)
+        if layer_of(n) > layer_of(m)
+    )
+    assert not up, "\n".join(up)
+
+
+def package_lines(path: Path) -> int:
+    return len(path.read_text().splitlines())
+
+
+def test_no_folder_holds_over_a_quarter_of_the_package():
+    total = sum(package_lines(p) for p in SOURCES)
+    own: dict[Path, int] = {}
+    for p in SOURCES:
+        own[p.parent] = own.get(p.parent, 0) + package_lines(p)
+    big = {str(d.relative_to(ROOT)): f"{n / total:.0%}" for d, n in own.items() if n > 0.25 * total}
+    assert not big, big
+
+
+def test_no_package_file_is_over_500_lines():
+    long = {str(p.relative_to(ROOT)): n for p in SOURCES if (n := package_lines(p)) > 500}
+    assert not long, long
+
+
+def test_no_function_is_over_80_lines():
+    long = sorted(
+        f"{p.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+        for p in SOURCES
+        for node in ast.walk(ast.parse(p.read_text()))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 80
+    )
+    assert not long, "\n".join(long)
 
 
 def test_the_paper_model_has_no_branches_for_its_variants():

@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
+import traceback
 import warnings
 from pathlib import Path
 from typing import Any
@@ -44,13 +46,16 @@ from lightning.pytorch.cli import LightningCLI
 
 import topogpt.data.batches.datamodule  # noqa: F401 - registers the sources' DataModules by short name (--data CarlaDataModule)
 import topogpt.data.openlanev2.datamodule  # noqa: F401 - and OpenLaneV2DataModule
-from topogpt.checkpoints import check_model_matches, is_finetune_checkpoint, load_checkpoint
+from topogpt.checkpoints import CheckpointError, check_model_matches, is_finetune_checkpoint, load_checkpoint
 
 log = logging.getLogger(__name__)
 
 FINETUNE_CLASS = "topogpt.lightning.finetune.FinetuneModule"
 ARCHITECTURE = ("preset", "config", "point_heads")
 """The FinetuneModule fields a standalone checkpoint supplies where the command line leaves them unset."""
+
+SHARDED_MARKERS = (".metadata", "meta.pt", "latest", "checkpoint")
+"""What a directory `ckpt_path` of a sharded checkpoint holds (torch.distributed.checkpoint, DeepSpeed)."""
 
 CKPT_KEYWORDS = ("last", "hpc", "best")
 """`ckpt_path` values Lightning resolves itself (and `registry` / `registry:<name>`, the model registry's)."""
@@ -64,6 +69,18 @@ class TopoGPTCLI(LightningCLI):
         # vocabulary, sequence length and raster size from them), so the two cannot disagree.
         parser.link_arguments("data.init_args.bev", "model.init_args.bev", apply_on="parse")
         parser.link_arguments("data.init_args.tokenizer", "model.init_args.tokenizer", apply_on="parse")
+
+    def instantiate_classes(self) -> None:
+        """LightningCLI's, with the error an init of ours raised shown first, not under jsonargparse's wrapper (its
+        "Does not validate against any of the Union subtypes" ends in a dump of the whole namespace)."""
+        try:
+            super().instantiate_classes()
+        except ValueError as e:
+            own = own_error(e)
+            if own is None:
+                raise
+            print(f"error: {own}", file=sys.stderr)
+            raise own from None
 
     def before_instantiate_classes(self) -> None:  # noqa: D102
         cfg = self.config[self.subcommand] if self.subcommand else self.config
@@ -116,16 +133,48 @@ class TopoGPTCLI(LightningCLI):
 
 
 def local_ckpt_path(ckpt_path: Any) -> Path | None:
-    """The local file a `ckpt_path` names, or None for none, Lightning's keywords, remote URLs and directories
-    (sharded checkpoints): those are left to Lightning. A local path that does not exist is returned (and refused
-    by `load_checkpoint`)."""
+    """The local file a `ckpt_path` names, or None for none, Lightning's keywords, remote URLs and sharded
+    checkpoints (a directory of torch.distributed.checkpoint or DeepSpeed): those are left to Lightning. A local path
+    that does not exist is returned (and refused by `load_checkpoint`).
+
+    Raises:
+        CheckpointError: a directory that is no sharded checkpoint (naming the checkpoint files in it).
+    """
     if ckpt_path is None or ckpt_path == "":
         return None
     text = os.fspath(ckpt_path)
     if text in CKPT_KEYWORDS or text.startswith("registry") or "://" in text:
         return None
     path = Path(text)
-    return None if path.is_dir() else path
+    if not path.is_dir():
+        return path
+    if any((path / m).exists() for m in SHARDED_MARKERS):
+        return None
+    found = sorted(str(f) for f in path.rglob("*.ckpt"))
+    raise CheckpointError(
+        f"--ckpt_path {path}: a directory, not a checkpoint file; give one of its checkpoints"
+        + (f", e.g. {', '.join(found[:3])}" if found else " (it holds no .ckpt file)")
+    )
+
+
+def own_error(e: BaseException) -> BaseException | None:
+    """The error one of topogpt's classes raised while jsonargparse instantiated it, from under jsonargparse's wrapper
+    (its cause, or the message it quotes); None when there is none (jsonargparse's own error)."""
+    chain, seen = [], set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    for cause in reversed(chain[1:]):
+        tb = traceback.extract_tb(cause.__traceback__)
+        if any(f"{os.sep}topogpt{os.sep}" in frame.filename and not frame.filename.endswith("cli.py") for frame in tb):
+            return cause
+    quoted = [
+        line.strip()[2:]
+        for line in str(chain[0]).splitlines()
+        if line.strip().startswith("- ") and "Does not validate" not in line and "Expected a <class" not in line
+    ]
+    return ValueError(quoted[0]) if quoted and "Does not validate" in str(chain[0]) else None
 
 
 def last_checkpoint(trainer: L.Trainer) -> Path | None:

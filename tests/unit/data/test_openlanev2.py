@@ -5,6 +5,7 @@ same batch keys, shapes and dtypes as the CARLA DataModule with rendered cameras
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 import torch
 
 from topogpt.data.batches.datamodule import LaneGraphDataModule
-from topogpt.data.openlanev2.export import ExportConfig, export
+from topogpt.data.cameras.render import RenderConfig
+from topogpt.data.cameras.sensors import SensorConfig
 from topogpt.data.openlanev2.datamodule import (
     MAP_CHANGE_LOGS,
     ImagePipeline,
@@ -23,8 +25,7 @@ from topogpt.data.openlanev2.datamodule import (
     official_train,
     photometric_distortion,
 )
-from topogpt.data.cameras.render import RenderConfig
-from topogpt.data.cameras.sensors import SensorConfig
+from topogpt.data.openlanev2.export import ExportConfig, export
 
 SCALE = 0.125
 
@@ -215,3 +216,18 @@ def test_two_ranks_with_two_workers_read_disjoint_frames(olv2):
     assert len(seen[0]) == len(seen[1]) == len(dm.train_set) // 2
     assert not set(seen[0]) & set(seen[1])
     assert set(seen[0]) | set(seen[1]) == {"/".join(k) for k in dm.train_set.index.keys}
+
+
+@pytest.mark.parametrize("olv2", ["B"], indirect=True)
+def test_nan_in_k_of_a_collected_pickle_names_the_file_and_the_frame(olv2, tmp_path):
+    """The devkit's collected pickle holds many frames: an error names the frame, not only the file."""
+    subset, root, path = _frame_file(olv2)
+    frame = json.loads(path.read_text())
+    next(iter(frame["sensor"].values()))["intrinsic"]["K"][1][1] = float("nan")
+    token = ("val", path.parent.parent.name, path.stem)
+    pkl = tmp_path / f"data_dict_subset_{subset}_val.pkl"
+    with pkl.open("wb") as f:
+        pickle.dump({token: frame}, f)
+    with pytest.raises(OpenLaneV2Error, match="intrinsic.K: not finite") as e:
+        OpenLaneV2Index.read(tmp_path, subset, "val")
+    assert str(pkl) in str(e.value) and repr(token) in str(e.value)

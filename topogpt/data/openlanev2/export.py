@@ -142,6 +142,22 @@ def collected(frame: dict[str, Any], point_interval: int) -> dict[str, Any]:
     return out
 
 
+def check_prepared(cfg: ExportConfig) -> None:
+    """Refuse, with the command that prepares it, a `data_dir` whose splits are not prepared scene shards."""
+    missing = [
+        str(Path(cfg.data_dir) / f)
+        for f in cfg.splits.values()
+        if not (Path(cfg.data_dir) / f / "index.json").is_file()
+    ]
+    if missing:
+        raise FileNotFoundError(
+            f"export: data_dir {cfg.data_dir}: no prepared split at {', '.join(missing)} (index.json missing). "
+            "Prepare the dataset first: a DataModule prepares its data_dir on first use (the main job, "
+            "`python cli.py fit --config configs/pretrain/carla_tiny.yaml`, prepares data/carla_half), or run "
+            "`python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml` for data/carla"
+        )
+
+
 def export(cfg: ExportConfig) -> dict[str, int]:
     """Write the OpenLane-V2 layout (module docstring); returns frames written per split."""
     root = Path(cfg.output_dir)
@@ -152,6 +168,7 @@ def export(cfg: ExportConfig) -> dict[str, int]:
     data_dict: dict[str, dict[str, list[str]]] = {}
     written: dict[str, int] = {}
     params = [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)]
+    check_prepared(cfg)
     for split, folder in cfg.splits.items():
         ds = LaneGraphDataset(Path(cfg.data_dir) / folder, as_graph=False)
         n = len(ds) if cfg.limit is None else min(len(ds), cfg.limit)

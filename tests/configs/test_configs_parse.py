@@ -107,13 +107,13 @@ def test_main_job_prepares_its_scenes_at_its_own_box(monkeypatch, tmp_path):
     d = cli_main(["--config", str(BASE), "--config", str(CONFIGS / "pretrain" / "carla_tiny.yaml")], run=False)
     dm = d.datamodule
     calls = []
-    monkeypatch.setattr(prepare, "main", lambda argv: calls.append(argv))
+    monkeypatch.setattr(prepare, "main", lambda argv, bev=None: calls.append((argv, bev)))
     dm.data_dirs = [str(tmp_path / "carla_half")]
     dm.prepare_data()
-    (argv,) = calls
-    scene = prepare.parse_config(argv).scene
+    ((argv, bev),) = calls
+    scene = prepare.parse_config(argv, bev=bev).scene
     assert (scene.x_range, scene.y_range, scene.max_lanes) == ((-26.0, 26.0), (-16.0, 16.0), 60)
-    assert prepare.parse_config(argv).output_dir == str(tmp_path / "carla_half")
+    assert prepare.parse_config(argv, bev=bev).output_dir == str(tmp_path / "carla_half")
 
 
 FT_BASE = CONFIGS / "finetune" / "base.yaml"

@@ -147,15 +147,17 @@ def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
     `CarlaDataModule` prepares with configs/prepare/carla.yaml and its own box and lane cap as overrides.
     """
     init = yaml.safe_load((ROOT / "configs" / "data" / "carla_half.yaml").read_text())["init_args"]
-    bev = BEVGrid(**init["bev"])
+    box = init["bev"]  # the half box's fragment, a path relative to the file (configs in layers)
+    bev = BEVGrid(**(yaml.safe_load((ROOT / "configs" / "data" / box).read_text()) if isinstance(box, str) else box))
     assert (bev.x_range, bev.y_range, bev.raster_size) == ((-26.0, 26.0), (-16.0, 16.0), (80, 128))
     calls = []
-    monkeypatch.setattr("topogpt.data.maps.prepare.main", calls.append)
+    monkeypatch.setattr("topogpt.data.maps.prepare.main", lambda argv, bev=None: calls.append((argv, bev)))
     monkeypatch.chdir(ROOT)  # prepare_config is relative to the repository root
     dm = CarlaDataModule(data_dir=str(tmp_path / "carla_half"), bev=bev, tokenizer=init["tokenizer"])
     dm.prepare_data()
-    assert len(calls) == 1 and calls[0][:2] == ["--config", "configs/prepare/carla.yaml"]
-    cfg = parse_config(calls[0])
+    ((argv, given),) = calls
+    assert argv[:2] == ["--config", "configs/prepare/carla.yaml"] and given is dm.bev  # the box as an object
+    cfg = parse_config(argv, bev=given)
     assert cfg.source == "carla" and cfg.output_dir == str(tmp_path / "carla_half") and cfg.scene.k == 20
     assert (cfg.scene.x_range, cfg.scene.y_range) == ((-26.0, 26.0), (-16.0, 16.0))
     assert cfg.scene.max_lanes == init["tokenizer"]["max_lanes"] == 60

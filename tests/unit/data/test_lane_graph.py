@@ -209,3 +209,10 @@ def test_subset_remaps_edges():
 def test_dict_round_trip():
     g = random_graph(9)
     assert LaneGraph.from_dict(g.to_dict()).allclose(g, atol=0)
+
+
+def test_a_crop_that_keeps_no_lane_of_a_graph_with_z_is_an_empty_graph_with_z():
+    """No lane inside the box, k != K: the empty graph keeps its (0, k) z (it used to fail in a concatenate)."""
+    g = LaneGraph(np.array([[[100, 0], [110, 0], [120, 0]]], np.float32), z=np.zeros((1, 3), np.float32))
+    out = g.crop((-52, 52), (-32, 32), k=11)
+    assert out.num_lanes == 0 and out.z is not None and out.z.shape == (0, 11)

@@ -168,12 +168,11 @@ class LaneGraphDataModule(L.LightningDataModule):
             )
         from topogpt.data.maps.prepare import main as prepare_main
 
-        box = ["--scene.x_range", str(list(self.bev.x_range)), "--scene.y_range", str(list(self.bev.y_range))]
-        box += ["--scene.max_lanes", str(self.tokenizer.max_lanes)]
+        lanes = ["--scene.max_lanes", str(self.tokenizer.max_lanes)]
         config = shipped_path(self.hparams.prepare_config)
         for d in missing:
             log.info("preparing %s with %s", d, config)
-            prepare_main(["--config", str(config), "--output_dir", d, *box])
+            prepare_main(["--config", str(config), "--output_dir", d, *lanes], bev=self.bev)  # cut at this box
 
     def _dataset(self, splits: list[str], shuffle: bool, fraction: float, train: bool) -> Any:
         sets = []

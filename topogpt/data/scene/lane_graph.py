@@ -307,7 +307,8 @@ class LaneGraph:
         if k == self.num_points:
             return self
         if self.num_lanes == 0:
-            return LaneGraph._raw(np.zeros((0, k, 2), np.float32), self.edges, None, self.ids, self.scores, self.name)
+            z = None if self.z is None else np.zeros((0, k), np.float32)  # an empty graph keeps having z
+            return LaneGraph._raw(np.zeros((0, k, 2), np.float32), self.edges, z, self.ids, self.scores, self.name)
         pts = self.lanes if self.z is None else np.concatenate([self.lanes, self.z[..., None]], axis=-1)
         res = resample_lanes(pts.astype(np.float64), k).astype(np.float32)
         return LaneGraph._raw(

@@ -171,7 +171,7 @@ def sweep_points() -> dict[str, Run]:
 
 
 OPENLANEV2_POINTS = [name for name in sweep_points() if name.startswith("sweep:openlanev2_")]
-"""The points of the OpenLane-V2 sweeps (Tables 4-6), rehearsed under two-rank DDP (test_ddp.py)."""
+"""The points of the OpenLane-V2 sweeps (Tables 3-5), rehearsed under two-rank DDP (test_ddp.py)."""
 
 
 def point_settings(run: Run) -> dict[str, str]:

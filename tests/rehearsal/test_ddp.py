@@ -1,5 +1,5 @@
 """configs/trainer/gpu.yaml as shipped but for the accelerator and the device count (`cpu`, 2 ranks, its own `ddp`
-strategy, which refuses parameters left without a gradient): every row of the paper's Tables 4-6 on OpenLane-V2 (every
+strategy, which refuses parameters left without a gradient): every row of the paper's Tables 3-5 on OpenLane-V2 (every
 point of configs/sweeps/openlanev2_{A,B}_{schemes,losses,steps}.yaml, rehearsed as the sweep runs it) takes two
 optimizer steps on both ranks, validates, and has its point's setting."""
 

@@ -1,6 +1,6 @@
 """Every point of every sweep file rehearsed: the sweep's run files, configs/rehearse/<stage>.yaml, then the point's
 arguments (as `wandb agent` passes them), two training steps and a validation each. The OpenLane-V2 sweeps' points
-(Tables 4-6) run under two-rank DDP, as their configs/trainer/gpu.yaml asks: tests/rehearsal/test_ddp.py."""
+(Tables 3-5) run under two-rank DDP, as their configs/trainer/gpu.yaml asks: tests/rehearsal/test_ddp.py."""
 
 from __future__ import annotations
 

@@ -13,8 +13,8 @@ the field named). Per batch (the docs/design.md contract with cameras: `images`,
 
 L_flow is the velocity MSE on z_t = (1 - t) x0 + t x1 (`FlowAdapter.flow_loss`); L_lane is back-propagated through
 the unrolled steps into the adapter, the BEV encoder and the backbone. The paper's ablations are settings (the rows
-of Tables 5 and 6, `configs/finetune/losses/`):
-- "w/o flow" = `adapter.steps: 0` = Table 6's N_flow = 0: the DiT runs once and its output is X_bev
+of Tables 4 and 5, `configs/finetune/losses/`):
+- "w/o flow" = `adapter.steps: 0` = Table 5's N_flow = 0: the DiT runs once and its output is X_bev
   (`FlowAdapter.direct`), trained by L_align + L_lane; there is no path, so no L_flow;
 - "w/ flow, L_align only" = `lane_weight: 0`: L_flow + L_align. Nothing then back-propagates into ALST, so its
   trainable part (LoRA, or all of it) is frozen: under DDP no parameter is left without a gradient;
@@ -24,7 +24,7 @@ The flow target is the batch's `raster`, the GT raster of its lanes: condition d
 the data) writes a separate `condition` field that this module never reads (`topogpt.data.batches.pipeline`), so no data
 setting can hand it a degraded target.
 
-Schemes (the paper's Table 4) say what of ALST trains; the BEV encoder, the adapter and the height head always do:
+Schemes (the paper's Table 3) say what of ALST trains; the BEV encoder, the adapter and the height head always do:
 - `scratch`: ALST randomly initialised and trained in full; there is no pre-trained scene encoder, so no flow
   target: L_flow and L_align are not computed whatever their weights, L_lane alone trains (the paper's "From
   Scratch"); a checkpoint, when given, only supplies the architecture;
@@ -94,7 +94,7 @@ class FinetuneModule(LaneModule):
         preset, config, point_heads: the model without a checkpoint; with one, any field given must agree with it.
         bev, tokenizer: linked from the DataModule; must agree with the checkpoint's.
         bev_encoder, adapter, lora, height: the parts' settings.
-        flow_weight, align_weight, lane_weight: loss weights (the paper's Table 5 switches).
+        flow_weight, align_weight, lane_weight: loss weights (the paper's Table 4 switches).
         optimizer, scheduler: LightningCLI callables over the trainable parameters.
         eval_every_n_epochs, num_eval_samples, eval_batch_size, num_log_images: validation decoding.
         point_metrics: also score the point-level metrics (`PointLevelMetrics`, OpenLane-V2 preset).
@@ -279,7 +279,7 @@ class FinetuneModule(LaneModule):
     def losses(self, batch: dict[str, Any], train: bool = False) -> dict[str, torch.Tensor]:
         """The weighted "loss" and its parts ("lane", "flow", "align", "cosine", "height"), "logits" / "valid".
 
-        In training (`train`) only the parts with a weight > 0 are computed (a row of Table 5 computes its own losses);
+        In training (`train`) only the parts with a weight > 0 are computed (a row of Table 4 computes its own losses);
         validation computes L_align and L_lane whatever the weights, so every row reports them.
         """
         self._check_batch(batch)

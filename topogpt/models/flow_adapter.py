@@ -15,7 +15,7 @@ Training (TopoGPT / DESIGN.md): the flow-matching loss on the linear path z_t = 
 L_flow = MSE(v(z_t, t), x1 - x0) at t ~ logit-normal(0, 1) (`flow_loss`, CrossFlow without its sigma_min), and
 the F-step Euler unroll from x0 (`unroll`), differentiable end to end, whose output X_bev feeds L_align =
 MSE(X_bev, x1) and the ALST lane loss. The same F is used at inference, because the model is trained for that
-discretisation. F = 0 is the paper's "without flow" ablation (Table 5, and Table 6's N_flow = 0): "the output
+discretisation. F = 0 is the paper's "without flow" ablation (Table 4, and Table 5's N_flow = 0): "the output
 features of the DiT model are directly used as X_bev", i.e. the DiT runs once on x0 (at t = 0) and its output is
 X_bev itself, a direct regression with no path and no L_flow (`direct`).
 """

@@ -170,7 +170,7 @@ def test_batches_without_cameras_are_refused_and_the_condition_is_never_read(pre
 
 
 def test_zero_flow_steps_use_the_dits_output_as_the_bev_tokens(pretrained, batch):
-    """Table 5's "w/o flow" / Table 6's N_flow = 0: X_bev is the DiT's output on the BEV tokens; no L_flow."""
+    """Table 4's "w/o flow" / Table 5's N_flow = 0: X_bev is the DiT's output on the BEV tokens; no L_flow."""
     m = make(pretrained, adapter={"depth": 1, "heads": 2, "steps": 0})
     with torch.no_grad():
         for p in m.adapter.parameters():
@@ -216,7 +216,7 @@ def test_hparams_hold_the_resolved_model_for_resume(pretrained):
     assert h.adapter["steps"] == 2 and h.lora["rank"] == 2 and h.bev_encoder["depth"] == 18
 
 
-# ------------------------------------------------------------------ the rows of Tables 4-6
+# ------------------------------------------------------------------ the rows of Tables 3-5
 #: row -> (the losses it computes, the parts that receive gradients); "lora" = ALST's LoRA weights, "alst" = the rest
 ROWS = {
     "schemes:scratch": ({"lane"}, {"bev_encoder", "adapter", "alst"}),

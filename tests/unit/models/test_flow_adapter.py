@@ -52,7 +52,7 @@ def test_zero_velocity_and_identity_unroll_at_init():
 
 
 def test_steps_zero_is_the_dits_output_used_directly():
-    """The paper's "without flow" (Table 5) and N_flow = 0 (Table 6): the DiT runs once on x0, at t = 0, and its
+    """The paper's "without flow" (Table 4) and N_flow = 0 (Table 5): the DiT runs once on x0, at t = 0, and its
     output is X_bev (no Euler step, no residual); every DiT parameter gets a gradient."""
     m = perturb(make(steps=0))
     x0, x1 = pair()

@@ -2,21 +2,10 @@
 # LoRA). Combine with a variant (later files win) and name the pre-training checkpoint:
 #   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/carla_tiny.yaml \
 #     --model.init_args.pretrained <pre-training run>/checkpoints/last.ckpt
-# Loggers as in configs/pretrain/base.yaml (W&B, offline without credentials, plus CSV); checkpoints keep the best
-# val/loss (the lane cross-entropy given the adapted BEV tokens) and the last.
+# Logs and callbacks as pre-training's: configs/trainer/logging/base.yaml (W&B, offline without credentials, plus
+# CSV; checkpoints keep the best val/loss, here the lane cross-entropy given the adapted BEV tokens, and the last).
 seed_everything: 0
-trainer:
-  log_every_n_steps: 10
-  logger:
-    - class_path: topogpt.lightning.loggers.WandbLogger
-      init_args:
-        project: topogpt
-        save_dir: runs
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args:
-        save_dir: runs
-        name: csv
-  callbacks: ../trainer/callbacks/base.yaml  # checkpoints (best val/loss, last), LR, progress, memory
+trainer: ../trainer/logging/base.yaml  # W&B + CSV logs; checkpoints (best val/loss, last), LR, progress, memory
 model:
   class_path: topogpt.lightning.finetune.FinetuneModule
   init_args:

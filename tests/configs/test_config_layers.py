@@ -1,6 +1,6 @@
 """The configs in layers: a setting written in one fragment, which the files that share it name, resolves the same in
 each of them. Three ways of naming one (jsonargparse's): a nested key whose value is a file (`bev:`,
-`trainer.callbacks:`, `trainer:`), and a run file that includes another (`config:`, first, then dotted keys)."""
+`trainer:`), and a run file that includes another (`config:`, first, then dotted keys)."""
 
 import pytest
 import yaml
@@ -71,15 +71,14 @@ def test_a_data_file_finds_its_box_from_any_working_directory(tmp_path, monkeypa
     assert cfg.model.init_args.bev == cfg.data.init_args.bev  # linked as always
 
 
-def test_both_base_files_name_one_callbacks_fragment_and_log_alike():
-    callbacks = CONFIGS / "trainer" / "callbacks" / "base.yaml"
+def test_both_base_files_name_one_logging_fragment():
+    logging = CONFIGS / "trainer" / "logging" / "base.yaml"
     for stage in ("pretrain", "finetune"):
-        assert (CONFIGS / stage / _raw(f"{stage}/base.yaml", "trainer", "callbacks")).resolve() == callbacks
-    # the loggers stay written in both: topogpt/tools/sweep.py reads the W&B project from the base file itself
-    assert _raw("pretrain/base.yaml", "trainer", "logger") == _raw("finetune/base.yaml", "trainer", "logger")
+        assert (CONFIGS / stage / _raw(f"{stage}/base.yaml", "trainer")).resolve() == logging
     pre = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml").trainer
     ft = _parse(FT_BASE, FT_TINY, extra=PRETRAINED).trainer
     assert pre.callbacks == ft.callbacks and pre.logger == ft.logger and len(pre.callbacks) == 4
+    assert [c.class_path.rsplit(".", 1)[1] for c in pre.logger] == ["WandbLogger", "CSVLogger"]
     assert [c.class_path.rsplit(".", 1)[1] for c in pre.callbacks] == [
         "ModelCheckpoint", "LearningRateMonitor", "RichProgressBar", "ReleaseHostMemory"
     ]  # fmt: skip

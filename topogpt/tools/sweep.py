@@ -91,16 +91,24 @@ def commands(spec: dict[str, Any], subcommand: str = "fit") -> list[list[str]]:
 
 
 def _logger_project(configs: list[str], root: Path) -> str | None:
-    """The `project` of the last W&B logger among the base configs' `trainer.logger` blocks (None if none)."""
+    """The `project` of the last W&B logger among the base configs' `trainer.logger` blocks (None if none); a
+    `trainer` or `logger` given as a file (a fragment, relative to the file that names it) is read there."""
     project = None
     for cfg in configs:
         path = root / cfg
-        trainer = (yaml.safe_load(path.read_text()) or {}).get("trainer") if path.exists() else None
-        loggers = (trainer or {}).get("logger")
+        trainer = _fragment((yaml.safe_load(path.read_text()) or {}).get("trainer"), path) if path.exists() else None
+        loggers = _fragment((trainer or {}).get("logger"), path)
         for logger in loggers if isinstance(loggers, list) else [loggers] if isinstance(loggers, dict) else []:
             if str(logger.get("class_path", "")).endswith("WandbLogger"):
                 project = (logger.get("init_args") or {}).get("project", project)
     return project
+
+
+def _fragment(value: Any, including: Path) -> Any:
+    """`value`, or the YAML file it names (a path relative to the including file, as jsonargparse reads it)."""
+    if isinstance(value, str) and value.endswith((".yaml", ".yml")) and (including.parent / value).is_file():
+        return yaml.safe_load((including.parent / value).read_text())
+    return value
 
 
 def wandb_config(spec: dict[str, Any], subcommand: str = "fit", root: str | Path = ".") -> dict[str, Any]:

@@ -22,9 +22,19 @@ MODULES = {module_name(p): p for p in SOURCES}
 
 def imports_of(path: Path) -> set[str]:
     """Every topogpt module a file imports, at module level or inside a function (`from a import b` counts b when b
-    is a module)."""
+    is a module); imports for type checkers only (`if TYPE_CHECKING:`) run never and are left out."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    typing_only = {
+        id(n)
+        for block in ast.walk(tree)
+        if isinstance(block, ast.If) and ast.unparse(block.test).endswith("TYPE_CHECKING")
+        for stmt in block.body
+        for n in ast.walk(stmt)
+    }
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.startswith("topogpt")}
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("topogpt"):

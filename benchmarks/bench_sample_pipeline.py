@@ -19,8 +19,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment  # noqa: E402
-from topogpt.data.scene.examples import example_graphs  # noqa: E402
 from topogpt.data.batches.pipeline import SampleBuilder  # noqa: E402
+from topogpt.data.scene.examples import example_graphs  # noqa: E402
 from topogpt.data.scene.raster import Rasterizer  # noqa: E402
 from topogpt.data.scene.tokenizer import LaneTokenizer  # noqa: E402
 

@@ -49,9 +49,9 @@ from bench_train import mm_peak  # noqa: E402 - the CPU's measured peak, as benc
 
 from topogpt.cli import cli_main  # noqa: E402
 from topogpt.data.cameras.rig import camera_rig  # noqa: E402
+from topogpt.data.openlanev2.datamodule import ImagePipeline  # noqa: E402
 from topogpt.data.scene.examples import example_graphs  # noqa: E402
 from topogpt.data.scene.lane_graph import LaneGraph  # noqa: E402
-from topogpt.data.openlanev2.datamodule import ImagePipeline  # noqa: E402
 from topogpt.data.scene.raster import Rasterizer  # noqa: E402
 from topogpt.generate import generate  # noqa: E402
 

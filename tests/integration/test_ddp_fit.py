@@ -67,8 +67,8 @@ def test_two_rank_ddp_fit_validates_synced_checkpoints_and_resumes(carla_small, 
 def test_two_rank_ddp_fit_on_openlanev2_reads_disjoint_frames(carla_small, tmp_path):
     """A real 2-rank fit over the OpenLane-V2 DataModule (our export of 8 training frames, subset A), two loader
     workers per rank: each epoch the ranks read disjoint frames that together cover the split, and validate alike."""
-    from topogpt.data.openlanev2.export import ExportConfig, export
     from topogpt.data.cameras.render import RenderConfig
+    from topogpt.data.openlanev2.export import ExportConfig, export
 
     root = tmp_path / "olv2"
     export(ExportConfig(data_dir=str(carla_small), output_dir=str(root), subset="A", scale=0.125, limit=8,

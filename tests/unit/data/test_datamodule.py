@@ -5,9 +5,9 @@ import pytest
 import torch
 import yaml
 
-from topogpt.data.scene.bev import BEVGrid
 from topogpt.data.batches.datamodule import CarlaDataModule, LaneGraphDataModule
 from topogpt.data.maps.prepare import parse_config
+from topogpt.data.scene.bev import BEVGrid
 
 ROOT = Path(__file__).resolve().parents[3]
 

@@ -103,8 +103,8 @@ def test_truncated_chunk_is_refused_at_open_naming_it(split_dir, tmp_path):
     msg = str(err.value)
     assert msg.startswith(f"{chunk}: chunk is {size // 2} bytes but {split / 'index.json'} says {size}")
     assert (
-        f"python -m topogpt.data.maps.prepare --config <its prepare config> --output_dir {split.parent} --overwrite true"
-        in msg
+        "python -m topogpt.data.maps.prepare --config <its prepare config> "
+        f"--output_dir {split.parent} --overwrite true" in msg
     )
 
 

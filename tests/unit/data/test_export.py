@@ -1,5 +1,5 @@
-"""`python -m topogpt.data.openlanev2.export`: rendered frames in the OpenLane-V2 layout (frame JSONs, images, data_dict,
-the devkit's collected pickles), read back by our own OpenLane-V2 readers."""
+"""`python -m topogpt.data.openlanev2.export`: rendered frames in the OpenLane-V2 layout (frame JSONs, images,
+data_dict, the devkit's collected pickles), read back by our own OpenLane-V2 readers."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
+from topogpt.data.cameras.render import RenderConfig
 from topogpt.data.cameras.rig import GROUND_Z, CameraRig
 from topogpt.data.openlanev2.export import ExportConfig, export, main, parse_config
-from topogpt.data.cameras.render import RenderConfig
 from topogpt.evaluate import read_ground_truth
 
 ROOT = Path(__file__).resolve().parents[3]

@@ -2,10 +2,10 @@ import numpy as np
 
 from tests.graphs import inside_graph
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.data.scene.bev import PAPER_BEV
 from topogpt.data.scene.examples import example_graphs
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.batches.pipeline import SampleBuilder
 from topogpt.data.scene.raster import Rasterizer, rasterize
 from topogpt.data.scene.tokenizer import LaneTokenizer
 

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from topogpt.checkpoints import CheckpointError
-from topogpt.data.scene.bev import PAPER_BEV
 from topogpt.data.batches.datamodule import LaneGraphDataModule
 from topogpt.data.cameras.render import RenderConfig
 from topogpt.data.cameras.sensors import SensorConfig
+from topogpt.data.scene.bev import PAPER_BEV
 from topogpt.lightning import PretrainModule
 from topogpt.lightning.finetune import FinetuneModule
 

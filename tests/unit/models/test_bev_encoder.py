@@ -6,8 +6,8 @@ import pytest
 import torch
 import torchvision
 
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.cameras.rig import CameraRig, camera_rig, front_crop_rows
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.models.bev_encoder import BEVEncoder, BEVLift, ImageBackbone, resolve_weights, sample_features
 
 STRIDE = 8

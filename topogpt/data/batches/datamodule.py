@@ -38,7 +38,7 @@ from topogpt.data.scene.tokenizer import LaneTokenizer
 log = logging.getLogger(__name__)
 
 
-CHECKOUT = Path(__file__).resolve().parents[2]
+CHECKOUT = Path(__file__).resolve().parents[3]
 """The project checkout of an editable install (where `configs/` lives)."""
 
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid, OnGrid
 
 _SHIFT = 4  # cv2 fixed-point bits for sub-texel drawing
 _ONE = 1 << _SHIFT
@@ -35,7 +35,7 @@ class RoadScene:
 
 
 @dataclass
-class RenderConfig:
+class RenderConfig(OnGrid):
     """Appearance and randomisation of rendered frames (defaults: a CPU main job's 1/8-scale cameras)."""
 
     #: The box the ground texture covers (a `BEVGrid`, or its fields as a dict; only its x_range and y_range
@@ -60,19 +60,6 @@ class RenderConfig:
     exposure: float = 0.1
     white_balance: float = 0.06
     noise: float = 8.0
-
-    def __post_init__(self) -> None:
-        self.bev = BEVGrid.coerce(self.bev)
-
-    @property
-    def x_range(self) -> tuple[float, float]:
-        """The box along x (forward), metres: `bev.x_range`."""
-        return self.bev.x_range
-
-    @property
-    def y_range(self) -> tuple[float, float]:
-        """The box along y (left), metres: `bev.y_range`."""
-        return self.bev.y_range
 
     @property
     def texture_shape(self) -> tuple[int, int]:

@@ -27,14 +27,14 @@ import shapely
 from scipy.spatial import cKDTree
 
 from topogpt.data.maps.sources.base import GlobalMap
-from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid, OnGrid
 from topogpt.data.scene.lane_graph import LaneGraph
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class RetrievalConfig:
+class RetrievalConfig(OnGrid):
     """How scenes are cut (defaults: the paper's BEV box, K = 20, 120 lanes)."""
 
     #: The BEV grid whose box (x_range, y_range, metres) scenes are cut to; a DataModule prepares with its own.
@@ -58,19 +58,6 @@ class RetrievalConfig:
     min_lanes: int = 1
     #: Also store the left/right lane boundaries (with mark types) of sources that have them.
     with_boundaries: bool = False
-
-    def __post_init__(self) -> None:
-        self.bev = BEVGrid.coerce(self.bev)  # a dict from YAML / JSON too
-
-    @property
-    def x_range(self) -> tuple[float, float]:
-        """The box's x range, metres (`bev.x_range`)."""
-        return self.bev.x_range
-
-    @property
-    def y_range(self) -> tuple[float, float]:
-        """The box's y range, metres (`bev.y_range`)."""
-        return self.bev.y_range
 
     def to_dict(self) -> dict[str, Any]:
         """The settings as JSON (stats.json `config.scene`, prepare's fingerprint and work units): the box as

@@ -203,3 +203,24 @@ class BEVGrid:
 
 PAPER_BEV = BEVGrid()
 """The paper's box, raster and bins (every default in the project is this one)."""
+
+
+@dataclass
+class OnGrid:
+    """The base of a config that holds a `bev: BEVGrid` (the box's one owner; a dict of its fields is taken too) and
+    reads its box through it: `x_range`, `y_range` (read-only; a config never copies the grid's fields)."""
+
+    bev: BEVGrid = PAPER_BEV
+
+    def __post_init__(self) -> None:
+        self.bev = BEVGrid.coerce(self.bev)
+
+    @property
+    def x_range(self) -> tuple[float, float]:
+        """The box along x (forward), metres: `bev.x_range`."""
+        return self.bev.x_range
+
+    @property
+    def y_range(self) -> tuple[float, float]:
+        """The box along y (left), metres: `bev.y_range`."""
+        return self.bev.y_range

@@ -141,6 +141,18 @@ class GlobalMap:
 
     # ------------------------------------------------------------------ construction
     @classmethod
+    def from_columns(
+        cls, name: str, source: str, cols: Mapping[str, Any], skips: dict[str, int], where: str
+    ) -> GlobalMap:
+        """`build` from a boundary-map reader's columns (Lanelet2, nuPlan): `ids`, `centers`, `succ`, `lefts`,
+        `rights`, `lmarks`, `rmarks`, `inter`."""
+        return cls.build(
+            name, source, cols["ids"], cols["centers"], cols["succ"], left=cols["lefts"], right=cols["rights"],
+            left_marks=cols["lmarks"], right_marks=cols["rmarks"], is_intersection=cols["inter"], skips=skips,
+            where=where,
+        )  # fmt: skip
+
+    @classmethod
     def build(
         cls,
         name: str,

@@ -290,20 +290,7 @@ def read_lanelet2(
     lmap, skips = _load_map(path, data, osm, origin, projector, left_handed)
     graph = lanelet2.routing.RoutingGraph(lmap, rules)
     lanes = _lanes(path, lmap, graph, rules, osm, lanelet_ids, participant, skips)
-    return GlobalMap.build(
-        name,
-        "lanelet2",
-        lanes["ids"],
-        lanes["centers"],
-        lanes["succ"],
-        left=lanes["lefts"],
-        right=lanes["rights"],
-        left_marks=lanes["lmarks"],
-        right_marks=lanes["rmarks"],
-        is_intersection=lanes["inter"],
-        skips=skips,
-        where=str(path),
-    )
+    return GlobalMap.from_columns(name, "lanelet2", lanes, skips, str(path))
 
 
 def _load_map(path: Path, data: bytes, osm: OsmFile, origin, projector, left_handed: bool):

@@ -239,20 +239,7 @@ def read_nuplan(
     bounds = _boundaries(path, brows, skips)
     center = _baseline_paths(path, paths, skips)
     cols = _lane_columns(path, lanes, conns, center, bounds, bool(brows), skips)
-    base = GlobalMap.build(
-        name,
-        "nuplan",
-        cols["ids"],
-        cols["centers"],
-        cols["succ"],
-        left=cols["lefts"],
-        right=cols["rights"],
-        left_marks=cols["lmarks"],
-        right_marks=cols["rmarks"],
-        is_intersection=cols["inter"],
-        skips=skips,
-        where=str(path),
-    )
+    base = GlobalMap.from_columns(name, "nuplan", cols, skips, str(path))
     if not logs:
         return base
     return _per_log(base, logs)

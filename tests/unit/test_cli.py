@@ -171,6 +171,9 @@ def test_ckpt_path_that_would_run_code_is_refused(tmp_path, monkeypatch, force_u
 
 
 def test_local_ckpt_path_leaves_lightning_keywords_and_urls_to_lightning(tmp_path):
-    for value in (None, "", "last", "hpc", "best", "registry", "registry:my-model", "s3://bucket/x.ckpt", tmp_path):
+    (tmp_path / "sharded").mkdir()
+    (tmp_path / "sharded" / ".metadata").write_bytes(b"")  # a torch.distributed.checkpoint folder
+    for value in (None, "", "last", "hpc", "best", "registry", "registry:my-model", "s3://bucket/x.ckpt"):
         assert cli.local_ckpt_path(value) is None, value
+    assert cli.local_ckpt_path(tmp_path / "sharded") is None  # any other folder: test_clear_errors.py
     assert cli.local_ckpt_path(str(tmp_path / "x.ckpt")) == tmp_path / "x.ckpt"

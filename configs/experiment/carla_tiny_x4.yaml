@@ -1,5 +1,5 @@
 # The main job trained longer: 12,000 steps (3.75 times its 3,200; the cosine schedule follows max_steps), with a
-# validation and a checkpoint every 3,000 steps: the curve of docs/results.md "Four times longer".
+# validation and a checkpoint every 3,000 steps: the curve of docs/results.md "12,000 steps".
 #   python cli.py fit --config configs/pretrain/base.yaml --config configs/pretrain/carla_tiny.yaml \
 #     --config configs/experiment/carla_tiny_x4.yaml
 trainer:

@@ -3,7 +3,7 @@
 #   python cli.py fit --config configs/finetune/base.yaml --config configs/finetune/carla_tiny.yaml \
 #     --model.init_args.pretrained <pre-training main job>/checkpoints/last.ckpt
 # Then predict the held-out town's exported frames and score them: configs/finetune/predict_carla_A.yaml.
-# Results (LoRA against training from scratch, the paper's Table 4 at CPU scale): docs/results.md.
+# Results (LoRA against training from scratch, the paper's Table 3 at CPU scale): docs/results.md.
 model:
   init_args:
     scheme: lora

@@ -8,7 +8,7 @@
 #   python cli.py predict --config configs/finetune/base.yaml --config configs/finetune/openlanev2_A.yaml \
 #     --config configs/finetune/submission.yaml --ckpt_path <fine-tuning run>/checkpoints/last.ckpt
 #   python -m topogpt.evaluate --gt data/OpenLane-V2/data_dict_subset_A_val.pkl --pred runs/submission.pkl
-# Tables 4-6: configs/sweeps/openlanev2_A_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
+# Tables 3-5: configs/sweeps/openlanev2_A_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
 # configs/rehearse/finetune.yaml (tests/rehearsal runs this file that way).
 model:
   class_path: topogpt.lightning.finetune.FinetuneModule  # base.yaml's, restated: openlanev2_B.yaml includes this file

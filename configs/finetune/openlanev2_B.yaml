@@ -8,7 +8,7 @@
 #   python cli.py predict --config configs/finetune/base.yaml --config configs/finetune/openlanev2_B.yaml \
 #     --config configs/finetune/submission.yaml --ckpt_path <fine-tuning run>/checkpoints/last.ckpt
 #   python -m topogpt.evaluate --gt data/OpenLane-V2/data_dict_subset_B_val.pkl --pred runs/submission.pkl
-# Tables 4-6: configs/sweeps/openlanev2_B_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
+# Tables 3-5: configs/sweeps/openlanev2_B_{schemes,losses,steps}.yaml. Rehearse on the CPU first:
 # configs/rehearse/finetune.yaml (tests/rehearsal runs this file that way).
 # It is subset A's run (configs/finetune/openlanev2_A.yaml, included by `config:` first) with three settings changed,
 # written as dotted keys: they apply on top of A's values, where a nested `model:` / `data:` block here would start

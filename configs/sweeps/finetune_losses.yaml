@@ -1,4 +1,4 @@
-# The paper's Table 5 (what the adapter learns from) on the CPU fine-tuning main job: the full adapter (flow +
+# The paper's Table 4 (what the adapter learns from) on the CPU fine-tuning main job: the full adapter (flow +
 # L_align + L_lane), without flow (N_flow = 0: BEV tokens straight into ALST), L_align only, L_lane only; each a
 # fragment of configs/finetune/losses/, from the checkpoint linked at runs/pretrain_main.ckpt.
 #   python scripts/sweep.py configs/sweeps/finetune_losses.yaml [--run | --wandb sweep.yaml]

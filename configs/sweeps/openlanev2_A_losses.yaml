@@ -1,4 +1,4 @@
-# The paper's Table 5 (what the adapter learns from) on OpenLane-V2 subset A, for GPUs: without flow (the DiT's
+# The paper's Table 4 (what the adapter learns from) on OpenLane-V2 subset A, for GPUs: without flow (the DiT's
 # output used directly as X_bev, L_align + L_lane), then with flow: L_align only, L_lane only, both (the full
 # adapter); each a fragment of configs/finetune/losses/, from the checkpoint linked at runs/pretrain_paper.ckpt.
 #   python scripts/sweep.py configs/sweeps/openlanev2_A_losses.yaml --wandb sweep.yaml && wandb sweep sweep.yaml

@@ -1,5 +1,5 @@
-# The paper's Table 6 (Euler steps of the flow adapter, the same in training and inference) on OpenLane-V2 subset B,
-# for GPUs: N_flow in {0, 3, 6, 9} (0: the DiT's output used directly, Table 5's "w/o flow"), from the checkpoint
+# The paper's Table 5 (Euler steps of the flow adapter, the same in training and inference) on OpenLane-V2 subset B,
+# for GPUs: N_flow in {0, 3, 6, 9} (0: the DiT's output used directly, Table 4's "w/o flow"), from the checkpoint
 # linked at runs/pretrain_paper.ckpt.
 #   python scripts/sweep.py configs/sweeps/openlanev2_B_steps.yaml --wandb sweep.yaml && wandb sweep sweep.yaml
 configs: [configs/finetune/base.yaml, configs/finetune/openlanev2_B.yaml, configs/trainer/gpu.yaml]

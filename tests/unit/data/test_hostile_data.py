@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from tests.unit.data.sources.map_fixtures import chain_map, write_lanelet2_osm
+from tests.unit.data.test_prepare import _l2_cfg
 from topogpt.data.batches.dataset import LaneGraphDataset, ShardError
 from topogpt.data.maps.cache import CacheError
 from topogpt.data.maps.prepare import PrepareConfig, file_key, prepare
-from topogpt.data.maps.scenes import RetrievalConfig
 
 
 class TouchOnLoad:
@@ -42,15 +42,7 @@ def hostile_pickle(marker: Path) -> bytes:
 
 
 def l2_cfg(tmp_path: Path, osm: Path) -> PrepareConfig:
-    return PrepareConfig(
-        source="lanelet2",
-        paths=[str(osm)],
-        output_dir=str(tmp_path / "out"),
-        splits={},
-        scene=RetrievalConfig(pose_spacing=10.0, min_pose_distance=10.0),
-        num_workers=1,
-        poses_per_unit=4,
-    )
+    return _l2_cfg(tmp_path, osm, poses_per_unit=4)  # test_prepare's Lanelet2 run, in several units
 
 
 # ------------------------------------------------------------------ prepare's resume cache

@@ -231,3 +231,9 @@ def test_nan_in_k_of_a_collected_pickle_names_the_file_and_the_frame(olv2, tmp_p
     with pytest.raises(OpenLaneV2Error, match="intrinsic.K: not finite") as e:
         OpenLaneV2Index.read(tmp_path, subset, "val")
     assert str(pkl) in str(e.value) and repr(token) in str(e.value)
+
+
+def test_the_old_import_path_of_the_datamodule_works():
+    import topogpt.data.openlanev2 as package
+
+    assert package.OpenLaneV2DataModule is OpenLaneV2DataModule

@@ -5,9 +5,7 @@ class_path: topogpt.data.batches.datamodule.CarlaDataModule
 init_args:
   data_dir: data/carla_half
   bev: bev/carla_half.yaml  # the half box
-  tokenizer:
-    max_lanes: 60
-    point_order: ends_first  # each lane's start, then its end, then the inner points (our option)
+  tokenizer: tokenizer/carla_half.yaml  # the main job's tokenizer: 60 lanes, ends first
   weights: [0.8, 0.2]  # draw the junction towns (train) 4 : 1 against the highway towns (highway)
   batch_size: 16
   num_workers: 1

@@ -7,9 +7,7 @@ class_path: topogpt.data.batches.datamodule.CarlaDataModule
 init_args:
   data_dir: data/carla_half
   bev: bev/carla_half.yaml  # the half box
-  tokenizer:
-    max_lanes: 60
-    point_order: ends_first
+  tokenizer: tokenizer/carla_half.yaml  # the main job's tokenizer: 60 lanes, ends first
   weights: [0.8, 0.2]
   batch_size: 4
   num_workers: 1

@@ -16,9 +16,7 @@ data:
     batch_size: 16
     num_workers: 1
     bev: ../data/bev/carla_half.yaml  # the main job's half box
-    tokenizer:
-      max_lanes: 60
-      point_order: ends_first
+    tokenizer: ../data/tokenizer/carla_half.yaml  # the main job's tokenizer: 60 lanes, ends first
 trainer:
   logger: false
   callbacks:

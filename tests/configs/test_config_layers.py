@@ -8,8 +8,10 @@ from jsonargparse import strip_meta
 
 from tests.configs.test_configs_parse import BASE, CONFIGS, FT_BASE, FT_TINY, _parse
 from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.tokenizer import TokenizerConfig
 
 BOX = CONFIGS / "data" / "bev" / "carla_half.yaml"
+TOKENS = CONFIGS / "data" / "tokenizer" / "carla_half.yaml"
 HALF_BOX = {  # file -> where its `data.init_args` sit in it
     "data/carla_half.yaml": ("init_args",),
     "data/carla_half_cameras.yaml": ("init_args",),
@@ -47,7 +49,9 @@ def _flat(cfg) -> dict:
 def test_the_half_box_is_named_not_copied(rel):
     init = _raw(rel, *HALF_BOX[rel])
     assert ((CONFIGS / rel).parent / init["bev"]).resolve() == BOX
-    assert "-26.0" not in (CONFIGS / rel).read_text()  # nowhere else: the box has one owner
+    assert ((CONFIGS / rel).parent / init["tokenizer"]).resolve() == TOKENS
+    text = (CONFIGS / rel).read_text()
+    assert "-26.0" not in text and "max_lanes" not in text  # nowhere else: the box and the tokenizer have one owner
 
 
 def test_every_half_box_run_resolves_the_same_box_and_tokenizer():
@@ -57,11 +61,13 @@ def test_every_half_box_run_resolves_the_same_box_and_tokenizer():
         **{f"predict {s}": (FT_BASE, FT_TINY, CONFIGS / "finetune" / f"predict_carla_{s}.yaml") for s in "AB"},
     }
     box = BEVGrid(**yaml.safe_load(BOX.read_text()))
-    tokenizer = _raw("data/carla_half.yaml", "init_args", "tokenizer")
+    tokenizer = TokenizerConfig(**yaml.safe_load(TOKENS.read_text()))
     for name, files in runs.items():
-        init = _parse(*files, extra=PRETRAINED if files[0] == FT_BASE else []).data.init_args
+        cfg = _parse(*files, extra=PRETRAINED if files[0] == FT_BASE else [])
+        init = cfg.data.init_args
         assert BEVGrid.coerce(strip_meta(init.bev).as_dict()) == box, name
-        assert init.tokenizer == tokenizer, name  # a plain dict is not read from a file: the copies must agree
+        assert TokenizerConfig(**strip_meta(init.tokenizer).as_dict()) == tokenizer, name
+        assert strip_meta(cfg.model.init_args.tokenizer) == strip_meta(init.tokenizer), name  # linked
 
 
 def test_a_data_file_finds_its_box_from_any_working_directory(tmp_path, monkeypatch):

@@ -82,7 +82,8 @@ def test_longer_main_job_appends_its_checkpoints_and_stretches_the_schedule():
 
 def test_links_carry_the_bev_grid_and_tokenizer_settings_to_the_model():
     cfg = _parse(BASE, CONFIGS / "debug" / "tiny.yaml")
-    assert cfg.model.init_args.tokenizer == cfg.data.init_args.tokenizer == {"max_lanes": 60}
+    assert cfg.model.init_args.tokenizer == cfg.data.init_args.tokenizer  # a TokenizerConfig: the options given
+    assert cfg.data.init_args.tokenizer.max_lanes == 60 and cfg.data.init_args.tokenizer.point_order == "paper"
     cfg = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml")
     assert cfg.model.init_args.bev == cfg.data.init_args.bev
     assert tuple(cfg.data.init_args.bev.x_range) == (-26.0, 26.0)
@@ -137,7 +138,7 @@ def test_the_finetuning_data_has_the_pretraining_box_and_tokenizer():
     ft = _parse(FT_BASE, FT_TINY).data.init_args
     pred = _parse(FT_BASE, FT_TINY, CONFIGS / "finetune" / "predict_carla_A.yaml").data.init_args
     for other in (ft, pred):  # the values: each names configs/data/bev/carla_half.yaml from its own folder
-        assert strip_meta(other.bev) == strip_meta(pre.bev) and other.tokenizer == pre.tokenizer
+        assert strip_meta(other.bev) == strip_meta(pre.bev) and strip_meta(other.tokenizer) == strip_meta(pre.tokenizer)
     assert ft.data_dir == pre.data_dir and ft.degradation is None and ft.sensors.rig == "openlanev2_A"
 
 

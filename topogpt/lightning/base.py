@@ -41,7 +41,7 @@ from huggingface_hub import PyTorchModelHubMixin
 from topogpt.config import DATA_FIELDS, ModelConfig
 from topogpt.data.scene.bev import BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.scene.tokenizer import LaneTokenizer
+from topogpt.data.scene.tokenizer import TokenizerConfig
 from topogpt.lightning.schedule import WarmupCosineLR
 from topogpt.viz import render_comparison
 
@@ -70,10 +70,10 @@ class LaneModule(
     """Shared validation scoring, image logging, optimisation and the Hugging Face layout (module docstring)."""
 
     # ------------------------------------------------------------------ the scene and the architecture
-    def setup_scene(self, bev: Any, tokenizer: dict[str, Any] | None) -> None:
+    def setup_scene(self, bev: Any, tokenizer: TokenizerConfig | dict[str, Any] | None) -> None:
         """`self.bev` and `self.tokenizer` from the (DataModule-linked) BEV grid and tokenizer options."""
         self.bev = BEVGrid.coerce(bev)
-        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+        self.tokenizer = TokenizerConfig.coerce(tokenizer).build(self.bev)
 
     def resolve_config(self, preset: str, given: dict[str, Any], strict: bool = True) -> ModelConfig:
         """The preset with the `given` overrides and the data's fields (vocabulary, sequence length, raster size).

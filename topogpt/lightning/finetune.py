@@ -66,6 +66,7 @@ from topogpt.checkpoints import CheckpointError, field_mismatches, read_checkpoi
 from topogpt.config import ModelConfig, ModelOverrides, overrides_dict
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import TokenizerConfig
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
 from topogpt.lightning.schedule import WarmupCosineLR
@@ -109,7 +110,7 @@ class FinetuneModule(LaneModule):
         config: ModelOverrides | None = None,
         point_heads: PointHeadsConfig | None = None,
         bev: BEVGrid = PAPER_BEV,
-        tokenizer: dict[str, Any] | None = None,
+        tokenizer: TokenizerConfig = TokenizerConfig(),  # noqa: B008 - frozen dataclass
         bev_encoder: BEVEncoderConfig = BEVEncoderConfig(),  # noqa: B008 - frozen dataclasses
         adapter: FlowAdapterConfig = FlowAdapterConfig(),  # noqa: B008 - its width is the pre-trained model's
         lora: LoraConfig = LoraConfig(),  # noqa: B008

@@ -39,6 +39,7 @@ from topogpt.config import ModelOverrides, overrides_dict
 from topogpt.data.batches.pipeline import condition_of
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.data.scene.tokenizer import TokenizerConfig
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
 from topogpt.lightning.schedule import WarmupCosineLR
@@ -88,7 +89,7 @@ class PretrainModule(LaneModule):
         config: ModelOverrides | None = None,
         point_heads: PointHeadsConfig | None = None,
         bev: BEVGrid = PAPER_BEV,
-        tokenizer: dict[str, Any] | None = None,
+        tokenizer: TokenizerConfig = TokenizerConfig(),  # noqa: B008 - frozen dataclass
         optimizer: OptimizerCallable = torch.optim.AdamW,
         scheduler: LRSchedulerCallable = WarmupCosineLR,
         point_label_sigma: float = 0.0,

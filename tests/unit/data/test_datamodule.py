@@ -147,8 +147,10 @@ def test_carla_half_prepares_at_half_the_box(tmp_path, monkeypatch):
     `CarlaDataModule` prepares with configs/prepare/carla.yaml and its own box and lane cap as overrides.
     """
     init = yaml.safe_load((ROOT / "configs" / "data" / "carla_half.yaml").read_text())["init_args"]
-    box = init["bev"]  # the half box's fragment, a path relative to the file (configs in layers)
-    bev = BEVGrid(**(yaml.safe_load((ROOT / "configs" / "data" / box).read_text()) if isinstance(box, str) else box))
+    bev = BEVGrid(**yaml.safe_load((ROOT / "configs" / "data" / init["bev"]).read_text()))  # the box's fragment
+    init["tokenizer"] = yaml.safe_load(
+        (ROOT / "configs" / "data" / init["tokenizer"]).read_text()
+    )  # and the tokenizer's
     assert (bev.x_range, bev.y_range, bev.raster_size) == ((-26.0, 26.0), (-16.0, 16.0), (80, 128))
     calls = []
     monkeypatch.setattr("topogpt.data.maps.prepare.main", lambda argv, bev=None: calls.append((argv, bev)))

@@ -33,7 +33,7 @@ from topogpt.data.batches.mixture import MixtureDataset
 from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
 from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, graph_and_bounds
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
-from topogpt.data.scene.tokenizer import LaneTokenizer
+from topogpt.data.scene.tokenizer import TokenizerConfig
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ class LaneGraphDataModule(L.LightningDataModule):
         batch_size: int = 32,
         num_workers: int = 2,
         bev: BEVGrid = PAPER_BEV,
-        tokenizer: dict[str, Any] | None = None,
+        tokenizer: TokenizerConfig = TokenizerConfig(),  # noqa: B008 - frozen dataclass
         augment: GlobalAugment | None = GlobalAugment(),  # noqa: B008 - frozen dataclass, immutable
         degradation: ConditionDegradation | None = ConditionDegradation(),  # noqa: B008
         data_fraction: float = 1.0,
@@ -128,7 +128,7 @@ class LaneGraphDataModule(L.LightningDataModule):
                 f"data_dir x train_split: {len(self.data_dirs)} x {len(self.train_splits)}), got {weights}"
             )
         self.bev = BEVGrid.coerce(bev)
-        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+        self.tokenizer = TokenizerConfig.coerce(tokenizer).build(self.bev)
         max_length = self.tokenizer.max_length if pad_to_max_length else None
         self.sensors = None if sensors is None else CameraRenderer(sensors, self.bev)
         train = SampleBuilder(

@@ -47,7 +47,7 @@ from topogpt.data.cameras.rig import front_crop_rows
 from topogpt.data.openlanev2.format import OpenLaneV2Error, load_pickle, parse_annotation
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.scene.tokenizer import LaneTokenizer
+from topogpt.data.scene.tokenizer import TokenizerConfig
 
 log = logging.getLogger(__name__)
 
@@ -415,7 +415,7 @@ class OpenLaneV2DataModule(L.LightningDataModule):
         batch_size: int = 8,
         num_workers: int = 2,
         bev: BEVGrid = PAPER_BEV,
-        tokenizer: dict[str, Any] | None = None,
+        tokenizer: TokenizerConfig = TokenizerConfig(),  # noqa: B008 - frozen dataclass
         augment: GlobalAugment | None = GlobalAugment(),  # noqa: B008 - frozen dataclass, immutable
         degradation: ConditionDegradation | None = ConditionDegradation(),  # noqa: B008
         photometric: bool = True,
@@ -431,7 +431,7 @@ class OpenLaneV2DataModule(L.LightningDataModule):
             raise ValueError(f"OpenLaneV2DataModule: split_mode must be 'official' or 'geographic', got {split_mode!r}")
         self.save_hyperparameters()
         self.bev = BEVGrid.coerce(bev)
-        self.tokenizer = LaneTokenizer(self.bev, **(tokenizer or {}))
+        self.tokenizer = TokenizerConfig.coerce(tokenizer).build(self.bev)
         crop = subset == "A"
         self.train_pipeline = ImagePipeline(image_scale, crop, photometric=photometric)
         self.eval_pipeline = ImagePipeline(image_scale, crop)

@@ -76,6 +76,29 @@ class TokenizedScene:
     """(M_kept, 4, 2) continuous control points before quantisation (sorted order)."""
 
 
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """The `LaneTokenizer` options besides its BEV grid, as a run's configs give them (`data.init_args.tokenizer`,
+    linked to the model; a YAML fragment file may hold them). Fields as `LaneTokenizer`'s keywords."""
+
+    max_lanes: int = 120
+    endpoint_eps: float = 0.5
+    k: int = 20
+    sort_tol: float = 0.5
+    sort_key: SortKey = "extent"
+    point_param: PointParam = "control"
+    point_order: PointOrder = "paper"
+
+    @classmethod
+    def coerce(cls, value: TokenizerConfig | dict | None) -> TokenizerConfig:
+        """A config from itself, a dict of its fields (`LaneTokenizer.options()`, a checkpoint's) or None."""
+        return value if isinstance(value, cls) else cls(**(value or {}))
+
+    def build(self, bev: BEVGrid) -> LaneTokenizer:
+        """The tokenizer of these options on `bev`."""
+        return LaneTokenizer(bev, **self.__dict__)
+
+
 class LaneTokenizer:
     """Bezier lane tokenizer.
 

@@ -8,8 +8,9 @@ only, so a file whose pickle names any other global (a `__reduce__` that would c
 before anything in it runs. The Lightning checkpoints of this project hold nothing else: PretrainModule saves
 its hyper-parameters as plain data (`save_hyperparameters` + `hparams.update`), the DataModule's are the parsed
 init args, and the loops / callbacks / optimizer states are dicts of tensors and numbers. `SAFE_GLOBALS` adds the
-few harmless types a hand-made checkpoint may carry (a `pathlib` path). Every failure is a `CheckpointError`
-naming the file: a text file, a truncated or empty one, one that is not a dict.
+few harmless types a checkpoint may carry: a `pathlib` path, the settings dataclasses of a DataModule built in
+Python. Every failure is a `CheckpointError` naming the file: a text file, a truncated or empty one, one that is
+not a dict.
 
 Lightning 2.6.6 itself loads `Trainer.fit(ckpt_path=...)` through `torch.load(weights_only=None)`
 (`lightning.fabric.utilities.cloud_io._load` from the strategy's `load_checkpoint`), which torch >= 2.6 takes as
@@ -56,14 +57,31 @@ from typing import Any
 import torch
 
 from topogpt.config import DATA_FIELDS
+from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
+from topogpt.data.cameras.road import RenderConfig
+from topogpt.data.cameras.sensors import SensorConfig
+from topogpt.data.scene.bev import BEVGrid
+from topogpt.data.scene.tokenizer import TokenizerConfig
 
 SAFE_GLOBALS: tuple[type, ...] = (
     pathlib.PosixPath,
     pathlib.PurePosixPath,
     pathlib.WindowsPath,
     pathlib.PureWindowsPath,
+    BEVGrid,
+    TokenizerConfig,
+    GlobalAugment,
+    ConditionDegradation,
+    SensorConfig,
+    RenderConfig,
 )
-"""Types beyond torch's weights_only set that a checkpoint may hold; building one runs no code of the file's."""
+"""Types beyond torch's weights_only set that a checkpoint may hold; building one runs no code of the file's (the
+unpickler makes the instance and sets its fields; no `__init__` runs). Besides paths, the settings dataclasses a
+DataModule built in Python keeps among its hyper-parameters (the CLI stores them as plain data): a checkpoint of
+`Trainer.fit(model, datamodule=CarlaDataModule(...))` loads like one of `cli.py fit`. Registered with torch too
+(`add_safe_globals`), so Lightning's own `weights_only` load of `--ckpt_path` takes them."""
+
+torch.serialization.add_safe_globals(list(SAFE_GLOBALS))
 
 MODEL_HPARAMS = ("config", "point_heads", "bev", "tokenizer")
 """The hyper-parameters that define the network (PretrainModule: the resolved ModelConfig without its data fields,

@@ -121,3 +121,32 @@ def test_shape_mismatches_are_refused_with_the_parameter_named():
     assert shape_mismatches(ckpt["state_dict"], model) == ["weight: checkpoint (4, 5), model (4, 3)"]
     with pytest.raises(CheckpointError, match=r"here: the checkpoint's weights do not fit .*\n  weight: checkpoint"):
         check_model_matches(ckpt, model, "here")
+
+
+def test_a_checkpoint_of_a_python_fit_with_a_datamodule_object_loads(tmp_path, carla_small):
+    """`Trainer.fit(model, datamodule=CarlaDataModule(...))` keeps the DataModule's settings objects among its
+    hyper-parameters (the CLI keeps plain data): they are allowed types, rebuilt without running code."""
+    import lightning as L
+
+    from topogpt.data.batches.datamodule import CarlaDataModule
+    from topogpt.data.cameras.sensors import SensorConfig
+    from topogpt.data.scene.bev import BEVGrid
+    from topogpt.lightning import PretrainModule
+
+    bev = BEVGrid((-52.0, 52.0), (-32.0, 32.0), raster_size=(32, 64), n_bins_x=32, n_bins_y=32)  # carla_small's box
+    sensors = SensorConfig(rig="openlanev2_B", scale=1 / 32)
+    dm = CarlaDataModule(data_dir=str(carla_small), bev=bev, batch_size=2, num_workers=0, sensors=sensors)
+    model = PretrainModule(preset="topogpt-debug", bev=bev, tokenizer=dm.hparams.tokenizer, eval_every_n_epochs=0)
+    trainer = L.Trainer(
+        accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False, default_root_dir=str(tmp_path),
+    )  # fmt: skip
+    trainer.fit(model, datamodule=dm)
+    trainer.save_checkpoint(tmp_path / "python_fit.ckpt")
+    hp = load_checkpoint(tmp_path / "python_fit.ckpt")["datamodule_hyper_parameters"]
+    assert hp["sensors"] == sensors and hp["bev"] == bev and hp["augment"] == dm.hparams.augment
+    marker = tmp_path / "marker"  # and a pickle that would run code is refused as before
+    torch.save({"datamodule_hyper_parameters": {"sensors": MakesMarker(marker)}}, tmp_path / "evil.ckpt")
+    with pytest.raises(CheckpointError, match="refused to load"):
+        load_checkpoint(tmp_path / "evil.ckpt")
+    assert not marker.exists()

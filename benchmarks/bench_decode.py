@@ -1,4 +1,5 @@
-"""Decoding throughput: KV-cached vs full recompute, `--tokens` lane tokens (default 600), batch 1 and 16.
+"""Decoding throughput: KV-cached vs full recompute, `--tokens` lane tokens (default 600), batch 1 and 16; with
+`--vs-hf`, our real decoding against Hugging Face's in the same run.
 
 Cached: one `prefill` (scene prefix + SOS) then `--tokens` - 1 `decode_step`s, timed end to end.
 Uncached: every step recomputes the whole [scene ; lane] sequence (LM head on the last position only),
@@ -9,6 +10,14 @@ cost does not depend on the values). Numbers only, no assertions.
 
     python benchmarks/bench_decode.py                     # tiny preset, CPU
     python benchmarks/bench_decode.py --model topogpt-s --batch 1
+    python benchmarks/bench_decode.py --model topogpt-s --vs-hf   # `generate` against LlamaForCausalLM.generate
+
+`--vs-hf` times `topogpt.generate.generate` as validation and predict run it (greedy, the lane grammar's masks,
+the KV cache) against `transformers`' `LlamaForCausalLM.generate` (greedy, its dynamic cache) of the same width,
+depth, heads, FFN and vocabulary, random init, both from the same scene prefix (`inputs_embeds` for HF) to the
+same length: the full sequence of `max_lanes` lanes (EOS is held back until the grammar allows nothing else, so
+a random model decodes every lane; HF runs with `min_new_tokens`). Interleaved rounds, best of each; the ratio is
+ours over HF in tokens/s. Needs `transformers` (not a dependency of the package).
 """
 
 from __future__ import annotations
@@ -20,6 +29,8 @@ import numpy as np
 import torch
 
 from topogpt.config import ModelConfig
+from topogpt.data.scene.bev import SpecialToken
+from topogpt.generate import generate
 from topogpt.models import ALST, SceneEncoder, count_parameters
 
 
@@ -59,6 +70,70 @@ def uncached_step_time(
     return best
 
 
+@torch.no_grad()
+def ours_generate_time(alst: ALST, prefix: torch.Tensor, grid) -> tuple[float, int]:
+    """(seconds, new tokens per row) of one greedy `generate` over the whole lane budget."""
+    eos = torch.zeros(alst.lm_head.out_features, device=prefix.device)
+    eos[int(SpecialToken.EOS)] = -1e4  # EOS last among what the grammar allows: a random model decodes every lane
+    hold_eos = alst.lm_head.register_forward_hook(lambda module, inputs, out: out + eos)
+    try:
+        _sync(prefix.device)
+        t0 = time.perf_counter()
+        out = generate(alst, prefix, grid, stop_check_every=10)
+        _sync(prefix.device)
+        dt = time.perf_counter() - t0
+    finally:
+        hold_eos.remove()
+    assert int(out.num_lanes.min()) == int(out.num_lanes.max()), out.num_lanes  # every row decodes every lane
+    return dt, int(out.ids.shape[1]) - 1
+
+
+@torch.no_grad()
+def hf_model(cfg: ModelConfig, device: torch.device):
+    """LlamaForCausalLM of the ALST's sizes (random init, eval, fp32)."""
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    hf = LlamaConfig(
+        vocab_size=cfg.padded_vocab_size, hidden_size=cfg.n_embd, intermediate_size=cfg.intermediate_size,
+        num_hidden_layers=cfg.n_layer, num_attention_heads=cfg.n_head, num_key_value_heads=cfg.n_query_groups,
+        max_position_embeddings=cfg.n_scene_tokens + cfg.block_size + 8, tie_word_embeddings=False,
+        pad_token_id=0, bos_token_id=1, eos_token_id=int(SpecialToken.EOS),
+    )  # fmt: skip
+    return LlamaForCausalLM(hf).to(device).eval()
+
+
+@torch.no_grad()
+def hf_generate_time(model, prefix: torch.Tensor, new_tokens: int) -> float:
+    """Seconds of `generate` (greedy, cached) from the prefix embeddings to exactly `new_tokens` tokens."""
+    _sync(prefix.device)
+    t0 = time.perf_counter()
+    out = model.generate(
+        inputs_embeds=prefix, max_new_tokens=new_tokens, min_new_tokens=new_tokens, do_sample=False,
+        use_cache=True, attention_mask=torch.ones(prefix.shape[:2], dtype=torch.long, device=prefix.device),
+    )  # fmt: skip
+    _sync(prefix.device)
+    assert out.shape[1] == new_tokens, out.shape  # the benchmark's premise, not a time
+    return time.perf_counter() - t0
+
+
+def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: int) -> None:
+    """Print ours against HF, tokens/s per batch size (interleaved rounds, best of each)."""
+    torch.manual_seed(0)
+    enc, alst, hf = SceneEncoder(cfg).to(device).eval(), ALST(cfg).to(device).eval(), hf_model(cfg, device)
+    print(f"{'batch':>5} {'new tokens':>10} {'ours tok/s':>11} {'HF tok/s':>9} {'ours / HF':>10}")
+    for b in batches:
+        with torch.no_grad():
+            prefix, grid = enc(torch.randn(b, 2, *cfg.raster_size, device=device))
+        ours_generate_time(alst, prefix, grid)  # warm-up
+        best_ours, best_hf, n = float("inf"), float("inf"), 0
+        for _ in range(rounds):
+            dt, n = ours_generate_time(alst, prefix, grid)
+            best_ours = min(best_ours, dt)
+            best_hf = min(best_hf, hf_generate_time(hf, prefix, n))
+        ours, theirs = b * n / best_ours, b * n / best_hf
+        print(f"{b:>5} {n:>10} {ours:>11.1f} {theirs:>9.1f} {ours / theirs:>9.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="topogpt-tiny")
@@ -68,6 +143,8 @@ def main() -> None:
     ap.add_argument("--full-uncached", action="store_true")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--vs-hf", action="store_true", help="our generate against HF's LlamaForCausalLM.generate")
+    ap.add_argument("--rounds", type=int, default=2, help="--vs-hf: interleaved rounds")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -75,6 +152,12 @@ def main() -> None:
     cfg = ModelConfig.from_name(args.model)
     if args.tokens > cfg.block_size:
         raise SystemExit(f"--tokens {args.tokens} > block_size {cfg.block_size}")
+    if args.vs_hf:
+        print(
+            f"model {args.model}, device {device}, threads {torch.get_num_threads()}, {cfg.n_scene_tokens} scene tokens"
+        )
+        vs_hf(cfg, device, args.batch, args.rounds)
+        return
     enc, alst = SceneEncoder(cfg).to(device).eval(), ALST(cfg).to(device).eval()
     n_params = count_parameters(cfg)["total"]
     print(

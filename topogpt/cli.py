@@ -158,23 +158,18 @@ def local_ckpt_path(ckpt_path: Any) -> Path | None:
 
 
 def own_error(e: BaseException) -> BaseException | None:
-    """The error one of topogpt's classes raised while jsonargparse instantiated it, from under jsonargparse's wrapper
-    (its cause, or the message it quotes); None when there is none (jsonargparse's own error)."""
-    chain, seen = [], set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        chain.append(e)
-        e = e.__cause__ or e.__context__
-    for cause in reversed(chain[1:]):
-        tb = traceback.extract_tb(cause.__traceback__)
-        if any(f"{os.sep}topogpt{os.sep}" in frame.filename and not frame.filename.endswith("cli.py") for frame in tb):
+    """The error one of topogpt's classes raised while jsonargparse instantiated it: the deepest cause under
+    jsonargparse's wrapper that was raised in topogpt's code; None when there is none (jsonargparse's own error)."""
+    causes: list[BaseException] = []
+    cause = e.__cause__ or e.__context__
+    while cause is not None and cause not in causes:
+        causes.append(cause)
+        cause = cause.__cause__ or cause.__context__
+    for cause in reversed(causes):
+        frames = traceback.extract_tb(cause.__traceback__)
+        if any(f"{os.sep}topogpt{os.sep}" in f.filename and not f.filename.endswith("cli.py") for f in frames):
             return cause
-    quoted = [
-        line.strip()[2:]
-        for line in str(chain[0]).splitlines()
-        if line.strip().startswith("- ") and "Does not validate" not in line and "Expected a <class" not in line
-    ]
-    return ValueError(quoted[0]) if quoted and "Does not validate" in str(chain[0]) else None
+    return None
 
 
 def last_checkpoint(trainer: L.Trainer) -> Path | None:

@@ -132,12 +132,11 @@ class FinetuneModule(LaneModule):
         _check_scheme(scheme, flow_weight, align_weight, lane_weight)
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.setup_scene(bev, tokenizer)
-        adapter = adapter if isinstance(adapter, FlowAdapterConfig) else FlowAdapterConfig(**(adapter or {}))
         self.settings = {
-            "bev_encoder": BEVEncoderConfig.coerce(bev_encoder),
-            "adapter": adapter,
-            "lora": lora if isinstance(lora, LoraConfig) else LoraConfig(**(lora or {})),
-            "height": HeightConfig.coerce(height),
+            "bev_encoder": _config(BEVEncoderConfig, bev_encoder),
+            "adapter": _config(FlowAdapterConfig, adapter),
+            "lora": _config(LoraConfig, lora),
+            "height": _config(HeightConfig, height),
         }
         state = None
         self.pretrained_from: str | None = None  # the PretrainModule file the starting weights came from
@@ -372,6 +371,11 @@ class FinetuneModule(LaneModule):
         """Predicted LaneGraphs of the batch's frames, named after them (`scene_id`)."""
         self._check_batch(batch, target=False)
         return self.predict_graphs(batch, batch.get("scene_id"))
+
+
+def _config(cls: type, value: Any) -> Any:
+    """A part's config from itself, a dict of its fields (a YAML's, a checkpoint's) or None (the defaults)."""
+    return value if isinstance(value, cls) else cls(**(value or {}))
 
 
 def _check_scheme(scheme: str, flow_weight: float, align_weight: float, lane_weight: float) -> None:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn as nn
@@ -247,11 +246,6 @@ class BEVEncoderConfig:
     def __post_init__(self) -> None:
         if isinstance(self.weights, str) and self.weights.strip().lower() in ("", "none", "null"):
             object.__setattr__(self, "weights", None)
-
-    @classmethod
-    def coerce(cls, value: BEVEncoderConfig | dict[str, Any] | None) -> BEVEncoderConfig:
-        """A config from itself, a dict of its fields or None (the defaults)."""
-        return value if isinstance(value, cls) else cls(**(value or {}))
 
 
 class BEVEncoder(nn.Module):

@@ -11,7 +11,7 @@ The head's L1 loss against the GT lanes' z is `topogpt.losses.height_loss`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -39,11 +39,6 @@ class HeightConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("constant", "head"):
             raise ValueError(f"HeightConfig: mode must be 'constant' or 'head', got {self.mode!r}")
-
-    @classmethod
-    def coerce(cls, value: HeightConfig | dict[str, Any] | None) -> HeightConfig:
-        """A config from itself, a dict of its fields or None (the defaults)."""
-        return value if isinstance(value, cls) else cls(**(value or {}))
 
 
 class HeightHead(nn.Module):

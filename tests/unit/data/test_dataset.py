@@ -128,3 +128,12 @@ def test_damaged_chunk_contents_name_the_chunk(split_dir, tmp_path):
     chunk.write_bytes(b"\xff" * size)  # the right size, nothing readable in it
     with pytest.raises(ShardError, match=rf"{split}: opening its chunks failed .*{chunk}.*--overwrite true"):
         [g.name for g in LaneGraphDataset(split)]
+
+
+def test_a_split_never_prepared_says_how_to_prepare_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no prepared split at .*carla/train \(index.json missing\)") as e:
+        LaneGraphDataset(tmp_path / "carla" / "train")
+    assert (
+        f"python -m topogpt.data.maps.prepare --config <its prepare config> --output_dir {tmp_path / 'carla'}"
+        in str(e.value)
+    )

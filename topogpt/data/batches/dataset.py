@@ -87,18 +87,32 @@ class ShardError(RuntimeError):
     """A prepared split whose shards are missing, truncated or unreadable; the message names the file."""
 
 
+def _prepare(data_dir: str | Path) -> str:
+    return f"python -m topogpt.data.maps.prepare --config <its prepare config> --output_dir {data_dir}"
+
+
 def _reprepare(data_dir: str | Path) -> str:
-    return (
-        f"prepare the dataset again: python -m topogpt.data.maps.prepare --config <its prepare config> "
-        f"--output_dir {data_dir} --overwrite true"
-    )
+    return f"prepare the dataset again: {_prepare(data_dir)} --overwrite true"
+
+
+def require_prepared(splits: list[str | Path], where: str, how: str) -> None:
+    """Refuse local split folders that hold no `index.json` (never prepared), all named in one message.
+
+    Args:
+        splits: the split folders; remote ones (a `://` URL) are litdata's to check.
+        where: what the message starts with (who reads them).
+        how: what the message ends with: how to prepare them.
+    """
+    missing = [str(s) for s in splits if "://" not in str(s) and not (Path(s) / "index.json").is_file()]
+    if missing:
+        raise FileNotFoundError(f"{where}: no prepared split at {', '.join(missing)} (index.json missing). {how}")
 
 
 def check_chunks(input_dir: str | Path) -> None:
     """Refuse a local split whose chunk files are missing or not the size its `index.json` records.
 
     Only sizes are compared (a stat per chunk): a compressed chunk only has to exist, and a remote split, or a
-    directory without index.json (litdata says so itself), is not checked.
+    directory without index.json (`require_prepared` refuses it first), is not checked.
 
     Raises:
         ShardError: naming the chunk (or index.json), its size and the expected one, and how to re-prepare.
@@ -223,6 +237,9 @@ class LaneGraphDataset(StreamingDataset):
     ) -> None:
         if bev is not None:
             check_scene_range(Path(input_dir).parent, bev, type(self).__name__)
+        require_prepared(
+            [input_dir], type(self).__name__, f"Prepare the dataset first: {_prepare(Path(input_dir).parent)}"
+        )
         check_chunks(input_dir)
         remote = "://" in str(input_dir)
         if not remote and (Path(input_dir) / "index.json").is_file():

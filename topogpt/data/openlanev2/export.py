@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from topogpt.data.batches.dataset import LaneGraphDataset
+from topogpt.data.batches.dataset import LaneGraphDataset, require_prepared
 from topogpt.data.cameras.render import RenderConfig, RoadScene, infer_marks, render_frame
 from topogpt.data.cameras.rig import GROUND_Z, camera_rig
 from topogpt.data.cameras.sensors import graph_and_bounds
@@ -143,19 +143,15 @@ def collected(frame: dict[str, Any], point_interval: int) -> dict[str, Any]:
 
 
 def check_prepared(cfg: ExportConfig) -> None:
-    """Refuse, with the command that prepares it, a `data_dir` whose splits are not prepared scene shards."""
-    missing = [
-        str(Path(cfg.data_dir) / f)
-        for f in cfg.splits.values()
-        if not (Path(cfg.data_dir) / f / "index.json").is_file()
-    ]
-    if missing:
-        raise FileNotFoundError(
-            f"export: data_dir {cfg.data_dir}: no prepared split at {', '.join(missing)} (index.json missing). "
-            "Prepare the dataset first: a DataModule prepares its data_dir on first use (the main job, "
-            "`python cli.py fit --config configs/pretrain/carla_tiny.yaml`, prepares data/carla_half), or run "
-            "`python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml` for data/carla"
-        )
+    """Refuse, before anything is written and with the command that prepares it, a `data_dir` whose splits are not
+    prepared scene shards."""
+    require_prepared(
+        [Path(cfg.data_dir) / f for f in cfg.splits.values()],
+        f"export: data_dir {cfg.data_dir}",
+        "Prepare the dataset first: a DataModule prepares its data_dir on first use (the main job, "
+        "`python cli.py fit --config configs/pretrain/carla_tiny.yaml`, prepares data/carla_half), or run "
+        "`python -m topogpt.data.maps.prepare --config configs/prepare/carla.yaml` for data/carla",
+    )
 
 
 def export(cfg: ExportConfig) -> dict[str, int]:

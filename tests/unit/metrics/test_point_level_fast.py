@@ -150,3 +150,42 @@ def test_candidate_pairs_equal_reference(radius):
     assert len(want[0]) > 200
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
+
+
+def _dfs_first_visits(indptr, indices, steps, start, max_depth):
+    """`propagate` listing the nodes in the order they are first popped (the compiled DFS's order)."""
+    seen, order, stack = set(), [], [(start, 0.0)]
+    while stack:
+        cur, depth = stack.pop()
+        if cur not in seen:
+            seen.add(cur)
+            order.append(cur)
+        if depth >= max_depth:
+            continue
+        stack.extend(
+            (indices[k], depth + steps[k]) for k in range(indptr[cur], indptr[cur + 1]) if indices[k] not in seen
+        )
+    return order
+
+
+def test_compiled_dfs_with_a_full_stack_equals_sequential_dfs():
+    """Hubs of 300 neighbours fill the compiled DFS's first stack (64): the searches redone with a larger
+    one give the same nodes in the same order, and more nodes than 4 per start (the first buffer)."""
+    from topogpt.metrics.functional.point_level.matching import _InterpGraph
+
+    rng = np.random.default_rng(5)
+    n = 900
+    src = np.concatenate([np.zeros(300, np.int64), np.arange(1, 300), rng.integers(0, n, 2000)])
+    dst = np.concatenate([np.arange(1, 301), np.arange(2, 301), rng.integers(0, n, 2000)])
+    order = np.argsort(src, kind="stable")
+    indptr = np.searchsorted(src[order], np.arange(n + 1)).astype(np.int64)
+    indices, steps = dst[order].astype(np.int64), rng.uniform(0.1, 3.0, len(order))
+    graph = _InterpGraph(np.zeros((n, 2)), indptr, indices, steps)
+    starts = np.array([0, 5, 0, 17, 299, 0], np.int64)
+    for depth in (2.0, 80.0):
+        ptr, nodes = fast.propagate_all(graph, starts, depth)
+        lists = (indptr.tolist(), indices.tolist(), steps.tolist())
+        for i, s in enumerate(starts.tolist()):
+            assert nodes[ptr[i] : ptr[i + 1]].tolist() == _dfs_first_visits(*lists, s, depth), (depth, i)
+            assert sorted(nodes[ptr[i] : ptr[i + 1]].tolist()) == sorted(ref.propagate(lists, s, depth))
+    assert ptr[1] > 64

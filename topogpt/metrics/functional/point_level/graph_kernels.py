@@ -211,42 +211,59 @@ def _reset(dist, touched, reached):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def dfs_subgraphs(indptr, indices, steps, starts, max_depth):  # pragma: no cover - compiled
-    """`propagate` from every start: (ptr (S + 1,), nodes) with start i's visited set in nodes[ptr[i]:ptr[i+1]]."""
+    """`propagate` from every start: (ptr (S + 1,), nodes) with start i's visited set in nodes[ptr[i]:ptr[i+1]].
+
+    The arrays grow here, between the searches, never inside `_dfs`' loop (numba's loops run several
+    times slower where an array they use may be re-bound); a search that fills its stack is redone
+    with twice the stack.
+    """
     n = len(indptr) - 1
-    seen = np.full(n, -1, np.int64)  # start row that visited the node
+    seen = np.full(n, -1, np.int64)  # stamp of the search that visited the node
     stack_v = np.empty(64, np.int64)
     stack_d = np.empty(64)
     nodes = np.empty(max(64, 4 * len(starts)), np.int64)
     ptr = np.zeros(len(starts) + 1, np.int64)
-    q = 0
+    q, stamp = 0, 0
     for row in range(len(starts)):
-        stack_v[0], stack_d[0] = starts[row], 0.0
-        top = 1
-        while top:
-            top -= 1
-            cur, depth = stack_v[top], stack_d[top]
-            if seen[cur] != row:
-                seen[cur] = row
-                if q == len(nodes):
-                    grown = np.empty(2 * len(nodes), np.int64)
-                    grown[:q] = nodes[:q]
-                    nodes = grown
-                nodes[q] = cur
-                q += 1
-            if depth >= max_depth:
-                continue
-            for k in range(indptr[cur], indptr[cur + 1]):
-                nei = indices[k]
-                if seen[nei] == row:
-                    continue
-                if top == len(stack_v):
-                    grown_v, grown_d = np.empty(2 * top, np.int64), np.empty(2 * top)
-                    grown_v[:top], grown_d[:top] = stack_v[:top], stack_d[:top]
-                    stack_v, stack_d = grown_v, grown_d
-                stack_v[top], stack_d[top] = nei, depth + steps[k]
-                top += 1
+        if q + n > len(nodes):  # a search adds at most n nodes
+            grown = np.empty(max(2 * len(nodes), q + n), np.int64)
+            grown[:q] = nodes[:q]
+            nodes = grown
+        end = _dfs(indptr, indices, steps, starts[row], max_depth, seen, stamp, stack_v, stack_d, nodes, q)
+        while end < 0:  # the stack was full: again, with a new stamp and twice the stack
+            stamp += 1
+            stack_v, stack_d = np.empty(2 * len(stack_v), np.int64), np.empty(2 * len(stack_d))
+            end = _dfs(indptr, indices, steps, starts[row], max_depth, seen, stamp, stack_v, stack_d, nodes, q)
+        q = end
+        stamp += 1
         ptr[row + 1] = q
     return ptr, nodes[:q].copy()
+
+
+@njit(cache=True, nogil=True)
+def _dfs(indptr, indices, steps, start, max_depth, seen, stamp, stack_v, stack_d, nodes, q):  # pragma: no cover
+    """One `propagate`, its nodes marked `stamp` in `seen` and appended to nodes[q:] (room for all n):
+    the new q, or -1 when the stack is full."""
+    stack_v[0], stack_d[0] = start, 0.0
+    top = 1
+    while top:
+        top -= 1
+        cur, depth = stack_v[top], stack_d[top]
+        if seen[cur] != stamp:
+            seen[cur] = stamp
+            nodes[q] = cur
+            q += 1
+        if depth >= max_depth:
+            continue
+        for k in range(indptr[cur], indptr[cur + 1]):
+            nei = indices[k]
+            if seen[nei] == stamp:
+                continue
+            if top == len(stack_v):
+                return -1
+            stack_v[top], stack_d[top] = nei, depth + steps[k]
+            top += 1
+    return q
 
 
 @njit(cache=True, nogil=True)

@@ -46,7 +46,7 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
     for e in range(n_e):
         ax[e], ay[e] = nodes[edges[e, 0], 0], nodes[edges[e, 0], 1]
         abx[e], aby[e] = nodes[edges[e, 1], 0] - ax[e], nodes[edges[e, 1], 1] - ay[e]
-        den[e] = abx[e] ** 2 + aby[e] ** 2
+        den[e] = abx[e] * abx[e] + aby[e] * aby[e]
         length = np.sqrt(den[e])
         pieces[e] = max(1, int(np.ceil(length / h)))
         half = max(half, length / pieces[e] / 2.0)
@@ -73,7 +73,8 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
                 t = (apx * abx[e] + apy * aby[e]) / den[e] if den[e] > 0 else 0.0
                 t = min(max(t, 0.0), 1.0)
                 prx, pry = ax[e] + t * abx[e], ay[e] + t * aby[e]
-                d = np.sqrt((px - prx) ** 2 + (py - pry) ** 2)
+                ux, uy = px - prx, py - pry
+                d = np.sqrt(ux * ux + uy * uy)
                 if d < d_b[q] or (d == d_b[q] and e < best[q]):
                     best[q], t_b[q], d_b[q] = e, t, d
                     proj_b[q, 0], proj_b[q, 1] = prx, pry
@@ -201,38 +202,45 @@ def _near_cells(x0, y0, nx, ny, cell, px, py, out):  # pragma: no cover - compil
 def close_pairs(a, b, radius, b_rank):  # pragma: no cover - compiled
     """(a, b) index pairs with squared distance < radius^2 and that distance, in (a, b_rank[b]) order.
 
-    `b` bucketed in cells slightly larger than `radius`; each `a` point looks at its 3 x 3 cells.
+    `b` bucketed in cells slightly larger than `radius`; each `a` point looks at its 3 x 3 cells. The
+    output arrays are sized once from the cells' counts: an array re-bound inside the loop (grown)
+    makes numba's loop several times slower.
     """
     cell = radius * (1.0 + 1e-9)
     r2 = radius * radius
     x0, y0, nx, ny, starts, keys, order = _grid(b[:, 0], b[:, 1], cell)
-    cap = max(64, 4 * len(a))
-    pa, pb, pr = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
-    q = 0
     near = np.empty(9, np.int64)
+    cap = 0
+    for i in range(len(a)):  # an upper bound: every candidate of every a point
+        for c in range(_near_cells(x0, y0, nx, ny, cell, a[i, 0], a[i, 1], near)):
+            lo, hi = _cell_range(starts, keys, near[c])
+            cap += hi - lo
+    pb, pr = np.empty(cap, np.int64), np.empty(cap)
+    ptr = np.zeros(len(a) + 1, np.int64)
+    q = 0
     for i in range(len(a)):
-        start = q
         for c in range(_near_cells(x0, y0, nx, ny, cell, a[i, 0], a[i, 1], near)):
             lo, hi = _cell_range(starts, keys, near[c])
             for m in range(lo, hi):
                 j = order[m]
-                r = (b[j, 0] - a[i, 0]) ** 2 + (b[j, 1] - a[i, 1]) ** 2
+                dx, dy = b[j, 0] - a[i, 0], b[j, 1] - a[i, 1]
+                r = dx * dx + dy * dy
                 if r < r2:
-                    if q == cap:
-                        cap *= 2
-                        ga, gb, gr = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap)
-                        ga[:q], gb[:q], gr[:q] = pa[:q], pb[:q], pr[:q]
-                        pa, pb, pr = ga, gb, gr
-                    pa[q], pb[q], pr[q] = i, j, r
+                    pb[q], pr[q] = j, r
                     q += 1
-        for u in range(start + 1, q):  # this a point's pairs by b rank (insertion sort: a few)
+        ptr[i + 1] = q
+    pa = np.empty(q, np.int64)
+    for i in range(len(a)):  # each a point's pairs by b rank (insertion sort: a few)
+        start = ptr[i]
+        pa[start : ptr[i + 1]] = i
+        for u in range(start + 1, ptr[i + 1]):
             jb, jr, ku = pb[u], pr[u], b_rank[pb[u]]
             v = u - 1
             while v >= start and b_rank[pb[v]] > ku:
                 pb[v + 1], pr[v + 1] = pb[v], pr[v]
                 v -= 1
             pb[v + 1], pr[v + 1] = jb, jr
-    return pa[:q].copy(), pb[:q].copy(), pr[:q].copy()
+    return pa, pb[:q].copy(), pr[:q].copy()
 
 
 @njit(cache=True, nogil=True)
@@ -249,7 +257,7 @@ def interpolate_pairs(pairs, step, wx0, wx1, wy0, wy1, directed):  # pragma: no 
     n_pieces = np.empty(len(pairs), np.int64)
     for p in range(len(pairs)):
         dx, dy = pairs[p, 0] - pairs[p, 2], pairs[p, 1] - pairs[p, 3]
-        n_pieces[p] = max(2, int(np.sqrt(dx**2 + dy**2) / step) + 1) - 1
+        n_pieces[p] = max(2, int(np.sqrt(dx * dx + dy * dy) / step) + 1) - 1
     total = int(n_pieces.sum())
     # nodes in first-insertion order through an open-addressing table on the coordinates (-0.0 == 0.0);
     # a piece's first end is the previous piece's second end whenever both were kept
@@ -338,7 +346,8 @@ def nearest_nodes(points, nodes, radius):  # pragma: no cover - compiled
             lo, hi = _cell_range(starts, keys, near[c])
             for m in range(lo, hi):
                 j = order[m]
-                d = np.sqrt((px - nodes[j, 0]) ** 2 + (py - nodes[j, 1]) ** 2)
+                dx, dy = px - nodes[j, 0], py - nodes[j, 1]
+                d = np.sqrt(dx * dx + dy * dy)
                 if d <= radius and (d < d_b[q] or (d == d_b[q] and j < best[q])):
                     best[q], d_b[q] = j, d
     return best, d_b

@@ -9,8 +9,9 @@ M-RoPE (Qwen2-VL, docs/design.md): every position carries three ids (t, h, w). S
 i.e. it continues right after the largest scene id, as Qwen2-VL does for text after an image. The
 rotary pairs of each head are split 1/4 : 3/8 : 3/8 between the t, h and w ids
 (`ModelConfig.mrope_section`); for lane tokens all three ids agree, so they reduce to 1-D RoPE.
-Position ids and the cos/sin tables are computed from the layout on every call; nothing positional
-is stored.
+Position ids and the cos/sin tables are computed from the layout on every call; `prefill` computes those
+of every lane position at once for the decode steps that follow, and `clear_kv_cache` drops them with the cache.
+Nothing positional is a parameter or a buffer.
 
 KV cache: `set_kv_cache` preallocates (B, Hkv, N + block_size, hs) key/value buffers per layer,
 registered with persistent=False so they never enter `state_dict` or checkpoints; `clear_kv_cache`
@@ -99,6 +100,21 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
     return (x * cos + rotated * sin).to(x.dtype)
 
 
+def signed_sin(sin: torch.Tensor) -> torch.Tensor:
+    """sin with its first half negated: `rotate` takes it in place of `apply_rope`'s sin."""
+    s1, s2 = sin.chunk(2, dim=-1)
+    return torch.cat([-s1, s2], dim=-1)
+
+
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
+    """`apply_rope` bit for bit, one op fewer: (-x2) * sin is x2 * (-sin) exactly, so the sign lives in the table.
+
+    x is (..., hs) with cos / sin_signed broadcasting to it, e.g. (B, L, H, hs) against (L, 1, hs).
+    """
+    x1, x2 = x.chunk(2, dim=-1)
+    return x * cos + torch.cat([x2, x1], dim=-1) * sin_signed
+
+
 # ---------------------------------------------------------------------------- blocks
 class RMSNorm(nn.Module):
     """Root-mean-square norm (LLaMA), computed in float32."""
@@ -173,16 +189,18 @@ class CausalSelfAttention(nn.Module):
         self.kv_cache: KVCache | None = None
 
     def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, start: int | None = None) -> torch.Tensor:
+        """x (B, L, D); cos / sin (L, hs) rotary tables, sin as `signed_sin` gives it; start: the cache position."""
         # Notation: B batch, L chunk length, S cached length, D width,
         # H query heads, Hkv key/value heads (groups), hs head size.
         cfg = self.config
         b, n, _ = x.shape
         h, g, hs = cfg.n_head, cfg.n_query_groups, cfg.head_size
-        q, k, v = self.qkv(x).split([h * hs, g * hs, g * hs], dim=-1)  # (B, L, D) -> (B, L, (H + 2 Hkv) hs)
-        q = q.view(b, n, h, hs).transpose(1, 2)  # (B, L, H hs) -> (B, H, L, hs)
-        k = k.view(b, n, g, hs).transpose(1, 2)  # (B, L, Hkv hs) -> (B, Hkv, L, hs)
-        v = v.view(b, n, g, hs).transpose(1, 2)  # (B, L, Hkv hs) -> (B, Hkv, L, hs)
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        qkv = self.qkv(x)  # (B, L, D) -> (B, L, (H + 2 Hkv) hs)
+        qk = qkv[..., : (h + g) * hs].view(b, n, h + g, hs)  # queries and keys rotate together
+        qk = rotate(qk, cos[:, None], sin[:, None])  # (B, L, H + Hkv, hs)
+        q = qk[:, :, :h].transpose(1, 2)  # (B, L, H, hs) -> (B, H, L, hs)
+        k = qk[:, :, h:].transpose(1, 2)  # (B, L, Hkv, hs) -> (B, Hkv, L, hs)
+        v = qkv[..., (h + g) * hs :].view(b, n, g, hs).transpose(1, 2)  # (B, L, Hkv hs) -> (B, Hkv, L, hs)
         mask, causal = None, True
         if start is not None:  # cached path
             if self.kv_cache is None:
@@ -235,6 +253,7 @@ class ALST(nn.Module):
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.norm_f = RMSNorm(config.n_embd, config.norm_eps)
         self.lm_head = nn.Linear(config.n_embd, config.padded_vocab_size, bias=False)
+        self._lane_rope: tuple | None = None  # (grid, cos, sin) of every lane position, from `prefill`
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -251,9 +270,10 @@ class ALST(nn.Module):
 
     # ------------------------------------------------------------------ helpers
     def _rope(self, grid: tuple[int, int], n_lane: int, lane_start: int, with_scene: bool, device, dtype):
+        """(L, hs) cos and `signed_sin` tables of a [scene ;] lane layout."""
         pos = build_position_ids(grid, n_lane, lane_start, with_scene, device)  # (3, L)
         cos, sin = build_mrope_cache(pos, self.config.head_size, self.config.mrope_section, self.config.rope_base)
-        return cos.to(dtype), sin.to(dtype)
+        return cos.to(dtype), signed_sin(sin).to(dtype)
 
     def _check(self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int]) -> None:
         rows, cols = grid
@@ -334,9 +354,10 @@ class ALST(nn.Module):
             blk.attn.kv_cache = KVCache(shape, device=device, dtype=dtype)
 
     def clear_kv_cache(self) -> None:
-        """Free the caches."""
+        """Free the caches (and the rotary tables of the decode steps)."""
         for blk in self.blocks:
             blk.attn.kv_cache = None
+        self._lane_rope = None
 
     def prefill(
         self, prefix: torch.Tensor, tokens: torch.Tensor, grid: tuple[int, int], context: torch.Tensor | None = None
@@ -355,6 +376,8 @@ class ALST(nn.Module):
         cos, sin = self._rope(grid, tokens.shape[1], 0, True, x.device, x.dtype)
         for blk in self.blocks:
             x = blk(x, cos, sin, start=0)
+        # every lane position's tables at once, for the decode steps (the same bits as one position at a time)
+        self._lane_rope = (tuple(grid), *self._rope(grid, self.config.block_size, 0, False, x.device, x.dtype))
         return self.head(x[:, -1], context)  # (B, N + T0, D) -> (B, V)
 
     def decode_step(
@@ -373,7 +396,11 @@ class ALST(nn.Module):
         if lane_pos + tokens.shape[1] > self.config.block_size:
             raise ValueError(f"ALST: lane position {lane_pos + tokens.shape[1]} exceeds block_size")
         x = self.embed(tokens, context)  # (B, L) -> (B, L, D)
-        cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)
+        tables = self._lane_rope
+        if tables is not None and tables[0] == tuple(grid) and tables[1].dtype == x.dtype:
+            cos, sin = (t[lane_pos : lane_pos + tokens.shape[1]] for t in tables[1:])
+        else:  # no prefill of this grid before: compute them
+            cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)
         start = grid[0] * grid[1] + lane_pos
         for blk in self.blocks:
             x = blk(x, cos, sin, start=start)

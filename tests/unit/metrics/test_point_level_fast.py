@@ -189,3 +189,32 @@ def test_compiled_dfs_with_a_full_stack_equals_sequential_dfs():
             assert nodes[ptr[i] : ptr[i + 1]].tolist() == _dfs_first_visits(*lists, s, depth), (depth, i)
             assert sorted(nodes[ptr[i] : ptr[i + 1]].tolist()) == sorted(ref.propagate(lists, s, depth))
     assert ptr[1] > 64
+
+
+def test_break_ties_by_index_equals_a_stable_sort():
+    """Runs of equal keys of every length (short ones by insertion, long ones sorted) come out by index."""
+    from topogpt.metrics.functional.point_level.grid_kernels import break_ties_by_index
+
+    rng = np.random.default_rng(2)
+    keys = np.concatenate([np.full(100, 3.0), rng.integers(0, 40, 500).astype(np.float64), np.full(33, 1.5)])
+    keys = keys[rng.permutation(len(keys))]
+    got = break_ties_by_index(keys, np.argsort(keys))  # quicksort: runs in any order
+    np.testing.assert_array_equal(got, np.argsort(keys, kind="stable"))
+
+
+def test_nearest_nodes_equal_brute_force():
+    """The grid's cells (grown to about 4 nodes each) find the nearest node within the radius, the lowest
+    index on ties, as a scan over all nodes."""
+    from topogpt.metrics.functional.point_level.grid_kernels import nearest_nodes
+
+    rng = np.random.default_rng(4)
+    nodes = np.round(rng.uniform(-50, 50, (400, 2)), 1)
+    nodes = np.concatenate([nodes, nodes[:50]])  # exact copies: ties
+    points = np.concatenate([nodes[::3] + rng.normal(0, 0.03, (150, 2)), nodes[:40], rng.uniform(-50, 50, (100, 2))])
+    for radius in (0.05, 0.5, 3.0):
+        best, dist = nearest_nodes(points, nodes, radius)
+        d = np.sqrt(((points[:, None, :] - nodes[None, :, :]) ** 2).sum(-1))
+        d = np.where(d <= radius, d, np.inf)
+        want = np.where(np.isfinite(d.min(1)), d.argmin(1), -1)
+        np.testing.assert_array_equal(best, want)
+        np.testing.assert_array_equal(dist, d.min(1))

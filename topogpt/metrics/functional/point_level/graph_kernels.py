@@ -26,7 +26,8 @@ from numba import njit
 def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  # pragma: no cover - compiled
     """Shortest path lengths from `src` into `dist` (all inf on entry; inf beyond `limit`).
 
-    Label correcting with a FIFO queue of the nodes to expand (each at most once in it): on the
+    Label correcting with a FIFO queue of the nodes to expand (each at most once in it; `queue`
+    holds at least n, and a longer one is moved back to its start less often): on the
     tree-like lane graphs every node is reached once, in linear time (about 1.2 expansions a node on
     the benchmark's graphs, against 1.6 for a stack). Its result is the Dijkstra result to the
     bit: both end at the least fixed point of d[v] = min(d[u] + w), which float addition, being
@@ -39,11 +40,10 @@ def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  
     n = len(indptr) - 1
     dist[src] = 0.0
     queue[0], queued[src], touched[0] = src, True, src
-    head, size, work, reached = 0, 1, 0, 1
-    while size and work <= 8 * n:
+    head, tail, work, reached = 0, 1, 0, 1  # the queue is queue[head:tail]: at most n nodes
+    while head < tail and work <= 8 * n:
         u = queue[head]
-        head = head + 1 if head + 1 < n else 0
-        size -= 1
+        head += 1
         queued[u] = False
         du = dist[u]
         lo, hi = indptr[u], indptr[u + 1]
@@ -51,22 +51,23 @@ def _sssp(indptr, indices, weights, src, limit, dist, queue, queued, touched):  
         for k in range(lo, hi):
             v = indices[k]
             nd = du + weights[k]
-            if nd < dist[v] and nd <= limit:
-                if dist[v] == np.inf:
+            dv = dist[v]
+            if nd < dv and nd <= limit:
+                if dv == np.inf:
                     touched[reached] = v
                     reached += 1
                 dist[v] = nd
                 if not queued[v]:
-                    tail = head + size
-                    queue[tail if tail < n else tail - n] = v
+                    if tail == len(queue):  # at the end of the buffer: move the queue to its start
+                        queue[: tail - head] = queue[head:tail].copy()
+                        head, tail = 0, tail - head
+                    queue[tail] = v
+                    tail += 1
                     queued[v] = True
-                    size += 1
-    if size == 0:
+    if head == tail:
         return reached
-    while size:  # gave up: clear the queue and run Dijkstra
-        queued[queue[head]] = False
-        head = head + 1 if head + 1 < n else 0
-        size -= 1
+    for i in range(head, tail):  # gave up: clear the queue and run Dijkstra
+        queued[queue[i]] = False
     dist[:] = np.inf
     _dijkstra(indptr, indices, weights, src, limit, dist)
     return -1
@@ -138,8 +139,8 @@ def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragm
     ip_d, ix_d, w_d = dst_graph
     n, n2 = len(ip_s) - 1, len(ip_d) - 1
     d_s, d_d = np.full(n, np.inf), np.full(n2, np.inf)
-    queue, queued, touched = np.empty(n, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
-    queue2, queued2, touched2 = np.empty(n2, np.int64), np.zeros(n2, np.bool_), np.empty(n2, np.int64)
+    queue, queued, touched = np.empty(4 * n + 16, np.int64), np.zeros(n, np.bool_), np.empty(n, np.int64)
+    queue2, queued2, touched2 = np.empty(4 * n2 + 16, np.int64), np.zeros(n2, np.bool_), np.empty(n2, np.int64)
     # connected components of the source graph, each one's nodes ascending: a source reaches exactly its own
     label = np.full(n, -1, np.int64)
     n_comp = 0

@@ -65,6 +65,7 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
     near = np.empty(9, np.int64)
     for q in range(n_q):
         px, py = points[q, 0], points[q, 1]
+        be, bt, bd, bx, by = 0, 0.0, np.inf, 0.0, 0.0  # in locals, not in the arrays: faster
         for c in range(_near_cells(x0, y0, nx, ny, cell, px, py, near)):
             lo, hi = _cell_range(starts, keys, near[c])
             for i in range(lo, hi):
@@ -75,9 +76,9 @@ def nearest_edges(points, nodes, edges, snap):  # pragma: no cover - compiled
                 prx, pry = ax[e] + t * abx[e], ay[e] + t * aby[e]
                 ux, uy = px - prx, py - pry
                 d = np.sqrt(ux * ux + uy * uy)
-                if d < d_b[q] or (d == d_b[q] and e < best[q]):
-                    best[q], t_b[q], d_b[q] = e, t, d
-                    proj_b[q, 0], proj_b[q, 1] = prx, pry
+                if d < bd or (d == bd and e < be):
+                    be, bt, bd, bx, by = e, t, d, prx, pry
+        best[q], t_b[q], d_b[q], proj_b[q, 0], proj_b[q, 1] = be, bt, bd, bx, by
     for q in range(n_q):  # candidates only within snap, as the callers use them
         if not d_b[q] <= snap:
             best[q], t_b[q], d_b[q] = 0, 0.0, np.inf
@@ -324,8 +325,17 @@ def break_ties_by_index(keys, order):  # pragma: no cover - compiled
         j = i + 1
         while j < n and keys[order[j]] == keys[order[i]]:
             j += 1
-        if j - i > 1:
+        if j - i > 32:
             order[i:j].sort()
+            i = j
+            continue
+        for u in range(i + 1, j):  # a short run: insertion sort (most are 1 or 2 long)
+            o = order[u]
+            v = u - 1
+            while v >= i and order[v] > o:
+                order[v + 1] = order[v]
+                v -= 1
+            order[v + 1] = o
         i = j
     return order
 
@@ -338,16 +348,23 @@ def nearest_nodes(points, nodes, radius):  # pragma: no cover - compiled
     if len(nodes) == 0:
         return best, d_b
     cell = radius * (1.0 + 1e-9) + 1e-12
+    # cells of at least `radius` (any size finds the same nodes: the ties are broken by index), about
+    # 4 nodes a cell, so that the grid is a dense table
+    area = (nodes[:, 0].max() - nodes[:, 0].min()) * (nodes[:, 1].max() - nodes[:, 1].min())
+    if np.isfinite(area) and area / (4.0 * len(nodes)) > cell * cell:
+        cell = np.sqrt(area / (4.0 * len(nodes)))
     x0, y0, nx, ny, starts, keys, order = _grid(nodes[:, 0], nodes[:, 1], cell)
     near = np.empty(9, np.int64)
     for q in range(len(points)):
         px, py = points[q, 0], points[q, 1]
+        bj, bd = -1, np.inf  # in locals, not in the arrays: 3x faster
         for c in range(_near_cells(x0, y0, nx, ny, cell, px, py, near)):
             lo, hi = _cell_range(starts, keys, near[c])
             for m in range(lo, hi):
                 j = order[m]
                 dx, dy = px - nodes[j, 0], py - nodes[j, 1]
                 d = np.sqrt(dx * dx + dy * dy)
-                if d <= radius and (d < d_b[q] or (d == d_b[q] and j < best[q])):
-                    best[q], d_b[q] = j, d
+                if d <= radius and (d < bd or (d == bd and j < bj)):
+                    bj, bd = j, d
+        best[q], d_b[q] = bj, bd
     return best, d_b

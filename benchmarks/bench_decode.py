@@ -18,12 +18,23 @@ depth, heads, FFN and vocabulary, random init, both from the same scene prefix (
 same length: the full sequence of `max_lanes` lanes (EOS is held back until the grammar allows nothing else, so
 a random model decodes every lane; HF runs with `min_new_tokens`). Interleaved rounds, best of each; the ratio is
 ours over HF in tokens/s. Needs `transformers` (not a dependency of the package).
+
+The same run measures this machine's two roofs and prints ours against both: the GEMM roof (the best fp32
+`torch.mm` of 1024^3, as benchmarks/bench_train.py, over the FLOPs of a token: every Linear's weights twice, plus
+the attention over the average cached length) and the bandwidth roof (the best read of a 1 GiB tensor, over the
+bytes a decode step must read: every Linear's weights once per step, plus the keys and values cached so far,
+averaged over the decode). At B = 1 the weights dominate the bytes; at B = 16 the KV cache of the S preset's
+8 x 64 heads (up to 762 positions) outweighs them. The two phases of a step do not overlap (the matrix
+products, then the attention's read of the cache), so the step's own roof is their sum: the GEMM FLOPs at the
+mm peak plus the cache read at the bandwidth ("GEMM + KV roof").
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,6 +43,9 @@ from topogpt.config import ModelConfig
 from topogpt.data.scene.bev import SpecialToken
 from topogpt.generate import generate
 from topogpt.models import ALST, SceneEncoder, count_parameters
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_train import mm_peak  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -116,11 +130,42 @@ def hf_generate_time(model, prefix: torch.Tensor, new_tokens: int) -> float:
     return time.perf_counter() - t0
 
 
+def read_bandwidth(gib: float = 1.0, reps: int = 5, device: str = "cpu") -> float:
+    """Best bytes/s of reading a `gib` GiB float32 tensor (`sum`), this process's threads."""
+    x = torch.ones(int(gib * 2**30) // 4, device=device)
+    x.sum()
+    best = float("inf")
+    for _ in range(reps):
+        _sync(x.device)
+        t0 = time.perf_counter()
+        x.sum()
+        _sync(x.device)
+        best = min(best, time.perf_counter() - t0)
+    return x.numel() * 4 / best
+
+
+def roofs(alst: ALST, batch: int, new_tokens: int, peak: float, bandwidth: float) -> tuple[float, float, float]:
+    """(GEMM, bandwidth, GEMM + KV) roofs in tokens/s of decoding `new_tokens` after the scene prefix at `batch`."""
+    cfg = alst.config
+    weights = sum(m.weight.numel() for m in alst.modules() if isinstance(m, torch.nn.Linear))
+    cached = cfg.n_scene_tokens + 1 + new_tokens / 2  # average keys per step
+    flops = 2 * weights + 4 * cfg.n_layer * cfg.n_head * cfg.head_size * cached  # per token
+    kv_bytes = 4 * 2 * cfg.n_layer * batch * cfg.n_query_groups * cfg.head_size * cached  # per step
+    step_bytes = 4 * weights + kv_bytes
+    both = batch / (batch * 2 * weights / peak + kv_bytes / bandwidth)
+    return peak / flops, bandwidth / step_bytes * batch, both
+
+
 def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: int) -> None:
-    """Print ours against HF, tokens/s per batch size (interleaved rounds, best of each)."""
+    """Print ours against HF, tokens/s per batch size (interleaved rounds, best of each), and both roofs."""
     torch.manual_seed(0)
     enc, alst, hf = SceneEncoder(cfg).to(device).eval(), ALST(cfg).to(device).eval(), hf_model(cfg, device)
-    print(f"{'batch':>5} {'new tokens':>10} {'ours tok/s':>11} {'HF tok/s':>9} {'ours / HF':>10}")
+    peak, bandwidth = mm_peak(device=device.type), read_bandwidth(device=device.type)
+    print(f"roofs: torch.mm {peak / 1e9:.1f} GFLOP/s (fp32, 1024^3), read bandwidth {bandwidth / 1e9:.1f} GB/s")
+    print(
+        f"{'batch':>5} {'new tokens':>10} {'ours tok/s':>11} {'HF tok/s':>9} {'ours / HF':>10} "
+        f"{'GEMM roof':>10} {'% of it':>8} {'BW roof':>8} {'% of it':>8} {'GEMM+KV':>8} {'% of it':>8}"
+    )
     for b in batches:
         with torch.no_grad():
             prefix, grid = enc(torch.randn(b, 2, *cfg.raster_size, device=device))
@@ -131,7 +176,12 @@ def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: in
             best_ours = min(best_ours, dt)
             best_hf = min(best_hf, hf_generate_time(hf, prefix, n))
         ours, theirs = b * n / best_ours, b * n / best_hf
-        print(f"{b:>5} {n:>10} {ours:>11.1f} {theirs:>9.1f} {ours / theirs:>9.2f}x")
+        gemm, bw, both = roofs(alst, b, n, peak, bandwidth)
+        print(
+            f"{b:>5} {n:>10} {ours:>11.1f} {theirs:>9.1f} {ours / theirs:>9.2f}x "
+            f"{gemm:>10.1f} {ours / gemm * 100:>7.1f}% {bw:>8.1f} {ours / bw * 100:>7.1f}% "
+            f"{both:>8.1f} {ours / both * 100:>7.1f}%"
+        )
 
 
 def main() -> None:

@@ -1,23 +1,36 @@
-"""Training throughput: samples/s and achieved FLOP/s against this machine's measured `torch.mm` peak.
+"""Training throughput: samples/s and achieved FLOP/s against two roofs measured in the same run.
 
-The batch is real: the built-in example scenes (`topogpt.data.scene.examples`), tokenised and rasterised, the
-same tensors a DataModule yields. FLOPs per step (forward + backward) are counted once by
-`torch.utils.flop_counter.FlopCounterMode` (matmuls, convolutions, attention); the timed loop is
-`PretrainModule.losses` + backward + AdamW step. The peak is the best of a few square fp32 `torch.mm`
-runs with the same thread count (nanoGPT `estimate_mfu` style, but measured rather than a data-sheet
-number). Numbers only, no assertions.
+The timed step is `PretrainModule.losses` (+ the endpoint loss where the model has one) + backward + AdamW step,
+on real batches. FLOPs per step (forward + backward) are counted once by `torch.utils.flop_counter.FlopCounterMode`
+(matmuls, convolutions, attention). The two roofs:
 
-    python benchmarks/bench_train.py                       # tiny preset
+- **torch.mm peak**: the best fp32 square `torch.mm` of 1024^3 with the same threads (nanoGPT `estimate_mfu`
+  style, measured rather than a data-sheet number);
+- **GEMM roof on the step's shapes**: every matrix product the step runs (`mm`, `addmm`, `bmm`: forward and
+  backward, recorded with their shapes) timed alone, back to back, with the same threads. Their FLOPs over that
+  time is what this machine's GEMM reaches on these shapes; the step's utilisation against it says how much of
+  the step is anything else (elementwise ops, convolutions, the optimizer, Python).
+
+    python benchmarks/bench_train.py                            # tiny preset on the built-in example scenes
     python benchmarks/bench_train.py --model topogpt-s --batch 4 --steps 3
+    python benchmarks/bench_train.py --main-job                 # the CPU main job's model and batches (fp32)
+
+`--main-job` builds the model and DataModule of `configs/pretrain/base.yaml` + `configs/pretrain/carla_tiny.yaml`
+(preparing data/carla_half on first use, as the main job does) in fp32, and times its real training batches.
+Numbers only, no assertions.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 import warnings
+from collections import Counter
+from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from topogpt.data.scene.examples import example_graphs
@@ -25,6 +38,10 @@ from topogpt.data.scene.raster import rasterize_batch
 from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning import PretrainModule
 from topogpt.models import count_parameters
+
+ROOT = Path(__file__).resolve().parents[1]
+MAIN_JOB = ["configs/pretrain/base.yaml", "configs/pretrain/carla_tiny.yaml"]
+_GEMMS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default}
 
 
 def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu") -> float:
@@ -41,6 +58,58 @@ def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu") -> float:
     return 2 * n**3 / best
 
 
+class GemmShapes(TorchDispatchMode):
+    """Records (op, input shapes, whether each input is transposed) of every matrix product it sees."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: Counter = Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in _GEMMS:
+            mats = [a for a in args if isinstance(a, torch.Tensor)][-2:]
+            key = (func, *((tuple(m.shape), m.dim() > 1 and m.stride(-2) == 1 and m.shape[-1] > 1) for m in mats))
+            if func is torch.ops.aten.addmm.default:
+                key = (*key, tuple(args[0].shape))
+            self.calls[key] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _operands(key, device):
+    func, (sa, ta), (sb, tb), *bias = key
+
+    def make(shape, transposed):
+        if not transposed:
+            return torch.randn(shape, device=device)
+        return torch.randn((*shape[:-2], shape[-1], shape[-2]), device=device).transpose(-1, -2)
+
+    a, b = make(sa, ta), make(sb, tb)
+    if func is torch.ops.aten.addmm.default:
+        return func, (torch.randn(bias[0], device=device), a, b)
+    return func, (a, b)
+
+
+def gemm_roof(calls: Counter, device, reps: int = 3) -> tuple[float, float]:
+    """(FLOPs, best seconds) of running every recorded matrix product alone, as often as the step runs it."""
+    flops, seconds = 0.0, 0.0
+    for key, count in calls.items():
+        func, args = _operands(key, device)
+        a, b = args[-2], args[-1]
+        batch = a.shape[0] if a.dim() == 3 else 1
+        flops += count * 2 * batch * a.shape[-2] * a.shape[-1] * b.shape[-1]
+        func(*args)
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for _ in range(count):
+                func(*args)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            best = min(best, time.perf_counter() - t0)
+        seconds += best
+    return flops, seconds
+
+
 def make_batch(batch_size: int, tokenizer: LaneTokenizer, device) -> dict:
     graphs = example_graphs()
     graphs = [graphs[i % len(graphs)] for i in range(batch_size)]
@@ -54,9 +123,24 @@ def make_batch(batch_size: int, tokenizer: LaneTokenizer, device) -> dict:
     }
 
 
+def main_job(steps: int, device) -> tuple[PretrainModule, list[dict]]:
+    """The main job's module (fp32) and `steps` + 2 of its real training batches."""
+    from topogpt.cli import cli_main
+
+    args = [x for c in MAIN_JOB for x in ("--config", str(ROOT / c))]
+    args += ["--trainer.precision=32-true", "--trainer.logger=false", "--data.init_args.num_workers=0"]
+    cli = cli_main(args, run=False)
+    cli.datamodule.prepare_data()
+    cli.datamodule.setup("fit")
+    batches = list(itertools.islice(iter(cli.datamodule.train_dataloader()), steps + 2))
+    move = lambda b: {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}  # noqa: E731
+    return cli.model.to(device), [move(b) for b in batches]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="topogpt-tiny")
+    ap.add_argument("--main-job", action="store_true", help="the CPU main job's model and real batches (fp32)")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -66,49 +150,59 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    tok = LaneTokenizer()
-    module = PretrainModule(args.model).to(device).train()
+    if args.main_job:
+        module, batches = main_job(args.steps, device)
+        name = "main job (configs/pretrain/carla_tiny.yaml, fp32)"
+    else:
+        module = PretrainModule(args.model).to(device)
+        batches = [make_batch(args.batch, LaneTokenizer(), device)] * (args.steps + 2)
+        name = args.model
+    module.train()
     cfg = module.model_config
-    batch = make_batch(args.batch, tok, device)
     opt = torch.optim.AdamW(module.parameters(), lr=1e-4)
+    weight = module.hparams.get("endpoint_loss_weight", 0.0)
 
-    def step() -> float:
-        loss = module.losses(batch)["loss"]
+    def step(batch: dict) -> float:
+        out = module.losses(batch, train=True)
+        loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         return loss.detach().item()
 
-    with FlopCounterMode(display=False) as counter:
-        loss = module.losses(batch)["loss"]
+    shapes = GemmShapes()
+    with FlopCounterMode(display=False) as counter, shapes:
+        out = module.losses(batches[0], train=True)
+        loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
         loss.backward()
+    module.zero_grad(set_to_none=True)
     flops = counter.get_total_flops()
-    step()  # warm-up
+    step(batches[1])  # warm-up
     if device.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
-    for _ in range(args.steps):
-        step()
+    for b in batches[2:]:
+        step(b)
     if device.type == "cuda":
         torch.cuda.synchronize()
     dt = (time.perf_counter() - t0) / args.steps
     peak = mm_peak(device=device.type)
-    lane_tokens = int(batch["token_mask"].sum())
-    print(
-        f"model {args.model} ({count_parameters(cfg)['total'] / 1e6:.2f} M params), device {device}, "
-        f"threads {torch.get_num_threads()}"
-    )
-    print(
-        f"batch {args.batch} scenes, {tuple(batch['tokens'].shape)} tokens ({lane_tokens} real) "
-        f"+ {cfg.n_scene_tokens} scene tokens each"
-    )
+    gemm_flops, gemm_s = gemm_roof(shapes.calls, device)
+    roof = gemm_flops / gemm_s
+    b0 = batches[0]
+    lane_tokens = int(b0["token_mask"].sum())
+    params = count_parameters(cfg)["total"] / 1e6
+    print(f"model {name} ({params:.2f} M params), device {device}, threads {torch.get_num_threads()}")
+    print(f"batch {tuple(b0['tokens'].shape)} tokens ({lane_tokens} real) + {cfg.n_scene_tokens} scene tokens each")
     print(f"step time         {dt * 1e3:9.1f} ms   ({args.steps} steps after 1 warm-up)")
-    print(f"samples/s         {args.batch / dt:9.2f}")
-    print(f"lane tokens/s     {lane_tokens / dt:9.1f}")
+    print(f"samples/s         {b0['tokens'].shape[0] / dt:9.2f}")
     print(f"FLOPs / step      {flops / 1e9:9.2f} GFLOP (forward + backward, FlopCounterMode)")
     print(f"achieved          {flops / dt / 1e9:9.2f} GFLOP/s")
-    print(f"torch.mm peak     {peak / 1e9:9.2f} GFLOP/s (fp32, 1024^3)")
-    print(f"utilisation       {flops / dt / peak * 100:9.1f} %")
+    print(f"torch.mm peak     {peak / 1e9:9.2f} GFLOP/s (fp32, 1024^3)   utilisation {flops / dt / peak * 100:5.1f} %")
+    print(
+        f"GEMM roof, shapes {roof / 1e9:9.2f} GFLOP/s ({sum(shapes.calls.values())} products of "
+        f"{len(shapes.calls)} shapes: {gemm_s * 1e3:.1f} ms alone)   utilisation {flops / dt / roof * 100:5.1f} %"
+    )
 
 
 if __name__ == "__main__":

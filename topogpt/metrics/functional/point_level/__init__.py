@@ -187,13 +187,12 @@ def geo_topo(gt: PointGraph, pred: PointGraph, cfg: PointLevelConfig) -> tuple[f
     mp, mg = pp[acc], gg[acc]  # accepted pairs in acceptance order
     matched = len(mp)
     geo_p, geo_r = matched / n_p, matched / n_g
-    out_deg = np.diff(gi_.indptr)
-    topo_sel = np.arange(0, matched, cfg.topo_every)
-    junction_sel = np.flatnonzero(out_deg[mg] > 1)
-    sel = np.union1d(topo_sel, junction_sel)
+    at_junction = np.diff(gi_.indptr)[mg] > 1
+    every = np.zeros(matched, bool)
+    every[:: cfg.topo_every] = True
+    sel = np.flatnonzero(every | at_junction)  # every topo_every-th accepted pair, and those at GT forks
     depth = cfg.prop_dist * 10.0
-    is_topo = np.isin(sel, topo_sel)
-    is_junction = np.isin(sel, junction_sel)
+    is_topo, is_junction = every[sel], at_junction[sel]
 
     def scaled_f1(mask: np.ndarray, empty: float) -> float:
         if not mask.any():

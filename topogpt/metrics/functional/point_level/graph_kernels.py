@@ -306,7 +306,8 @@ def subgraph_match_counts(ptr_p, nodes_p, ptr_g, nodes_g, pp, gg, n_pred, n_gt):
             keys[h], state[h] = i * n_gt + nodes_g[j], 1
     matched = np.zeros(n_s, np.int64)
     for q in range(len(pp)):
-        for e in inv[inv_ptr[pp[q]] : inv_ptr[pp[q] + 1]]:
+        for x in range(inv_ptr[pp[q]], inv_ptr[pp[q] + 1]):  # indices, not a slice: no array made per pair
+            e = inv[x]
             if used_p[e]:
                 continue
             h = _slot(keys, couple_p[e] * n_gt + gg[q])

@@ -6,6 +6,7 @@ weights name, or a local state-dict file; nothing is downloaded or read to resol
 from __future__ import annotations
 
 import os
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -97,7 +98,8 @@ class ImageBackbone(nn.Module):
         weights: see `resolve_weights` (None: random init; a torchvision name downloads once, when online).
         out_channels: C.
         frozen_bn: keep the ResNet's BatchNorm layers in eval mode (running statistics frozen) also in training,
-            as small per-GPU batches would ruin them; their affine parameters still train.
+            as small per-GPU batches would ruin them; their affine parameters still train (through the convs they
+            are folded into, `forward`).
         checkpoint: activation checkpointing of layer1..layer3 in training (recomputed in backward; with
             `frozen_bn=False` the recomputation updates BatchNorm's running statistics twice).
     """
@@ -148,29 +150,68 @@ class ImageBackbone(nn.Module):
         return self
 
     def _layer(self, layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        run = partial(_folded_layer, layer) if self._fold_bn() else layer
         if self.checkpoint and self.training and torch.is_grad_enabled():
-            return activation_checkpoint(layer, x, use_reentrant=False)
-        return layer(x)
+            return activation_checkpoint(run, x, use_reentrant=False)
+        return run(x)
+
+    def _fold_bn(self) -> bool:
+        """BatchNorm in eval mode (frozen, or the module in eval) is an affine map: folded into the convs."""
+        return not self.bn1.training
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Encode views.
+
+        Runs channels-last (NHWC activations; the weights keep their layout): the fast layout of oneDNN on CPUs and
+        of cuDNN's tensor cores. With BatchNorm in eval mode (`frozen_bn`, or the module in eval) each conv + BN pair
+        is one conv whose weight and bias carry the BN (`_conv_bn`: the same map, its affine parameters still
+        trained through it; it rounds differently from conv-then-BN, at float32's 1e-7 relative).
 
         Args:
             images: (N, 3, Hi, Wi) float RGB in [0, 1] (or uint8, divided by 255 here); ImageNet mean / std are
                 applied here. N = B * S.
 
         Returns:
-            (N, C, ceil(Hi / 8), ceil(Wi / 8)) features.
+            (N, C, ceil(Hi / 8), ceil(Wi / 8)) features (contiguous).
         """
         # N views, C channels, Hi/Wi image pixels
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"ImageBackbone: images must be (N, 3, Hi, Wi), got {tuple(images.shape)}")
-        x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        x = images.contiguous(memory_format=torch.channels_last)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x
         x = (x - self.mean) / self.std
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (N, 3, Hi, Wi) -> (N, 64, Hi/4, Wi/4)
+        stem = _conv_bn(self.conv1, self.bn1, x) if self._fold_bn() else self.bn1(self.conv1(x))
+        x = self.maxpool(self.relu(stem))  # (N, 3, Hi, Wi) -> (N, 64, Hi/4, Wi/4)
         x = self._layer(self.layer1, x)  # (N, 64, Hi/4, Wi/4) -> (N, C1, Hi/4, Wi/4)
         x2 = self._layer(self.layer2, x)  # -> (N, C2, Hi/8, Wi/8)
         x3 = self._layer(self.layer3, x2)  # -> (N, C3, Hi/16, Wi/16)
         x3 = F.interpolate(x3, size=x2.shape[-2:], mode="bilinear", align_corners=False)  # -> (N, C3, Hi/8, Wi/8)
         x = self.fuse(torch.cat([x2, x3], dim=1))  # (N, C2 + C3, Hi/8, Wi/8) -> (N, C3/2, Hi/8, Wi/8)
-        return self.head(x)  # (N, C3/2, Hi/8, Wi/8) -> (N, C, Hi/8, Wi/8)
+        return self.head(x).contiguous()  # (N, C3/2, Hi/8, Wi/8) -> (N, C, Hi/8, Wi/8)
+
+
+def _conv_bn(conv: nn.Conv2d, bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> torch.Tensor:
+    """bn(conv(x)) for an eval-mode `bn`, as one conv: weight W * s, bias (b - mean) * s + beta, s = gamma / std.
+
+    Differentiable in W, gamma and beta (they train through the folded weight); the running statistics are buffers.
+    """
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # (Co,)
+    bias = bn.bias - bn.running_mean * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias * scale
+    weight = conv.weight * scale.reshape(-1, 1, 1, 1)  # (Co, Ci, k, k)
+    return F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def _folded_layer(layer: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """A ResNet layer (BasicBlock or Bottleneck blocks) with every eval-mode BatchNorm folded into its conv."""
+    for block in layer:
+        identity = x if block.downsample is None else _conv_bn(block.downsample[0], block.downsample[1], x)
+        out = F.relu(_conv_bn(block.conv1, block.bn1, x), inplace=True)
+        if hasattr(block, "conv3"):  # Bottleneck
+            out = F.relu(_conv_bn(block.conv2, block.bn2, out), inplace=True)
+            out = _conv_bn(block.conv3, block.bn3, out)
+        else:  # BasicBlock
+            out = _conv_bn(block.conv2, block.bn2, out)
+        x = F.relu(out.add_(identity), inplace=True)
+    return x

@@ -8,6 +8,7 @@ import torchvision
 
 from topogpt.data.cameras.rig import CameraRig, camera_rig, front_crop_rows
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
+from topogpt.models.backbone import _conv_bn
 from topogpt.models.bev_encoder import BEVEncoder, BEVLift, ImageBackbone, resolve_weights, sample_features
 
 STRIDE = 8
@@ -228,6 +229,29 @@ def test_backbone_stride_frozen_bn_and_normalisation():
     assert ImageBackbone(depth=18, frozen_bn=False).train().bn1.training
     with pytest.raises(ValueError, match="images"):
         net(torch.rand(2, 1, 32, 32))
+
+
+def test_frozen_bn_is_folded_into_the_convs_and_still_trains():
+    """With BatchNorm in eval mode the backbone folds it into the convs: torchvision's own conv-then-BN forward of the
+    same modules agrees to float32 rounding, and the BN affine parameters still get gradients."""
+    torch.manual_seed(0)
+    net = ImageBackbone(depth=18, out_channels=8).train()
+    for m in net.modules():  # non-trivial statistics and affine parameters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.1), m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5), m.bias.data.normal_(0, 0.1)
+    assert net._fold_bn() and not ImageBackbone(depth=18, frozen_bn=False).train()._fold_bn()
+    x = torch.rand(2, 3, 64, 96)
+    y = (x - net.mean) / net.std
+    torch.testing.assert_close(_conv_bn(net.conv1, net.bn1, y), net.bn1(net.conv1(y)))
+    y = net.maxpool(net.relu(net.bn1(net.conv1(y))))
+    for layer in (net.layer1, net.layer2, net.layer3):
+        torch.testing.assert_close(net._layer(layer, y), layer(y), rtol=1e-5, atol=1e-5)  # folded vs torchvision's
+        y = layer(y)
+    out = net(x)
+    assert out.is_contiguous()
+    out.square().mean().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for n, p in net.named_parameters() if "bn" in n)
 
 
 def test_weights_from_a_local_file(tmp_path):

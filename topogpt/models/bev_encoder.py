@@ -159,8 +159,10 @@ class BEVLift(nn.Module):
             hf, wf = hw_feat[:, None, 0], hw_feat[:, None, 1]  # (B, 1) each
             u, v = uv[..., 0], uv[..., 1]
             valid = (depth > _EPS) & (u > -0.5) & (u < wf - 0.5) & (v > -0.5) & (v < hf - 0.5)
-            uv = torch.where(valid[..., None], uv, -2.0)  # far-off pixels (near-zero depth) out of grid_sample
-            samples = sample_features(feat.float(), uv, valid)  # (B, C, P)
+            # invalid voxels sample at (-2, -2), where both bilinear neighbours are outside the map: exactly 0, and no
+            # gradient reaches the features from there, so no mask is needed (also off-grid: far-off, near-0 depth)
+            uv = torch.where(valid[..., None], uv, -2.0)
+            samples = sample_features(feat.float(), uv)  # (B, C, P), 0 where not valid
         return samples, valid.float()
 
     def forward(
@@ -334,8 +336,8 @@ class BEVEncoder(nn.Module):
             image_hw: (B, S, 2) valid (h, w) of each view in the canvas; None: the whole canvas.
 
         Returns:
-            `tokens` (B, N, D) row-major over `grid`; `bev` (B, C, Y, X) the compressed BEV map; `count`
-            (B, Z, Y, X) cameras seeing each voxel.
+            `tokens` (B, N, D) row-major over `grid`; `bev` (B, C, Y, X) the compressed BEV map (channels-last in
+            memory); `count` (B, Z, Y, X) cameras seeing each voxel.
         """
         # B batch, S cameras, C channels, Hi/Wi image, Hf/Wf features, Z/Y/X BEV cells, N tokens, D width
         if images.ndim != 5 or images.shape[2] != 3:
@@ -345,6 +347,7 @@ class BEVEncoder(nn.Module):
         f = self.backbone(images.flatten(0, 1))  # (B, S, 3, Hi, Wi) -> (B * S, C, Hf, Wf)
         f = f.unflatten(0, (b, s))  # (B * S, C, Hf, Wf) -> (B, S, C, Hf, Wf)
         vox, count = self.lift(f, intrinsics, cam_to_ego, image_hw, (h, w))  # -> (B, C * Z, Y, X), (B, Z, Y, X)
+        vox = vox.contiguous(memory_format=torch.channels_last)  # the BEV convs run channels-last, as the backbone
         bev = self.compress(vox)  # (B, C * Z, Y, X) -> (B, C, Y, X)
         t = self.pool(self.down(bev))  # (B, C, Y, X) -> (B, C, rows, cols)
         t = t.flatten(2).transpose(1, 2)  # (B, C, rows, cols) -> (B, N, C)

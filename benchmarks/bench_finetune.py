@@ -15,6 +15,7 @@ the largest absolute and relative difference of the losses. Numbers only, no ass
     python benchmarks/bench_finetune.py --other /tmp/ft_old --pretrained <pretrain>/last.ckpt \
         --data-dir data/carla_half
     python benchmarks/bench_finetune.py --other /tmp/ft_old ... --losses 200
+    python benchmarks/bench_finetune.py --other . --threads 1 --other-threads 2 ... --losses 200  # the noise floor
     python benchmarks/bench_finetune.py --profile ...   # torch.profiler table of this tree's step
 """
 
@@ -128,11 +129,11 @@ def profile(args: argparse.Namespace) -> None:
 
 # ------------------------------------------------------------------------------------------- parent
 class Worker:
-    def __init__(self, tree: Path, args: argparse.Namespace, mode: str) -> None:
+    def __init__(self, tree: Path, args: argparse.Namespace, mode: str, threads: int | None = None) -> None:
         cmd = [sys.executable, __file__, "--worker", "--tree", str(tree), "--mode", mode,
                "--pretrained", args.pretrained, "--data-dir", args.data_dir, "--seed", str(args.seed),
                "--batches", str(args.batches), "--losses", str(args.losses),
-               "--threads", str(args.threads)]  # fmt: skip
+               "--threads", str(args.threads if threads is None else threads)]  # fmt: skip
         env = {**os.environ, "PYTHONPATH": str(tree)}
         self.tree = tree
         self.proc = subprocess.Popen(cmd, env=env, cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -170,6 +171,8 @@ def compare_losses(this: Worker, other: Worker, n: int) -> None:
         worst = max(range(len(rel)), key=rel.__getitem__)
         print(f"  {key:6s} first {x[0]:.6f} / {y[0]:.6f}  last {x[-1]:.6f} / {y[-1]:.6f}  "
               f"max |diff| {max(diff):.3e}  max rel {max(rel):.3e} (step {worst})")  # fmt: skip
+        marks = [i for i in (0, 1, 2, 5, 10, 20, 50, 100, 200) if i < len(rel)]
+        print("         rel diff by step: " + "  ".join(f"{i}: {max(rel[: i + 1]):.1e}" for i in marks))
 
 
 def compare_times(this: Worker, other: Worker, rounds: int, steps: int) -> None:
@@ -197,6 +200,12 @@ def main() -> None:
     ap.add_argument("--losses", type=int, default=0, help="compare the losses of this many steps instead")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument(
+        "--other-threads",
+        type=int,
+        help="the other tree's threads (default --threads): with --other "
+        "naming this tree, the losses' float32 noise floor (same code, another summation order)",
+    )
     ap.add_argument("--profile", action="store_true", help="profile this tree's step (torch.profiler)")
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--trace", help="also write a Chrome trace here (with --profile)")
@@ -212,7 +221,8 @@ def main() -> None:
         return profile(args)
     mode = "losses" if args.losses else "time"
     this = Worker(HERE, args, mode)
-    other = Worker(Path(args.other).resolve(), args, mode) if args.other else None
+    other = Worker(Path(args.other).resolve(), args, mode, args.other_threads) if args.other else None
+    print(f"this: {this.ready['ready']}" + (f", other: {other.ready['ready']}" if other else ""))
     try:
         if other is None:
             t = this.ask(f"time {args.rounds * args.steps}")["times"]

@@ -3,6 +3,8 @@ point level on lane graphs of about 500 nodes.
 
     python benchmarks/bench_metrics.py [--frames 50] [--devkit-frames 20] [--repeats 5] [--reference-frames 10]
     python benchmarks/bench_metrics.py --point-trees /tmp/old   # point level of another checkout against this one
+    (e.g. `git worktree add /tmp/old HEAD` before a change: both trees in their own processes, interleaved,
+    best of each and their ratio)
 
 Lane level: ours and the devkit (when importable: `pip install --no-deps -r requirements/devkit.txt`)
 are timed on the same frames in the same run, interleaved (a devkit run, then ours, `--repeats`
@@ -185,6 +187,11 @@ def bench_point_trees(trees: list[str], n: int, rounds: int = 3, repeats: int = 
     for tree, v in fps.items():
         print(f"point level, {tree}: {max(v):6.1f} frames/s (rounds {min(v):.1f}-{max(v):.1f}); "
               f"this tree {ours / max(v):.2f}x")  # fmt: skip
+    for tree in trees:  # the ratio of each round's pair too: both ran on the same load
+        r = np.array(fps[str(ROOT)]) / np.array(fps[tree])
+        print(f"point level, this tree / {tree}: best {ours:.1f} vs {max(fps[tree]):.1f} frames/s = "
+              f"{ours / max(fps[tree]):.2f}x (per round {r.min():.2f}-{r.max():.2f}x; {n} frames, {rounds} "
+              f"interleaved rounds, best of {repeats} runs in each)")  # fmt: skip
 
 
 def main() -> None:

@@ -269,3 +269,21 @@ def test_command_line_fails_fast_with_the_file(tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("topogpt.data.maps.prepare.PrepareError: prepare: the worker process reading map file")
     assert f"{files[1]} (lanelet2) was killed by SIGSEGV" in last
+
+
+def test_a_script_without_a_main_guard_gets_an_error_not_empty_splits(tmp_path):
+    """litdata's shard workers start by importing the calling script; without `if __name__ == '__main__':` they
+    rerun it instead of writing, and the split used to read as prepared with no records in it."""
+    osm = write_lanelet2_osm(tmp_path / "a" / "a.osm", chain_map())
+    out = tmp_path / "out"
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from topogpt.data.maps.prepare import main\n"
+        f"main(['--source', 'lanelet2', '--paths', '[\"{osm}\"]', '--output_dir', '{out}', '--splits', '{{}}',"
+        " '--num_workers', '1', '--scene.pose_spacing', '10', '--scene.min_pose_distance', '10'])\n"
+    )
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=ROOT, timeout=55)
+    assert proc.returncode != 0
+    err = proc.stderr
+    assert "litdata wrote no records" in err and "if __name__ == '__main__':" in err, err[-2000:]
+    assert not (out / "train" / ".complete").exists()

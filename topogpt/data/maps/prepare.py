@@ -342,6 +342,14 @@ def _write_splits(cfg: PrepareConfig, out: Path, units_of_split: dict[str, list[
             shutil.rmtree(dest)
         inputs = [(u, split, assignment) for u in units]
         write_shards(inputs, dest, chunk_size=cfg.chunk_size, num_workers=cfg.num_workers)
+        index = json.loads((dest / "index.json").read_text()) if (dest / "index.json").exists() else {}
+        if units and not index.get("chunks"):  # never a split that reads as prepared and holds nothing
+            raise PrepareError(
+                f"{dest}: litdata wrote no records from {len(units)} scene units of split {split!r}. Either every "
+                "scene of the split was skipped (the counts above say), or litdata's worker processes never ran: "
+                "they start by importing the calling script, so a script that prepares (or builds a DataModule "
+                "that prepares) must do it under `if __name__ == '__main__':`"
+            )
         marker.write_text(json.dumps({"units": len(units)}))
 
 

@@ -167,14 +167,12 @@ def path_costs(src_graph, dst_graph, where, min_length, unsnapped_all):  # pragm
         reached = _sssp(ip_s, ix_s, w_s, s, np.inf, d_s, queue, queued, touched)
         ws = where[s]
         free = unsnapped_all and ws < 0
-        longest, any_pair = 0.0, False
+        # the longest selected L (none: no pair) is the component's longest L (d_s[s] = 0, and with L >= 0
+        # some pair exists): a loop without branches
+        longest = 0.0
         for j in range(lo, hi):
-            t = comp_nodes[j]
-            d = d_s[t]
-            if t != s and (d >= min_length or free):
-                any_pair = True
-                longest = max(longest, d)
-        if any_pair:
+            longest = max(longest, d_s[comp_nodes[j]])
+        if free or longest >= min_length:
             reached2 = 0
             if ws >= 0:
                 reached2 = _sssp(ip_d, ix_d, w_d, ws, 2.0 * longest, d_d, queue2, queued2, touched2)

@@ -11,7 +11,6 @@ init_args:
     n_embd: 128
     n_head: 4
     encoder_channels: [32, 64, 128]  # stride 8: 10 x 16 scene tokens on the half-range raster
-    attention_kernel: math  # the CPU's fastest training kernel at this size
   point_heads:
     pointer_dim: 32
   optimizer:

@@ -19,14 +19,16 @@ same length: the full sequence of `max_lanes` lanes (EOS is held back until the 
 a random model decodes every lane; HF runs with `min_new_tokens`). Interleaved rounds, best of each; the ratio is
 ours over HF in tokens/s. Needs `transformers` (not a dependency of the package).
 
-The same run measures this machine's two roofs and prints ours against both: the GEMM roof (the best fp32
+The same run measures this machine's roofs and prints ours against them: the GEMM roof (the best fp32
 `torch.mm` of 1024^3, as benchmarks/bench_train.py, over the FLOPs of a token: every Linear's weights twice, plus
-the attention over the average cached length) and the bandwidth roof (the best read of a 1 GiB tensor, over the
-bytes a decode step must read: every Linear's weights once per step, plus the keys and values cached so far,
-averaged over the decode). At B = 1 the weights dominate the bytes; at B = 16 the KV cache of the S preset's
-8 x 64 heads (up to 762 positions) outweighs them. The two phases of a step do not overlap (the matrix
-products, then the attention's read of the cache), so the step's own roof is their sum: the GEMM FLOPs at the
-mm peak plus the cache read at the bandwidth ("GEMM + KV roof").
+the attention over the average cached length) and the bandwidth roof (the best read of a 1 GiB tensor, `sum`,
+over the bytes a decode step must read: every Linear's weights once per step, plus the keys and values cached so
+far, averaged over the decode). At B = 1 the weights dominate the bytes; at B = 16 the KV cache of the S preset's
+8 x 64 heads (up to 762 positions) outweighs them. The phases of a step do not overlap (the matrix products, then
+the attention's read of the cache), so the step's own roof is their sum ("step roof"): the products at the
+slower of the mm peak and the read bandwidth, plus the cache read at the bandwidth. The matrix-vector products
+of B = 1 stream their weights slower than `sum` reads memory; the "GEMV bandwidth" line measures that rate
+(`F.linear` of one row over 94 MB of weights, beyond the caches) and the B = 1 roof at it.
 """
 
 from __future__ import annotations
@@ -144,16 +146,31 @@ def read_bandwidth(gib: float = 1.0, reps: int = 5, device: str = "cpu") -> floa
     return x.numel() * 4 / best
 
 
+def gemv_bandwidth(reps: int = 5, device: str = "cpu") -> float:
+    """Best bytes/s of one-row `F.linear` products over 30 weights of 1536 x 512 (94 MB, beyond the caches)."""
+    weights = [torch.randn(1536, 512, device=device) for _ in range(30)]
+    x = torch.randn(1, 512, device=device)
+    best = float("inf")
+    for _ in range(reps + 1):
+        _sync(x.device)
+        t0 = time.perf_counter()
+        for w in weights:
+            torch.nn.functional.linear(x, w)
+        _sync(x.device)
+        best = min(best, time.perf_counter() - t0)
+    return sum(w.numel() * 4 for w in weights) / best
+
+
 def roofs(alst: ALST, batch: int, new_tokens: int, peak: float, bandwidth: float) -> tuple[float, float, float]:
-    """(GEMM, bandwidth, GEMM + KV) roofs in tokens/s of decoding `new_tokens` after the scene prefix at `batch`."""
+    """(GEMM, bandwidth, step) roofs in tokens/s of decoding `new_tokens` after the scene prefix at `batch`."""
     cfg = alst.config
     weights = sum(m.weight.numel() for m in alst.modules() if isinstance(m, torch.nn.Linear))
     cached = cfg.n_scene_tokens + 1 + new_tokens / 2  # average keys per step
     flops = 2 * weights + 4 * cfg.n_layer * cfg.n_head * cfg.head_size * cached  # per token
     kv_bytes = 4 * 2 * cfg.n_layer * batch * cfg.n_query_groups * cfg.head_size * cached  # per step
     step_bytes = 4 * weights + kv_bytes
-    both = batch / (batch * 2 * weights / peak + kv_bytes / bandwidth)
-    return peak / flops, bandwidth / step_bytes * batch, both
+    step = max(batch * 2 * weights / peak, 4 * weights / bandwidth) + kv_bytes / bandwidth  # seconds
+    return peak / flops, bandwidth / step_bytes * batch, batch / step
 
 
 def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: int) -> None:
@@ -161,10 +178,14 @@ def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: in
     torch.manual_seed(0)
     enc, alst, hf = SceneEncoder(cfg).to(device).eval(), ALST(cfg).to(device).eval(), hf_model(cfg, device)
     peak, bandwidth = mm_peak(device=device.type), read_bandwidth(device=device.type)
-    print(f"roofs: torch.mm {peak / 1e9:.1f} GFLOP/s (fp32, 1024^3), read bandwidth {bandwidth / 1e9:.1f} GB/s")
+    gemv = gemv_bandwidth(device=device.type)
+    print(
+        f"roofs: torch.mm {peak / 1e9:.1f} GFLOP/s (fp32, 1024^3), read bandwidth {bandwidth / 1e9:.1f} GB/s, "
+        f"GEMV bandwidth {gemv / 1e9:.1f} GB/s"
+    )
     print(
         f"{'batch':>5} {'new tokens':>10} {'ours tok/s':>11} {'HF tok/s':>9} {'ours / HF':>10} "
-        f"{'GEMM roof':>10} {'% of it':>8} {'BW roof':>8} {'% of it':>8} {'GEMM+KV':>8} {'% of it':>8}"
+        f"{'GEMM roof':>10} {'% of it':>8} {'BW roof':>8} {'% of it':>8} {'step roof':>9} {'% of it':>8}"
     )
     for b in batches:
         with torch.no_grad():
@@ -180,8 +201,12 @@ def vs_hf(cfg: ModelConfig, device: torch.device, batches: list[int], rounds: in
         print(
             f"{b:>5} {n:>10} {ours:>11.1f} {theirs:>9.1f} {ours / theirs:>9.2f}x "
             f"{gemm:>10.1f} {ours / gemm * 100:>7.1f}% {bw:>8.1f} {ours / bw * 100:>7.1f}% "
-            f"{both:>8.1f} {ours / both * 100:>7.1f}%"
+            f"{both:>9.1f} {ours / both * 100:>7.1f}%"
         )
+        if b == 1:
+            at_gemv = roofs(alst, b, n, peak, gemv)[1]
+            share = ours / at_gemv * 100
+            print(f"{'':>5} B = 1 at the GEMV bandwidth: roof {at_gemv:.1f} tokens/s, ours {share:.1f} % of it")
 
 
 def main() -> None:

@@ -16,13 +16,15 @@ on real batches. FLOPs per step (forward + backward) are counted once by `torch.
     python benchmarks/bench_train.py --main-job                 # the CPU main job's model and batches (fp32)
 
 `--main-job` builds the model and DataModule of `configs/pretrain/base.yaml` + `configs/pretrain/carla_tiny.yaml`
-(preparing data/carla_half on first use, as the main job does) in fp32, and times its real training batches.
+(preparing data/carla_half on first use, as the main job does) and times its real training batches at the job's
+precision: bf16 autocast where the CPU has native bf16 (as the CLI decides), else fp32; `--fp32` forces fp32.
 Numbers only, no assertions.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import time
 import warnings
@@ -44,9 +46,9 @@ MAIN_JOB = ["configs/pretrain/base.yaml", "configs/pretrain/carla_tiny.yaml"]
 _GEMMS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default}
 
 
-def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu") -> float:
-    """Best fp32 FLOP/s of an n x n @ n x n matmul."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu", dtype=torch.float32) -> float:
+    """Best FLOP/s of an n x n @ n x n matmul (fp32 by default)."""
+    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(reps):
@@ -59,7 +61,7 @@ def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu") -> float:
 
 
 class GemmShapes(TorchDispatchMode):
-    """Records (op, input shapes, whether each input is transposed) of every matrix product it sees."""
+    """Records (op, dtype, input shapes, whether each input is transposed) of every matrix product it sees."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -68,7 +70,7 @@ class GemmShapes(TorchDispatchMode):
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         if func in _GEMMS:
             mats = [a for a in args if isinstance(a, torch.Tensor)][-2:]
-            key = (func, *((tuple(m.shape), m.dim() > 1 and m.stride(-2) == 1 and m.shape[-1] > 1) for m in mats))
+            key = (func, mats[0].dtype, *((tuple(m.shape), m.stride(-2) == 1 and m.shape[-1] > 1) for m in mats))
             if func is torch.ops.aten.addmm.default:
                 key = (*key, tuple(args[0].shape))
             self.calls[key] += 1
@@ -76,16 +78,16 @@ class GemmShapes(TorchDispatchMode):
 
 
 def _operands(key, device):
-    func, (sa, ta), (sb, tb), *bias = key
+    func, dtype, (sa, ta), (sb, tb), *bias = key
 
     def make(shape, transposed):
         if not transposed:
-            return torch.randn(shape, device=device)
-        return torch.randn((*shape[:-2], shape[-1], shape[-2]), device=device).transpose(-1, -2)
+            return torch.randn(shape, device=device, dtype=dtype)
+        return torch.randn((*shape[:-2], shape[-1], shape[-2]), device=device, dtype=dtype).transpose(-1, -2)
 
     a, b = make(sa, ta), make(sb, tb)
     if func is torch.ops.aten.addmm.default:
-        return func, (torch.randn(bias[0], device=device), a, b)
+        return func, (torch.randn(bias[0], device=device, dtype=dtype), a, b)
     return func, (a, b)
 
 
@@ -123,24 +125,25 @@ def make_batch(batch_size: int, tokenizer: LaneTokenizer, device) -> dict:
     }
 
 
-def main_job(steps: int, device) -> tuple[PretrainModule, list[dict]]:
-    """The main job's module (fp32) and `steps` + 2 of its real training batches."""
+def main_job(steps: int, device, fp32: bool) -> tuple[PretrainModule, list[dict], str]:
+    """The main job's module, `steps` + 2 of its real training batches and the precision its trainer runs."""
     from topogpt.cli import cli_main
 
     args = [x for c in MAIN_JOB for x in ("--config", str(ROOT / c))]
-    args += ["--trainer.precision=32-true", "--trainer.logger=false", "--data.init_args.num_workers=0"]
+    args += ["--trainer.logger=false", "--data.init_args.num_workers=0"] + (["--trainer.precision=32-true"] * fp32)
     cli = cli_main(args, run=False)
     cli.datamodule.prepare_data()
     cli.datamodule.setup("fit")
     batches = list(itertools.islice(iter(cli.datamodule.train_dataloader()), steps + 2))
     move = lambda b: {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}  # noqa: E731
-    return cli.model.to(device), [move(b) for b in batches]
+    return cli.model.to(device), [move(b) for b in batches], str(cli.trainer.precision)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="topogpt-tiny")
     ap.add_argument("--main-job", action="store_true", help="the CPU main job's model and real batches (fp32)")
+    ap.add_argument("--fp32", action="store_true", help="--main-job: fp32 even where the job runs bf16 autocast")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -151,20 +154,23 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     if args.main_job:
-        module, batches = main_job(args.steps, device)
-        name = "main job (configs/pretrain/carla_tiny.yaml, fp32)"
+        module, batches, precision = main_job(args.steps, device, args.fp32)
+        name = f"main job (configs/pretrain/carla_tiny.yaml, {precision})"
     else:
         module = PretrainModule(args.model).to(device)
         batches = [make_batch(args.batch, LaneTokenizer(), device)] * (args.steps + 2)
-        name = args.model
+        name, precision = args.model, "32-true"
+    bf16 = "bf16" in precision
+    autocast = lambda: torch.autocast(device.type, torch.bfloat16) if bf16 else contextlib.nullcontext()  # noqa: E731
     module.train()
     cfg = module.model_config
     opt = torch.optim.AdamW(module.parameters(), lr=1e-4)
     weight = module.hparams.get("endpoint_loss_weight", 0.0)
 
     def step(batch: dict) -> float:
-        out = module.losses(batch, train=True)
-        loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
+        with autocast():
+            out = module.losses(batch, train=True)
+            loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -172,8 +178,9 @@ def main() -> None:
 
     shapes = GemmShapes()
     with FlopCounterMode(display=False) as counter, shapes:
-        out = module.losses(batches[0], train=True)
-        loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
+        with autocast():
+            out = module.losses(batches[0], train=True)
+            loss = out["loss"] + weight * out["endpoint"] if "endpoint" in out else out["loss"]
         loss.backward()
     module.zero_grad(set_to_none=True)
     flops = counter.get_total_flops()
@@ -187,6 +194,7 @@ def main() -> None:
         torch.cuda.synchronize()
     dt = (time.perf_counter() - t0) / args.steps
     peak = mm_peak(device=device.type)
+    peak_bf16 = mm_peak(device=device.type, dtype=torch.bfloat16) if bf16 else None
     gemm_flops, gemm_s = gemm_roof(shapes.calls, device)
     roof = gemm_flops / gemm_s
     b0 = batches[0]
@@ -199,6 +207,9 @@ def main() -> None:
     print(f"FLOPs / step      {flops / 1e9:9.2f} GFLOP (forward + backward, FlopCounterMode)")
     print(f"achieved          {flops / dt / 1e9:9.2f} GFLOP/s")
     print(f"torch.mm peak     {peak / 1e9:9.2f} GFLOP/s (fp32, 1024^3)   utilisation {flops / dt / peak * 100:5.1f} %")
+    if peak_bf16:
+        use = flops / dt / peak_bf16 * 100
+        print(f"torch.mm peak     {peak_bf16 / 1e9:9.2f} GFLOP/s (bf16, 1024^3)   utilisation {use:5.1f} %")
     print(
         f"GEMM roof, shapes {roof / 1e9:9.2f} GFLOP/s ({sum(shapes.calls.values())} products of "
         f"{len(shapes.calls)} shapes: {gemm_s * 1e3:.1f} ms alone)   utilisation {flops / dt / roof * 100:5.1f} %"

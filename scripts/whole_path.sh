@@ -2,8 +2,9 @@
 # The whole path on the CPU, from maps to a scored submission: pre-train the prior on the CARLA towns (the main job),
 # fine-tune it on rendered cameras with LoRA (configs/finetune/carla_tiny.yaml), export the held-out Town10HD in
 # the OpenLane-V2 layout, predict it from the fine-tuned checkpoint alone, and score the submission with
-# python -m topogpt.evaluate. About 66 minutes on 2 CPU cores: 28 + 28 for the two fits, 2 for the export, 7 for
-# predict (docs/results.md). Every step is safe to rerun.
+# python -m topogpt.evaluate. 23 minutes on a 2-core EPYC with native bf16 (13 + 8 for the two fits, 1 for the
+# export, 2 for predict; docs/results.md), at most about 66 on a slower host, where each fit stops at its 28-minute
+# guard. Every step is safe to rerun.
 #   bash scripts/setup.sh && bash scripts/whole_path.sh
 # PRETRAINED=<checkpoint> skips the pre-training. REHEARSE=1 runs the same path at tiny sizes (the rehearsal fragments
 # configs/rehearse/*.yaml, 4 exported frames) in a few minutes: what tests/rehearsal runs. TOPOGPT_WORK=<dir> keeps

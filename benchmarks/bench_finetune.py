@@ -3,8 +3,9 @@
 The model and data are the CPU job's (configs/finetune/base.yaml + carla_tiny.yaml: batch 4, subset A's seven
 cameras at 1/16, ResNet-18, Simple-BEV lift, flow adapter, LoRA'd ALST), built through `topogpt.cli` from a
 pre-training checkpoint (`--pretrained`) and a prepared CARLA root (`--data-dir`, configs/prepare/carla.yaml at the
-main job's box). A step is `FinetuneModule.losses(train=True)` + backward + AdamW + the LR schedule, in fp32, on real
-batches of the DataModule's train loader (read once, before timing: the data pipeline is not timed).
+main job's box). A step is `FinetuneModule.losses(train=True)` + backward + AdamW + the LR schedule, in fp32 (or
+bf16 autocast, `--precision bf16`, as `trainer.precision: bf16-mixed` runs it), on real batches of the DataModule's
+train loader (read once, before timing: the data pipeline is not timed).
 
 Each tree runs in a worker process of its own (`PYTHONPATH` = that tree), both alive at once; the parent makes them
 take turns, `--steps` steps each per round, for `--rounds` rounds, and prints the best and median step time of each
@@ -16,6 +17,7 @@ the largest absolute and relative difference of the losses. Numbers only, no ass
         --data-dir data/carla_half
     python benchmarks/bench_finetune.py --other /tmp/ft_old ... --losses 200
     python benchmarks/bench_finetune.py --other . --threads 1 --other-threads 2 ... --losses 200  # the noise floor
+    python benchmarks/bench_finetune.py --other . --other-precision bf16 ...     # fp32 against bf16 autocast
     python benchmarks/bench_finetune.py --profile ...   # torch.profiler table of this tree's step
 """
 
@@ -73,8 +75,13 @@ def _batches(loader, n: int) -> list[dict]:
     return out
 
 
-def _step(model, opt, sched, batch) -> dict[str, float]:
-    out = model.losses(batch, train=True)
+def _step(model, opt, sched, batch, bf16: bool = False) -> dict[str, float]:
+    import contextlib
+
+    import torch
+
+    with torch.autocast("cpu", torch.bfloat16) if bf16 else contextlib.nullcontext():  # Lightning's bf16-mixed
+        out = model.losses(batch, train=True)
     opt.zero_grad(set_to_none=True)
     out["loss"].backward()
     opt.step()
@@ -93,7 +100,7 @@ def worker(args: argparse.Namespace) -> None:
     else:
         batches = _batches(loader, args.batches)
         for b in batches[:2]:  # warm-up
-            _step(model, opt, sched, b)
+            _step(model, opt, sched, b, args.precision == "bf16")
     import topogpt
 
     print(json.dumps({"ready": topogpt.__file__, "threads": torch.get_num_threads()}), flush=True)
@@ -105,7 +112,7 @@ def worker(args: argparse.Namespace) -> None:
         times, losses = [], []
         for _ in range(int(n)):
             t0 = time.perf_counter()
-            losses.append(_step(model, opt, sched, batches[i % len(batches)]))
+            losses.append(_step(model, opt, sched, batches[i % len(batches)], args.precision == "bf16"))
             times.append(time.perf_counter() - t0)
             i += 1
         print(json.dumps({"times": times, "losses": losses}), flush=True)
@@ -117,11 +124,12 @@ def profile(args: argparse.Namespace) -> None:
 
     model, opt, sched, loader = _build(HERE, args.pretrained, args.data_dir, args.seed, args.threads)
     batches = _batches(loader, args.batches)
+    bf16 = args.precision == "bf16"
     for b in batches:  # warm-up
-        _step(model, opt, sched, b)
+        _step(model, opt, sched, b, bf16)
     with torch_profile(activities=[ProfilerActivity.CPU], record_shapes=False) as prof:
         for i in range(args.steps):
-            _step(model, opt, sched, batches[i % len(batches)])
+            _step(model, opt, sched, batches[i % len(batches)], bf16)
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.rows))
     if args.trace:
         prof.export_chrome_trace(args.trace)
@@ -129,11 +137,14 @@ def profile(args: argparse.Namespace) -> None:
 
 # ------------------------------------------------------------------------------------------- parent
 class Worker:
-    def __init__(self, tree: Path, args: argparse.Namespace, mode: str, threads: int | None = None) -> None:
+    def __init__(
+        self, tree: Path, args: argparse.Namespace, mode: str, threads: int | None = None, precision: str | None = None
+    ) -> None:
         cmd = [sys.executable, __file__, "--worker", "--tree", str(tree), "--mode", mode,
                "--pretrained", args.pretrained, "--data-dir", args.data_dir, "--seed", str(args.seed),
                "--batches", str(args.batches), "--losses", str(args.losses),
-               "--threads", str(args.threads if threads is None else threads)]  # fmt: skip
+               "--threads", str(args.threads if threads is None else threads),
+               "--precision", precision or args.precision]  # fmt: skip
         env = {**os.environ, "PYTHONPATH": str(tree)}
         self.tree = tree
         self.proc = subprocess.Popen(cmd, env=env, cwd=tree, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -206,6 +217,8 @@ def main() -> None:
         help="the other tree's threads (default --threads): with --other "
         "naming this tree, the losses' float32 noise floor (same code, another summation order)",
     )
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="bf16: autocast, as bf16-mixed")
+    ap.add_argument("--other-precision", choices=("fp32", "bf16"), help="the other tree's (default --precision)")
     ap.add_argument("--profile", action="store_true", help="profile this tree's step (torch.profiler)")
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--trace", help="also write a Chrome trace here (with --profile)")
@@ -221,7 +234,9 @@ def main() -> None:
         return profile(args)
     mode = "losses" if args.losses else "time"
     this = Worker(HERE, args, mode)
-    other = Worker(Path(args.other).resolve(), args, mode, args.other_threads) if args.other else None
+    other = (
+        Worker(Path(args.other).resolve(), args, mode, args.other_threads, args.other_precision) if args.other else None
+    )
     print(f"this: {this.ready['ready']}" + (f", other: {other.ready['ready']}" if other else ""))
     try:
         if other is None:

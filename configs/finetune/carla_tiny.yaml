@@ -37,6 +37,7 @@ data: ../data/carla_half_cameras.yaml
 trainer:
   accelerator: cpu
   devices: 1
+  precision: bf16-mixed  # as the pre-training main job: 1.43x a fp32 step where the CPU has native bf16; else fp32
   max_time: "00:00:28:00"
   max_epochs: 100
   max_steps: 900

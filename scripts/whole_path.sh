@@ -2,7 +2,7 @@
 # The whole path on the CPU, from maps to a scored submission: pre-train the prior on the CARLA towns (the main job),
 # fine-tune it on rendered cameras with LoRA (configs/finetune/carla_tiny.yaml), export the held-out Town10HD in
 # the OpenLane-V2 layout, predict it from the fine-tuned checkpoint alone, and score the submission with
-# python -m topogpt.evaluate. 23 minutes on a 2-core EPYC with native bf16 (13 + 8 for the two fits, 1 for the
+# python -m topogpt.evaluate. 21 minutes on a 2-core EPYC with native bf16 (13 + 6 for the two fits, 1 for the
 # export, 2 for predict; docs/results.md), at most about 66 on a slower host, where each fit stops at its 28-minute
 # guard. Every step is safe to rerun.
 #   bash scripts/setup.sh && bash scripts/whole_path.sh

@@ -15,7 +15,8 @@ the prior adds to a reader of the raster, or sample.
     python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --limit 16 --num_samples 3 \\
         --temperature 1.0 --top_k 0 --seed 0 --num_unconditional 64 --out runs/samples
 
-`reconstruct` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, `topogpt.metrics`), the
+`reconstruct` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, M-T: the GT edges whose two lanes
+both match, found among the generated lanes' edges of the 0.5 m endpoint rule; `topogpt.metrics`), the
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
 (scored against those lanes alone): above zero, and overall recall above the drawn share, means the
 model completes the scene from its geometry prior rather than copying the raster.
@@ -34,7 +35,8 @@ apart from those with an end inside the box, at a fork, a merge or a dead end (`
 `inner_recall`, M-R against each group alone): where a lane splits has to be read from where two drawn
 lines part, and a right turn leaving a straight lane stays within one raster pixel of it for metres.
 
-Each row also scores a perfect reader of its raster (`reader_recall`, `reader_precision`): the lanes still
+Each row also scores a perfect reader of its raster (`reader_recall`, `reader_precision`, `reader_topology`, its
+M-T: the ceiling of the prior's): the lanes still
 drawn, merged along the joints that no longer branch once the other lanes are gone (`merge_graph`: a lane
 whose fork lost its other branch runs on through the fork) and put through the model's tokenizer. It is
 what reading the raster alone can reach, with no prior: on the full raster the tokenizer's ceiling; on a
@@ -265,6 +267,7 @@ def reconstruction_scores(
             "inner_recall": float(score(preds, inner)["M-R"]),
             "reader_precision": float(reader["M-P"]),
             "reader_recall": float(reader["M-R"]),
+            "reader_topology": float(reader["M-T"]),
         }
         if n_removed:
             mr = score(preds, removed)

@@ -96,10 +96,14 @@ def test_reconstruction_scores_a_perfect_reader_of_the_degraded_raster(ckpt, mon
     tok = module.tokenizer
     ceiling = lane_level_metrics([tok.decode(tok.encode(gt))], [gt], scored=False)  # the tokenizer's round trip
     assert full["reader_recall"] == ceiling["M-R"] > 0.9 and full["reader_precision"] == ceiling["M-P"]
+    assert full["reader_topology"] == ceiling["M-T"] > 0.5  # the tokenizer keeps most of the fork's edges
     assert half["drawn_share"] == 0.75
     assert half["reader_recall"] == 0.25 and half["reader_precision"] == 0.5
-    assert half["M-R"] == 1.0  # the (patched) model returned the whole GT
-    assert "perfect reader" in prior.format_rows([full, half])
+    assert half["reader_topology"] == 0.0  # a and b read as one lane: no edge of the fork left
+    assert half["M-R"] == 1.0 and half["M-T"] == 1.0  # the (patched) model returned the whole GT, edges included
+    table = prior.format_rows([full, half])
+    assert "perfect reader" in table and "| M-T |" in table
+    assert "/ 0.0 |" in table.splitlines()[-1]  # the half raster's reader M-T
 
 
 def test_reconstruction_scores_the_greedy_set_not_a_confidence_cut_off(ckpt, monkeypatch):

@@ -47,7 +47,7 @@ from topogpt.generate import generate
 from topogpt.models import ALST, SceneEncoder, count_parameters
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_train import mm_peak  # noqa: E402
+from bench_train import best_time, mm_peak  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -135,30 +135,15 @@ def hf_generate_time(model, prefix: torch.Tensor, new_tokens: int) -> float:
 def read_bandwidth(gib: float = 1.0, reps: int = 5, device: str = "cpu") -> float:
     """Best bytes/s of reading a `gib` GiB float32 tensor (`sum`), this process's threads."""
     x = torch.ones(int(gib * 2**30) // 4, device=device)
-    x.sum()
-    best = float("inf")
-    for _ in range(reps):
-        _sync(x.device)
-        t0 = time.perf_counter()
-        x.sum()
-        _sync(x.device)
-        best = min(best, time.perf_counter() - t0)
-    return x.numel() * 4 / best
+    return x.numel() * 4 / best_time(x.sum, reps, device)
 
 
 def gemv_bandwidth(reps: int = 5, device: str = "cpu") -> float:
     """Best bytes/s of one-row `F.linear` products over 30 weights of 1536 x 512 (94 MB, beyond the caches)."""
     weights = [torch.randn(1536, 512, device=device) for _ in range(30)]
     x = torch.randn(1, 512, device=device)
-    best = float("inf")
-    for _ in range(reps + 1):
-        _sync(x.device)
-        t0 = time.perf_counter()
-        for w in weights:
-            torch.nn.functional.linear(x, w)
-        _sync(x.device)
-        best = min(best, time.perf_counter() - t0)
-    return sum(w.numel() * 4 for w in weights) / best
+    seconds = best_time(lambda: [torch.nn.functional.linear(x, w) for w in weights], reps, device)
+    return sum(w.numel() * 4 for w in weights) / seconds
 
 
 def roofs(alst: ALST, batch: int, new_tokens: int, peak: float, bandwidth: float) -> tuple[float, float, float]:

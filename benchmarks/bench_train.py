@@ -46,18 +46,25 @@ MAIN_JOB = ["configs/pretrain/base.yaml", "configs/pretrain/carla_tiny.yaml"]
 _GEMMS = {torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default}
 
 
-def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu", dtype=torch.float32) -> float:
-    """Best FLOP/s of an n x n @ n x n matmul (fp32 by default)."""
-    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
-    torch.mm(a, b)
+def best_time(fn, reps: int = 5, device: str = "cpu") -> float:
+    """Best seconds of `reps` calls of `fn()` after one warm-up call (synchronised on CUDA)."""
+    fn()
     best = float("inf")
     for _ in range(reps):
+        if device == "cuda":
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        torch.mm(a, b)
+        fn()
         if device == "cuda":
             torch.cuda.synchronize()
         best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best
+    return best
+
+
+def mm_peak(n: int = 1024, reps: int = 5, device: str = "cpu", dtype=torch.float32) -> float:
+    """Best FLOP/s of an n x n @ n x n matmul (fp32 by default)."""
+    a, b = torch.randn(n, n, device=device, dtype=dtype), torch.randn(n, n, device=device, dtype=dtype)
+    return 2 * n**3 / best_time(lambda: torch.mm(a, b), reps, device)
 
 
 class GemmShapes(TorchDispatchMode):
@@ -99,16 +106,8 @@ def gemm_roof(calls: Counter, device, reps: int = 3) -> tuple[float, float]:
         a, b = args[-2], args[-1]
         batch = a.shape[0] if a.dim() == 3 else 1
         flops += count * 2 * batch * a.shape[-2] * a.shape[-1] * b.shape[-1]
-        func(*args)
-        best = float("inf")
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            for _ in range(count):
-                func(*args)
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            best = min(best, time.perf_counter() - t0)
-        seconds += best
+        run = lambda f=func, xs=args, k=count: [f(*xs) for _ in range(k)]  # noqa: E731
+        seconds += best_time(run, reps, device.type)
     return flops, seconds
 
 

@@ -93,26 +93,24 @@ def build_mrope_cache(
     return angles.cos(), angles.sin()
 
 
-def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate (B, H, L, hs) by (L, hs) cos / sin (half-split layout)."""
-    x1, x2 = x.chunk(2, dim=-1)
-    rotated = torch.cat([-x2, x1], dim=-1)
-    return (x * cos + rotated * sin).to(x.dtype)
-
-
 def signed_sin(sin: torch.Tensor) -> torch.Tensor:
-    """sin with its first half negated: `rotate` takes it in place of `apply_rope`'s sin."""
+    """sin with its first half negated, the table `rotate` takes."""
     s1, s2 = sin.chunk(2, dim=-1)
     return torch.cat([-s1, s2], dim=-1)
 
 
 def rotate(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
-    """`apply_rope` bit for bit, one op fewer: (-x2) * sin is x2 * (-sin) exactly, so the sign lives in the table.
+    """x * cos + rotate_half(x) * sin, with the sign of rotate_half in the table ((-x2) * sin is x2 * (-sin) exactly).
 
     x is (..., hs) with cos / sin_signed broadcasting to it, e.g. (B, L, H, hs) against (L, 1, hs).
     """
     x1, x2 = x.chunk(2, dim=-1)
     return x * cos + torch.cat([x2, x1], dim=-1) * sin_signed
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate (B, H, L, hs) by (L, hs) cos / sin (half-split layout)."""
+    return rotate(x, cos, signed_sin(sin)).to(x.dtype)
 
 
 # ---------------------------------------------------------------------------- blocks
@@ -397,7 +395,7 @@ class ALST(nn.Module):
             raise ValueError(f"ALST: lane position {lane_pos + tokens.shape[1]} exceeds block_size")
         x = self.embed(tokens, context)  # (B, L) -> (B, L, D)
         tables = self._lane_rope
-        if tables is not None and tables[0] == tuple(grid) and tables[1].dtype == x.dtype:
+        if tables is not None and tables[0] == tuple(grid):
             cos, sin = (t[lane_pos : lane_pos + tokens.shape[1]] for t in tables[1:])
         else:  # no prefill of this grid before: compute them
             cos, sin = self._rope(grid, tokens.shape[1], lane_pos, False, x.device, x.dtype)

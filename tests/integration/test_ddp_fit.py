@@ -4,6 +4,7 @@ over the CARLA shards and over the OpenLane-V2 layout (camera batches, two loade
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -29,10 +30,18 @@ def _fit(data_dir, out, epochs, extra=()):
         "--trainer.callbacks+=tests.integration.callbacks.RecordRank", f"--trainer.callbacks.out={out}/record",
         "--seed_everything=0", *extra,
     ]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, env=env, capture_output=True,
-                          timeout=600)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr.decode()[-3000:]
+    # PYTHONFAULTHANDLER: a run that hangs is aborted (SIGABRT to its process group: both ranks and their loader
+    # workers) and every thread's stack is printed, so that the failure says where it waited
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+    try:
+        _, err = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGABRT)
+        _, err = proc.communicate(timeout=60)
+        pytest.fail(f"the 2-rank fit hung for 600 s; its stacks:\n{err.decode(errors='replace')[-20000:]}")
+    assert proc.returncode == 0, err.decode()[-3000:]
     return [json.loads((Path(out) / "record" / f"rank{r}.json").read_text()) for r in (0, 1)]
 
 

@@ -30,7 +30,7 @@ from litdata import StreamingDataLoader
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
 from topogpt.data.batches.dataset import LaneGraphDataset, prepared_scene_config
 from topogpt.data.batches.mixture import MixtureDataset
-from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder, before_forking_workers
 from topogpt.data.cameras.sensors import CameraRenderer, SensorConfig, graph_and_bounds
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.tokenizer import TokenizerConfig
@@ -218,6 +218,7 @@ class LaneGraphDataModule(L.LightningDataModule):
 
     def _loader(self, dataset: Any, collate: BatchCollator, train: bool) -> Any:
         kw = {"batch_size": self.hparams.batch_size, "num_workers": self.hparams.num_workers, "collate_fn": collate}
+        before_forking_workers(self.hparams.num_workers)
         if self.hparams.num_workers > 0:
             kw["persistent_workers"] = train
         if isinstance(dataset, torch.utils.data.Subset):

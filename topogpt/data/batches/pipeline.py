@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -164,6 +165,19 @@ class BatchCollator:
                 if key in out
             },
         }
+
+
+def before_forking_workers(num_workers: int) -> None:
+    """Turn OpenCV's own threads off in this process before its DataLoader forks `num_workers` > 0 workers.
+
+    OpenCV's pthreads pool is not fork-safe: a pool this process started (the rasterizer, the point-level metrics of
+    validation, a resize) is copied into a forked worker as locks and queues without their threads, and the worker's
+    first parallel call (`cv2.resize`, `cv2.cvtColor` of the camera pipeline) can wait on them for ever, which hangs
+    the whole run (a DDP rank). The workers are the parallelism, so OpenCV runs sequentially here and in them (as
+    MMCV's `setup_multi_processes` does).
+    """
+    if num_workers > 0:
+        cv2.setNumThreads(0)
 
 
 def _stack_padded(arrays: list[np.ndarray]) -> np.ndarray:

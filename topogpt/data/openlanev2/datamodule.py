@@ -42,7 +42,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from topogpt.data.batches.augment import ConditionDegradation, GlobalAugment
-from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder
+from topogpt.data.batches.pipeline import BatchCollator, SampleBuilder, before_forking_workers
 from topogpt.data.cameras.rig import front_crop_rows
 from topogpt.data.openlanev2.format import OpenLaneV2Error, load_pickle, parse_annotation
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
@@ -476,6 +476,7 @@ class OpenLaneV2DataModule(L.LightningDataModule):
         # fork where the platform has it (the index was read before, and is shared, not copied): a library
         # that switched the global start method to spawn would make every worker re-import and re-pickle
         fork = h.num_workers > 0 and "fork" in mp.get_all_start_methods()
+        before_forking_workers(h.num_workers)
         return torch.utils.data.DataLoader(
             ds, batch_size=h.batch_size, shuffle=shuffle, num_workers=h.num_workers, collate_fn=collate,
             persistent_workers=h.num_workers > 0, drop_last=shuffle, multiprocessing_context="fork" if fork else None,

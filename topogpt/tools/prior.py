@@ -80,11 +80,18 @@ from topogpt.data.batches.dataset import LaneGraphDataset
 from topogpt.data.maps.merge import merge_graph
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.raster import Rasterizer
+from topogpt.metrics.connections import edge_gaps, format_gaps
 from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import plausibility
 from topogpt.tools.prior_report import format_rows, format_value, prior_value
 from topogpt.viz import draw_lane_graph
+
+
+GAPS_NOTE = (
+    "the GT edges whose two lanes are both matched (3 m), the share whose generated lanes connect (end within 0.5 m "
+    "of start) and their end-to-start gap in bins of the grid (`topogpt.metrics.connections`)"
+)
 
 
 def load_prior(ckpt: str, device: str = "cpu"):
@@ -148,14 +155,20 @@ def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndar
     return masks
 
 
-def set_decode_constraints(module, order_tol: float | None, distinct_radius: int | None) -> None:
+def set_decode_constraints(
+    module, order_tol: float | None, distinct_radius: int | None, snap_radius: int | None = None
+) -> None:
     """Override a prior's decode constraints (None keeps the checkpoint's setting, negative turns one off)."""
     from topogpt.generate import LaneConstraints
 
+    def pick(value, given):
+        return value if given is None else (None if given < 0 else given)
+
     c = module.decode_constraints
-    tol = c.order_tol if order_tol is None else (None if order_tol < 0 else order_tol)
-    radius = c.distinct_radius if distinct_radius is None else (None if distinct_radius < 0 else distinct_radius)
-    module.decode_constraints = LaneConstraints(module.tokenizer, tol, radius)
+    module.decode_constraints = LaneConstraints(
+        module.tokenizer, pick(c.order_tol, order_tol), pick(c.distinct_radius, distinct_radius),
+        pick(c.snap_radius, snap_radius),
+    )  # fmt: skip
 
 
 def module_rasterizer(module) -> Rasterizer:
@@ -268,6 +281,8 @@ def reconstruction_scores(
             "reader_precision": float(reader["M-P"]),
             "reader_recall": float(reader["M-R"]),
             "reader_topology": float(reader["M-T"]),
+            "edge_gaps": edge_gaps(preds, graphs, module.bev.bin_size, tok.endpoint_eps),
+            "reader_edge_gaps": edge_gaps(read, graphs, module.bev.bin_size, tok.endpoint_eps),
         }
         if n_removed:
             mr = score(preds, removed)
@@ -432,6 +447,13 @@ def parser() -> argparse.ArgumentParser:
         help="decode constraint: no lane repeats an earlier one's start and end within this many bins; "
         "negative = off; default: the checkpoint's decode_distinct_radius",
     )
+    p.add_argument(
+        "--snap_radius",
+        type=int,
+        default=None,
+        help="decoding: a lane's start or end within this many bins of an endpoint already emitted is snapped onto "
+        "it; negative = off; default: the checkpoint's decode_snap_radius",
+    )
     p.add_argument("--out", default="runs/prior", help="output folder")
     return p
 
@@ -443,7 +465,7 @@ def main(argv: Sequence[str] | None = None) -> Any:
     top_k = args.top_k or None
     torch.manual_seed(args.seed)
     module = load_prior(args.ckpt)
-    set_decode_constraints(module, args.order_tol, args.distinct_radius)
+    set_decode_constraints(module, args.order_tol, args.distinct_radius, args.snap_radius)
     args.data_dir = args.data_dir or checkpoint_data_dir(args.ckpt)
     real = load_scenes(args.data_dir, args.split, None, module.bev)
     scenes = spread([g for g in real if g.num_lanes], args.limit)  # evenly spread, not one stretch of road
@@ -451,7 +473,8 @@ def main(argv: Sequence[str] | None = None) -> Any:
     c = module.decode_constraints
     where = (
         f"{len(scenes)} scenes of {args.data_dir}/{args.split} ({args.ckpt}; "
-        f"decode constraints: order_tol {c.order_tol}, distinct_radius {c.distinct_radius})"
+        f"decode constraints: order_tol {c.order_tol}, distinct_radius {c.distinct_radius}, "
+        f"snap_radius {c.snap_radius})"
     )
     if args.command in ("reconstruct", "evaluate"):
         rows = reconstruction_scores(module, scenes, drops, args.seed)
@@ -459,6 +482,9 @@ def main(argv: Sequence[str] | None = None) -> Any:
         if args.command == "reconstruct":
             print(f"Greedy reconstruction of {where}\n")
             print(format_rows(rows))
+            print(f"\nWhere edges are lost: {GAPS_NOTE}\n")
+            print(format_gaps([(f"{who}, {100 * r['drop']:.0f} % removed", r[key]) for r in rows
+                               for who, key in (("prior", "edge_gaps"), ("perfect reader", "reader_edge_gaps"))]))
             (out / "reconstruct.json").write_text(json.dumps(rows, indent=2))
             return rows
         value = prior_value(rows)

@@ -54,24 +54,43 @@ class LaneConstraints:
     A row whose every point token is masked keeps the unconstrained point set for that slot (the
     constraint is dropped for that token rather than the grammar broken).
 
+    One more option changes tokens rather than masking them (our choice, docs/design.md "endpoint snapping at
+    decoding"):
+
+    - **snap** (`snap_radius` bins, None = off): a lane's start or end token that lands within `snap_radius` bins
+      (Chebyshev) of an endpoint cell already emitted in its scene (any earlier lane's start or end; for the end,
+      not its own start) is replaced by that cell, the one the model scores highest among them within the allowed
+      set. Connected lanes share their endpoint exactly, so the endpoint rule (0.5 m) links them; a model that puts
+      a successor's start one bin off its predecessor's end loses the edge without it. The token's log-probability
+      is the snapped token's under the same distribution.
+
     Args:
         tokenizer: the `LaneTokenizer` of the model (grid, bin centres, points per decoded lane).
         order_tol: see above, metres; None (default): off.
         distinct_radius: see above, bins; None (default): off.
+        snap_radius: see above, bins; None (default): off.
     """
 
-    def __init__(self, tokenizer: LaneTokenizer, order_tol: float | None = None, distinct_radius: int | None = None):
+    def __init__(
+        self,
+        tokenizer: LaneTokenizer,
+        order_tol: float | None = None,
+        distinct_radius: int | None = None,
+        snap_radius: int | None = None,
+    ):
         if order_tol is not None and order_tol < 0:
             raise ValueError(f"LaneConstraints: order_tol must be >= 0 metres or None, got {order_tol}")
         if distinct_radius is not None and distinct_radius < 0:
             raise ValueError(f"LaneConstraints: distinct_radius must be >= 0 bins or None, got {distinct_radius}")
+        if snap_radius is not None and snap_radius < 0:
+            raise ValueError(f"LaneConstraints: snap_radius must be >= 0 bins or None, got {snap_radius}")
         self.tokenizer = tokenizer
-        self.order_tol, self.distinct_radius = order_tol, distinct_radius
+        self.order_tol, self.distinct_radius, self.snap_radius = order_tol, distinct_radius, snap_radius
 
     @property
     def active(self) -> bool:
         """Whether any constraint is on."""
-        return self.order_tol is not None or self.distinct_radius is not None
+        return self.order_tol is not None or self.distinct_radius is not None or self.snap_radius is not None
 
     def start(self, batch_size: int, vocab_size: int, max_lanes: int, device=None) -> _ConstraintState:
         """A fresh per-decode state."""
@@ -164,6 +183,24 @@ class _ConstraintState:
         hits = torch.zeros((b, self.is_point.shape[0]), dtype=torch.int32, device=prev.device)
         hits.scatter_add_(1, ids.reshape(b, -1), ok.reshape(b, -1).to(torch.int32))
         return hits > 0
+
+    def snap(self, p: int, tok: torch.Tensor, logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor | None:
+        """(B,) tokens chosen at lane position p -> the snapped tokens (`LaneConstraints` snap), None when off here."""
+        rad = self.c.snap_radius
+        if rad is None or self.count == 0 or (p - 1) % LANE_TOKENS not in (1, self.end_pos):
+            return None
+        bev, b = self.bev, tok.shape[0]
+        prev = self.ends[:, : min(self.count, self.ends.shape[1])].reshape(b, -1)  # (B, 2m) earlier endpoint cells
+        tx, ty = bev.cell_bins(prev)
+        qx, qy = bev.cell_bins(self.bev.token_cells(tok)[0][:, None])  # (B, 1)
+        near = torch.maximum((tx - qx).abs(), (ty - qy).abs()) <= int(rad)  # (B, 2m)
+        if (p - 1) % LANE_TOKENS == self.end_pos:
+            near &= prev != self.lane[:, :1]  # never the lane's own start: no zero-length lane, no self-loop
+        ids = bev.bins_to_ids(tx, ty)  # (B, 2m) token ids of the targets
+        near &= allowed.expand(b, -1).gather(1, ids)
+        score = logits.float().gather(1, ids).masked_fill(~near, -math.inf)
+        best = ids.gather(1, score.argmax(1, keepdim=True))[:, 0]
+        return torch.where(near.any(1), best, tok)
 
     def observe(self, p: int, tok: torch.Tensor) -> None:
         """Record the (B,) tokens chosen at lane position p."""
@@ -293,6 +330,9 @@ def constrained_decode(
             allowed = lane_mask  # (B, V), point ids only, like the grammar's slot
         nxt, lp = select_tokens(logits, allowed, temperature, top_k, generator)
         if state is not None:
+            if (snapped := state.snap(p, nxt, logits, allowed)) is not None:
+                logp = torch.log_softmax(logits.float().masked_fill(~allowed, -math.inf), dim=-1)
+                nxt, lp = snapped, logp.gather(1, snapped[:, None])[:, 0]
             state.observe(p, nxt)
         nxt = nxt.masked_fill(done, PAD)
         ids[:, p] = nxt

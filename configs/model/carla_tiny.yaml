@@ -25,5 +25,6 @@ init_args:
   endpoint_loss_weight: 0.5  # start / end heat maps on the pointer cells
   point_label_sigma: 0.75  # Gaussian point targets over neighbouring cells, metres; val/loss stays one-hot
   decode_distinct_radius: 0  # greedy decoding never repeats a lane's start and end cells
+  decode_snap_radius: 2  # a start or end within 2 bins of an endpoint already emitted is snapped onto it (our option)
   eval_every_n_epochs: 1
   num_eval_samples: 16

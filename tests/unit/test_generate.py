@@ -338,3 +338,86 @@ def test_constraint_with_nothing_left_falls_back_to_grammar():
     )
     check_grammar(ids, tok.max_lanes)
     assert ((ids == SEP).sum(1) == tok.max_lanes).all()
+
+
+def replay_step(planned: list[int], vocab: int, extra: dict[int, dict[int, float]] | None = None):
+    """Logits that put 10 on `planned[pos + 1]` (and `extra[pos + 1]`'s values on other ids) at every step."""
+
+    def step(tok, pos):
+        logits = torch.zeros(1, vocab)
+        logits[0, planned[pos + 1]] = 10.0
+        for i, v in (extra or {}).get(pos + 1, {}).items():
+            logits[0, i] = v
+        return logits
+
+    return step
+
+
+def test_snap_hand_checked():
+    """A start one bin off an earlier end, and an end one bin off an earlier start, are snapped onto them (the
+    endpoint rule then links the lanes); an end next to its own start, and endpoints far from every earlier one,
+    are left alone; among two targets the model's higher-scored one is taken, and its log-probability reported."""
+    tok = LaneTokenizer(BEVGrid(n_bins_x=16, n_bins_y=16), max_lanes=7)
+    cell = lambda q: int(tok.bev.bins_to_tokens(np.array(q)))  # noqa: E731
+    lanes = [
+        [(2, 2), (4, 2), (6, 2), (8, 2)],  # A
+        [(9, 3), (10, 4), (11, 5), (12, 6)],  # B: starts one bin off A's end
+        [(0, 8), (1, 6), (1, 4), (2, 3)],  # C: ends one bin off A's start
+        [(13, 13), (14, 13), (14, 14), (15, 15)],  # D: far from everything
+        [(5, 10), (6, 11), (6, 11), (5, 11)],  # E: ends next to its own start only
+        [(9, 1), (10, 0), (11, 0), (12, 0)],  # F: starts next to A's end (8, 2) and B's snapped start, both (8, 2)
+        [(4, 10), (3, 12), (2, 13), (1, 15)],  # G: starts next to E's start (5, 10) and E's end (5, 11)
+    ]
+    planned = hand_sequence(tok, lanes)[0].tolist()
+    start_f = 1 + 5 * 5 + 1
+    start_g = start_f + 5
+    # F's start: the model scores the target (8, 2) below (9, 1) itself, and it is still taken; G's start: of its
+    # two targets the model's higher-scored one, E's end
+    extra = {start_f: {cell((8, 2)): 4.0}, start_g: {cell((5, 10)): 3.0, cell((5, 11)): 6.0}}
+    c = LaneConstraints(tok, snap_radius=1)
+    assert c.active
+    ids, lp = constrained_decode(replay_step(planned, tok.vocab_size, extra), 1, tok.vocab_size, 7, constraints=c)
+    check_grammar(ids, 7)
+    got = ids[0].tolist()
+    want = list(planned)
+    want[1 + 5 * 1 + 1] = cell((8, 2))  # B's start onto A's end
+    want[1 + 5 * 2 + 4] = cell((2, 2))  # C's end onto A's start
+    want[start_f] = cell((8, 2))  # F's start onto A's end
+    want[start_g] = cell((5, 11))  # G's start onto E's end
+    assert got == want
+    logits = replay_step(planned, tok.vocab_size, extra)(None, start_f - 1)[0]
+    assert float(lp[0, start_f]) == pytest.approx(float(torch.log_softmax(logits[4:], 0)[cell((8, 2)) - 4]), abs=1e-5)
+    g = tok.decode(ids[0].numpy())
+    assert sorted(map(tuple, g.edges.tolist())) == [(0, 1), (0, 5), (2, 0), (4, 6)]
+    # off (None), the same logits decode the planned sequence, and no edge is found
+    free, _ = constrained_decode(replay_step(planned, tok.vocab_size, extra), 1, tok.vocab_size, 7)
+    assert free[0].tolist() == planned and not len(tok.decode(free[0].numpy()).edges)
+    with pytest.raises(ValueError, match="snap_radius"):
+        LaneConstraints(tok, snap_radius=-1)
+
+
+def test_snap_property_on_random_decodes():
+    """Random-logit decodes with snapping: the grammar holds, and no lane's start (end) lies within the radius of an
+    earlier endpoint of its row (other than its own start) without lying on one."""
+    tok = LaneTokenizer(BEVGrid(n_bins_x=12, n_bins_y=12), max_lanes=10)
+    rad = 2
+    c = LaneConstraints(tok, snap_radius=rad)
+    b = 64
+    ids, _ = constrained_decode(
+        random_step(b, tok.vocab_size, torch.Generator().manual_seed(3), torch.full((b,), 3.0)), b, tok.vocab_size,
+        tok.max_lanes, constraints=c,
+    )  # fmt: skip
+    check_grammar(ids, tok.max_lanes)
+    snapped = 0
+    for row in ids.numpy():
+        tokens, _ = tok.parse(row)
+        q = np.stack(np.divmod(tokens - 4, tok.bev.n_bins_x)[::-1], -1)  # (M, 4, [qx, qy])
+        for j in range(1, len(q)):
+            earlier = q[:j][:, [0, 3]].reshape(-1, 2)
+            for slot, exclude in ((0, None), (3, q[j, 0])):
+                targets = earlier if exclude is None else earlier[(earlier != exclude).any(1)]
+                near = np.abs(targets - q[j, slot]).max(1) <= rad
+                if near.any():
+                    assert (targets == q[j, slot]).all(1).any()
+                    snapped += 1
+    assert snapped > 50  # the rule did bind

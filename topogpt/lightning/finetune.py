@@ -99,7 +99,7 @@ class FinetuneModule(LaneModule):
         optimizer, scheduler: LightningCLI callables over the trainable parameters.
         eval_every_n_epochs, num_eval_samples, eval_batch_size, num_log_images: validation decoding.
         point_metrics: also score the point-level metrics (`PointLevelMetrics`, OpenLane-V2 preset).
-        decode_order_tol, decode_distinct_radius: decoding constraints (as `PretrainModule`).
+        decode_order_tol, decode_distinct_radius, decode_snap_radius: decoding constraints (as `PretrainModule`).
     """
 
     def __init__(
@@ -127,6 +127,7 @@ class FinetuneModule(LaneModule):
         point_metrics: bool = True,
         decode_order_tol: float | None = None,
         decode_distinct_radius: int | None = None,
+        decode_snap_radius: int | None = None,
     ) -> None:
         super().__init__()
         _check_scheme(scheme, flow_weight, align_weight, lane_weight)
@@ -168,7 +169,7 @@ class FinetuneModule(LaneModule):
         self.adapter = FlowAdapter(self.settings["adapter"], cfg.scene_grid)
         h = self.settings["height"]
         self.height_head = HeightHead(self.bev, b.channels, h.value) if h.mode == "head" else None
-        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
+        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self.val_lanes = LaneLevelMetrics(scored=False)
         self.val_points = PointLevelMetrics() if point_metrics else None

@@ -81,6 +81,9 @@ class PretrainModule(LaneModule):
         decode_distinct_radius: bins, or None (off): no generated lane repeats an earlier one's start and end
             within this many bins. Real scenes do hold exact repeats where a fork is cut by the BEV edge
             (2.6 % of the Town10HD lanes), so 0 costs those few and removes the prior's duplicate lanes.
+        decode_snap_radius: bins, or None (off): a generated lane's start or end within this many bins of an
+            endpoint already emitted in its scene is snapped onto it, so that the endpoint rule links them
+            (our option, `LaneConstraints` "snap"; measured in docs/results.md).
     """
 
     def __init__(
@@ -102,6 +105,7 @@ class PretrainModule(LaneModule):
         predict_top_k: int | None = None,
         decode_order_tol: float | None = None,
         decode_distinct_radius: int | None = None,
+        decode_snap_radius: int | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
@@ -123,7 +127,7 @@ class PretrainModule(LaneModule):
         self.endpoint_loss = (
             None if self.endpoint_head is None else EndpointLoss(self.endpoint_head, self.tokenizer, point_label_sigma)
         )
-        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius)
+        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius)
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self.val_lanes = LaneLevelMetrics(scored=False)
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []

@@ -9,6 +9,7 @@ of a held-out split. The statistics (`scene_statistics`):
   consecutive segments over the arc length (lanes shorter than `MIN_LENGTH_M` are left out).
 - `forks_per_scene` (per scene, forks): lanes with 2 or more successors (out-degree >= 2 in the graph's edges).
 - `merges_per_scene` (per scene, merges): lanes with 2 or more predecessors (in-degree >= 2).
+- `edges_per_scene` (per scene, edges): successor links.
 
 Edges are the graph's own: for generated graphs the tokenizer's endpoint rule (successor where an end and a start
 are within `endpoint_eps`, 0.5 m), for prepared scenes the source's, whose connected endpoints coincide (the rule
@@ -41,6 +42,7 @@ STATISTICS: dict[str, tuple[str, bool]] = {
     "lane_curvature": ("rad/m", False),
     "forks_per_scene": ("forks", True),
     "merges_per_scene": ("merges", True),
+    "edges_per_scene": ("edges", True),
 }
 MIN_LENGTH_M = 0.5  # lanes shorter than this get no curvature (their turning angles are noise)
 
@@ -72,7 +74,8 @@ def lane_curvature(lanes: np.ndarray, min_length: float = MIN_LENGTH_M) -> np.nd
 
 def scene_statistics(graphs: Sequence[LaneGraph]) -> dict[str, np.ndarray]:
     """Per statistic of `STATISTICS` (see the module docstring), the pooled values of the scenes, float64 arrays."""
-    per_scene: dict[str, list[float]] = {"lanes_per_scene": [], "forks_per_scene": [], "merges_per_scene": []}
+    per_scene: dict[str, list[float]] = {k: [] for k in ("lanes_per_scene", "forks_per_scene", "merges_per_scene")}
+    per_scene["edges_per_scene"] = []
     length, curvature = [], []
     for g in graphs:
         m = g.num_lanes
@@ -80,6 +83,7 @@ def scene_statistics(graphs: Sequence[LaneGraph]) -> dict[str, np.ndarray]:
         per_scene["lanes_per_scene"].append(m)
         per_scene["forks_per_scene"].append(int((np.bincount(e[:, 0], minlength=m) >= 2).sum()))
         per_scene["merges_per_scene"].append(int((np.bincount(e[:, 1], minlength=m) >= 2).sum()))
+        per_scene["edges_per_scene"].append(len(e))
         length.append(lane_length(g.lanes))
         c = lane_curvature(g.lanes)
         curvature.append(c[np.isfinite(c)])

@@ -67,6 +67,7 @@ def test_scene_statistics_of_a_known_scene():
     s = plausibility.scene_statistics([g, LaneGraph(lanes=np.zeros((0, 2, 2), np.float32), edges=NO_EDGES)])
     assert s["lanes_per_scene"].tolist() == [5, 0]
     assert s["forks_per_scene"].tolist() == [1, 0] and s["merges_per_scene"].tolist() == [1, 0]
+    assert s["edges_per_scene"].tolist() == [4, 0]
     np.testing.assert_allclose(s["lane_length"], [20, 20, 5 * np.pi, np.hypot(20, 5), 10], rtol=2e-3)
     # 1 / radius on the arc, less the half segment at either end that the K - 2 turning angles leave out
     np.testing.assert_allclose(s["lane_curvature"], [0, 0, 0.1 * 19 / 20, 0, 0], atol=1e-4)
@@ -97,7 +98,7 @@ def test_plot_histograms_writes_one_png(tmp_path):
     stats = plausibility.scene_statistics(real[:1]), plausibility.scene_statistics(real)
     path = plausibility.plot_histograms(*stats, scores, tmp_path / "sub" / "p.png", panel=(120, 200), cols=3)
     img = cv2.imread(str(path))
-    assert img.shape == (240, 600, 3)  # 5 statistics + the legend, 3 per row
+    assert img.shape == (360, 600, 3)  # 6 statistics + the legend, 3 per row
 
 
 def test_prior_value_scores_the_removed_lanes_for_prior_and_reader(module, monkeypatch):

@@ -45,6 +45,62 @@ def draw_lane_graph(
     return img
 
 
+def _to_pixels(xy: np.ndarray, bev: BEVGrid, h: int, w: int) -> np.ndarray:
+    """(..., 2) metres in the box of `bev` -> (..., 2) float pixel (col, row) on an (h, w) picture, y up."""
+    (x0, x1), (y0, y1) = bev.x_range, bev.y_range
+    xy = np.asarray(xy, np.float64)
+    return np.stack([(xy[..., 0] - x0) / (x1 - x0) * w, (1.0 - (xy[..., 1] - y0) / (y1 - y0)) * h], axis=-1)
+
+
+def draw_topology(
+    pred: LaneGraph,
+    gt: LaneGraph | None = None,
+    bev: BEVGrid = PAPER_BEV,
+    size: tuple[int, int] | None = None,
+    eps: float = 0.5,
+) -> np.ndarray:
+    """A lane graph with its edges, against its GT: (H, W, 3) uint8 RGB, y up.
+
+    GT lanes grey, generated lanes red with a dot at each start; every generated edge i -> j is a green arrow
+    across the joint (from a little before the end of i to a little after the start of j). With `gt`, each GT
+    edge whose two lanes are both matched but whose generated lanes do not connect (`topogpt.metrics.connections`)
+    is marked by a yellow segment over the gap and a yellow cross at its middle, and each GT edge with a lane
+    unmatched by a hollow blue circle at the GT joint.
+
+    Args:
+        pred: the generated (or predicted) graph.
+        gt: its ground truth (None: the graph and its edges only).
+        bev: the box drawn.
+        size: (H, W); default 4x the raster of `bev`.
+        eps: the endpoint rule, metres.
+    """
+    from topogpt.metrics.connections import edge_status
+
+    h, w = size or (4 * bev.raster_size[0], 4 * bev.raster_size[1])
+    img = np.zeros((h, w, 3), np.uint8)
+    if gt is not None:
+        draw_lane_graph(gt, bev, (110, 110, 110), canvas=img)
+    draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
+    r = max(3, h // 80)
+    for i, j in np.asarray(pred.edges, np.int64).reshape(-1, 2):
+        a = _to_pixels(pred.lanes[i, max(0, pred.lanes.shape[1] - 3)], bev, h, w)
+        b = _to_pixels(pred.lanes[j, min(2, pred.lanes.shape[1] - 1)], bev, h, w)
+        cv2.arrowedLine(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (60, 230, 60), 2,
+                        cv2.LINE_AA, tipLength=0.45)  # fmt: skip
+    if gt is not None and gt.num_lanes:
+        status, ends = edge_status(pred, gt, eps)
+        e = np.asarray(gt.edges, np.int64).reshape(-1, 2)
+        for k in np.flatnonzero(status == 1):
+            a, b = (tuple(np.round(_to_pixels(x, bev, h, w)).astype(int)) for x in ends[k])
+            cv2.line(img, a, b, (255, 230, 0), 2, cv2.LINE_AA)
+            m = np.round(_to_pixels(ends[k].mean(0), bev, h, w)).astype(int)
+            cv2.drawMarker(img, (int(m[0]), int(m[1])), (255, 230, 0), cv2.MARKER_TILTED_CROSS, 2 * r + 4, 2)
+        for k in np.flatnonzero(status == 2):
+            c = np.round(_to_pixels(gt.lanes[e[k, 0], -1], bev, h, w)).astype(int)
+            cv2.circle(img, (int(c[0]), int(c[1])), r + 2, (80, 160, 255), 1, cv2.LINE_AA)
+    return img
+
+
 def render_comparison(raster: np.ndarray, gt: LaneGraph, pred: LaneGraph, bev: BEVGrid = PAPER_BEV) -> np.ndarray:
     """One row [raster occupancy | GT (green) | generated (red) | overlay] as (H, 4 W + 3, 3) uint8.
 

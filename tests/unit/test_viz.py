@@ -72,3 +72,30 @@ def test_camera_mosaic_places_views_by_where_they_look_and_projects_lanes():
     assert green.sum() > 50  # the lane ahead, projected into the front view
     rear = pic[2 * h :, :w]
     assert not ((rear[..., 1] > 200) & (rear[..., 0] < 100)).any()  # and not into the rear
+
+
+def test_draw_topology_marks_edges_broken_and_missed_connections():
+    """Green arrows at the generated graph's edges, a yellow cross at a broken GT connection, a blue circle at a
+    missed one, where the box says."""
+    from topogpt.data.scene.lane_graph import LaneGraph
+    from topogpt.viz import draw_topology
+
+    bev = BEVGrid(x_range=(-26.0, 26.0), y_range=(-16.0, 16.0), raster_size=(80, 128))
+    t = np.linspace(0, 1, 20)[:, None]
+    a, b = np.hstack([-20 + 20 * t, 0 * t]), np.hstack([20 * t, 0 * t])
+    c = np.hstack([20 * t, 8 * t])
+    gt = LaneGraph(np.stack([a, b, c]).astype(np.float32), np.array([[0, 1], [0, 2]]))
+    linked = draw_topology(gt, gt, bev)
+    assert linked.shape == (320, 512, 3)
+    green = (linked[..., 1] > 200) & (linked[..., 0] < 100)
+    ys, xs = np.nonzero(green)
+    assert len(xs) and abs(xs.mean() - 256) < 20 and abs(ys.mean() - 160) < 20  # the arrows sit at the joint (0, 0)
+    broken = gt.lanes.copy()
+    broken[2] += np.float32([1.6, 0.0])  # C's start 1.6 m off: matched, no longer connected
+    pic = draw_topology(LaneGraph(broken[[0, 2]], np.zeros((0, 2), np.int64)), gt, bev)
+    yellow = (pic[..., 0] > 200) & (pic[..., 1] > 200) & (pic[..., 2] < 50)
+    ys, xs = np.nonzero(yellow)
+    assert len(xs) and abs(xs.mean() - (256 + 0.8 / 52 * 512)) < 12 and abs(ys.mean() - 160) < 12
+    blue = (pic[..., 2] > 200) & (pic[..., 0] < 120)
+    assert blue.any()  # B was not generated: the A -> B connection is missed
+    assert not ((draw_topology(gt, None, bev)[..., 2] > 200) & (draw_topology(gt, None, bev)[..., 0] < 120)).any()

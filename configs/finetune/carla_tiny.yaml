@@ -33,6 +33,7 @@ model:
         warmup_steps: 50
     num_eval_samples: 16
     eval_batch_size: 16
+    decode_snap_radius: 2  # as the pre-training main job: endpoints within 2 bins of an emitted one snap onto it
 data: ../data/carla_half_cameras.yaml
 trainer:
   accelerator: cpu

@@ -128,20 +128,26 @@ def raster_to_rgb(raster: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[::-1]
 
 
-def draw_projected_lanes(
-    image: np.ndarray, rig: CameraRig, cam: int, graph: LaneGraph, color: tuple[int, int, int] = (0, 255, 0)
-) -> np.ndarray:
-    """GT lanes (on the road plane, or at their `z`) projected into camera `cam`'s (H, W, 3) image, in place.
-    Segments with an end behind the camera are left out."""
+def projected_segments(rig: CameraRig, cam: int, graph: LaneGraph) -> np.ndarray:
+    """(P, 2, 2) pixel segments of `graph`'s lanes in camera `cam`, both ends in front of it (z from the graph, else
+    the rig's road plane)."""
     if not graph.num_lanes:
-        return image
+        return np.zeros((0, 2, 2))
     m, k = graph.lanes.shape[:2]
     z = graph.z if graph.z is not None else np.full((m, k), rig.ground_z)
     pts = np.concatenate([graph.lanes.astype(np.float64), np.asarray(z, np.float64)[..., None]], axis=-1)
     px, depth, _ = rig.project(pts.reshape(-1, 3))
     uv, front = px[cam].reshape(m, k, 2), (depth[cam] > rig.near).reshape(m, k)
     ok = front[:, :-1] & front[:, 1:]
-    seg = np.stack([uv[:, :-1][ok], uv[:, 1:][ok]], axis=1)  # (P, 2, 2)
+    return np.stack([uv[:, :-1][ok], uv[:, 1:][ok]], axis=1)
+
+
+def draw_projected_lanes(
+    image: np.ndarray, rig: CameraRig, cam: int, graph: LaneGraph, color: tuple[int, int, int] = (0, 255, 0)
+) -> np.ndarray:
+    """GT lanes (on the road plane, or at their `z`) projected into camera `cam`'s (H, W, 3) image, in place.
+    Segments with an end behind the camera are left out."""
+    seg = projected_segments(rig, cam, graph)  # (P, 2, 2)
     if len(seg):
         cv2.polylines(image, list(np.round(seg * 16).astype(np.int32)), False, color, 1, cv2.LINE_AA, 4)
     return image

@@ -1,7 +1,8 @@
 """Where lane topology is lost: the gap between the generated endpoints of GT-connected lanes.
 
 M-T counts a GT edge i -> j only when both lanes are matched and the generated lanes matched to them are connected,
-i.e. the first one's end lies within the endpoint rule's 0.5 m of the second one's start (`LaneTokenizer.endpoint_edges`).
+i.e. the first one's end lies within the endpoint rule's 0.5 m of the second one's start
+(`LaneTokenizer.endpoint_edges`).
 `edge_gaps` splits the GT edges of a set of frames along that chain: the share whose two lanes were both matched
 (at the lane-level metrics' loosest threshold, 3 m Frechet, so that the most edges are looked at), and of those the
 share connected, with the distribution of their end-to-start gap in bins of the tokenizer's grid (Chebyshev:

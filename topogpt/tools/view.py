@@ -18,8 +18,12 @@ Each frame of the split (the first `--frames`, in key order, or the ones `--ever
   GT joint) (`topogpt.metrics.connections.edge_status`);
 - `frame/name`: the frame's key, as a text log.
 
-Without `--pred` the GT alone is drawn. The submission is read like `python -m topogpt.evaluate` reads it (a pickle
-through the restricted unpickler: loading one never runs code); every lane is drawn, edges where its topology > 0.5.
+With `--png` it also writes a picture of the same frames' BEV graphs (`topogpt.viz.draw_topology` in the box of
+`--bev`, a BEV YAML such as configs/data/bev/carla_half.yaml; default the paper's): GT grey, the prediction red,
+arrows at its edges, the GT connections it breaks or misses marked. Without `--pred` the GT alone is drawn.
+
+The submission is read like `python -m topogpt.evaluate` reads it (a pickle through the restricted unpickler:
+loading one never runs code); every lane is drawn, edges where its topology > 0.5.
 """
 
 from __future__ import annotations
@@ -31,31 +35,20 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 from tqdm import tqdm
 
 from topogpt.data.cameras.rig import CameraRig
 from topogpt.data.openlanev2.datamodule import OpenLaneV2Index
 from topogpt.data.openlanev2.format import OpenLaneV2Error, read_predictions
+from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
+from topogpt.viz import draw_topology, projected_segments
 
 log = logging.getLogger(__name__)
 
 GT_COLOR, PRED_COLOR = (0, 220, 0), (255, 70, 70)
 BROKEN_COLOR, MISSED_COLOR = (255, 230, 0), (80, 160, 255)
-
-
-def projected_segments(rig: CameraRig, cam: int, graph: LaneGraph) -> np.ndarray:
-    """(P, 2, 2) pixel segments of `graph`'s lanes in camera `cam`, both ends in front of it (z from the graph,
-    else the rig's road plane)."""
-    if not graph.num_lanes:
-        return np.zeros((0, 2, 2))
-    m, k = graph.lanes.shape[:2]
-    z = graph.z if graph.z is not None else np.full((m, k), rig.ground_z)
-    pts = np.concatenate([graph.lanes.astype(np.float64), np.asarray(z, np.float64)[..., None]], axis=-1)
-    px, depth, _ = rig.project(pts.reshape(-1, 3))
-    uv, front = px[cam].reshape(m, k, 2), (depth[cam] > rig.near).reshape(m, k)
-    ok = front[:, :-1] & front[:, 1:]
-    return np.stack([uv[:, :-1][ok], uv[:, 1:][ok]], axis=1)
 
 
 def lanes_3d(graph: LaneGraph) -> np.ndarray:
@@ -86,7 +79,9 @@ def log_frame(rec, index: OpenLaneV2Index, i: int, pred: LaneGraph | None, scale
         path = index.root / rel
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
-            raise OpenLaneV2Error(f"{path}: image of camera {index.cameras[c]!r} (frame {gt.name}) missing or unreadable")
+            raise OpenLaneV2Error(
+                f"{path}: image of camera {index.cameras[c]!r} (frame {gt.name}) missing or unreadable"
+            )
         if scale != 1.0:
             img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale))),
                              interpolation=cv2.INTER_AREA)  # fmt: skip
@@ -126,8 +121,11 @@ def write_view(
     frames: int = 8,
     every: int = 1,
     scale: float = 0.5,
+    png: str | Path | None = None,
+    bev: BEVGrid = PAPER_BEV,
 ) -> tuple[Path, list[dict[str, int]]]:
-    """Write the recording (see the module docstring); returns its path and the per-frame counts logged.
+    """Write the recording (and with `png` the BEV picture; see the module docstring); returns its path and the
+    per-frame counts logged.
 
     Raises:
         OpenLaneV2Error: a malformed data root or submission, naming the file and field; a submission with no
@@ -152,15 +150,25 @@ def write_view(
     out.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("topogpt_view")
     rec.save(str(out))
-    counts = []
+    counts, tiles = [], []
     try:
         for step, i in enumerate(tqdm(chosen, desc="view", unit="frame")):
             rec.set_time("frame", sequence=step)
             p = None if preds is None else _graph(preds[tuple(index.keys[i])], name="/".join(index.keys[i]))[0]
             counts.append(log_frame(rec, index, int(i), p, scale))
+            if png is not None:
+                g = index.graph(int(i))
+                pic = draw_topology(g, None, bev) if p is None else draw_topology(p, g, bev)
+                tiles.append(np.pad(pic, ((2, 2), (2, 2), (0, 0)), constant_values=255))
     finally:
         rec.flush()
         rec.disconnect()
+    if png is not None and tiles:
+        while len(tiles) % 4:
+            tiles.append(np.full_like(tiles[0], 255))
+        grid = np.concatenate([np.concatenate(tiles[j : j + 4], 1) for j in range(0, len(tiles), 4)], 0)
+        Path(png).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(png), grid[..., ::-1])
     return out, counts
 
 
@@ -175,12 +183,15 @@ def main(argv: Sequence[str] | None = None) -> Path:
     p.add_argument("--every", type=int, default=1, help="take every n-th frame")
     p.add_argument("--scale", type=float, default=0.5, help="image scale")
     p.add_argument("--out", default="runs/view.rrd")
+    p.add_argument("--png", default=None, help="also a picture of the frames' BEV graphs with their edges")
+    p.add_argument("--bev", default=None, help="the picture's box: a BEV YAML (default: the paper's box)")
     args = p.parse_args(argv)
+    bev = PAPER_BEV if args.bev is None else BEVGrid.coerce(yaml.safe_load(Path(args.bev).read_text()))
     path, counts = write_view(args.data, args.out, args.split, args.subset, args.pred, args.frames, args.every,
-                              args.scale)  # fmt: skip
+                              args.scale, args.png, bev)  # fmt: skip
     total = {k: sum(c.get(k, 0) for c in counts) for k in counts[0]} if counts else {}
     print(f"wrote {path}: {len(counts)} frames; " + ", ".join(f"{k} {v}" for k, v in total.items()))
-    print(f"open it with: rerun {path}")
+    print(f"open it with: rerun {path}" + (f"; wrote {args.png}" if args.png else ""))
     return path
 
 

@@ -1,5 +1,7 @@
 """python -m topogpt.tools.view: a rerun recording of exported frames, read back entity by entity."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -41,7 +43,8 @@ def test_view_records_cameras_lanes_edges_and_connections(exported, tmp_path):
 
     from topogpt.data.cameras.rig import CameraRig
     from topogpt.metrics.connections import edge_status
-    from topogpt.tools.view import main, projected_segments
+    from topogpt.tools.view import main
+    from topogpt.viz import projected_segments
 
     index = OpenLaneV2Index.read(exported, "A", "val")
     gts = [index.graph(i) for i in range(len(index))]
@@ -54,8 +57,10 @@ def test_view_records_cameras_lanes_edges_and_connections(exported, tmp_path):
     pred = LaneGraph(lanes, g.edges, z=g.z, name=g.name).subset(np.arange(g.num_lanes) != other)
     sub = write_submission(tmp_path / "sub.pkl", submission([pred if j == i else gts[j] for j in range(len(gts))]))
     out = tmp_path / "view.rrd"
+    bev = Path(__file__).resolve().parents[3] / "configs/data/bev/carla_half.yaml"
     assert main(["--data", str(exported), "--split", "val", "--pred", str(sub), "--frames", "3", "--scale", "0.5",
-                 "--out", str(out)]) == out  # fmt: skip
+                 "--out", str(out), "--png", str(tmp_path / "bev.png"), "--bev", str(bev)]) == out  # fmt: skip
+    assert cv2.imread(str(tmp_path / "bev.png")).shape == (4 * 80 + 4, 4 * (4 * 128 + 4), 3)  # 3 frames and a blank
     rec = read_back(out)
     order = sorted(range(len(index)), key=lambda j: "/".join(index.keys[j]))
     assert [r["TextLog:text"] for r in rec["/frame/name"]] == [["/".join(index.keys[j])] for j in order]

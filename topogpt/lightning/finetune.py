@@ -169,7 +169,9 @@ class FinetuneModule(LaneModule):
         self.adapter = FlowAdapter(self.settings["adapter"], cfg.scene_grid)
         h = self.settings["height"]
         self.height_head = HeightHead(self.bev, b.channels, h.value) if h.mode == "head" else None
-        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius)
+        self.decode_constraints = LaneConstraints(
+            self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius
+        )
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self.val_lanes = LaneLevelMetrics(scored=False)
         self.val_points = PointLevelMetrics() if point_metrics else None

@@ -127,7 +127,9 @@ class PretrainModule(LaneModule):
         self.endpoint_loss = (
             None if self.endpoint_head is None else EndpointLoss(self.endpoint_head, self.tokenizer, point_label_sigma)
         )
-        self.decode_constraints = LaneConstraints(self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius)
+        self.decode_constraints = LaneConstraints(
+            self.tokenizer, decode_order_tol, decode_distinct_radius, decode_snap_radius
+        )
         self.optimizer_fn, self.scheduler_fn = optimizer, scheduler
         self.val_lanes = LaneLevelMetrics(scored=False)
         self._eval: list[tuple[torch.Tensor, LaneGraph, torch.Tensor]] = []

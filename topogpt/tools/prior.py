@@ -15,6 +15,10 @@ the prior adds to a reader of the raster, or sample.
     python -m topogpt.tools.prior sample --ckpt runs/.../last.ckpt --limit 16 --num_samples 3 \\
         --temperature 1.0 --top_k 0 --seed 0 --num_unconditional 64 --out runs/samples
 
+`reconstruct` also writes topology.png: the scenes with the most GT edges, each as its GT graph beside the
+reconstruction from the full raster, with arrows at the edges and the GT connections the reconstruction breaks
+(yellow crosses) or misses (blue circles), and prints where the GT edges are lost (`topogpt.metrics.connections`).
+
 `reconstruct` reports the paper's lane-level metrics (M-P, M-R at 1 / 2 / 3 m, M-T: the GT edges whose two lanes
 both match, found among the generated lanes' edges of the 0.5 m endpoint rule; `topogpt.metrics`), the
 share of GT lanes still drawn in the raster, and the recall of the lanes the raster no longer shows
@@ -85,8 +89,7 @@ from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import plausibility
 from topogpt.tools.prior_report import format_rows, format_value, prior_value
-from topogpt.viz import draw_lane_graph
-
+from topogpt.viz import draw_lane_graph, draw_topology
 
 GAPS_NOTE = (
     "the GT edges whose two lanes are both matched (3 m), the share whose generated lanes connect (end within 0.5 m "
@@ -295,6 +298,22 @@ def reconstruction_scores(
     return rows
 
 
+def topology_picture(module, graphs: Sequence[LaneGraph], path: Path, count: int = 8) -> Path:
+    """The `count` scenes with the most GT edges, their GT graph over the greedy reconstruction from the full raster
+    (`topogpt.viz.draw_topology`: arrows at the edges, broken and missed GT connections marked), two scenes a row,
+    each pair as [GT | reconstruction]; written to `path` (PNG)."""
+    pick = sorted(range(len(graphs)), key=lambda i: -len(graphs[i].edges))[:count]
+    chosen = [graphs[i] for i in pick]
+    preds = reconstruct(module, chosen, [np.ones(g.num_lanes, bool) for g in chosen])
+    tiles = [np.pad(draw_topology(x, None if x is g else g, module.bev), ((2, 2), (2, 2), (0, 0)), constant_values=255)
+             for g, p in zip(chosen, preds, strict=True) for x in (g, p)]  # fmt: skip
+    while len(tiles) % 4:
+        tiles.append(np.full_like(tiles[0], 255))
+    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
+    cv2.imwrite(str(path), grid[..., ::-1])
+    return path
+
+
 def graph_to_json(g: LaneGraph) -> dict[str, Any]:
     """A LaneGraph as plain JSON (ego frame, metres)."""
     out: dict[str, Any] = {"name": g.name, "lanes": np.round(g.lanes, 3).tolist(), "edges": g.edges.tolist()}
@@ -480,11 +499,19 @@ def main(argv: Sequence[str] | None = None) -> Any:
         rows = reconstruction_scores(module, scenes, drops, args.seed)
         out.mkdir(parents=True, exist_ok=True)
         if args.command == "reconstruct":
+            print(f"wrote {topology_picture(module, scenes, out / 'topology.png')}")
             print(f"Greedy reconstruction of {where}\n")
             print(format_rows(rows))
             print(f"\nWhere edges are lost: {GAPS_NOTE}\n")
-            print(format_gaps([(f"{who}, {100 * r['drop']:.0f} % removed", r[key]) for r in rows
-                               for who, key in (("prior", "edge_gaps"), ("perfect reader", "reader_edge_gaps"))]))
+            print(
+                format_gaps(
+                    [
+                        (f"{who}, {100 * r['drop']:.0f} % removed", r[key])
+                        for r in rows
+                        for who, key in (("prior", "edge_gaps"), ("perfect reader", "reader_edge_gaps"))
+                    ]
+                )
+            )
             (out / "reconstruct.json").write_text(json.dumps(rows, indent=2))
             return rows
         value = prior_value(rows)

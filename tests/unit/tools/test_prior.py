@@ -151,6 +151,11 @@ def test_cli_over_real_shards(ckpt, carla_small, tmp_path, capsys):
     common = ["--ckpt", str(ckpt), "--data_dir", str(carla_small), "--limit", "2", "--out", str(tmp_path)]
     rows = prior.main(["reconstruct", *common, "--drop", "0.5"])
     assert len(rows) == 1 and json.loads((tmp_path / "reconstruct.json").read_text())[0]["drop"] == 0.5
+    gaps = rows[0]["edge_gaps"]
+    assert gaps["gt_edges"] >= 0 and rows[0]["reader_edge_gaps"]["gt_edges"] == gaps["gt_edges"]
+    assert "Where edges are lost" in capsys.readouterr().out
+    h, w = prior.load_prior(str(ckpt)).bev.raster_size
+    assert cv2.imread(str(tmp_path / "topology.png")).shape == (4 * h + 4, 4 * (4 * w + 4), 3)  # 2 scenes, GT | prior
     path = prior.main(["sample", *common, "--num_samples", "2", "--num_unconditional", "4", "--top_k", "50"])
     recs = json.loads(path.read_text())
     assert len(recs) == 2

@@ -58,11 +58,12 @@ def draw_topology(
     bev: BEVGrid = PAPER_BEV,
     size: tuple[int, int] | None = None,
     eps: float = 0.5,
+    color: tuple[int, int, int] = (255, 80, 80),
 ) -> np.ndarray:
     """A lane graph with its edges, against its GT: (H, W, 3) uint8 RGB, y up.
 
-    GT lanes grey, generated lanes red with a dot at each start; every generated edge i -> j is a green arrow
-    across the joint (from a little before the end of i to a little after the start of j). With `gt`, each GT
+    GT lanes grey, generated lanes in `color` (red) with a dot at each start; every generated edge i -> j is a green
+    arrow across the joint (from a little before the end of i to a little after the start of j). With `gt`, each GT
     edge whose two lanes are both matched but whose generated lanes do not connect (`topogpt.metrics.connections`)
     is marked by a yellow segment over the gap and a yellow cross at its middle, and each GT edge with a lane
     unmatched by a hollow blue circle at the GT joint.
@@ -73,6 +74,7 @@ def draw_topology(
         bev: the box drawn.
         size: (H, W); default 4x the raster of `bev`.
         eps: the endpoint rule, metres.
+        color: RGB of `pred`'s lanes (a GT graph drawn alone: pass a neutral one).
     """
     from topogpt.metrics.connections import edge_status
 
@@ -80,7 +82,7 @@ def draw_topology(
     img = np.zeros((h, w, 3), np.uint8)
     if gt is not None:
         draw_lane_graph(gt, bev, (110, 110, 110), canvas=img)
-    draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
+    draw_lane_graph(pred, bev, color, canvas=img)
     r = max(3, h // 80)
     for i, j in np.asarray(pred.edges, np.int64).reshape(-1, 2):
         a = _to_pixels(pred.lanes[i, max(0, pred.lanes.shape[1] - 3)], bev, h, w)

@@ -74,7 +74,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -83,13 +82,20 @@ from topogpt.checkpoints import as_buffer, load_checkpoint, read_checkpoint
 from topogpt.data.batches.dataset import LaneGraphDataset
 from topogpt.data.maps.merge import merge_graph
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.data.scene.raster import Rasterizer
 from topogpt.metrics.connections import edge_gaps, format_gaps
 from topogpt.metrics.coverage import border_lanes, point_coverage, share_near
 from topogpt.metrics.functional import lane_level_metrics
 from topogpt.tools import plausibility
+from topogpt.tools.prior_draws import (  # noqa: F401 (re-exported: the tool's API)
+    degrade,
+    draw,
+    module_rasterizer,
+    reconstruct,
+    sampler,
+    unconditional,
+)
 from topogpt.tools.prior_report import format_rows, format_value, prior_value
-from topogpt.viz import draw_lane_graph, draw_topology
+from topogpt.tools.prior_samples import plausibility_scores, sample, topology_picture
 
 GAPS_NOTE = (
     "the GT edges whose two lanes are both matched (3 m), the share whose generated lanes connect (end within 0.5 m "
@@ -147,17 +153,6 @@ def spread(items: Sequence[Any], limit: int | None) -> list[Any]:
     return [items[i] for i in np.linspace(0, len(items) - 1, limit).round().astype(int)]
 
 
-def degrade(graphs: Sequence[LaneGraph], drop: float, seed: int) -> list[np.ndarray]:
-    """Per scene, a (M,) bool mask of the lanes kept in the raster: exactly round((1 - drop) * M) lanes."""
-    rng = np.random.default_rng(seed)
-    masks = []
-    for g in graphs:
-        keep = np.zeros(g.num_lanes, bool)
-        keep[rng.permutation(g.num_lanes)[: int(round((1.0 - drop) * g.num_lanes))]] = True
-        masks.append(keep)
-    return masks
-
-
 def set_decode_constraints(
     module, order_tol: float | None, distinct_radius: int | None, snap_radius: int | None = None
 ) -> None:
@@ -172,71 +167,6 @@ def set_decode_constraints(
         module.tokenizer, pick(c.order_tol, order_tol), pick(c.distinct_radius, distinct_radius),
         pick(c.snap_radius, snap_radius),
     )  # fmt: skip
-
-
-def module_rasterizer(module) -> Rasterizer:
-    """The rasterizer a prior was trained with: its BEV grid's."""
-    return Rasterizer(module.bev)
-
-
-@torch.no_grad()
-def reconstruct(
-    module,
-    graphs: Sequence[LaneGraph],
-    keeps: Sequence[np.ndarray] | None,
-    null: bool = False,
-    temperature: float = 0.0,
-    top_k: int | None = None,
-    generator: torch.Generator | None = None,
-) -> list[LaneGraph]:
-    """Generation from the rasters of the kept lanes (or the null condition): greedy at temperature 0 (default),
-    else sampled (`topogpt.generate.select_tokens`: logits / temperature, the `top_k` most likely allowed ids)."""
-    ras = module_rasterizer(module)
-    cond = [g.subset(k) for g, k in zip(graphs, keeps, strict=False)] if keeps is not None else list(graphs)
-    raster = torch.from_numpy(ras.batch(cond)).to(module.device)
-    nc = torch.full((len(graphs),), bool(null), dtype=torch.bool, device=module.device)
-    if temperature <= 0:
-        return module.generate_graphs(raster, nc)
-    return module.generate_graphs(raster, nc, temperature, top_k, generator)
-
-
-def sampler(module, seed: int) -> torch.Generator:
-    """The seeded RNG of a prior's sampling, on its device."""
-    return torch.Generator(device=module.device).manual_seed(int(seed))
-
-
-@torch.no_grad()
-def draw(
-    module,
-    graphs: Sequence[LaneGraph],
-    keeps: Sequence[np.ndarray] | None,
-    num_samples: int,
-    null: bool = False,
-    temperature: float = 1.0,
-    top_k: int | None = None,
-    generator: torch.Generator | None = None,
-    desc: str = "sampling",
-) -> list[list[LaneGraph]]:
-    """`num_samples` draws per scene from its condition (`reconstruct`): [scene][draw], in batches of 32 rows."""
-    if num_samples < 1:
-        raise ValueError(f"prior: num_samples must be >= 1, got {num_samples}")
-    rows = [(g, None if keeps is None else keeps[i]) for i, g in enumerate(graphs) for _ in range(num_samples)]
-    out: list[LaneGraph] = []
-    for s in tqdm(range(0, len(rows), 32), desc=desc, leave=False, disable=not sys.stderr.isatty()):
-        chunk = rows[s : s + 32]
-        k = None if keeps is None else [c[1] for c in chunk]
-        out += reconstruct(module, [c[0] for c in chunk], k, null, temperature, top_k, generator)
-    return [out[i : i + num_samples] for i in range(0, len(out), num_samples)]
-
-
-@torch.no_grad()
-def unconditional(
-    module, num: int, temperature: float = 1.0, top_k: int | None = None, generator: torch.Generator | None = None
-) -> list[LaneGraph]:
-    """`num` samples from the null condition (the encoder's learned null tokens, no raster)."""
-    empty = LaneGraph(lanes=np.zeros((0, 2, 2), np.float32), edges=np.zeros((0, 2), np.int64), name="null")
-    draws = draw(module, [empty], None, num, True, temperature, top_k, generator, desc="unconditional")
-    return [g for row in draws for g in row]
 
 
 def reconstruction_scores(
@@ -296,131 +226,6 @@ def reconstruction_scores(
             row["undrawn_points_near_drawn"] = share_near(removed, drawn)
         rows.append(row)
     return rows
-
-
-def topology_picture(module, graphs: Sequence[LaneGraph], path: Path, count: int = 8) -> Path:
-    """The `count` scenes with the most GT edges, their GT graph over the greedy reconstruction from the full raster
-    (`topogpt.viz.draw_topology`: arrows at the edges, broken and missed GT connections marked), two scenes a row,
-    each pair as [GT | reconstruction]; written to `path` (PNG)."""
-    pick = sorted(range(len(graphs)), key=lambda i: -len(graphs[i].edges))[:count]
-    chosen = [graphs[i] for i in pick]
-    preds = reconstruct(module, chosen, [np.ones(g.num_lanes, bool) for g in chosen])
-    tiles = [np.pad(draw_topology(x, None if x is g else g, module.bev), ((2, 2), (2, 2), (0, 0)), constant_values=255)
-             for g, p in zip(chosen, preds, strict=True) for x in (g, p)]  # fmt: skip
-    while len(tiles) % 4:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
-    cv2.imwrite(str(path), grid[..., ::-1])
-    return path
-
-
-def graph_to_json(g: LaneGraph) -> dict[str, Any]:
-    """A LaneGraph as plain JSON (ego frame, metres)."""
-    out: dict[str, Any] = {"name": g.name, "lanes": np.round(g.lanes, 3).tolist(), "edges": g.edges.tolist()}
-    if g.scores is not None:
-        out["confidence"] = np.round(g.scores, 4).tolist()
-    return out
-
-
-def sample(
-    module,
-    graphs: Sequence[LaneGraph],
-    out: Path,
-    drop: float = 0.5,
-    seed: int = 0,
-    num_samples: int = 1,
-    temperature: float = 1.0,
-    top_k: int | None = None,
-) -> Path:
-    """Write GT and `num_samples` generated draws per scene for the full / degraded / null conditions as JSON
-    (samples.json: per scene, each condition's `draws`) and one PNG per scene (a row per draw, a column per
-    condition). Sampled with `temperature` and `top_k` from the RNG seeded with `seed` (temperature 0: greedy,
-    every draw alike); the degraded rasters are `degrade(graphs, drop, seed)`."""
-    out.mkdir(parents=True, exist_ok=True)
-    keeps = degrade(graphs, drop, seed)
-    rng = sampler(module, seed)
-    settings = (temperature, top_k, rng)
-    full = draw(module, graphs, [np.ones(g.num_lanes, bool) for g in graphs], num_samples, False, *settings, "full")
-    part = draw(module, graphs, keeps, num_samples, False, *settings, f"{drop:.0%} removed")
-    none = draw(module, graphs, [np.zeros(g.num_lanes, bool) for g in graphs], num_samples, True, *settings, "null")
-    records = []
-    bev = module.bev
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for i, g in enumerate(graphs):
-        rows = []
-        for d in range(num_samples):
-            panels = []
-            for title, cond, pred in (
-                ("full condition", g, full[i][d]),
-                (f"{drop:.0%} of lanes removed", g.subset(keeps[i]), part[i][d]),
-                ("no condition", None, none[i][d]),
-            ):
-                img = draw_lane_graph(g, bev, (90, 90, 90))
-                if cond is not None:
-                    img = draw_lane_graph(cond, bev, (0, 160, 255), canvas=img)
-                img = draw_lane_graph(pred, bev, (255, 80, 80), canvas=img)
-                label = title if d == 0 else f"draw {d + 1}"
-                cv2.putText(img, label, (4, 12), font, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
-                panels.append(img)
-            sep = np.full((bev.raster_size[0], 2, 3), 255, np.uint8)
-            rows.append(np.concatenate([panels[0], sep, panels[1], sep, panels[2]], 1))
-        gap = np.full((2, rows[0].shape[1], 3), 255, np.uint8)
-        picture = np.concatenate([x for r in rows for x in (r, gap)][:-1], 0)
-        cv2.imwrite(str(out / f"scene_{i:03d}.png"), picture[..., ::-1])
-        records.append(
-            {
-                "scene": g.name,
-                "ground_truth": graph_to_json(g),
-                "full": {"draws": [graph_to_json(x) for x in full[i]]},
-                f"degraded_{int(round(100 * drop))}": {
-                    "drawn_lanes": np.flatnonzero(keeps[i]).tolist(),
-                    "draws": [graph_to_json(x) for x in part[i]],
-                },
-                "none": {"draws": [graph_to_json(x) for x in none[i]]},
-            }
-        )
-    path = out / "samples.json"
-    path.write_text(json.dumps(records))
-    return path
-
-
-def plausibility_scores(
-    module,
-    real: Sequence[LaneGraph],
-    out: Path,
-    num: int = 64,
-    seed: int = 0,
-    temperature: float = 1.0,
-    top_k: int | None = None,
-) -> dict[str, Any]:
-    """Score `num` unconditional samples against the `real` scenes (`topogpt.tools.plausibility`) and write
-    plausibility.json (the scores), plausibility.png (real vs sampled histograms), unconditional.json (the
-    samples) and unconditional.png (the first 16).
-
-    The reference column: `num` real scenes (drawn with `seed`) through the tokenizer, what a perfect prior's
-    `num` draws would score (the tokenizer's quantisation and Bezier fit, and the noise of `num` draws).
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    samples = unconditional(module, num, temperature, top_k, sampler(module, seed))
-    tok = module.tokenizer
-    pick = np.random.default_rng(seed).choice(len(real), size=min(num, len(real)), replace=False)
-    reference = [tok.decode(tok.encode(real[i]), strict=False) for i in sorted(pick)]
-    scores = plausibility.plausibility(samples, real, reference)
-    scores["settings"] = {"temperature": temperature, "top_k": top_k, "seed": seed}
-    (out / "plausibility.json").write_text(json.dumps(scores, indent=2))
-    stats = plausibility.scene_statistics(samples), plausibility.scene_statistics(real)
-    plausibility.plot_histograms(*stats, scores, out / "plausibility.png")
-    (out / "unconditional.json").write_text(json.dumps([graph_to_json(g) for g in samples]))
-    tiles = []
-    for i, g in enumerate(samples[:16]):
-        img = draw_lane_graph(g, module.bev, (255, 80, 80))
-        cv2.putText(img, f"sample {i}", (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
-        tiles.append(np.pad(img, ((1, 1), (1, 1), (0, 0)), constant_values=255))
-    while len(tiles) % 4:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
-    cv2.imwrite(str(out / "unconditional.png"), grid[..., ::-1])
-    return scores
 
 
 def parser() -> argparse.ArgumentParser:

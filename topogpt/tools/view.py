@@ -158,7 +158,7 @@ def write_view(
             counts.append(log_frame(rec, index, int(i), p, scale))
             if png is not None:
                 g = index.graph(int(i))
-                pic = draw_topology(g, None, bev) if p is None else draw_topology(p, g, bev)
+                pic = draw_topology(g, None, bev, color=(200, 200, 200)) if p is None else draw_topology(p, g, bev)
                 tiles.append(np.pad(pic, ((2, 2), (2, 2), (0, 0)), constant_values=255))
     finally:
         rec.flush()

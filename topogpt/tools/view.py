@@ -75,17 +75,11 @@ def log_frame(rec, index: OpenLaneV2Index, i: int, pred: LaneGraph | None, scale
 
     gt = index.graph(i)
     images, k = [], index.intrinsics[i].copy()
-    for c, rel in enumerate(index.images[i]):
-        path = index.root / rel
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise OpenLaneV2Error(
-                f"{path}: image of camera {index.cameras[c]!r} (frame {gt.name}) missing or unreadable"
-            )
+    for img in index.read_images(i):
         if scale != 1.0:
             img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale))),
                              interpolation=cv2.INTER_AREA)  # fmt: skip
-        images.append(np.ascontiguousarray(img[..., ::-1]))
+        images.append(np.ascontiguousarray(img))
     k[:, :2] *= scale
     rig = CameraRig(index.cameras, np.array([im.shape[:2] for im in images]), k, index.cam_to_ego[i], name=gt.name)
     rec.log("frame/name", rr.TextLog(gt.name))

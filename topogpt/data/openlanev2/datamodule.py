@@ -222,6 +222,24 @@ class OpenLaneV2Index:
             annotated=self.annotated[idx],
         )  # fmt: skip
 
+    def read_images(self, i: int) -> list[np.ndarray]:
+        """Frame i's camera images, (H_c, W_c, 3) uint8 RGB each, in `cameras` order.
+
+        Raises:
+            OpenLaneV2Error: an image missing or unreadable, naming its file, camera and frame.
+        """
+        images = []
+        for c, rel in enumerate(self.images[i]):
+            path = self.root / rel
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if img is None:
+                frame = "/".join(self.keys[i])
+                raise OpenLaneV2Error(
+                    f"{path}: image of camera {self.cameras[c]!r} (frame {frame}) missing or unreadable"
+                )
+            images.append(img[..., ::-1])  # BGR -> RGB
+        return images
+
     def graph(self, i: int) -> LaneGraph:
         """Frame i's GT lanes (x, y with z) and successor edges, named `split/segment/timestamp`."""
         a, b = self.frame_lanes[i], self.frame_lanes[i + 1]
@@ -350,15 +368,7 @@ class OpenLaneV2Dataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         ix = self.index
-        images = []
-        for c, rel in enumerate(ix.images[i]):
-            path = ix.root / rel
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if img is None:
-                raise OpenLaneV2Error(
-                    f"{path}: image of camera {ix.cameras[c]!r} (frame {'/'.join(ix.keys[i])}) missing or unreadable"
-                )
-            images.append(img[..., ::-1])  # BGR -> RGB
+        images = ix.read_images(i)
         rng = np.random.default_rng([self.seed, zlib.crc32("/".join(ix.keys[i]).encode())])
         canvas, k, hw = self.pipeline(images, ix.intrinsics[i], rng)
         return {"graph": ix.graph(i), "images": canvas, "intrinsics": k, "cam_to_ego": ix.cam_to_ego[i], "hw": hw}

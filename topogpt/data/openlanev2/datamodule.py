@@ -223,20 +223,13 @@ class OpenLaneV2Index:
         )  # fmt: skip
 
     def read_images(self, i: int) -> list[np.ndarray]:
-        """Frame i's camera images, (H_c, W_c, 3) uint8 RGB each, in `cameras` order.
-
-        Raises:
-            OpenLaneV2Error: an image missing or unreadable, naming its file, camera and frame.
-        """
+        """Frame i's camera images, (H_c, W_c, 3) uint8 RGB each, in `cameras` order; a missing or unreadable one
+        raises OpenLaneV2Error naming its file, camera and frame."""
         images = []
-        for c, rel in enumerate(self.images[i]):
-            path = self.root / rel
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if img is None:
-                frame = "/".join(self.keys[i])
-                raise OpenLaneV2Error(
-                    f"{path}: image of camera {self.cameras[c]!r} (frame {frame}) missing or unreadable"
-                )
+        for cam, rel in zip(self.cameras, self.images[i], strict=True):
+            if (img := cv2.imread(str(self.root / rel), cv2.IMREAD_COLOR)) is None:
+                where = f"{self.root / rel}: image of camera {cam!r} (frame {'/'.join(self.keys[i])})"
+                raise OpenLaneV2Error(f"{where} missing or unreadable")
             images.append(img[..., ::-1])  # BGR -> RGB
         return images
 

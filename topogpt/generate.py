@@ -192,7 +192,7 @@ class _ConstraintState:
         bev, b = self.bev, tok.shape[0]
         prev = self.ends[:, : min(self.count, self.ends.shape[1])].reshape(b, -1)  # (B, 2m) earlier endpoint cells
         tx, ty = bev.cell_bins(prev)
-        qx, qy = bev.cell_bins(self.bev.token_cells(tok)[0][:, None])  # (B, 1)
+        qx, qy = bev.cell_bins(bev.token_cells(tok)[0][:, None])  # (B, 1)
         near = torch.maximum((tx - qx).abs(), (ty - qy).abs()) <= int(rad)  # (B, 2m)
         if (p - 1) % LANE_TOKENS == self.end_pos:
             near &= prev != self.lane[:, :1]  # never the lane's own start: no zero-length lane, no self-loop

@@ -52,6 +52,14 @@ def _to_pixels(xy: np.ndarray, bev: BEVGrid, h: int, w: int) -> np.ndarray:
     return np.stack([(xy[..., 0] - x0) / (x1 - x0) * w, (1.0 - (xy[..., 1] - y0) / (y1 - y0)) * h], axis=-1)
 
 
+def joint_arrows(lanes: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, K, C) lanes and (E, 2) edges -> (E, C) tails and (E, C) heads of an arrow across each edge's joint: from
+    2 points before the predecessor's end to 2 points after the successor's start."""
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    k = lanes.shape[1] if len(lanes) else 1
+    return lanes[e[:, 0], max(0, k - 3)], lanes[e[:, 1], min(2, k - 1)]
+
+
 def draw_topology(
     pred: LaneGraph,
     gt: LaneGraph | None = None,
@@ -84,11 +92,9 @@ def draw_topology(
         draw_lane_graph(gt, bev, (110, 110, 110), canvas=img)
     draw_lane_graph(pred, bev, color, canvas=img)
     r = max(3, h // 80)
-    for i, j in np.asarray(pred.edges, np.int64).reshape(-1, 2):
-        a = _to_pixels(pred.lanes[i, max(0, pred.lanes.shape[1] - 3)], bev, h, w)
-        b = _to_pixels(pred.lanes[j, min(2, pred.lanes.shape[1] - 1)], bev, h, w)
-        cv2.arrowedLine(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (60, 230, 60), 2,
-                        cv2.LINE_AA, tipLength=0.45)  # fmt: skip
+    tails, heads = (np.round(_to_pixels(x, bev, h, w)).astype(int) for x in joint_arrows(pred.lanes, pred.edges))
+    for a, b in zip(tails, heads, strict=True):
+        cv2.arrowedLine(img, tuple(a), tuple(b), (60, 230, 60), 2, cv2.LINE_AA, tipLength=0.45)
     if gt is not None and gt.num_lanes:
         status, ends = edge_status(pred, gt, eps)
         e = np.asarray(gt.edges, np.int64).reshape(-1, 2)

@@ -74,8 +74,9 @@ def lane_curvature(lanes: np.ndarray, min_length: float = MIN_LENGTH_M) -> np.nd
 
 def scene_statistics(graphs: Sequence[LaneGraph]) -> dict[str, np.ndarray]:
     """Per statistic of `STATISTICS` (see the module docstring), the pooled values of the scenes, float64 arrays."""
-    per_scene: dict[str, list[float]] = {k: [] for k in ("lanes_per_scene", "forks_per_scene", "merges_per_scene")}
-    per_scene["edges_per_scene"] = []
+    per_scene: dict[str, list[float]] = {
+        k: [] for k in ("lanes_per_scene", "forks_per_scene", "merges_per_scene", "edges_per_scene")
+    }
     length, curvature = [], []
     for g in graphs:
         m = g.num_lanes

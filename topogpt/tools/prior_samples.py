@@ -18,6 +18,7 @@ import numpy as np
 
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.tools import plausibility
+from topogpt.tools.curves import write_panels
 from topogpt.tools.prior_draws import degrade, draw, reconstruct, sampler, unconditional
 from topogpt.viz import draw_lane_graph, draw_topology
 
@@ -32,11 +33,7 @@ def topology_picture(module, graphs: Sequence[LaneGraph], path: Path, count: int
     pics = [(draw_topology(g, None, module.bev, color=(200, 200, 200)), draw_topology(p, g, module.bev))
             for g, p in zip(chosen, preds, strict=True)]  # fmt: skip
     tiles = [np.pad(x, ((2, 2), (2, 2), (0, 0)), constant_values=255) for pair in pics for x in pair]
-    while len(tiles) % 4:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
-    cv2.imwrite(str(path), grid[..., ::-1])
-    return path
+    return write_panels(tiles, path, 4, "prior reconstruct")
 
 
 def graph_to_json(g: LaneGraph) -> dict[str, Any]:
@@ -141,8 +138,5 @@ def plausibility_scores(
         img = draw_lane_graph(g, module.bev, (255, 80, 80))
         cv2.putText(img, f"sample {i}", (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
         tiles.append(np.pad(img, ((1, 1), (1, 1), (0, 0)), constant_values=255))
-    while len(tiles) % 4:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[i : i + 4], 1) for i in range(0, len(tiles), 4)], 0)
-    cv2.imwrite(str(out / "unconditional.png"), grid[..., ::-1])
+    write_panels(tiles, out / "unconditional.png", 4, "prior sample")
     return scores

@@ -43,7 +43,8 @@ from topogpt.data.openlanev2.datamodule import OpenLaneV2Index
 from topogpt.data.openlanev2.format import OpenLaneV2Error, read_predictions
 from topogpt.data.scene.bev import PAPER_BEV, BEVGrid
 from topogpt.data.scene.lane_graph import LaneGraph
-from topogpt.viz import draw_topology, projected_segments
+from topogpt.tools.curves import write_panels
+from topogpt.viz import draw_topology, joint_arrows, projected_segments
 
 log = logging.getLogger(__name__)
 
@@ -57,23 +58,15 @@ def lanes_3d(graph: LaneGraph) -> np.ndarray:
     return np.concatenate([graph.lanes.astype(np.float64), np.asarray(z, np.float64)[..., None]], axis=-1)
 
 
-def edge_arrows(graph: LaneGraph) -> tuple[np.ndarray, np.ndarray]:
-    """(E, 3) origins and (E, 3) vectors: an arrow across each edge's joint (2 points before the end of the
-    predecessor to 2 points after the start of the successor)."""
-    e = np.asarray(graph.edges, np.int64).reshape(-1, 2)
-    p = lanes_3d(graph)
-    k = p.shape[1] if len(p) else 1
-    a, b = p[e[:, 0], max(0, k - 3)], p[e[:, 1], min(2, k - 1)]
-    return a, b - a
-
-
-def log_frame(rec, index: OpenLaneV2Index, i: int, pred: LaneGraph | None, scale: float) -> dict[str, int]:
-    """Log frame `i` of `index` (and its prediction) at the recording's current time; returns counts logged."""
+def log_frame(
+    rec, index: OpenLaneV2Index, i: int, gt: LaneGraph, pred: LaneGraph | None, scale: float
+) -> dict[str, int]:
+    """Log frame `i` of `index` (its GT graph `gt`, and its prediction) at the recording's current time; returns
+    counts logged."""
     import rerun as rr
 
     from topogpt.metrics.connections import edge_status
 
-    gt = index.graph(i)
     images, k = [], index.intrinsics[i].copy()
     for img in index.read_images(i):
         if scale != 1.0:
@@ -93,8 +86,8 @@ def log_frame(rec, index: OpenLaneV2Index, i: int, pred: LaneGraph | None, scale
         if g is None:
             continue
         rec.log(f"bev/{who}/lanes", rr.LineStrips3D(lanes_3d(g), colors=color))
-        origins, vectors = edge_arrows(g)
-        rec.log(f"bev/{who}/edges", rr.Arrows3D(origins=origins, vectors=vectors, colors=color))
+        tails, heads = joint_arrows(lanes_3d(g), g.edges)
+        rec.log(f"bev/{who}/edges", rr.Arrows3D(origins=tails, vectors=heads - tails, colors=color))
     if pred is not None:
         status, ends = edge_status(pred, gt)
         broken = np.concatenate([ends[status == 1].mean(axis=1), np.zeros(((status == 1).sum(), 1))], axis=1)
@@ -148,21 +141,17 @@ def write_view(
     try:
         for step, i in enumerate(tqdm(chosen, desc="view", unit="frame")):
             rec.set_time("frame", sequence=step)
-            p = None if preds is None else _graph(preds[tuple(index.keys[i])], name="/".join(index.keys[i]))[0]
-            counts.append(log_frame(rec, index, int(i), p, scale))
+            g = index.graph(int(i))
+            p = None if preds is None else _graph(preds[tuple(index.keys[i])], name=g.name)[0]
+            counts.append(log_frame(rec, index, int(i), g, p, scale))
             if png is not None:
-                g = index.graph(int(i))
                 pic = draw_topology(g, None, bev, color=(200, 200, 200)) if p is None else draw_topology(p, g, bev)
                 tiles.append(np.pad(pic, ((2, 2), (2, 2), (0, 0)), constant_values=255))
     finally:
         rec.flush()
         rec.disconnect()
     if png is not None and tiles:
-        while len(tiles) % 4:
-            tiles.append(np.full_like(tiles[0], 255))
-        grid = np.concatenate([np.concatenate(tiles[j : j + 4], 1) for j in range(0, len(tiles), 4)], 0)
-        Path(png).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(png), grid[..., ::-1])
+        write_panels(tiles, png, 4, "view")
     return out, counts
 
 

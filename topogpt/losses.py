@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from topogpt.data.scene.bev import NUM_SPECIAL, BEVGrid, lane_groups
+from topogpt.data.scene.bev import LANE_TOKENS, NUM_SPECIAL, BEVGrid, lane_groups
 from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.tokenizer import LaneTokenizer
 
@@ -44,7 +44,37 @@ def point_targets(target: torch.Tensor, sigma: float, bev: BEVGrid) -> tuple[tor
     return ids, weight / weight.sum(1, keepdim=True)
 
 
-def token_loss(logits: torch.Tensor, target: torch.Tensor, bev: BEVGrid, sigma: float = 0.0) -> torch.Tensor:
+def joint_tokens(tokens: torch.Tensor, tokenizer: LaneTokenizer) -> torch.Tensor:
+    """(B, T) token sequences -> (B, T) bool: the point tokens that are a joint of the scene's graph.
+
+    A joint is a lane's start token that is another lane's end token of the same row (the lane has a predecessor
+    there), or a lane's end token that is another lane's start (a successor). The tokenizer quantises a shared
+    endpoint to one cell, so these are the tokens the 0.5 m endpoint rule needs copied exactly.
+    """
+    b, t = tokens.shape
+    groups = lane_groups(tokens)  # (B, M, 5)
+    m = groups.shape[1]
+    out = torch.zeros(b, t, dtype=torch.bool, device=tokens.device)
+    if m == 0:
+        return out
+    start, end = groups[:, :, 1], groups[:, :, 1 + tokenizer.end_slot]  # (B, M) each
+    lane = (groups[:, :, 0] == tokenizer.sep_id) & (start >= NUM_SPECIAL) & (end >= NUM_SPECIAL)  # (B, M)
+    pair = lane[:, :, None] & lane[:, None, :] & ~torch.eye(m, dtype=torch.bool, device=tokens.device)  # (B, M, M)
+    start_joint = ((start[:, :, None] == end[:, None, :]) & pair).any(2)  # lane i starts where lane j ends
+    end_joint = ((end[:, :, None] == start[:, None, :]) & pair).any(2)  # lane i ends where lane j starts
+    slots = torch.zeros(b, m, LANE_TOKENS, dtype=torch.bool, device=tokens.device)
+    slots[:, :, 1], slots[:, :, 1 + tokenizer.end_slot] = start_joint, end_joint
+    out[:, 1 : 1 + LANE_TOKENS * m] = slots.reshape(b, -1)
+    return out
+
+
+def token_loss(
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    bev: BEVGrid,
+    sigma: float = 0.0,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Mean next-token cross-entropy of (S, V) logits against (S,) targets.
 
     Args:
@@ -53,6 +83,7 @@ def token_loss(logits: torch.Tensor, target: torch.Tensor, bev: BEVGrid, sigma: 
         bev: the point grid of the ids.
         sigma: metres; > 0 spreads every point target over its neighbouring cells (`point_targets`), so a
             prediction one bin off is a near miss rather than as wrong as any other cell; 0: one-hot (the paper).
+        weight: optional (S,) position weights; the loss is then their weighted mean (None: the plain mean).
 
     Returns:
         The scalar loss; 0 (not NaN) when S = 0.
@@ -60,10 +91,14 @@ def token_loss(logits: torch.Tensor, target: torch.Tensor, bev: BEVGrid, sigma: 
     if logits.shape[0] == 0:  # nothing to score (all PAD / masked)
         return logits.float().sum() * 0.0
     if sigma <= 0:
-        return F.cross_entropy(logits.float(), target)
-    ids, weight = point_targets(target, sigma, bev)  # (S, K), (S, K)
-    logp = logits.float().log_softmax(-1)  # (S, V)
-    return -(weight * logp.gather(1, ids)).sum(1).mean()
+        per = F.cross_entropy(logits.float(), target, reduction="none")  # (S,)
+    else:
+        ids, spread = point_targets(target, sigma, bev)  # (S, K), (S, K)
+        per = -(spread * logits.float().log_softmax(-1).gather(1, ids)).sum(1)  # (S,)
+    if weight is None:
+        return per.mean()
+    weight = weight.to(per.dtype)
+    return (weight * per).sum() / weight.sum().clamp(min=1e-12)
 
 
 class EndpointLoss:

@@ -1,5 +1,6 @@
 """topogpt.losses: Gaussian point targets, the token loss and the endpoint loss (trained through a PretrainModule)."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -9,7 +10,7 @@ from topogpt.data.scene.lane_graph import LaneGraph
 from topogpt.data.scene.raster import rasterize_batch
 from topogpt.data.scene.tokenizer import LaneTokenizer
 from topogpt.lightning import PretrainModule
-from topogpt.losses import point_targets, token_loss
+from topogpt.losses import joint_tokens, point_targets, token_loss
 
 TOKENIZER = dict(max_lanes=12)
 
@@ -116,3 +117,72 @@ def test_endpoint_loss_trains_the_cells_and_leaves_the_token_loss_alone():
         PretrainModule("topogpt-debug", tokenizer=TOKENIZER, endpoint_loss_weight=1.0)
     with pytest.raises(ValueError, match="endpoint_loss_weight"):
         endpoint_module(endpoint_loss_weight=-1.0)
+
+
+@pytest.mark.parametrize("point_order", ["paper", "ends_first"])
+def test_joint_tokens_are_the_endpoints_a_graph_edge_shares(point_order):
+    """A hand graph: A runs into B and C (a fork), D runs into A, E stands alone. The joint tokens are A's start
+    and end, B's, C's and D's shared ends; nothing of E, no SEP / SOS / EOS / PAD, no slot of a padded row."""
+    lanes = np.array(
+        [
+            [[0.0, 0.0], [10.0, 0.0]],  # A
+            [[10.0, 0.0], [20.0, 0.0]],  # B, A's successor
+            [[10.0, 0.0], [20.0, 6.0]],  # C, A's other successor
+            [[-12.0, 0.0], [0.0, 0.0]],  # D, A's predecessor
+            [[-20.0, 12.0], [-8.0, 12.0]],  # E, alone
+        ]
+    )
+    lanes = np.stack([np.linspace(a, b, 20) for a, b in lanes])  # (5, 20, 2)
+    graph = LaneGraph(lanes, [(0, 1), (0, 2), (3, 0)], name="hand")
+    tok = LaneTokenizer(**TOKENIZER, point_order=point_order)
+    info = tok.encode_with_info(graph)
+    ids, _ = tok.encode_batch([graph, LaneGraph(lanes[4:], name="alone")])
+    got = joint_tokens(torch.from_numpy(ids), tok).numpy()  # (2, T)
+    has_pred, has_succ = np.isin(np.arange(5), [1, 2, 0]), np.isin(np.arange(5), [0, 3])
+    want = np.zeros_like(got)
+    for pos, lane in enumerate(info.order):  # sequence position -> graph lane
+        want[0, 1 + 5 * pos + 1] = has_pred[lane]
+        want[0, 1 + 5 * pos + 1 + tok.end_slot] = has_succ[lane]
+    np.testing.assert_array_equal(got, want)
+    assert got[0].sum() == 5 and not got[1].any()
+
+
+def test_joint_tokens_on_real_scenes_count_the_lanes_with_a_predecessor_and_with_a_successor():
+    """On the embedded Lanelet2 scenes every graph edge's two lanes share a quantised endpoint, so the joint starts
+    are the lanes with a predecessor and the joint ends those with a successor."""
+    graphs = small_graphs()
+    tok = LaneTokenizer(**TOKENIZER, point_order="ends_first")
+    ids, _ = tok.encode_batch(graphs)
+    got = joint_tokens(torch.from_numpy(ids), tok)
+    assert sum(len(g.edges) for g in graphs) > 0
+    for b, g in enumerate(graphs):
+        want = len(np.unique(g.edges[:, 1])) + len(np.unique(g.edges[:, 0])) if len(g.edges) else 0
+        assert int(got[b].sum()) == want, g.name
+
+
+def test_token_loss_with_weights_is_the_weighted_mean():
+    logits, target = torch.randn(4, PAPER_BEV.vocab_size), torch.tensor([2, 100, 4000, 7])
+    per = torch.nn.functional.cross_entropy(logits, target, reduction="none")
+    w = torch.tensor([1.0, 4.0, 1.0, 4.0])
+    torch.testing.assert_close(token_loss(logits, target, PAPER_BEV, weight=w), (w * per).sum() / w.sum())
+    torch.testing.assert_close(
+        token_loss(logits, target, PAPER_BEV, 0.75, torch.ones(4)), token_loss(logits, target, PAPER_BEV, 0.75)
+    )
+
+
+def test_joint_loss_weight_weighs_the_joint_tokens_in_training_only():
+    torch.manual_seed(0)
+    module = endpoint_module(joint_loss_weight=4.0).eval()
+    batch = make_batch(small_graphs())
+    tokens, target = batch["tokens"], batch["tokens"][:, 1:]
+    valid = batch["token_mask"][:, 1:].bool() & (target != module.tokenizer.pad_id)
+    out = module.losses(batch, train=True)
+    per = torch.nn.functional.cross_entropy(out["logits"].float(), target[valid], reduction="none")
+    joint = joint_tokens(tokens, module.tokenizer)[:, 1:][valid]
+    assert 0 < int(joint.sum()) < len(joint)
+    w = 1.0 + 3.0 * joint.float()
+    assert out["loss"].item() == pytest.approx(((w * per).sum() / w.sum()).item(), rel=1e-5)
+    assert module.losses(batch)["loss"].item() == pytest.approx(per.mean().item(), rel=1e-5)  # val/loss: unweighted
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="joint_loss_weight"):
+            endpoint_module(joint_loss_weight=bad)

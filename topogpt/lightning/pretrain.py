@@ -43,7 +43,7 @@ from topogpt.data.scene.tokenizer import TokenizerConfig
 from topogpt.generate import LaneConstraints, generate
 from topogpt.lightning.base import LaneModule
 from topogpt.lightning.schedule import WarmupCosineLR
-from topogpt.losses import EndpointLoss, token_loss
+from topogpt.losses import EndpointLoss, joint_tokens, token_loss
 from topogpt.metrics import LaneLevelMetrics
 from topogpt.models import SceneEncoder, build_alst
 from topogpt.models.point_heads import EndpointHead, PointHeadsConfig
@@ -68,6 +68,9 @@ class PretrainModule(LaneModule):
         endpoint_loss_weight: > 0 adds the auxiliary start / end heat-map loss on the pointer cells
             (`topogpt.losses.EndpointLoss`, needs `point_heads`), logged as `train/endpoint_loss`; `train/loss`
             and `val/loss` stay the token cross-entropy. 0 = the paper's loss.
+        joint_loss_weight: weight of the joint tokens in the training cross-entropy (`topogpt.losses.joint_tokens`:
+            a lane's start where another lane ends, its end where another starts), against 1 for every other
+            position; the loss is the weighted mean. 1 = the paper's loss; `val/loss` stays unweighted.
         eval_every_n_epochs: greedy-decode the fixed validation subset every N validation epochs (0 = never).
         num_eval_samples: size of that subset.
         eval_batch_size: decoding batch size.
@@ -97,6 +100,7 @@ class PretrainModule(LaneModule):
         scheduler: LRSchedulerCallable = WarmupCosineLR,
         point_label_sigma: float = 0.0,
         endpoint_loss_weight: float = 0.0,
+        joint_loss_weight: float = 1.0,
         eval_every_n_epochs: int = 1,
         num_eval_samples: int = 16,
         eval_batch_size: int = 16,
@@ -117,6 +121,8 @@ class PretrainModule(LaneModule):
             raise ValueError(f"PretrainModule: point_label_sigma must be >= 0 metres, got {point_label_sigma}")
         if endpoint_loss_weight < 0 or not math.isfinite(endpoint_loss_weight):
             raise ValueError(f"PretrainModule: endpoint_loss_weight must be >= 0, got {endpoint_loss_weight}")
+        if not (joint_loss_weight > 0 and math.isfinite(joint_loss_weight)):
+            raise ValueError(f"PretrainModule: joint_loss_weight must be a finite number > 0, got {joint_loss_weight}")
         if endpoint_loss_weight > 0 and point_heads is None:
             raise ValueError("PretrainModule: endpoint_loss_weight > 0 needs point_heads (the pointer cells)")
         self.record_architecture(self.model_config, point_heads)
@@ -197,7 +203,9 @@ class PretrainModule(LaneModule):
         context = self.alst.condition(prefix, grid)  # computed once for the logits and the endpoint loss
         logits = self.alst(prefix, tokens[:, :-1], grid, select=valid, context=context)  # (S, V)
         sigma = self.hparams.point_label_sigma if train else 0.0
-        out = {"loss": token_loss(logits, target[valid], self.bev, sigma), "logits": logits, "valid": valid}
+        w = self.hparams.get("joint_loss_weight", 1.0) if train else 1.0
+        weight = 1.0 + (w - 1.0) * joint_tokens(tokens, self.tokenizer)[:, 1:][valid].float() if w != 1.0 else None
+        out = {"loss": token_loss(logits, target[valid], self.bev, sigma, weight), "logits": logits, "valid": valid}
         if train and self.endpoint_loss is not None:
             out["endpoint"] = self.endpoint_loss(context, tokens, null)
         return out

@@ -80,6 +80,17 @@ def test_longer_main_job_appends_its_checkpoints_and_stretches_the_schedule():
     assert x4.model == main.model and x4.data == main.data
 
 
+def test_the_joints_variant_changes_only_the_joint_loss_weight_and_composes_with_the_longer_run():
+    main = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml")
+    joints = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", CONFIGS / "experiment" / "carla_tiny_joints.yaml")
+    assert main.model.init_args.joint_loss_weight == 1.0 and joints.model.init_args.joint_loss_weight == 4.0
+    joints.model.init_args.joint_loss_weight = 1.0
+    assert joints.model == main.model and joints.data == main.data and joints.trainer == main.trainer
+    both = (CONFIGS / "experiment" / "carla_tiny_x4.yaml", CONFIGS / "experiment" / "carla_tiny_joints.yaml")
+    long = _parse(BASE, CONFIGS / "pretrain" / "carla_tiny.yaml", *both)
+    assert long.model.init_args.joint_loss_weight == 4.0 and long.trainer.max_steps == 12000
+
+
 def test_links_carry_the_bev_grid_and_tokenizer_settings_to_the_model():
     cfg = _parse(BASE, CONFIGS / "debug" / "tiny.yaml")
     assert cfg.model.init_args.tokenizer == cfg.data.init_args.tokenizer  # a TokenizerConfig: the options given

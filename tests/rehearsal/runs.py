@@ -90,6 +90,7 @@ RUNS: dict[str, Run] = {
     ),
     "pretrain:main_job": Run(MAIN),
     "pretrain:main_job_x4": Run((*MAIN, "configs/experiment/carla_tiny_x4.yaml")),
+    "pretrain:main_job_joints": Run((*MAIN, "configs/experiment/carla_tiny_joints.yaml")),
     "pretrain:main_job_fp32": Run((*MAIN, "configs/trainer/cpu.yaml")),
     "pretrain:debug": Run(("configs/pretrain/base.yaml", "configs/debug/tiny.yaml")),
     # fine-tuning: the CPU job, the debug run, the paper's OpenLane-V2 runs (official and geographic splits), and the

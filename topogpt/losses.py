@@ -44,6 +44,14 @@ def point_targets(target: torch.Tensor, sigma: float, bev: BEVGrid) -> tuple[tor
     return ids, weight / weight.sum(1, keepdim=True)
 
 
+def lane_ends(tokens: torch.Tensor, tokenizer: LaneTokenizer) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, T) token sequences -> ((B, M, 2) start and end token ids of each lane slot, (B, M) bool: the slot holds a
+    lane, SEP then point tokens at both ends); the end is the tokenizer's `end_slot`-th point token after the start."""
+    groups = lane_groups(tokens)  # (B, M, 5): SEP, then the point tokens
+    ends = groups[:, :, [1, 1 + tokenizer.end_slot]]  # (B, M, [start, end])
+    return ends, (groups[:, :, 0] == tokenizer.sep_id) & (ends >= NUM_SPECIAL).all(-1)
+
+
 def joint_tokens(tokens: torch.Tensor, tokenizer: LaneTokenizer) -> torch.Tensor:
     """(B, T) token sequences -> (B, T) bool: the point tokens that are a joint of the scene's graph.
 
@@ -52,13 +60,12 @@ def joint_tokens(tokens: torch.Tensor, tokenizer: LaneTokenizer) -> torch.Tensor
     endpoint to one cell, so these are the tokens the 0.5 m endpoint rule needs copied exactly.
     """
     b, t = tokens.shape
-    groups = lane_groups(tokens)  # (B, M, 5)
-    m = groups.shape[1]
+    ends, lane = lane_ends(tokens, tokenizer)  # (B, M, 2), (B, M)
+    m = lane.shape[1]
     out = torch.zeros(b, t, dtype=torch.bool, device=tokens.device)
     if m == 0:
         return out
-    start, end = groups[:, :, 1], groups[:, :, 1 + tokenizer.end_slot]  # (B, M) each
-    lane = (groups[:, :, 0] == tokenizer.sep_id) & (start >= NUM_SPECIAL) & (end >= NUM_SPECIAL)  # (B, M)
+    start, end = ends.unbind(-1)  # (B, M) each
     pair = lane[:, :, None] & lane[:, None, :] & ~torch.eye(m, dtype=torch.bool, device=tokens.device)  # (B, M, M)
     start_joint = ((start[:, :, None] == end[:, None, :]) & pair).any(2)  # lane i starts where lane j ends
     end_joint = ((end[:, :, None] == start[:, None, :]) & pair).any(2)  # lane i ends where lane j starts
@@ -133,9 +140,7 @@ class EndpointLoss:
         # B batch, C cells, M lanes per row, E endpoints in the batch, K neighbour cells per endpoint
         tok = self.tokenizer
         logp = self.head(cells).float().log_softmax(dim=1)  # (B, C, 2): over the cells, per kind
-        groups = lane_groups(tokens)  # (B, M, 5): SEP, then the point tokens; the start first, the end at end_slot
-        ends = groups[:, :, [1, 1 + tok.end_slot]]  # (B, M, [start, end])
-        lanes = (groups[:, :, 0] == tok.sep_id) & (ends >= NUM_SPECIAL).all(-1)  # (B, M)
+        ends, lanes = lane_ends(tokens, tok)  # (B, M, [start, end]), (B, M)
         if null_condition is not None:
             lanes = lanes & ~null_condition.to(torch.bool)[:, None]
         row, lane = lanes.nonzero(as_tuple=True)  # (E/2,) each

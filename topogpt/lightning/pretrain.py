@@ -203,7 +203,7 @@ class PretrainModule(LaneModule):
         context = self.alst.condition(prefix, grid)  # computed once for the logits and the endpoint loss
         logits = self.alst(prefix, tokens[:, :-1], grid, select=valid, context=context)  # (S, V)
         sigma = self.hparams.point_label_sigma if train else 0.0
-        w = self.hparams.get("joint_loss_weight", 1.0) if train else 1.0
+        w = self.hparams.joint_loss_weight if train else 1.0
         weight = 1.0 + (w - 1.0) * joint_tokens(tokens, self.tokenizer)[:, 1:][valid].float() if w != 1.0 else None
         out = {"loss": token_loss(logits, target[valid], self.bev, sigma, weight), "logits": logits, "valid": valid}
         if train and self.endpoint_loss is not None:
